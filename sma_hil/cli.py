@@ -1,0 +1,107 @@
+"""The ``sma-hil`` command line: thin wrappers over library functions.
+
+Bad input (an unknown option, a malformed or out-of-range configuration, a bad profile, a
+missing file) prints one line to stderr and exits with code 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import NoReturn
+
+from . import __version__, config, model, profiles
+from .errors import InputError
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line and exit code 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0: {text!r}")
+    return value
+
+
+def _load_config(args: argparse.Namespace) -> config.Config:
+    return config.load(args.config)
+
+
+def _cmd_config(args: argparse.Namespace) -> int:
+    cfg = config.Config() if args.defaults else _load_config(args)
+    sys.stdout.write(config.dumps(cfg))
+    return 0
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    cfg = _load_config(args)
+    spec = args.profile or cfg.loop.profile
+    voltage = profiles.voltage_profile(spec)
+    duration = args.duration if args.duration is not None else cfg.loop.duration_s
+    dt = args.dt if args.dt is not None else 1.0 / cfg.loop.rate_Hz
+    rows = model.simulate(model.Params.from_config(cfg), voltage, duration, dt)
+    out = args.out
+    if out == "-":
+        _write_csv(sys.stdout, rows)
+        return 0
+    path = Path(out)
+    if path.suffix.lower() != ".csv":
+        raise InputError(f"simulate: --out must end in .csv (got {out})")
+    try:
+        with path.open("w", newline="", encoding="utf-8") as fh:
+            _write_csv(fh, rows)
+    except OSError as exc:
+        raise InputError(f"simulate: cannot write {out}: {exc.strerror}") from None
+    print(f"wrote {len(rows)} samples ({duration:g} s at dt {dt:g} s, {spec}) to {out}",
+          file=sys.stderr)
+    return 0
+
+
+def _write_csv(fh, rows) -> None:
+    writer = csv.writer(fh, lineterminator="\n")
+    writer.writerow(model.SIM_COLUMNS)
+    writer.writerows([f"{v:.10g}" for v in row] for row in rows.tolist())
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The full argument parser (also used by tests and the README's usage)."""
+    parser = _Parser(prog="sma-hil", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"sma-hil {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("config", help="print the configuration as TOML")
+    p.add_argument("--config", metavar="F", help="TOML configuration file")
+    p.add_argument("--defaults", action="store_true", help="print the complete defaults")
+    p.set_defaults(func=_cmd_config)
+
+    p = sub.add_parser("simulate", help="the plant model alone, offline, no bus")
+    p.add_argument("--config", metavar="F", help="TOML configuration file")
+    p.add_argument("--profile", metavar="P", help="voltage profile (default: loop.profile)")
+    p.add_argument("--duration", type=_positive_float, metavar="S", help="seconds")
+    p.add_argument("--dt", type=_positive_float, metavar="S", help="sample time in seconds")
+    p.add_argument("--out", default="-", metavar="FILE", help="FILE.csv (default: stdout)")
+    p.set_defaults(func=_cmd_simulate)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the console script; returns the exit code."""
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except InputError as exc:
+        print(f"sma-hil {args.command}: {exc}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:
+        return 0

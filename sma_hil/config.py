@@ -1,0 +1,392 @@
+"""Typed, validated configuration: every model, estimator, safety, bus and log figure.
+
+The configuration is a set of groups (TOML tables), each a frozen dataclass whose field names
+carry their unit. Defaults are those of ``spec/model.md`` section 3. :func:`load` reads TOML,
+rejects unknown keys, wrong types and physically impossible values with a
+:class:`ConfigError` whose message is one line naming the key; :func:`dumps` writes the complete
+configuration back as TOML, and ``loads(dumps(c)) == c`` for every valid ``c``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, get_type_hints
+
+from .errors import InputError
+
+AUTO = "auto"
+
+
+class ConfigError(InputError):
+    """A configuration that cannot be used; the message is one line naming the key."""
+
+
+@dataclass(frozen=True)
+class Plant:
+    """Initial state of the rig and the integrator of the plant model."""
+
+    theta0_rad: float = -math.pi / 4
+    omega0_rad_s: float = 0.0
+    sigma0_Pa: float = 98.1e6
+    temp0_C: float = 20.0
+    xi0: float = 1.0
+    max_substep_s: float = 0.0005
+
+
+@dataclass(frozen=True)
+class Wire:
+    """The NiTi wire: geometry, Tanaka constitutive law, Liang-Rogers transformation, resistance."""
+
+    d_m: float = 150e-6
+    l0_m: float = 1.0
+    D_A_Pa: float = 75e9
+    D_M_Pa: float = 28e9
+    Theta_T_Pa_per_C: float = 0.55e6
+    eps_L: float = 0.067
+    A_s_C: float = 68.0
+    A_f_C: float = 78.0
+    M_s_C: float = 52.0
+    M_f_C: float = 42.0
+    C_A_Pa_per_C: float = 10.3e6
+    C_M_Pa_per_C: float = 10.3e6
+    R_ohm_per_m: float = 50.8
+
+
+@dataclass(frozen=True)
+class Heat:
+    """Heat transfer of the wire per unit length, convection h = h0 + h2 T^2."""
+
+    c_p_J_per_kg_C: float = 837.4
+    m_kg_per_m: float = 1.14e-4
+    A_c_m2_per_m: float = 4.712e-4
+    T_inf_C: float = 20.0
+    h0_W_per_m2_C: float = 20.0
+    h2_W_per_m2_C3: float = 1e-3
+
+
+@dataclass(frozen=True)
+class Arm:
+    """The arm, its pulley and the bias spring. ``theta_s_rad = "auto"`` takes the spring's rest
+    angle from the static balance at the initial state."""
+
+    r_p_m: float = 0.05
+    I_e_kg_m2: float = 1.0e-3
+    c_N_m_s_per_rad: float = 0.05
+    mgl_N_m: float = 0.05
+    k_s_N_m_per_rad: float = 0.04
+    theta_s_rad: float | str = AUTO
+
+
+@dataclass(frozen=True)
+class Encoder:
+    """The arm's quadrature encoder."""
+
+    counts_per_rev: int = 8000
+
+
+@dataclass(frozen=True)
+class Pwm:
+    """The PWM stage: duty u in [0, 1] from the supply delivers V_eff = V_supply sqrt(u)."""
+
+    V_supply_V: float = 12.0
+
+
+@dataclass(frozen=True)
+class Estimator:
+    """The online state estimator (spec sections 4 and 5).
+
+    ``kind`` is ``coupled`` (full-model EKF) or ``paper`` (the 2004 paper's EKF). The
+    measurement noise ``sigma_v_rad`` defaults to the encoder's quantisation noise
+    (one count / sqrt(12)); ``gate_chi2`` is the NIS threshold (1 degree of freedom) above
+    which a sample is rejected. ``x0_error_*`` offsets the filter's initial state from the
+    plant's. Covariances are in the filter's units: rad, rad/s, MPa, degC.
+    """
+
+    kind: str = "coupled"
+    sigma_v_rad: float = 2.27e-4
+    gate_chi2: float = 15.13
+    paper_p0: float = 1.0
+    paper_q: float = 1e-6
+    p0_theta_rad2: float = 1e-6
+    p0_omega_rad2_s2: float = 1e-4
+    p0_sigma_MPa2: float = 25.0
+    p0_temp_C2: float = 100.0
+    q_theta_rad2: float = 1e-12
+    q_omega_rad2_s2: float = 1e-6
+    q_sigma_MPa2: float = 1e-4
+    q_temp_C2: float = 1e-4
+    x0_error_theta_rad: float = 0.0
+    x0_error_omega_rad_s: float = 0.0
+    x0_error_sigma_MPa: float = 0.0
+    x0_error_temp_C: float = 0.0
+
+
+@dataclass(frozen=True)
+class Safety:
+    """Host-side safety supervisor; every trip drives the wire to 0 V."""
+
+    V_max_V: float = 10.0
+    T_max_C: float = 120.0
+    encoder_timeout_s: float = 0.05
+    innovation_fail_count: int = 50
+
+
+@dataclass(frozen=True)
+class Loop:
+    """The real-time loop: its rate, duration and input."""
+
+    rate_Hz: float = 1000.0
+    duration_s: float = 30.0
+    profile: str = "switching-step"
+    controller: str = "none"
+    reference: str = "step:theta=0.2"
+    lockstep: bool = False
+
+
+@dataclass(frozen=True)
+class Controller:
+    """PID on the arm angle, output in volts clamped to [0, safety.V_max_V]."""
+
+    kp_V_per_rad: float = 40.0
+    ki_V_per_rad_s: float = 20.0
+    kd_V_s_per_rad: float = 1.0
+    feedforward_V: float = 0.0
+
+
+@dataclass(frozen=True)
+class Emulator:
+    """The plant emulator's firmware behaviour and fault injection."""
+
+    watchdog_s: float = 0.05
+    status_rate_Hz: float = 10.0
+    faults: str = ""
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Bus:
+    """The CAN bus. An empty interface means the embedded emulated rig on a virtual bus."""
+
+    interface: str = ""
+    channel: str = ""
+    bitrate: int = 1_000_000
+
+
+@dataclass(frozen=True)
+class Log:
+    """The MCAP recorder."""
+
+    dir: str = "runs"
+    queue_size: int = 1 << 16
+    chunk_size_bytes: int = 1 << 18
+    flush_interval_s: float = 1.0
+    can_frames: bool = True
+
+
+@dataclass(frozen=True)
+class Config:
+    """The complete configuration, one attribute per TOML table."""
+
+    plant: Plant = field(default_factory=Plant)
+    wire: Wire = field(default_factory=Wire)
+    heat: Heat = field(default_factory=Heat)
+    arm: Arm = field(default_factory=Arm)
+    encoder: Encoder = field(default_factory=Encoder)
+    pwm: Pwm = field(default_factory=Pwm)
+    estimator: Estimator = field(default_factory=Estimator)
+    safety: Safety = field(default_factory=Safety)
+    loop: Loop = field(default_factory=Loop)
+    controller: Controller = field(default_factory=Controller)
+    emulator: Emulator = field(default_factory=Emulator)
+    bus: Bus = field(default_factory=Bus)
+    log: Log = field(default_factory=Log)
+
+    def replace(self, **groups: dict[str, Any]) -> Config:
+        """A copy with the given fields of the given groups changed, validated.
+
+        ``cfg.replace(loop={"rate_Hz": 500.0})``.
+        """
+        raw = to_dict(self)
+        for group, values in groups.items():
+            if group not in raw:
+                raise ConfigError(f"config: unknown table [{group}]")
+            raw[group].update(values)
+        return from_dict(raw)
+
+
+_POSITIVE = {
+    "plant": ("max_substep_s",),
+    "wire": ("d_m", "l0_m", "D_A_Pa", "D_M_Pa", "eps_L", "C_A_Pa_per_C", "C_M_Pa_per_C",
+             "R_ohm_per_m"),
+    "heat": ("c_p_J_per_kg_C", "m_kg_per_m", "A_c_m2_per_m", "h0_W_per_m2_C"),
+    "arm": ("r_p_m", "I_e_kg_m2"),
+    "encoder": ("counts_per_rev",),
+    "pwm": ("V_supply_V",),
+    "estimator": ("sigma_v_rad", "gate_chi2", "paper_p0", "paper_q", "p0_theta_rad2",
+                  "p0_omega_rad2_s2", "p0_sigma_MPa2", "p0_temp_C2", "q_theta_rad2",
+                  "q_omega_rad2_s2", "q_sigma_MPa2", "q_temp_C2"),
+    "safety": ("V_max_V", "encoder_timeout_s", "innovation_fail_count"),
+    "loop": ("rate_Hz", "duration_s"),
+    "emulator": ("watchdog_s", "status_rate_Hz"),
+    "log": ("queue_size", "chunk_size_bytes", "flush_interval_s"),
+}
+_NON_NEGATIVE = {
+    "wire": ("Theta_T_Pa_per_C",),
+    "heat": ("h2_W_per_m2_C3",),
+    "arm": ("c_N_m_s_per_rad", "k_s_N_m_per_rad"),
+    "controller": ("kp_V_per_rad", "ki_V_per_rad_s", "kd_V_s_per_rad", "feedforward_V"),
+    "emulator": ("seed",),
+    "bus": ("bitrate",),
+}
+_CHOICES = {("estimator", "kind"): ("coupled", "paper"), ("loop", "controller"): ("none", "pid")}
+
+
+def _check_values(cfg: Config) -> None:
+    """Raise ConfigError for the first physically impossible value."""
+    for group, names in _POSITIVE.items():
+        for name in names:
+            if not getattr(getattr(cfg, group), name) > 0:
+                raise ConfigError(f"config: {group}.{name} must be > 0 "
+                                  f"(got {getattr(getattr(cfg, group), name)!r})")
+    for group, names in _NON_NEGATIVE.items():
+        for name in names:
+            if not getattr(getattr(cfg, group), name) >= 0:
+                raise ConfigError(f"config: {group}.{name} must be >= 0 "
+                                  f"(got {getattr(getattr(cfg, group), name)!r})")
+    for (group, name), allowed in _CHOICES.items():
+        value = getattr(getattr(cfg, group), name)
+        if value not in allowed:
+            raise ConfigError(f"config: {group}.{name} must be one of {', '.join(allowed)} "
+                              f"(got {value!r})")
+    w, p = cfg.wire, cfg.plant
+    if not w.A_f_C > w.A_s_C:
+        raise ConfigError(f"config: wire.A_f_C must be > wire.A_s_C (got {w.A_f_C} <= {w.A_s_C})")
+    if not w.M_s_C > w.M_f_C:
+        raise ConfigError(f"config: wire.M_s_C must be > wire.M_f_C (got {w.M_s_C} <= {w.M_f_C})")
+    if not w.eps_L < 1:
+        raise ConfigError(f"config: wire.eps_L must be < 1 (got {w.eps_L})")
+    if not 0 <= p.xi0 <= 1:
+        raise ConfigError(f"config: plant.xi0 must be in [0, 1] (got {p.xi0})")
+    if not p.sigma0_Pa >= 0:
+        raise ConfigError(f"config: plant.sigma0_Pa must be >= 0 (got {p.sigma0_Pa})")
+    for where, temp in (("plant.temp0_C", p.temp0_C), ("heat.T_inf_C", cfg.heat.T_inf_C)):
+        if not temp > -273.15:
+            raise ConfigError(f"config: {where} must be above absolute zero (got {temp})")
+    if isinstance(cfg.arm.theta_s_rad, str) and cfg.arm.theta_s_rad != AUTO:
+        raise ConfigError(f"config: arm.theta_s_rad must be a number or \"auto\" "
+                          f"(got {cfg.arm.theta_s_rad!r})")
+    if not 100 <= cfg.loop.rate_Hz <= 2000:
+        raise ConfigError(f"config: loop.rate_Hz must be in [100, 2000] (got {cfg.loop.rate_Hz})")
+    if not cfg.safety.V_max_V <= cfg.pwm.V_supply_V:
+        raise ConfigError(f"config: safety.V_max_V must be <= pwm.V_supply_V "
+                          f"(got {cfg.safety.V_max_V} > {cfg.pwm.V_supply_V})")
+    if not cfg.safety.T_max_C > cfg.heat.T_inf_C:
+        raise ConfigError(f"config: safety.T_max_C must be > heat.T_inf_C (got {cfg.safety.T_max_C})")
+
+
+def _coerce(where: str, value: Any, hint: Any) -> Any:
+    """Check one TOML value against its field's type hint; ints are accepted as floats."""
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+    elif hint is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif hint is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            value = float(value)
+            if math.isfinite(value):
+                return value
+            raise ConfigError(f"config: {where} must be finite (got {value!r})")
+    elif hint is str:
+        if isinstance(value, str):
+            return value
+    elif hint == (float | str):
+        if isinstance(value, str):
+            return value
+        return _coerce(where, value, float)
+    names = {bool: "a boolean", int: "an integer", float: "a number", str: "a string"}
+    expected = names.get(hint, "a number or a string")
+    raise ConfigError(f"config: {where} must be {expected} (got {type(value).__name__} {value!r})")
+
+
+def from_dict(raw: dict[str, Any]) -> Config:
+    """Build and validate a Config from nested dicts (TOML tables); missing keys take defaults."""
+    groups: dict[str, Any] = {}
+    group_types = {f.name: f.default_factory for f in fields(Config)}
+    for name in raw:
+        if name not in group_types:
+            raise ConfigError(f"config: unknown table [{name}] "
+                              f"(known: {', '.join(group_types)})")
+    for name, factory in group_types.items():
+        values = raw.get(name, {})
+        if not isinstance(values, dict):
+            raise ConfigError(f"config: {name} must be a table")
+        hints = get_type_hints(factory)
+        known = {f.name for f in fields(factory)}
+        kwargs = {}
+        for key, value in values.items():
+            if key not in known:
+                raise ConfigError(f"config: unknown key {name}.{key}")
+            kwargs[key] = _coerce(f"{name}.{key}", value, hints[key])
+        groups[name] = factory(**kwargs)
+    cfg = Config(**groups)
+    _check_values(cfg)
+    return cfg
+
+
+def loads(text: str) -> Config:
+    """Parse and validate TOML text."""
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config: malformed TOML: {exc}") from None
+    return from_dict(raw)
+
+
+def load(path: str | Path | None) -> Config:
+    """Read a TOML file (None: the defaults)."""
+    if path is None:
+        return Config()
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"config: cannot read {path}: {exc}") from None
+    try:
+        return loads(text)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+
+
+def to_dict(cfg: Config) -> dict[str, dict[str, Any]]:
+    """The configuration as nested dicts, one per table."""
+    return {f.name: dataclasses.asdict(getattr(cfg, f.name)) for f in fields(Config)}
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return repr(value)
+    text = str(value).replace("\\", "\\\\").replace('"', '\\"')
+    return f'"{text}"'
+
+
+def dumps(cfg: Config) -> str:
+    """The complete configuration as TOML, with each group's docstring as a comment."""
+    out = []
+    for f in fields(Config):
+        group = getattr(cfg, f.name)
+        doc = " ".join((type(group).__doc__ or "").split())
+        out.append(f"# {doc}")
+        out.append(f"[{f.name}]")
+        for g in fields(group):
+            out.append(f"{g.name} = {_toml_value(getattr(group, g.name))}")
+        out.append("")
+    return "\n".join(out)

@@ -1,0 +1,170 @@
+"""Input profiles: wire voltage over time, and angle references for closed-loop runs.
+
+A profile is named ``NAME[:key=value,...]`` (DESIGN.md, Command line). :func:`voltage_profile`
+and :func:`reference_profile` parse a name into a callable of time in seconds; bad names, keys
+or values raise :class:`ProfileError` with one line.
+
+Voltage profiles (effective volts, never below 0):
+
+- ``constant:volts=7``
+- ``switching-step[:high=9,low=6,t_high=10,t_low=20]``: ``high`` volts until ``t_high``, then
+  ``low`` until ``t_low``, then 0 V (the paper's figure 5 input).
+- ``sinusoid[:amplitude=10,omega=0.5,offset=0]``: the paper's figure 7 input
+  V(t) = offset + amplitude sin(omega t); Joule heating follows V^2, so the wire heats on both
+  signs and the effective voltage is |V(t)|.
+- ``csv:path=FILE``: columns ``t_s, voltage_V``, linear interpolation, 0 V outside the file's
+  time span.
+
+Reference profiles (radians):
+
+- ``step:theta=0.2[,t=0]``: the plant's initial angle until ``t``, then ``theta``.
+- ``constant:theta=0.2``
+- ``sinusoid:amplitude=0.2,omega=0.5[,offset=0]``
+- ``csv:path=FILE``: columns ``t_s, theta_rad``, linear interpolation, held outside.
+"""
+
+from __future__ import annotations
+
+import bisect
+import csv
+import math
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+Profile = Callable[[float], float]
+
+
+class ProfileError(InputError):
+    """A profile specification that cannot be used; the message is one line."""
+
+
+def parse_spec(spec: str) -> tuple[str, dict[str, str]]:
+    """Split ``NAME[:key=value,...]`` into the name and its options."""
+    name, _, rest = spec.strip().partition(":")
+    if not name:
+        raise ProfileError(f"profile: empty profile name in {spec!r}")
+    options: dict[str, str] = {}
+    for item in filter(None, (part.strip() for part in rest.split(","))):
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip() or not value.strip():
+            raise ProfileError(f"profile: {spec!r}: expected key=value, got {item!r}")
+        if key.strip() in options:
+            raise ProfileError(f"profile: {spec!r}: {key.strip()!r} given twice")
+        options[key.strip()] = value.strip()
+    return name, options
+
+
+def _numbers(spec: str, options: dict[str, str], defaults: dict[str, float | None]
+             ) -> dict[str, float]:
+    unknown = set(options) - set(defaults)
+    if unknown:
+        raise ProfileError(f"profile: {spec!r}: unknown option {sorted(unknown)[0]!r} "
+                           f"(known: {', '.join(defaults)})")
+    out: dict[str, float] = {}
+    for key, default in defaults.items():
+        if key in options:
+            try:
+                value = float(options[key])
+            except ValueError:
+                raise ProfileError(f"profile: {spec!r}: {key} must be a number "
+                                   f"(got {options[key]!r})") from None
+            if not math.isfinite(value):
+                raise ProfileError(f"profile: {spec!r}: {key} must be finite")
+            out[key] = value
+        elif default is None:
+            raise ProfileError(f"profile: {spec!r}: {key}= is required")
+        else:
+            out[key] = default
+    return out
+
+
+def _read_table(spec: str, options: dict[str, str], column: str) -> tuple[np.ndarray, np.ndarray]:
+    if set(options) != {"path"}:
+        raise ProfileError(f"profile: {spec!r}: csv takes exactly path=FILE")
+    path = Path(options["path"])
+    try:
+        with path.open(newline="", encoding="utf-8") as fh:
+            rows = list(csv.DictReader(fh))
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise ProfileError(f"profile: cannot read {path}: {exc}") from None
+    if not rows or "t_s" not in rows[0] or column not in rows[0]:
+        raise ProfileError(f"profile: {path}: needs a header with columns t_s and {column} "
+                           "and at least one row")
+    try:
+        t = np.array([float(r["t_s"]) for r in rows])
+        y = np.array([float(r[column]) for r in rows])
+    except (TypeError, ValueError):
+        raise ProfileError(f"profile: {path}: every t_s and {column} must be a number") from None
+    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(y))):
+        raise ProfileError(f"profile: {path}: values must be finite")
+    if np.any(np.diff(t) <= 0):
+        raise ProfileError(f"profile: {path}: t_s must be strictly increasing")
+    return t, y
+
+
+def _interp(t: np.ndarray, y: np.ndarray, outside: float | None) -> Profile:
+    """Linear interpolation; ``outside`` is the value beyond the span (None: hold the ends)."""
+    ts, ys = t.tolist(), y.tolist()
+    t0, t1 = ts[0], ts[-1]
+
+    def value(time_s: float) -> float:
+        if not t0 <= time_s <= t1:
+            if outside is not None:
+                return outside
+            return ys[0] if time_s < t0 else ys[-1]
+        i = bisect.bisect_right(ts, time_s) - 1
+        if i >= len(ts) - 1:
+            return ys[-1]
+        frac = (time_s - ts[i]) / (ts[i + 1] - ts[i])
+        return ys[i] + frac * (ys[i + 1] - ys[i])
+
+    return value
+
+
+def voltage_profile(spec: str) -> Profile:
+    """The voltage profile named by ``spec``: a function of time (s) giving volts >= 0."""
+    name, options = parse_spec(spec)
+    if name == "constant":
+        volts = max(_numbers(spec, options, {"volts": None})["volts"], 0.0)
+        return lambda t: volts
+    if name == "switching-step":
+        o = _numbers(spec, options, {"high": 9.0, "low": 6.0, "t_high": 10.0, "t_low": 20.0})
+        if not 0 <= o["t_high"] <= o["t_low"]:
+            raise ProfileError(f"profile: {spec!r}: needs 0 <= t_high <= t_low")
+        high, low, t_high, t_low = (max(o["high"], 0.0), max(o["low"], 0.0), o["t_high"],
+                                    o["t_low"])
+        return lambda t: high if t < t_high else low if t < t_low else 0.0
+    if name == "sinusoid":
+        o = _numbers(spec, options, {"amplitude": 10.0, "omega": 0.5, "offset": 0.0})
+        amp, omega, offset = o["amplitude"], o["omega"], o["offset"]
+        return lambda t: abs(offset + amp * math.sin(omega * t))
+    if name == "csv":
+        t, v = _read_table(spec, options, "voltage_V")
+        return _interp(t, np.maximum(v, 0.0), 0.0)
+    raise ProfileError(f"profile: unknown voltage profile {name!r} "
+                       "(known: constant, switching-step, sinusoid, csv)")
+
+
+def reference_profile(spec: str, theta0_rad: float) -> Profile:
+    """The angle reference named by ``spec``: a function of time (s) giving radians."""
+    name, options = parse_spec(spec)
+    if name == "step":
+        o = _numbers(spec, options, {"theta": None, "t": 0.0})
+        theta, t_step = o["theta"], o["t"]
+        return lambda t: theta if t >= t_step else theta0_rad
+    if name == "constant":
+        theta = _numbers(spec, options, {"theta": None})["theta"]
+        return lambda t: theta
+    if name == "sinusoid":
+        o = _numbers(spec, options, {"amplitude": None, "omega": None, "offset": 0.0})
+        amp, omega, offset = o["amplitude"], o["omega"], o["offset"]
+        return lambda t: offset + amp * math.sin(omega * t)
+    if name == "csv":
+        t, y = _read_table(spec, options, "theta_rad")
+        return _interp(t, y, None)
+    raise ProfileError(f"profile: unknown reference profile {name!r} "
+                       "(known: step, constant, sinusoid, csv)")

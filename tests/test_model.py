@@ -1,0 +1,258 @@
+"""The plant model against invariants and independent calculations (spec/model.md section 2)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.optimize import brentq
+
+from sma_hil import config, model, profiles
+
+CFG = config.Config()
+P = model.Params.from_config(CFG)
+DT = 0.001
+
+
+def run(voltage, duration_s: float, p: model.Params = P, dt: float = DT) -> np.ndarray:
+    return model.simulate(p, voltage, duration_s, dt)
+
+
+def col(rows: np.ndarray, name: str) -> np.ndarray:
+    return rows[:, model.SIM_COLUMNS.index(name)]
+
+
+def test_spring_rest_angle_from_static_balance():
+    a, w, pl = CFG.arm, CFG.wire, CFG.plant
+    wire_torque = a.r_p_m * math.pi * w.d_m**2 / 4 * pl.sigma0_Pa
+    balance = a.mgl_N_m * math.cos(pl.theta0_rad) + a.k_s_N_m_per_rad * (pl.theta0_rad - P.theta_s_rad)
+    assert wire_torque == pytest.approx(balance, rel=1e-12)
+    assert P.theta_s_rad == pytest.approx(-2.068, abs=1e-3)
+
+
+def test_static_equilibrium_at_zero_volts():
+    rows = run(lambda t: 0.0, 10.0)
+    assert np.max(np.abs(col(rows, "theta_rad") - CFG.plant.theta0_rad)) < 1e-6
+    assert np.max(np.abs(col(rows, "sigma_MPa") - CFG.plant.sigma0_Pa * 1e-6)) < 1e-6
+    assert np.all(col(rows, "temp_C") == CFG.plant.temp0_C)
+
+
+@pytest.mark.parametrize("volts", [3.0, 5.0, 8.0])
+def test_heat_balance_equilibrium(volts):
+    w, h = CFG.wire, CFG.heat
+
+    def balance(temp):
+        conv = (h.h0_W_per_m2_C + h.h2_W_per_m2_C3 * temp**2) * h.A_c_m2_per_m
+        return volts**2 / (w.R_ohm_per_m * w.l0_m**2) - conv * (temp - h.T_inf_C)
+
+    expected = brentq(balance, h.T_inf_C, 1000.0)
+    s = model.initial_state(P)
+    for _ in range(3000):
+        s = model.step(P, s, volts, 0.05)
+    assert s.temp_C == pytest.approx(expected, abs=0.1)
+
+
+def _first(mask: np.ndarray) -> int:
+    idx = np.flatnonzero(mask)
+    assert idx.size, "event never happens"
+    return int(idx[0])
+
+
+def test_transformation_temperatures_and_rise():
+    w = CFG.wire
+    theta0 = CFG.plant.theta0_rad
+    rows = run(profiles.voltage_profile("switching-step:high=7,low=7,t_high=40,t_low=40"), 90.0)
+    xi, temp, sigma, theta = (col(rows, n) for n in ("xi", "temp_C", "sigma_MPa", "theta_rad"))
+    start = _first(xi < 1 - 1e-9)
+    onset = w.A_s_C + sigma[start - 1] * 1e6 / w.C_A_Pa_per_C
+    assert temp[start - 1] <= onset + 0.5
+    assert temp[start] >= onset - 0.5
+    assert np.all(theta[:start] < theta0 + 0.02), "the arm rises before the transformation"
+    assert theta[int(40 / DT)] > theta0 + 1.0
+    cut = int(40 / DT)
+    back = cut + _first(np.diff(xi[cut:]) > 1e-12) + 1
+    onset = w.M_s_C + sigma[back - 1] * 1e6 / w.C_M_Pa_per_C
+    assert temp[back] <= onset + 0.5
+    assert temp[back - 1] >= onset - 0.5
+    assert np.all(theta[cut:back] > theta[cut] - 0.05), "the arm falls before M_s"
+
+
+def test_figure4_constant_7V():
+    theta0 = CFG.plant.theta0_rad
+    rows = run(profiles.voltage_profile("switching-step:high=7,low=7,t_high=40,t_low=40"), 100.0)
+    theta = col(rows, "theta_rad")
+    rise = _first(theta > theta0 + 0.05) * DT
+    assert 7.0 <= rise <= 13.0
+    assert 0.2 <= theta[int(40 / DT)] <= 0.6
+    assert np.max(np.abs(np.diff(theta[int(35 / DT):int(40 / DT)]))) < 1e-5, "not settled"
+    assert theta[-1] == pytest.approx(theta0, abs=0.02)
+
+
+def _partial_cycle() -> np.ndarray:
+    """Heat at 7 V to mid-stroke, cool to a partial return, heat again, cool fully."""
+    def volts(t: float) -> float:
+        return 7.0 if t < 13.0 or 18.0 <= t < 30.0 else 0.0
+    return run(volts, 70.0)
+
+
+def test_hysteresis_monotone_branches():
+    rows = _partial_cycle()
+    temp, xi = col(rows, "temp_C"), col(rows, "xi")
+    dT, dxi = np.diff(temp), np.diff(xi)
+    assert np.all(dxi[dT > 0] <= 1e-12), "heating raised xi"
+    assert np.all(dxi[dT < 0] >= -1e-12), "cooling lowered xi"
+
+
+def test_hysteresis_no_jump_at_reversals():
+    rows = _partial_cycle()
+    temp, xi = col(rows, "temp_C"), col(rows, "xi")
+    dT = np.diff(temp)
+    reversals = np.flatnonzero(np.sign(dT[1:]) * np.sign(dT[:-1]) < 0) + 1
+    assert len(reversals) >= 3
+    steps = np.abs(np.diff(xi))
+    typical = np.percentile(steps[steps > 0], 99)
+    for r in reversals:
+        assert steps[r - 1:r + 2].max() <= max(typical, 1e-9), f"xi jumps at sample {r}"
+
+
+def test_partial_cycle_is_a_minor_loop():
+    rows = _partial_cycle()
+    temp, xi, sigma = col(rows, "temp_C"), col(rows, "xi"), col(rows, "sigma_MPa")
+    first_cool = slice(int(13 / DT), int(18 / DT))
+    reheat = slice(int(18 / DT), int(30 / DT))
+    assert 0.05 < xi[int(13 / DT)] < 0.95, "first heating was not partial"
+    assert xi[int(18 / DT)] < 0.999, "partial cooling returned fully"
+    assert xi[first_cool].max() > xi[int(13 / DT)] + 0.02, "cooling did not transform"
+    # The loop encloses an area: at equal effective temperature the reheating branch
+    # (transforming only at the high, austenite band) holds more martensite than the cooling
+    # branch (transforming only at the low, martensite band).
+    w = CFG.wire
+    eff_heat = temp[reheat] - sigma[reheat] * 1e6 / w.C_A_Pa_per_C
+    eff_cool = temp[first_cool] - sigma[first_cool] * 1e6 / w.C_A_Pa_per_C
+    turn = temp[int(13 / DT)] - sigma[int(13 / DT)] * 1e6 / w.C_A_Pa_per_C
+    grid = np.linspace(max(eff_heat.min(), eff_cool.min()), min(eff_heat.max(), turn - 1.0), 9)
+    assert len(grid) and grid[-1] > grid[0]
+    heat_order, cool_order = np.argsort(eff_heat), np.argsort(eff_cool)
+    xi_heat = np.interp(grid, eff_heat[heat_order], xi[reheat][heat_order])
+    xi_cool = np.interp(grid, eff_cool[cool_order], xi[first_cool][cool_order])
+    assert np.all(xi_heat >= xi_cool - 1e-9)
+    assert np.any(xi_heat > xi_cool + 0.05)
+
+
+def test_substep_convergence_switching_step():
+    voltage = profiles.voltage_profile("switching-step")
+    base = CFG.plant.max_substep_s
+    coarse = run(voltage, 30.0)
+    fine_p = model.Params.from_config(CFG.replace(plant={"max_substep_s": base / 2}))
+    fine = run(voltage, 30.0, fine_p)
+    assert np.max(np.abs(col(coarse, "theta_rad") - col(fine, "theta_rad"))) < 1e-4
+
+
+def test_stress_and_xi_consistent_with_constitutive_law():
+    rows = _partial_cycle()
+    w = CFG.wire
+    D = (w.D_A_Pa + w.D_M_Pa) / 2
+    eps0 = CFG.plant.sigma0_Pa / D + w.eps_L
+    eps = col(rows, "strain")
+    assert eps == pytest.approx(eps0 - CFG.arm.r_p_m / w.l0_m * (col(rows, "theta_rad")
+                                                                - CFG.plant.theta0_rad))
+    sigma = D * (eps - w.eps_L * col(rows, "xi")) + w.Theta_T_Pa_per_C * (
+        col(rows, "temp_C") - CFG.plant.temp0_C)
+    assert np.max(np.abs(sigma * 1e-6 - col(rows, "sigma_MPa"))) < 1e-6
+
+
+def test_solve_stress_inside_band_has_zero_residual():
+    # A point in the middle of the reverse transformation, where fixed-point iteration diverges.
+    theta, temp = -0.3, 85.0
+    sigma, xi = model.solve_stress(P, theta, temp, 1, 1.0, 1.0, 1.0, 0.0)
+    assert 0.0 < xi < 1.0
+    arg = P.a_A_per_C * (temp - P.A_s_C) + P.b_A_per_Pa * sigma
+    assert xi == pytest.approx(0.5 * (math.cos(arg) + 1.0), abs=1e-12)
+    residual = sigma - (P.D_Pa * (model.strain(P, theta) - P.eps_L * xi)
+                        + P.Theta_T_Pa_per_C * (temp - P.temp0_C))
+    assert abs(residual) < 1e-6
+
+
+def _arm_energy(p: model.Params, s: model.PlantState) -> float:
+    return (0.5 * p.I_e_kg_m2 * s.omega_rad_s**2 + p.mgl_N_m * math.sin(s.theta_rad)
+            + 0.5 * p.k_s_N_m_per_rad * (s.theta_rad - p.theta_s_rad) ** 2)
+
+
+def test_energy_balance_of_the_arm():
+    """Work done by the wire = change of kinetic, gravity and spring energy + damping loss."""
+    h = 2e-5  # a fine substep, so the first-order scheme's energy error is small
+    fine = model.Params.from_config(CFG.replace(plant={"max_substep_s": h}))
+    power = model.joule_power(fine, 9.0)
+    s = model.initial_state(fine)
+    energy0 = _arm_energy(fine, s)
+    work = damping = 0.0
+    for _ in range(int(8.0 / h)):
+        s0, s = s, model.substep(fine, s, power, h)
+        dtheta = s.theta_rad - s0.theta_rad
+        work += fine.r_p_m * fine.A_w_m2 * s0.sigma_Pa * dtheta
+        damping += fine.c_N_m_s_per_rad * s.omega_rad_s * dtheta
+    assert s.theta_rad > CFG.plant.theta0_rad + 1.0, "the arm did not move"
+    assert work > 0.05
+    assert _arm_energy(fine, s) - energy0 + damping == pytest.approx(work, rel=2e-3)
+
+
+def _xi_from_sigma(p: model.Params, theta: float, sigma: float, temp: float) -> float:
+    return (p.D_Pa * model.strain(p, theta) + p.Theta_T_Pa_per_C * (temp - p.temp0_C)
+            - sigma) / (p.D_Pa * p.eps_L)
+
+
+def _map(s: model.PlantState, x: np.ndarray, volts: float) -> np.ndarray:
+    theta, omega, sigma, temp = x
+    start = s._replace(theta_rad=theta, omega_rad_s=omega, sigma_Pa=sigma, temp_C=temp,
+                       xi=_xi_from_sigma(P, theta, sigma, temp))
+    n = model.step(P, start, volts, DT)
+    return np.array([n.theta_rad, n.omega_rad_s, n.sigma_Pa, n.temp_C])
+
+
+def _state_at(volts, t_s: float) -> model.PlantState:
+    s = model.initial_state(P)
+    for k in range(int(round(t_s / DT))):
+        s = model.step(P, s, volts(k * DT), DT)
+    return s
+
+
+def _held(direction: int) -> model.PlantState:
+    """A state with xi strictly between its branch curves (no transformation this step)."""
+    theta, temp, xi = -0.12, 66.0, 0.5  # about 130 MPa, between M_s and A_s
+    sigma, _ = model.solve_stress(P, theta, temp, 0, xi, 0.9, 0.2, 0.0)
+    return model.PlantState(theta, 0.1, sigma, temp, xi, 0.9, 0.2, direction)
+
+
+@pytest.mark.parametrize("case,volts", [
+    ("heating band", 7.0), ("cooling band", 0.0), ("held heating", 7.0), ("held cooling", 0.0),
+])
+def test_step_jacobian_matches_central_differences(case, volts):
+    profile = profiles.voltage_profile("switching-step:high=7,low=0,t_high=13,t_low=13")
+    s = {"heating band": lambda: _state_at(profile, 12.0),
+         "cooling band": lambda: _state_at(profile, 17.5),
+         "held heating": lambda: _held(1),
+         "held cooling": lambda: _held(-1)}[case]()
+    if case.endswith("band"):
+        assert 0.02 < s.xi < 0.98
+    x = np.array([s.theta_rad, s.omega_rad_s, s.sigma_Pa, s.temp_C])
+    new, jac = model.step_with_jacobian(P, s, volts, DT)
+    assert new == model.step(P, s, volts, DT)
+    steps = np.array([1e-6, 1e-4, 1e3, 1e-3])
+    fd = np.column_stack([(_map(s, x + e, volts) - _map(s, x - e, volts)) / (2 * e[j])
+                          for j, e in enumerate(np.diag(steps))])
+    scale = np.array([1.0, 1.0, 1e-6, 1.0])  # compare in rad, rad/s, MPa, degC
+    jac_s = np.array(jac) * scale[:, None] / scale[None, :]
+    fd_s = fd * scale[:, None] / scale[None, :]
+    rel = np.linalg.norm(jac_s - fd_s, axis=0) / np.linalg.norm(fd_s, axis=0)
+    assert np.all(rel < 1e-5), rel
+
+
+def test_pwm_duty_volts_round_trip():
+    for volts in (0.0, 0.5, 7.0, 11.99, 12.0):
+        assert model.duty_to_volts(P, model.volts_to_duty(P, volts)) == pytest.approx(volts)
+    assert model.volts_to_duty(P, -3.0) == 0.0
+    assert model.volts_to_duty(P, 20.0) == 1.0
+    # the mean heating power of the duty equals that of the voltage
+    duty = model.volts_to_duty(P, 7.0)
+    assert duty * model.joule_power(P, P.V_supply_V) == pytest.approx(model.joule_power(P, 7.0))
