@@ -285,7 +285,8 @@ def _check_values(cfg: Config) -> None:
         raise ConfigError(f"config: safety.V_max_V must be <= pwm.V_supply_V "
                           f"(got {cfg.safety.V_max_V} > {cfg.pwm.V_supply_V})")
     if not cfg.safety.T_max_C > cfg.heat.T_inf_C:
-        raise ConfigError(f"config: safety.T_max_C must be > heat.T_inf_C (got {cfg.safety.T_max_C})")
+        raise ConfigError(f"config: safety.T_max_C must be > heat.T_inf_C "
+                          f"(got {cfg.safety.T_max_C})")
 
 
 def _coerce(where: str, value: Any, hint: Any) -> Any:

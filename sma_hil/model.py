@@ -301,7 +301,7 @@ def _substep_jacobian(p: Params, s: PlantState, s1: PlantState, power_W_per_m: f
     """
     k = p.r_p_m / p.l0_m
     stiff = p.D_Pa * p.eps_L
-    theta, sigma, temp = s.theta_rad, s.sigma_Pa, s.temp_C
+    theta, temp = s.theta_rad, s.temp_C
     dT1_dT = 1.0 + h_s * temp_rate_dT(p, temp)
     inv_I = h_s / p.I_e_kg_m2
     dw_dth = inv_I * (p.mgl_N_m * math.sin(theta) - p.k_s_N_m_per_rad)

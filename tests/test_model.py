@@ -26,7 +26,8 @@ def col(rows: np.ndarray, name: str) -> np.ndarray:
 def test_spring_rest_angle_from_static_balance():
     a, w, pl = CFG.arm, CFG.wire, CFG.plant
     wire_torque = a.r_p_m * math.pi * w.d_m**2 / 4 * pl.sigma0_Pa
-    balance = a.mgl_N_m * math.cos(pl.theta0_rad) + a.k_s_N_m_per_rad * (pl.theta0_rad - P.theta_s_rad)
+    balance = (a.mgl_N_m * math.cos(pl.theta0_rad)
+               + a.k_s_N_m_per_rad * (pl.theta0_rad - P.theta_s_rad))
     assert wire_torque == pytest.approx(balance, rel=1e-12)
     assert P.theta_s_rad == pytest.approx(-2.068, abs=1e-3)
 
