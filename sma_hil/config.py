@@ -151,7 +151,7 @@ class Loop:
 class Controller:
     """PID on the arm angle, output in volts clamped to [0, safety.V_max_V]."""
 
-    kp_V_per_rad: float = 40.0
+    kp_V_per_rad: float = 20.0
     ki_V_per_rad_s: float = 20.0
     kd_V_s_per_rad: float = 1.0
     feedforward_V: float = 0.0

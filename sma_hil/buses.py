@@ -1,0 +1,127 @@
+"""Opening CAN buses the python-can way, and the embedded virtual bus.
+
+Every bus is a python-can :class:`can.BusABC`: SocketCAN for the rig and vcan, ``virtual`` for
+the in-process emulated rig, ``slcan`` over a serial port or the emulator's pseudo-terminal, and
+any other python-can interface. :func:`open_bus` takes python-can's conventions
+(interface, channel, bitrate) and falls back to python-can's own configuration (environment,
+``~/.canrc``); bad names become one-line :class:`InputError`.
+
+For ``slcan`` it opens :class:`BufferedSlcanBus`: python-can's own slcan bus with a reader that
+takes every available byte per system call. python-can 4.6.1 reads one byte per call (about
+190 us per frame on this machine, too slow for three frames a millisecond); the same fix is
+merged upstream (python-can pull request 2028) and this subclass steps aside once a python-can
+release carries it.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import time
+import uuid
+
+import can
+from can.interfaces.slcan import slcanBus
+
+from .errors import InputError
+
+
+class BufferedSlcanBus(slcanBus):
+    """python-can's slcan bus, reading all available bytes at once (python-can PR 2028)."""
+
+    def _take_line(self) -> str | None:
+        buf = self._buffer
+        ends = [pos for pos in (buf.find(b"\r"), buf.find(b"\a")) if pos >= 0]
+        if not ends:
+            return None
+        end = min(ends) + 1
+        line = buf[:end].decode("ascii", errors="replace")
+        del buf[:end]
+        return line
+
+    def _read(self, timeout: float | None) -> str | None:
+        line = self._take_line()
+        if line is not None:
+            return line
+        fd = self.serialPortOrig.fileno()
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
+            ready, _, _ = select.select([fd], [], [], remaining)
+            if ready:
+                try:
+                    chunk = os.read(fd, 4096)
+                except BlockingIOError:
+                    chunk = b""
+                except OSError as exc:
+                    raise can.CanOperationError(f"could not read from serial device: {exc}",
+                                                exc.errno) from exc
+                if chunk:
+                    self._buffer.extend(chunk)
+                    line = self._take_line()
+                    if line is not None:
+                        return line
+            if deadline is not None and time.monotonic() >= deadline:
+                return None
+
+
+def _is_pty(path: str) -> bool:
+    return os.path.realpath(path).startswith("/dev/pts/")
+
+
+def virtual_channel() -> str:
+    """A fresh channel name for an in-process virtual bus (isolates concurrent runs)."""
+    return f"sma-hil-{uuid.uuid4().hex[:12]}"
+
+
+def describe(bus: can.BusABC) -> str:
+    """A one-line description of a bus for logs and the status line."""
+    return f"{type(bus).__name__}: {bus.channel_info}"
+
+
+def open_bus(interface: str | None, channel: str | None, bitrate: int | None,
+             **kwargs) -> can.BusABC:
+    """Open a python-can bus; missing pieces come from python-can's configuration.
+
+    Raises InputError (one line) for an unknown interface, a missing channel, a port that does
+    not exist or cannot be opened.
+    """
+    config: dict = {}
+    if interface:
+        config["interface"] = interface
+    if channel:
+        config["channel"] = channel
+    if bitrate:
+        config["bitrate"] = bitrate
+    try:
+        resolved = can.util.load_config(config=config)
+    except (can.CanInterfaceNotImplementedError, ValueError) as exc:
+        raise InputError(f"bus: {exc}") from None
+    name = resolved.get("interface")
+    if not name:
+        raise InputError("bus: no interface given (-i) and none in python-can's configuration")
+    if name not in can.interfaces.VALID_INTERFACES:
+        known = ", ".join(sorted(can.interfaces.VALID_INTERFACES))
+        raise InputError(f"bus: unknown interface {name!r} (python-can knows: {known})")
+    chan = resolved.get("channel")
+    try:
+        if name == "slcan":
+            if not chan:
+                raise InputError("bus: slcan needs a channel (-c /dev/ttyACM0 or a pty path)")
+            if _is_pty(str(chan)):
+                kwargs.setdefault("sleep_after_open", 0.0)
+            return BufferedSlcanBus(channel=chan, bitrate=resolved.get("bitrate"), **kwargs)
+        return can.Bus(**{**resolved, **kwargs})
+    except InputError:
+        raise
+    except (can.CanError, OSError, ValueError, TypeError, ImportError) as exc:
+        text = " ".join(str(exc).split()) or type(exc).__name__
+        raise InputError(f"bus: cannot open {name} channel {chan!r}: {text}") from None
+
+
+def configured_interface() -> str | None:
+    """The interface python-can's configuration names (environment, ~/.canrc), if any."""
+    try:
+        return can.util.load_config().get("interface")
+    except (can.CanInterfaceNotImplementedError, ValueError):
+        return None

@@ -1,0 +1,343 @@
+"""The plant emulator: behaves like the rig's firmware on any python-can bus.
+
+It integrates the plant model (truth), samples the encoder (quantised counts, the rig's
+timestamp, rolling counter, checksum) once a sample period, applies each valid PWM_CMD (duty to
+V_eff on the model), sends RIG_STATUS at its rate and the ground truth frames every sample,
+runs the firmware's own watchdog, and rejects and counts invalid frames, as
+firmware_proto/PROTOCOL.md says.
+
+Timing: in real time samples are taken on absolute deadlines ``t0 + k * dt`` (no drift); in
+lockstep the emulator sends sample k and advances to k+1 only when the valid PWM_CMD answering
+k arrives, or when the watchdog time passes in wall-clock time (then at 0 V with the fault
+flag). A sample whose ENCODER frame the emulator's own fault injection kept off the bus (drop,
+delay, reorder, corrupt) cannot be answered, so lockstep advances past it at once, as if its
+command had been lost too.
+
+The rig streams ENCODER and truth frames only between a RIG_CONTROL start (which, in this
+emulator, also resets the plant to its initial state so runs are reproducible) and a stop;
+RIG_STATUS flows always.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import can
+
+from . import model, protocol, rt
+from .config import Config
+from .faults import FaultSpec, FrameFaults
+
+EventSink = Callable[[str, str, str], None]
+
+#: Supply voltage below this fraction of nominal trips the supply-low fault.
+SUPPLY_LOW_FRACTION = 0.75
+
+
+@dataclass
+class EmulatorStats:
+    """What the emulator did, for its summary."""
+
+    samples: int = 0
+    encoder_sent: int = 0
+    commands_applied: int = 0
+    rejected: dict[str, int] = field(default_factory=dict)
+    watchdog_trips: int = 0
+    faults: dict[str, int] = field(default_factory=dict)
+
+
+def _choice(codec: protocol.Codec, message: str, signal: str, name: str) -> int:
+    """The raw value of a named enum entry of a DBC signal (nothing hard-coded)."""
+    choices = codec.db.get_message_by_name(message).get_signal_by_name(signal).choices or {}
+    for value, label in choices.items():
+        if str(label) == name:
+            return int(value)
+    raise KeyError(f"{message}.{signal} has no value named {name!r}")
+
+
+class Emulator:
+    """The emulated rig on ``bus``; call :meth:`serve` (blocking) until ``stop`` is set."""
+
+    def __init__(self, cfg: Config, bus: can.BusABC, *, codec: protocol.Codec | None = None,
+                 lockstep: bool = False, faults: FaultSpec | None = None,
+                 on_event: EventSink | None = None) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.codec = codec or protocol.load()
+        self.p = model.Params.from_config(cfg)
+        self.dt_s = 1.0 / cfg.loop.rate_Hz
+        self.force_lockstep = lockstep
+        self.faults = FrameFaults(faults or FaultSpec(seed=cfg.emulator.seed))
+        self.on_event = on_event
+        self.stats = EmulatorStats()
+        self.rad_per_count = 2 * math.pi / cfg.encoder.counts_per_rev
+        c = self.codec
+        self._enc, self._cmd, self._status = c["ENCODER"], c["PWM_CMD"], c["RIG_STATUS"]
+        self._truth_a, self._truth_b, self._control = (c["EMU_TRUTH_A"], c["EMU_TRUTH_B"],
+                                                       c["RIG_CONTROL"])
+        self.STATE = {n: _choice(c, "RIG_STATUS", "state", n)
+                      for n in ("boot", "idle", "running", "fault")}
+        self.CMD = {n: _choice(c, "RIG_CONTROL", "command", n)
+                    for n in ("none", "start", "stop", "clear_faults")}
+        self.MODE_LOCKSTEP = _choice(c, "RIG_CONTROL", "mode", "lockstep")
+        self._cmd_counter = protocol.CounterTracker()
+        self._control_counter = protocol.CounterTracker()
+        self._tx_counters = {"ENCODER": 0, "RIG_STATUS": 0}
+        self._status_every = max(1, round(cfg.loop.rate_Hz / cfg.emulator.status_rate_Hz))
+        self.state = self.STATE["boot"]
+        self.streaming = False
+        self.lockstep = lockstep
+        self._reset_plant()
+        self._last_status_wall = -1.0
+        #: Set to an array.array("d") to record each real-time wake's lateness (benchmarks).
+        self.schedule_error_s = None
+
+    # ---- firmware state -------------------------------------------------------------------
+    def _reset_plant(self) -> None:
+        self.plant = model.initial_state(self.p)
+        self.k = 0
+        self.duty = 0.0
+        self.enable = False
+        self.fault_watchdog = False
+        self.fault_overcurrent = False
+        self.fault_supply_low = False
+        self.last_answered: int | None = None
+        self.answered_k = -1
+        self.last_cmd_wall = time.monotonic()
+        self.last_counts = round(self.plant.theta_rad / self.rad_per_count)
+        self.stopped_dead = False
+
+    def _event(self, level: str, kind: str, message: str) -> None:
+        if self.on_event is not None:
+            self.on_event(level, kind, message)
+
+    def _reject(self, why: str) -> None:
+        self.stats.rejected[why] = self.stats.rejected.get(why, 0) + 1
+
+    @property
+    def volts(self) -> float:
+        """Effective voltage the PWM stage delivers now."""
+        if self.state != self.STATE["running"] or not self.enable:
+            return 0.0
+        supply = self.faults.supply_V(self.k * self.dt_s, self.p.V_supply_V)
+        return supply * math.sqrt(min(max(self.duty, 0.0), 1.0))
+
+    def _update_state(self) -> None:
+        supply = self.faults.supply_V(self.k * self.dt_s, self.p.V_supply_V)
+        low = supply < SUPPLY_LOW_FRACTION * self.p.V_supply_V
+        if low != self.fault_supply_low:
+            self.fault_supply_low = low
+            self._event("warning" if low else "info", "rig_supply_low" if low else "rig_supply_ok",
+                        f"supply {supply:.2f} V at sample {self.k}")
+        if self.fault_watchdog or self.fault_overcurrent or self.fault_supply_low:
+            self.state = self.STATE["fault"]
+        elif self.enable:
+            self.state = self.STATE["running"]
+        else:
+            self.state = self.STATE["idle"]
+
+    def _check_watchdog(self, now: float) -> None:
+        if self.streaming and not self.fault_watchdog and \
+                now - self.last_cmd_wall > self.cfg.emulator.watchdog_s:
+            self.fault_watchdog = True
+            self.stats.watchdog_trips += 1
+            self._event("warning", "rig_watchdog",
+                        f"no valid PWM_CMD for {self.cfg.emulator.watchdog_s * 1e3:.0f} ms: 0 V")
+            self._update_state()
+
+    # ---- receiving --------------------------------------------------------------------------
+    def handle(self, msg: can.Message) -> None:
+        """Validate and apply one received frame."""
+        if self.stopped_dead:
+            return
+        decoded = self.codec.decode(msg.arbitration_id, bytes(msg.data))
+        if decoded.check != protocol.CHECK_OK:
+            self._reject(decoded.check)
+            return
+        if decoded.message == self._cmd.name:
+            self._on_command(decoded.values, decoded.counter)
+        elif decoded.message == self._control.name:
+            if self._control_counter.classify(decoded.counter) in ("repeated", "stale"):
+                self._reject("control_counter")
+                return
+            self._on_control(decoded.values)
+
+    def _on_command(self, values: dict, counter: int) -> None:
+        if self.faults.drop_command():
+            return
+        verdict = self._cmd_counter.classify(counter)
+        if verdict in ("repeated", "stale"):
+            self._reject(f"command_{verdict}")
+            return
+        answers = int(values["answers_seq"])
+        if self.last_answered is not None and ((answers - self.last_answered) & 0xFFFF) >= 0x8000:
+            self._reject("command_stale_seq")
+            return
+        self.last_answered = answers
+        self.duty = float(values["duty"])
+        self.enable = bool(values["enable"])
+        self.last_cmd_wall = time.monotonic()
+        self.stats.commands_applied += 1
+        if self.fault_watchdog:
+            self.fault_watchdog = False
+            self._event("info", "rig_watchdog_clear", "valid PWM_CMD: watchdog fault cleared")
+        self._update_state()
+        if self.streaming and answers == (self.k & 0xFFFF):
+            self.answered_k = self.k
+
+    def _on_control(self, values: dict) -> None:
+        command = int(values["command"])
+        if command == self.CMD["start"]:
+            self._reset_plant()
+            self.lockstep = self.force_lockstep or int(values["mode"]) == self.MODE_LOCKSTEP
+            self.streaming = True
+            self.state = self.STATE["idle"]
+            self._event("info", "rig_start",
+                        f"sample stream started ({'lockstep' if self.lockstep else 'real time'})")
+        elif command == self.CMD["stop"]:
+            self.streaming = False
+            self.enable = False
+            self.duty = 0.0
+            self._update_state()
+            self._event("info", "rig_stop", f"sample stream stopped at sample {self.k}")
+        elif command == self.CMD["clear_faults"]:
+            self.fault_overcurrent = False
+            self._update_state()
+
+    def _drain(self, until: float, clock: Callable[[], float]) -> None:
+        """Receive and handle frames until ``clock()`` is within rt.SPIN_S of ``until``."""
+        while True:
+            remaining = until - clock() - rt.SPIN_S
+            if remaining <= 0:
+                return
+            msg = self.bus.recv(timeout=remaining)
+            if msg is not None:
+                self.handle(msg)
+
+    # ---- sending ----------------------------------------------------------------------------
+    def _send(self, frame_id: int, data: bytes) -> None:
+        self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+
+    def _send_status(self) -> None:
+        self._tx_counters["RIG_STATUS"] = (self._tx_counters["RIG_STATUS"] + 1) & 0xF
+        supply = self.faults.supply_V(self.k * self.dt_s, self.p.V_supply_V)
+        rejected = sum(self.stats.rejected.values())
+        data = self._status.encode({
+            "state": self.state, "fault_watchdog": int(self.fault_watchdog),
+            "fault_overcurrent": int(self.fault_overcurrent),
+            "fault_supply_low": int(self.fault_supply_low), "supply_V": supply,
+            "rejected_frames": rejected & 0xFF}, counter=self._tx_counters["RIG_STATUS"])
+        self._send(self._status.frame_id, data)
+
+    def _sample(self) -> bool:
+        """Take and send sample k; True if its ENCODER frame went on the bus intact."""
+        k, s = self.k, self.plant
+        f = self.faults
+        t_s = k * self.dt_s
+        counts = round(s.theta_rad / self.rad_per_count)
+        if f.stuck(t_s):
+            if f.counts["stuck"] == 0 or not f.stuck(t_s - self.dt_s):
+                f.counts["stuck"] += 1
+            counts = self.last_counts
+        self.last_counts = counts
+        counts += f.spike_counts()
+        self._tx_counters["ENCODER"] = (self._tx_counters["ENCODER"] + 1) & 0xF
+        running = self.state == self.STATE["running"] and self.enable
+        payload = self._enc.encode({
+            "counts": counts, "rig_time_us": round(t_s * 1e6), "pwm_active": int(running),
+            "fault": int(self.state == self.STATE["fault"]), "lockstep": int(self.lockstep)},
+            counter=self._tx_counters["ENCODER"])
+        frames = f.outgoing(k, payload)
+        for data in frames:
+            self._send(self._enc.frame_id, data)
+        self.stats.encoder_sent += len(frames)
+        seq8 = k & 0xFF
+        self._send(self._truth_a.frame_id, self._truth_a.encode(
+            {"seq8": seq8, "theta_rad": s.theta_rad, "omega_rad_s": s.omega_rad_s}))
+        self._send(self._truth_b.frame_id, self._truth_b.encode(
+            {"seq8": seq8, "sigma_MPa": s.sigma_Pa * 1e-6, "temp_C": s.temp_C, "xi": s.xi}))
+        if k % self._status_every == 0:
+            self._send_status()
+        self.stats.samples += 1
+        return bool(frames) and frames[0] == payload
+
+    def _advance(self) -> None:
+        """Integrate the plant over one sample at the voltage in force, to sample k+1."""
+        self.plant = model.step(self.p, self.plant, self.volts, self.dt_s)
+        self.k += 1
+        self._update_state()
+        if self.faults.spec.stop_after >= 0 and self.k >= self.faults.spec.stop_after:
+            self.stopped_dead = True
+            self._event("warning", "rig_stopped_dead", f"emulator stopped dead at sample {self.k}")
+
+    # ---- serving ----------------------------------------------------------------------------
+    def _idle(self, stop: threading.Event) -> None:
+        """Not streaming: answer control frames, send RIG_STATUS at its rate."""
+        now = time.monotonic()
+        period = 1.0 / self.cfg.emulator.status_rate_Hz
+        if now - self._last_status_wall >= period:
+            self._last_status_wall = now
+            if self.state == self.STATE["boot"]:
+                self.state = self.STATE["idle"]
+            self._send_status()
+        msg = self.bus.recv(timeout=min(period, 0.02))
+        if msg is not None:
+            self.handle(msg)
+
+    def _serve_lockstep(self, stop: threading.Event) -> None:
+        k = self.k
+        intact = self._sample()
+        if intact:
+            while not stop.is_set() and self.answered_k != k and self.streaming:
+                now = time.monotonic()
+                wait = self.last_cmd_wall + self.cfg.emulator.watchdog_s - now
+                if wait <= 0:
+                    self._check_watchdog(now)
+                    if self.fault_watchdog:
+                        break
+                    continue
+                msg = self.bus.recv(timeout=wait)
+                if msg is not None:
+                    self.handle(msg)
+                if self.k != k:  # restarted by RIG_CONTROL while waiting
+                    return
+        if self.streaming and self.k == k:
+            self._advance()
+
+    def serve(self, stop: threading.Event) -> EmulatorStats:
+        """Run the rig until ``stop`` is set; returns the statistics."""
+        rt.tighten_timer_slack()
+        clock = time.perf_counter
+        t0 = None
+        while not stop.is_set():
+            if self.stopped_dead:
+                stop.wait(0.01)
+                continue
+            if not self.streaming:
+                t0 = None
+                self._idle(stop)
+                continue
+            if self.lockstep:
+                self._serve_lockstep(stop)
+                continue
+            if t0 is None:
+                t0 = clock() - self.k * self.dt_s
+            k = self.k
+            self._check_watchdog(time.monotonic())
+            self._sample()
+            deadline = t0 + (k + 1) * self.dt_s
+            self._drain(deadline, clock)
+            if not self.streaming or self.k != k:
+                continue
+            self._advance()
+            if self.stopped_dead:
+                continue
+            woke = rt.wait_until(deadline, clock)
+            if self.schedule_error_s is not None:
+                self.schedule_error_s.append(woke - deadline)
+        self.stats.faults = {k: v for k, v in self.faults.counts.items() if v}
+        return self.stats

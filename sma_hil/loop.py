@@ -1,0 +1,322 @@
+"""The real-time control cycle, driven by the arrival of each ENCODER frame.
+
+One cycle: validate and decode the frame (checksum, rolling counter, sample index), estimator
+update (predict-only steps for missing samples; a gated sample counts as a failed innovation
+test), voltage from the controller, the safety supervisor's clamp and trips, encode and send
+PWM_CMD, and hand every signal to the recorder's queue. Nothing slow runs here: no JSON, no
+disk, no printing; the recorder's writer thread and the status line's thread do that.
+
+Timing: in real time the rig is the clock master; the loop tracks the rig's sample schedule
+from the frames' arrival (the earliest arrival per sample, allowing the clocks 20 ppm of
+drift) and counts a deadline miss when a command is sent after the next frame is due. In
+lockstep there are no deadlines and log times come from a synthetic clock (sample k at
+k * dt after the run's start).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+
+import can
+
+from . import model, protocol
+from .config import Config
+from .control import Controller
+from .safety import Supervisor
+
+#: In lockstep the plant is frozen while either side waits, so timeouts guard liveness only.
+LOCKSTEP_TIMEOUT_S = 1.0
+#: Time the rig may take to send its first ENCODER frame after RIG_CONTROL start.
+START_TIMEOUT_S = 2.0
+#: Rig faults reported this soon after the first command may predate it (RIG_STATUS is 10 Hz).
+FAULT_GRACE_S = 0.25
+_DRIFT_PPM = 20e-6
+
+
+@dataclass
+class CycleStats:
+    """Counts the cycle keeps (plain ints: cheap to update on the hot path)."""
+
+    cycles: int = 0
+    deadline_misses: int = 0
+    frames_rx: int = 0
+    frames_tx: int = 0
+    rejected: dict[str, int] = field(default_factory=dict)
+    missing_samples: int = 0
+    gated: int = 0
+    truth: int = 0
+
+
+@dataclass
+class Status:
+    """The latest figures, for the live status line (written by the cycle, read elsewhere)."""
+
+    t_s: float = 0.0
+    theta_rad: float = math.nan
+    volts: float = 0.0
+    temp_C: float = math.nan
+    misses: int = 0
+    cycles: int = 0
+
+
+class Loop:
+    """The host's control loop on a bus; :meth:`run` blocks until the run ends."""
+
+    def __init__(self, cfg: Config, bus: can.BusABC, *, estimator, controller: Controller,
+                 recorder, codec: protocol.Codec | None = None, lockstep: bool = False,
+                 duration_s: float | None = None) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.codec = codec or protocol.load()
+        self.est = estimator
+        self.controller = controller
+        self.rec = recorder
+        self.lockstep = lockstep
+        self.duration_s = cfg.loop.duration_s if duration_s is None else duration_s
+        self.dt_s = 1.0 / cfg.loop.rate_Hz
+        self.p = model.Params.from_config(cfg)
+        self.safety = Supervisor(cfg.safety)
+        self.stats = CycleStats()
+        self.status = Status()
+        self.rad_per_count = 2 * math.pi / cfg.encoder.counts_per_rev
+        c = self.codec
+        self._enc, self._cmd, self._control, self._status_msg = (
+            c["ENCODER"], c["PWM_CMD"], c["RIG_CONTROL"], c["RIG_STATUS"])
+        self._truth_a, self._truth_b = c["EMU_TRUTH_A"], c["EMU_TRUTH_B"]
+        self._enc_counter = protocol.CounterTracker()
+        self._status_counter = protocol.CounterTracker()
+        self._rig_clock = protocol.Unwrapper(self._enc.signal_max("rig_time_us") + 1)
+        self._tx_counter = 0
+        self._control_tx = 0
+        self.last_seq = -1
+        self.volts = 0.0
+        self.duty = 0.0
+        self._offset_s = math.inf
+        self._last_rx = 0.0
+        self._first_cmd_wall: float | None = None
+        self._truth_a_pending: tuple[int, float, float] | None = None
+        self._rig_faults = ""
+        self._stopping = False
+        self._t0_ns = time.time_ns()
+        self.sent_volts: list[float] | None = None
+
+    # ---- helpers off the cycle ------------------------------------------------------------
+    def _now_ns(self, seq: int) -> int:
+        if self.lockstep:
+            return self._t0_ns + int(round(max(seq, 0) * self.dt_s * 1e9))
+        return time.time_ns()
+
+    def _event(self, level: str, kind: str, message: str, seq: int | None = None) -> None:
+        self.rec.event(self._now_ns(self.last_seq if seq is None else seq), level, kind, message)
+
+    def _reject(self, why: str, frame_id: int, data: bytes) -> None:
+        r = self.stats.rejected
+        r[why] = r.get(why, 0) + 1
+        self._event("warning", "frame_rejected", f"{why}: id 0x{frame_id:03X} {data.hex()}")
+
+    def _send(self, codec: protocol.MessageCodec, data: bytes, seq: int) -> None:
+        self.bus.send(can.Message(arbitration_id=codec.frame_id, data=data, is_extended_id=False))
+        self.stats.frames_tx += 1
+        self.rec.frame(self._now_ns(seq), codec.frame_id, data, "tx")
+
+    def send_control(self, command: str) -> None:
+        """Send RIG_CONTROL ``command`` (start, stop, clear_faults) in this run's mode."""
+        self._control_tx = (self._control_tx + 1) & 0xF
+        mode = self._control.choice("mode", "lockstep" if self.lockstep else "real_time")
+        data = self._control.encode({"command": self._control.choice("command", command),
+                                     "mode": mode}, counter=self._control_tx)
+        self._send(self._control, data, max(self.last_seq, 0))
+
+    def send_command(self, seq: int, volts: float) -> None:
+        """Send PWM_CMD answering ``seq`` at ``volts`` (already clamped); disabled once tripped
+        or stopping."""
+        duty = model.volts_to_duty(self.p, volts)
+        enable = 1 if self.safety.tripped is None and not self._stopping else 0
+        self._tx_counter = (self._tx_counter + 1) & 0xF
+        data = self._cmd.encode({"duty": duty, "enable": enable, "answers_seq": seq & 0xFFFF},
+                                counter=self._tx_counter)
+        self._send(self._cmd, data, seq)
+        self.volts, self.duty = volts, duty
+        self.rec.command(self._now_ns(seq), seq, duty, volts)
+        if self.sent_volts is not None:
+            self.sent_volts.append(volts)
+
+    # ---- the cycle --------------------------------------------------------------------------
+    def _on_encoder(self, values: dict, counter: int, data: bytes, t_rx: float) -> None:
+        verdict = self._enc_counter.classify(counter)
+        if verdict in ("repeated", "stale"):
+            self._reject(f"counter_{verdict}", self._enc.frame_id, data)
+            return
+        rig_us = self._rig_clock.unwrap(int(values["rig_time_us"]))
+        seq = int(round(rig_us * 1e-6 / self.dt_s))
+        if seq <= self.last_seq:
+            self._reject("stale_seq", self._enc.frame_id, data)
+            return
+        est, rec = self.est, self.rec
+        now_ns = self._now_ns(seq)
+        counts = int(values["counts"])
+        theta = counts * self.rad_per_count
+        rec.encoder(now_ns, seq, counts, theta, rig_us)
+        gap = seq - self.last_seq - 1
+        if gap:
+            self.stats.missing_samples += gap
+            self._event("warning", "sample_missing",
+                        f"{gap} sample(s) missing before {seq}: predict-only", seq)
+        steps = seq - max(self.last_seq, 0)
+        for _ in range(steps - 1):
+            est.predict(self.volts)
+            est.update(None)
+        if steps > 0:
+            est.predict(self.volts)
+        accepted = est.update(theta)
+        if not accepted:
+            self.stats.gated += 1
+            self._event("warning", "sample_gated",
+                        f"sample {seq}: innovation {est.innovation_rad:.3g} rad, NIS "
+                        f"{est.nis:.3g} above the gate", seq)
+        self.last_seq = seq
+        x = est.x
+        safety = self.safety
+        if safety.check_estimate(float(x[3]), accepted, True):
+            self._event("error", "trip", f"{safety.tripped}: {safety.detail}", seq)
+        if values["fault"] and self._first_cmd_wall is not None and \
+                t_rx - self._first_cmd_wall > FAULT_GRACE_S:
+            if safety.trip("rig_fault", f"the rig reports a fault {self._rig_faults}".strip()):
+                self._event("error", "trip", f"rig_fault: {safety.detail}", seq)
+        t_s = seq * self.dt_s
+        volts = safety.clamp(self.controller.output(t_s, float(x[0]), float(x[1])))
+        self.send_command(seq, volts)
+        t_tx = time.perf_counter()
+        if self._first_cmd_wall is None:
+            self._first_cmd_wall = t_tx
+        rec.ekf(now_ns, seq, est.snapshot())
+        st = self.stats
+        st.cycles += 1
+        latency_us = (t_tx - t_rx) * 1e6
+        period_us = (t_rx - self._last_rx) * 1e6 if st.cycles > 1 else math.nan
+        self._last_rx = t_rx
+        miss = False
+        if not self.lockstep:
+            self._offset_s = min(self._offset_s + _DRIFT_PPM * self.dt_s, t_rx - t_s)
+            miss = t_tx > self._offset_s + t_s + self.dt_s
+            if miss:
+                st.deadline_misses += 1
+        rec.timing(now_ns, st.cycles, latency_us, period_us, miss)
+        status = self.status
+        status.t_s, status.theta_rad, status.volts = t_s, theta, volts
+        status.temp_C, status.misses, status.cycles = float(x[3]), st.deadline_misses, st.cycles
+
+    def _on_truth(self, name: str, values: dict) -> None:
+        seq8 = int(values["seq8"])
+        if name == self._truth_a.name:
+            self._truth_a_pending = (seq8, float(values["theta_rad"]),
+                                     float(values["omega_rad_s"]))
+            return
+        pending = self._truth_a_pending
+        if pending is None or pending[0] != seq8:
+            return
+        ref = self.last_seq + 1
+        seq = ref - ((ref - seq8) & 0xFF)
+        theta = pending[1]
+        self.stats.truth += 1
+        self.rec.truth(self._now_ns(seq), seq, theta, pending[2], float(values["sigma_MPa"]),
+                       float(values["temp_C"]), float(values["xi"]), model.strain(self.p, theta))
+        self._truth_a_pending = None
+
+    def _on_status(self, values: dict, counter: int, data: bytes) -> None:
+        if self._status_counter.classify(counter) in ("repeated", "stale"):
+            self._reject("status_counter", self._status_msg.frame_id, data)
+            return
+        flags = [name for name in ("fault_watchdog", "fault_overcurrent", "fault_supply_low")
+                 if values[name]]
+        text = ", ".join(flags)
+        if text != self._rig_faults:
+            self._rig_faults = text
+            if text:
+                self._event("warning", "rig_fault", f"rig reports {text}; "
+                            f"state {self._status_msg.label('state', int(values['state']))}")
+            else:
+                self._event("info", "rig_fault_clear", "rig reports no fault")
+
+    def handle(self, msg: can.Message, t_rx: float) -> None:
+        """Validate one received frame and act on it."""
+        data = bytes(msg.data)
+        self.stats.frames_rx += 1
+        self.rec.frame(self._now_ns(self.last_seq), msg.arbitration_id, data, "rx")
+        decoded = self.codec.decode(msg.arbitration_id, data)
+        if decoded.check != protocol.CHECK_OK:
+            self._reject(decoded.check, msg.arbitration_id, data)
+            return
+        name = decoded.message
+        if name == self._enc.name:
+            self._on_encoder(decoded.values, decoded.counter, data, t_rx)
+        elif name == self._truth_a.name or name == self._truth_b.name:
+            self._on_truth(name, decoded.values)
+        elif name == self._status_msg.name:
+            self._on_status(decoded.values, decoded.counter, data)
+
+    # ---- the run ----------------------------------------------------------------------------
+    def run(self, stop: threading.Event) -> str:
+        """Run until the duration is reached, a trip, or ``stop``; returns why it ended
+        ("completed", "tripped" or "stopped"). The rig is left at 0 V in every case."""
+        self._t0_ns = time.time_ns()
+        self.controller.reset()
+        self._event("info", "start", f"run started: {'lockstep' if self.lockstep else 'real time'}"
+                    f" at {self.cfg.loop.rate_Hz:g} Hz for {self.duration_s:g} s", 0)
+        end_seq = int(round(self.duration_s / self.dt_s))
+        timeout_s = LOCKSTEP_TIMEOUT_S if self.lockstep else self.safety.encoder_timeout_s
+        try:
+            self.send_control("start")
+            last_valid = time.perf_counter()
+            started = False
+            reason = "completed"
+            recv, handle, clock = self.bus.recv, self.handle, time.perf_counter
+            while True:
+                if stop.is_set():
+                    reason = "stopped"
+                    break
+                if self.safety.tripped is not None:
+                    reason = "tripped"
+                    break
+                if self.last_seq >= end_seq:
+                    break
+                limit = timeout_s if started else START_TIMEOUT_S
+                msg = recv(timeout=min(limit, 0.05))
+                t_rx = clock()
+                if msg is not None:
+                    before = self.last_seq
+                    handle(msg, t_rx)
+                    if self.last_seq != before:
+                        last_valid = t_rx
+                        started = True
+                    continue
+                silent = t_rx - last_valid
+                if silent > limit and self.safety.trip(
+                        "encoder_timeout", f"no valid ENCODER frame for {silent * 1e3:.0f} ms"):
+                    self._event("error", "trip", f"encoder_timeout: {self.safety.detail}")
+        except can.CanError as exc:
+            self.safety.trip("bus_error", f"bus failed: {exc}")
+            self._event("error", "trip", f"bus_error: {self.safety.detail}")
+            reason = "tripped"
+        finally:
+            self.safe_stop()
+        if reason == "completed" and self.safety.tripped is not None:
+            reason = "tripped"
+        return reason
+
+    def safe_stop(self) -> None:
+        """Leave the rig at 0 V: a disabled 0 V command, then RIG_CONTROL stop."""
+        self._stopping = True
+        for attempt in range(3):
+            try:
+                self.send_command(max(self.last_seq, 0), 0.0)
+                self.send_control("stop")
+                break
+            except can.CanError as exc:
+                if attempt == 2:
+                    self._event("error", "safe_stop_failed", f"could not send 0 V: {exc}")
+                time.sleep(0.01)
+        self._event("info", "stop", f"run stopped after {self.stats.cycles} cycles; 0 V sent")
