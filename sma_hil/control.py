@@ -24,7 +24,7 @@ class Controller(ABC):
     def output(self, t_s: float, theta_rad: float, omega_rad_s: float) -> float:
         """Volts to command at rig time ``t_s`` given the estimated angle and rate."""
 
-    def reset(self) -> None:
+    def reset(self) -> None:  # noqa: B027 - optional hook: stateless controllers need nothing
         """Forget internal state (integrators) before a run."""
 
     def reference(self, t_s: float) -> float:

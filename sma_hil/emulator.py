@@ -50,13 +50,19 @@ class EmulatorStats:
     faults: dict[str, int] = field(default_factory=dict)
 
 
-def _choice(codec: protocol.Codec, message: str, signal: str, name: str) -> int:
+def choice(codec: protocol.Codec, message: str, signal: str, name: str) -> int:
     """The raw value of a named enum entry of a DBC signal (nothing hard-coded)."""
     choices = codec.db.get_message_by_name(message).get_signal_by_name(signal).choices or {}
-    for value, label in choices.items():
-        if str(label) == name:
+    for value, text in choices.items():
+        if str(text) == name:
             return int(value)
     raise KeyError(f"{message}.{signal} has no value named {name!r}")
+
+
+def label(codec: protocol.Codec, message: str, signal: str, value: int) -> str:
+    """The name of a raw enum value of a DBC signal (the number itself when it has none)."""
+    choices = codec.db.get_message_by_name(message).get_signal_by_name(signal).choices or {}
+    return str(choices.get(value, value))
 
 
 class Emulator:
@@ -79,11 +85,12 @@ class Emulator:
         self._enc, self._cmd, self._status = c["ENCODER"], c["PWM_CMD"], c["RIG_STATUS"]
         self._truth_a, self._truth_b, self._control = (c["EMU_TRUTH_A"], c["EMU_TRUTH_B"],
                                                        c["RIG_CONTROL"])
-        self.STATE = {n: _choice(c, "RIG_STATUS", "state", n)
+        self.STATE = {n: choice(c, "RIG_STATUS", "state", n)
                       for n in ("boot", "idle", "running", "fault")}
-        self.CMD = {n: _choice(c, "RIG_CONTROL", "command", n)
+        self.CMD = {n: choice(c, "RIG_CONTROL", "command", n)
                     for n in ("none", "start", "stop", "clear_faults")}
-        self.MODE_LOCKSTEP = _choice(c, "RIG_CONTROL", "mode", "lockstep")
+        self.MODE_LOCKSTEP = choice(c, "RIG_CONTROL", "mode", "lockstep")
+        self._seq_bits = self._cmd.bit_length("answers_seq")
         self._cmd_counter = protocol.CounterTracker()
         self._control_counter = protocol.CounterTracker()
         self._tx_counters = {"ENCODER": 0, "RIG_STATUS": 0}
@@ -174,7 +181,7 @@ class Emulator:
             self._reject(f"command_{verdict}")
             return
         answers = int(values["answers_seq"])
-        if self.last_answered is not None and ((answers - self.last_answered) & 0xFFFF) >= 0x8000:
+        if protocol.seq_is_stale(answers, self.last_answered, self._seq_bits):
             self._reject("command_stale_seq")
             return
         self.last_answered = answers
@@ -193,6 +200,7 @@ class Emulator:
         command = int(values["command"])
         if command == self.CMD["start"]:
             self._reset_plant()
+            self._cmd_counter.reset()
             self.lockstep = self.force_lockstep or int(values["mode"]) == self.MODE_LOCKSTEP
             self.streaming = True
             self.state = self.STATE["idle"]
@@ -230,7 +238,8 @@ class Emulator:
             "state": self.state, "fault_watchdog": int(self.fault_watchdog),
             "fault_overcurrent": int(self.fault_overcurrent),
             "fault_supply_low": int(self.fault_supply_low), "supply_V": supply,
-            "rejected_frames": rejected & 0xFF}, counter=self._tx_counters["RIG_STATUS"])
+            "rejected_frames": rejected, "control_counter": self._control_counter.last or 0},
+            counter=self._tx_counters["RIG_STATUS"])
         self._send(self._status.frame_id, data)
 
     def _sample(self) -> bool:

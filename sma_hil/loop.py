@@ -25,6 +25,7 @@ import can
 from . import model, protocol
 from .config import Config
 from .control import Controller
+from .emulator import choice, label
 from .safety import Supervisor
 
 #: In lockstep the plant is frozen while either side waits, so timeouts guard liveness only.
@@ -82,13 +83,14 @@ class Loop:
         self.stats = CycleStats()
         self.status = Status()
         self.rad_per_count = 2 * math.pi / cfg.encoder.counts_per_rev
+        self._period_us = self.dt_s * 1e6
         c = self.codec
         self._enc, self._cmd, self._control, self._status_msg = (
             c["ENCODER"], c["PWM_CMD"], c["RIG_CONTROL"], c["RIG_STATUS"])
         self._truth_a, self._truth_b = c["EMU_TRUTH_A"], c["EMU_TRUTH_B"]
         self._enc_counter = protocol.CounterTracker()
         self._status_counter = protocol.CounterTracker()
-        self._rig_clock = protocol.Unwrapper(self._enc.signal_max("rig_time_us") + 1)
+        self._rig_clock = protocol.Unwrapper(self._enc.bit_length("rig_time_us"))
         self._tx_counter = 0
         self._control_tx = 0
         self.last_seq = -1
@@ -125,9 +127,11 @@ class Loop:
     def send_control(self, command: str) -> None:
         """Send RIG_CONTROL ``command`` (start, stop, clear_faults) in this run's mode."""
         self._control_tx = (self._control_tx + 1) & 0xF
-        mode = self._control.choice("mode", "lockstep" if self.lockstep else "real_time")
-        data = self._control.encode({"command": self._control.choice("command", command),
-                                     "mode": mode}, counter=self._control_tx)
+        mode = choice(self.codec, "RIG_CONTROL", "mode",
+                      "lockstep" if self.lockstep else "real_time")
+        data = self._control.encode({"command": choice(self.codec, "RIG_CONTROL", "command",
+                                                       command), "mode": mode},
+                                    counter=self._control_tx)
         self._send(self._control, data, max(self.last_seq, 0))
 
     def send_command(self, seq: int, volts: float) -> None:
@@ -151,7 +155,7 @@ class Loop:
             self._reject(f"counter_{verdict}", self._enc.frame_id, data)
             return
         rig_us = self._rig_clock.unwrap(int(values["rig_time_us"]))
-        seq = int(round(rig_us * 1e-6 / self.dt_s))
+        seq = protocol.sample_index(rig_us, self._period_us)
         if seq <= self.last_seq:
             self._reject("stale_seq", self._enc.frame_id, data)
             return
@@ -236,10 +240,23 @@ class Loop:
         if text != self._rig_faults:
             self._rig_faults = text
             if text:
-                self._event("warning", "rig_fault", f"rig reports {text}; "
-                            f"state {self._status_msg.label('state', int(values['state']))}")
+                state = label(self.codec, "RIG_STATUS", "state", int(values["state"]))
+                self._event("warning", "rig_fault", f"rig reports {text}; state {state}")
             else:
                 self._event("info", "rig_fault_clear", "rig reports no fault")
+
+    def _await_status(self) -> None:
+        """Wait for a RIG_STATUS to continue the rig's RIG_CONTROL counter sequence."""
+        deadline = time.perf_counter() + START_TIMEOUT_S
+        while time.perf_counter() < deadline:
+            msg = self.bus.recv(timeout=0.05)
+            if msg is None or msg.arbitration_id != self._status_msg.frame_id:
+                continue
+            decoded = self._status_msg.decode(bytes(msg.data))
+            if decoded.check == protocol.CHECK_OK:
+                self._control_tx = int(decoded.values["control_counter"])
+                self._status_counter.classify(decoded.counter)
+                return
 
     def handle(self, msg: can.Message, t_rx: float) -> None:
         """Validate one received frame and act on it."""
@@ -269,6 +286,7 @@ class Loop:
         end_seq = int(round(self.duration_s / self.dt_s))
         timeout_s = LOCKSTEP_TIMEOUT_S if self.lockstep else self.safety.encoder_timeout_s
         try:
+            self._await_status()
             self.send_control("start")
             last_valid = time.perf_counter()
             started = False
