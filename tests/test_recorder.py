@@ -1,0 +1,262 @@
+"""The MCAP recorder, read back with the mcap library itself (CRC validation on)."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import sys
+import time
+
+import jsonschema
+import numpy as np
+import pytest
+from mcap.exceptions import EndOfFile
+from mcap.reader import NonSeekingReader, make_reader
+from mcap.stream_reader import StreamReader
+
+import sma_hil
+from sma_hil import config
+from sma_hil.errors import InputError
+from sma_hil.recorder import TOPICS, Recorder, encode_message, schema_of
+
+CONFIG_TOML = config.dumps(config.Config())
+DBC = b'VERSION "test"\n\nBO_ 256 ENCODER: 8 RIG\n'
+
+
+def _random_run(rng: np.random.Generator, cycles: int) -> dict[str, list[tuple]]:
+    """What a run hands over: per topic, the argument tuples of the hand-off calls."""
+    out: dict[str, list[tuple]] = {t: [] for t in TOPICS}
+    for k in range(cycles):
+        t = 1_700_000_000_000_000_000 + k * 1_000_000 + int(rng.integers(0, 1000))
+        f = rng.normal(size=16).tolist()
+        out["/rig/encoder"].append((t, k, int(rng.integers(-4000, 4000)), f[0], k * 1000))
+        out["/rig/command"].append((t, k, abs(f[1]) % 1.0, 12.0 * (abs(f[1]) % 1.0)))
+        out["/ekf/state"].append((t, k, tuple(f[2:12])))
+        out["/plant/truth"].append((t, k, *f[12:16], 0.5, 0.01 * f[0]))
+        out["/loop/timing"].append((t, k, 50.0 + abs(f[3]) * 10, 1000.0 + f[4], f[5] > 2.0))
+        out["/can/frames"].append((t, 0x101, rng.bytes(8), "rx"))
+        out["/can/frames"].append((t, 0x201, rng.bytes(4), "tx"))
+        if k % 100 == 0:
+            out["/events"].append((t, "info", "tick", f"cycle {k} \"quoted\" \u00e9"))
+    return out
+
+
+def _hand_over(rec: Recorder, run: dict[str, list[tuple]]) -> None:
+    calls = {"/rig/encoder": rec.encoder, "/rig/command": rec.command, "/ekf/state": rec.ekf,
+             "/plant/truth": rec.truth, "/loop/timing": rec.timing, "/can/frames": rec.frame,
+             "/events": rec.event}
+    for topic, rows in run.items():
+        for args in rows:
+            calls[topic](*args)
+
+
+def _expected_json(topic: str, args: tuple) -> dict:
+    """The message an independent reading of DESIGN.md's table expects for one hand-off."""
+    t, *v = args
+    names = list(TOPICS[topic][1])
+    if topic == "/ekf/state":
+        seq, snap = v
+        s = [None if not math.isfinite(x) else x for x in snap]
+        return dict(zip(names, [seq, *s[:4], s[4:8], s[8], s[9]], strict=True))
+    if topic == "/can/frames":
+        fid, data, direction = v
+        return {"id": fid, "dlc": len(data), "data_hex": data.hex(), "dir": direction}
+    return dict(zip(names, v, strict=True))
+
+
+def _read_all(path) -> dict[str, list[tuple[int, dict]]]:
+    out: dict[str, list[tuple[int, dict]]] = {t: [] for t in TOPICS}
+    with open(path, "rb") as fh:
+        for _schema, channel, message in NonSeekingReader(fh, validate_crcs=True).iter_messages(
+                log_time_order=False):
+            out[channel.topic].append((message.log_time, json.loads(message.data)))
+    return out
+
+
+def test_recorded_file_holds_everything_handed_over(tmp_path):
+    path = tmp_path / "run.mcap"
+    run = _random_run(np.random.default_rng(1), 3000)
+    with Recorder(path, config_toml=CONFIG_TOML, bus="virtual:test",
+                  attachments={"sma_hil.dbc": DBC}, chunk_size_bytes=32768) as rec:
+        _hand_over(rec, run)
+    stats = rec.stats
+    assert stats.dropped == 0 and stats.invalid == 0 and stats.error is None
+    assert dict(stats.written) == {t: len(rows) for t, rows in run.items()}
+
+    with open(path, "rb") as fh:
+        reader = make_reader(fh, validate_crcs=True)
+        summary = reader.get_summary()
+        topics = {c.topic: c for c in summary.channels.values()}
+        assert set(topics) == set(TOPICS)
+        for channel in topics.values():
+            schema = summary.schemas[channel.schema_id]
+            assert channel.message_encoding == "json"
+            assert schema.encoding == "jsonschema"
+            jsonschema.Draft202012Validator.check_schema(json.loads(schema.data))
+        assert summary.statistics.chunk_count > 3
+        counts = {summary.channels[c].topic: n
+                  for c, n in summary.statistics.channel_message_counts.items()}
+        assert counts == {t: len(rows) for t, rows in run.items()}
+        (meta,) = list(reader.iter_metadata())
+        assert meta.name == "sma_hil"
+        assert meta.metadata["version"] == sma_hil.__version__
+        assert meta.metadata["config"] == CONFIG_TOML
+        assert config.loads(meta.metadata["config"]) == config.Config()
+        assert meta.metadata["bus"] == "virtual:test"
+        (att,) = list(reader.iter_attachments())
+        assert (att.name, att.data) == ("sma_hil.dbc", DBC)
+        schemas = {t: json.loads(summary.schemas[c.schema_id].data) for t, c in topics.items()}
+
+    got = _read_all(path)   # NonSeekingReader: chunk CRCs and the data-section CRC
+    for topic, rows in run.items():
+        validator = jsonschema.Draft202012Validator(schemas[topic])
+        assert len(got[topic]) == len(rows)
+        for (log_time, msg), args in zip(got[topic], rows, strict=True):
+            validator.validate(msg)
+            assert log_time == args[0]
+            assert msg == _expected_json(topic, args)
+
+
+def test_non_finite_numbers_are_null_and_valid(tmp_path):
+    path = tmp_path / "nan.mcap"
+    nan, inf = math.nan, math.inf
+    with Recorder(path, config_toml="", bus="none") as rec:
+        rec.encoder(1, 0, 0, nan, 0)
+        rec.command(1, 0, inf, -inf)
+        rec.ekf(1, 0, (nan, -inf, inf, 1.0, nan, 2.0, None, np.float64(nan), nan, nan))
+        rec.truth(1, 0, nan, nan, nan, nan, nan, nan)
+        rec.timing(1, 0, nan, inf, np.bool_(True))
+    got = _read_all(path)
+    assert got["/rig/encoder"][0][1]["theta_rad"] is None
+    assert got["/rig/command"][0][1] == {"seq": 0, "duty": None, "voltage_V": None}
+    ekf = got["/ekf/state"][0][1]
+    assert ekf["var"] == [None, 2.0, None, None] and ekf["temp_C"] == 1.0
+    assert [ekf[k] for k in ("theta_rad", "omega_rad_s", "sigma_MPa")] == [None] * 3
+    assert set(got["/plant/truth"][0][1].values()) == {0, None}
+    assert got["/loop/timing"][0][1]["deadline_miss"] is True
+    for topic in ("/rig/encoder", "/rig/command", "/ekf/state", "/plant/truth", "/loop/timing"):
+        jsonschema.validate(got[topic][0][1], schema_of(topic))
+
+
+def test_encode_message_matches_what_is_written():
+    snap = (0.1, 0.2, 98.0, 20.0, 1e-6, 1e-4, 1.0, 0.5, 1e-3, 0.7)
+    assert json.loads(encode_message("/ekf/state", 3, snap)) == _expected_json(
+        "/ekf/state", (0, 3, snap))
+
+
+def test_queue_overflow_is_counted_and_reported(tmp_path):
+    path = tmp_path / "overflow.mcap"
+    handed = 20000
+    rec = Recorder(path, config_toml="", bus="none", queue_size=64)
+    rec.start()
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1.0)    # keep the writer thread off the GIL during the burst
+    try:
+        for k in range(handed):
+            rec.command(k, k, 0.5, 6.0)
+    finally:
+        sys.setswitchinterval(old)
+    stats = rec.close()
+    assert stats.dropped > 0
+    assert stats.written["/rig/command"] + stats.dropped == handed
+    got = _read_all(path)
+    assert len(got["/rig/command"]) == stats.written["/rig/command"]
+    overflow = [m for _, m in got["/events"] if m["kind"] == "queue_overflow"]
+    assert overflow and all(m["level"] == "warning" for m in overflow)
+    reported = sum(int(m["message"].split("dropped ")[1].split()[0]) for m in overflow)
+    assert reported == stats.dropped
+    seqs = [m["seq"] for _, m in got["/rig/command"]]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+
+
+def test_blocking_recorder_never_drops(tmp_path):
+    path = tmp_path / "blocking.mcap"
+    with Recorder(path, config_toml="", bus="none", queue_size=16, blocking=True) as rec:
+        for k in range(5000):
+            rec.truth(k, k, 0.0, 0.0, 0.0, 20.0, 1.0, 0.0)
+    assert rec.stats.dropped == 0
+    assert [m["seq"] for _, m in _read_all(path)["/plant/truth"]] == list(range(5000))
+
+
+def test_invalid_messages_are_counted_not_written(tmp_path):
+    path = tmp_path / "invalid.mcap"
+    with Recorder(path, config_toml="", bus="none") as rec:
+        rec.ekf(5, 0, (1.0, 2.0))                       # wrong snapshot length
+        rec.event(5, "fatal", "x", "unknown level")
+        rec.frame(5, 0x10, b"\x00", "sideways")
+        rec.command(-1, 0, 0.5, 6.0)                    # negative log time
+        rec.command(math.nan, 0, 0.5, 6.0)              # not an integer time
+        rec.command(5, 0, "0.5", 6.0)                   # a string is not a number
+        rec.truth(5, 0, True, 0.0, 0.0, 20.0, 1.0, 0.0)  # nor is a bool
+        rec.command(6, 1, 0.5, 6.0)
+    stats = rec.stats
+    assert stats.invalid == 7
+    got = _read_all(path)
+    assert [m for _, m in got["/rig/command"]] == [{"seq": 1, "duty": 0.5, "voltage_V": 6.0}]
+    assert got["/ekf/state"] == [] and got["/plant/truth"] == [] and got["/can/frames"] == []
+    (event,) = [m for _, m in got["/events"]]
+    assert event["kind"] == "invalid_message" and event["level"] == "error"
+    assert "7 in total" in event["message"]
+
+
+def test_can_frames_off_ignores_frames(tmp_path):
+    path = tmp_path / "noframes.mcap"
+    with Recorder(path, config_toml="", bus="none", can_frames=False) as rec:
+        rec.frame(1, 0x10, b"\x00", "rx")
+        rec.command(1, 0, 0.5, 6.0)
+    assert rec.stats.written["/can/frames"] == 0
+    with open(path, "rb") as fh:
+        (meta,) = list(make_reader(fh).iter_metadata())
+    assert meta.metadata["can_frames"] == "false"
+
+
+def test_unwritable_path_is_one_line_input_error(tmp_path):
+    rec = Recorder(tmp_path / "no" / "such" / "dir.mcap", config_toml="", bus="none")
+    with pytest.raises(InputError) as info:
+        rec.start()
+    assert "cannot write" in str(info.value) and "\n" not in str(info.value)
+    assert rec.close().total_written == 0
+
+
+def test_close_is_idempotent_and_file_stays_valid(tmp_path):
+    path = tmp_path / "twice.mcap"
+    rec = Recorder(path, config_toml="", bus="none")
+    assert rec.close().total_written == 0          # before start: nothing to do
+    rec = Recorder(path, config_toml="", bus="none")
+    rec.start()
+    rec.command(1, 0, 0.5, 6.0)
+    first = rec.close()
+    rec.command(2, 1, 0.5, 6.0)                    # after close: ignored
+    assert rec.close() == first
+    assert len(_read_all(path)["/rig/command"]) == 1
+
+
+def test_exception_inside_with_still_closes_a_valid_file(tmp_path):
+    path = tmp_path / "exc.mcap"
+    with pytest.raises(RuntimeError), Recorder(path, config_toml="", bus="none") as rec:
+        rec.command(1, 0, 0.5, 6.0)
+        raise RuntimeError("boom")
+    assert len(_read_all(path)["/rig/command"]) == 1
+
+
+def test_open_file_is_readable_up_to_the_last_flush(tmp_path):
+    """While recording, every flush interval closes a chunk on disk: a reader of the file as
+    it is (no summary yet) sees the messages up to the last flush."""
+    path = tmp_path / "live.mcap"
+    rec = Recorder(path, config_toml="", bus="none", flush_interval_s=0.1)
+    rec.start()
+    try:
+        for k in range(200):
+            rec.command(k, k, 0.5, 6.0)
+        time.sleep(0.5)
+        data = path.read_bytes()
+    finally:
+        rec.close()
+    seqs = []
+    records = StreamReader(io.BytesIO(data), validate_crcs=True).records
+    with pytest.raises(EndOfFile):     # no footer yet: reading runs off the end of the data
+        for record in records:
+            if type(record).__name__ == "Message":
+                seqs.append(json.loads(record.data)["seq"])
+    assert seqs == list(range(200))
