@@ -68,6 +68,37 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_bus_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("bus (python-can conventions; default: python-can's configuration)")
+    g.add_argument("-i", "--interface", help="python-can interface (socketcan, slcan, virtual, ...)")
+    g.add_argument("-c", "--channel", help="channel (can0, vcan0, /dev/ttyACM0, /dev/pts/N, ...)")
+    g.add_argument("-b", "--bitrate", type=int, help="bitrate in bit/s")
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from . import session
+
+    cfg = _load_config(args)
+    opts = session.RunOptions(
+        interface=args.interface, channel=args.channel, bitrate=args.bitrate,
+        profile=args.profile, controller=args.controller, reference=args.reference,
+        duration_s=args.duration, rate_Hz=args.rate, estimator=args.estimator,
+        lockstep=args.lockstep, log=args.log, faults=args.faults, live=not args.quiet)
+    outcome = session.execute(cfg, opts)
+    session.print_summary(outcome, sys.stdout)
+    return outcome.exit_code
+
+
+def _cmd_emulate(args: argparse.Namespace) -> int:
+    from . import emulate
+
+    cfg = _load_config(args)
+    return emulate.serve_forever(cfg, interface=args.interface, channel=args.channel,
+                                 bitrate=args.bitrate, slcan_pty=args.slcan_pty,
+                                 lockstep=args.lockstep, faults_spec=args.faults,
+                                 rate_Hz=args.rate)
+
+
 def _write_csv(fh, rows) -> None:
     writer = csv.writer(fh, lineterminator="\n")
     writer.writerow(model.SIM_COLUMNS)
@@ -92,6 +123,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dt", type=_positive_float, metavar="S", help="sample time in seconds")
     p.add_argument("--out", default="-", metavar="FILE", help="FILE.csv (default: stdout)")
     p.set_defaults(func=_cmd_simulate)
+
+    p = sub.add_parser("run", help="the real-time loop (default: the embedded emulated rig)")
+    _add_bus_options(p)
+    p.add_argument("--config", metavar="F", help="TOML configuration file")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--profile", metavar="P", help="open-loop voltage profile")
+    src.add_argument("--controller", choices=("none", "pid"), help="closed-loop controller")
+    p.add_argument("--reference", metavar="R", help="angle reference profile for --controller")
+    p.add_argument("--duration", type=_positive_float, metavar="S", help="seconds")
+    p.add_argument("--rate", type=_positive_float, metavar="HZ", help="sample rate, 100-2000 Hz")
+    p.add_argument("--estimator", choices=("paper", "coupled"), help="state estimator")
+    p.add_argument("--lockstep", action="store_true",
+                   help="deterministic, faster than real time (the rig advances per command)")
+    p.add_argument("--log", metavar="FILE.mcap", help="log file (default: runs/<time>.mcap)")
+    p.add_argument("--faults", metavar="SPEC", help="faults for the embedded emulated rig")
+    p.add_argument("-q", "--quiet", action="store_true", help="no live status line")
+    p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("emulate", help="the emulated rig on a bus, until stopped")
+    _add_bus_options(p)
+    p.add_argument("--slcan-pty", action="store_true",
+                   help="serve SLCAN on a new pseudo-terminal and print its path")
+    p.add_argument("--config", metavar="F", help="TOML configuration file")
+    p.add_argument("--lockstep", action="store_true", help="always run in lockstep")
+    p.add_argument("--faults", metavar="SPEC", help="faults to inject (see sma_hil.faults)")
+    p.add_argument("--rate", type=_positive_float, metavar="HZ", help="sample rate, 100-2000 Hz")
+    p.set_defaults(func=_cmd_emulate)
     return parser
 
 

@@ -34,6 +34,9 @@ from .faults import FaultSpec, FrameFaults
 
 EventSink = Callable[[str, str, str], None]
 
+#: In lockstep the plant is frozen while either side waits, so timeouts guard liveness only:
+#: the firmware watchdog and the host's encoder timeout both take this long (seconds).
+LOCKSTEP_TIMEOUT_S = 1.0
 #: Supply voltage below this fraction of nominal trips the supply-low fault.
 SUPPLY_LOW_FRACTION = 0.75
 
@@ -126,6 +129,13 @@ class Emulator:
         self.stats.rejected[why] = self.stats.rejected.get(why, 0) + 1
 
     @property
+    def watchdog_s(self) -> float:
+        """The firmware watchdog time (wall clock) in the current mode."""
+        if self.lockstep:
+            return max(self.cfg.emulator.watchdog_s, LOCKSTEP_TIMEOUT_S)
+        return self.cfg.emulator.watchdog_s
+
+    @property
     def volts(self) -> float:
         """Effective voltage the PWM stage delivers now."""
         if self.state != self.STATE["running"] or not self.enable:
@@ -148,12 +158,12 @@ class Emulator:
             self.state = self.STATE["idle"]
 
     def _check_watchdog(self, now: float) -> None:
-        if self.streaming and not self.fault_watchdog and \
-                now - self.last_cmd_wall > self.cfg.emulator.watchdog_s:
+        if self.streaming and not self.fault_watchdog and now - self.last_cmd_wall > \
+                self.watchdog_s:
             self.fault_watchdog = True
             self.stats.watchdog_trips += 1
             self._event("warning", "rig_watchdog",
-                        f"no valid PWM_CMD for {self.cfg.emulator.watchdog_s * 1e3:.0f} ms: 0 V")
+                        f"no valid PWM_CMD for {self.watchdog_s * 1e3:.0f} ms: 0 V")
             self._update_state()
 
     # ---- receiving --------------------------------------------------------------------------
@@ -303,7 +313,7 @@ class Emulator:
         if intact:
             while not stop.is_set() and self.answered_k != k and self.streaming:
                 now = time.monotonic()
-                wait = self.last_cmd_wall + self.cfg.emulator.watchdog_s - now
+                wait = self.last_cmd_wall + self.watchdog_s - now
                 if wait <= 0:
                     self._check_watchdog(now)
                     if self.fault_watchdog:

@@ -25,11 +25,9 @@ import can
 from . import model, protocol
 from .config import Config
 from .control import Controller
-from .emulator import choice, label
+from .emulator import LOCKSTEP_TIMEOUT_S, choice, label
 from .safety import Supervisor
 
-#: In lockstep the plant is frozen while either side waits, so timeouts guard liveness only.
-LOCKSTEP_TIMEOUT_S = 1.0
 #: Time the rig may take to send its first ENCODER frame after RIG_CONTROL start.
 START_TIMEOUT_S = 2.0
 #: Rig faults reported this soon after the first command may predate it (RIG_STATUS is 10 Hz).

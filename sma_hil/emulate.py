@@ -1,0 +1,67 @@
+"""``sma-hil emulate``: the emulated rig as its own process, like real hardware.
+
+On a named bus (python-can conventions), or with ``--slcan-pty`` on a new pseudo-terminal that
+speaks SLCAN, whose path it prints on stdout (``slcan-pty /dev/pts/N``) so that
+``sma-hil run -i slcan -c /dev/pts/N`` talks to it across processes. It serves until SIGINT or
+SIGTERM, printing the firmware's events on stderr, then its statistics; exit code 0.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+
+from . import buses, faults
+from .config import Config
+from .emulator import Emulator
+from .errors import InputError
+from .slcan import SlcanPtyBus
+
+
+def serve_forever(cfg: Config, *, interface: str | None = None, channel: str | None = None,
+                  bitrate: int | None = None, slcan_pty: bool = False, lockstep: bool = False,
+                  faults_spec: str | None = None, rate_Hz: float | None = None,
+                  stop: threading.Event | None = None) -> int:
+    """Serve the emulated rig until stopped; returns the exit code."""
+    if rate_Hz is not None:
+        cfg = cfg.replace(loop={"rate_Hz": rate_Hz})
+    spec = faults.parse(faults_spec if faults_spec is not None else cfg.emulator.faults,
+                        cfg.emulator.seed)
+    if slcan_pty:
+        if interface or channel:
+            raise InputError("emulate: --slcan-pty opens its own device; drop -i/-c")
+        bus = SlcanPtyBus()
+        print(f"slcan-pty {bus.device}", flush=True)
+        print(f"sma-hil emulate: SLCAN on {bus.device}; connect with "
+              f"`sma-hil run -i slcan -c {bus.device}`", file=sys.stderr, flush=True)
+    else:
+        bus = buses.open_bus(interface or cfg.bus.interface or None,
+                             channel or cfg.bus.channel or None,
+                             bitrate or cfg.bus.bitrate or None)
+        print(f"sma-hil emulate: on {buses.describe(bus)}", file=sys.stderr, flush=True)
+
+    def on_event(level: str, kind: str, message: str) -> None:
+        print(f"sma-hil emulate: {level}: {kind}: {message}", file=sys.stderr, flush=True)
+
+    stop = stop or threading.Event()
+    emulator = Emulator(cfg, bus, lockstep=lockstep, faults=spec, on_event=on_event)
+    if spec.active:
+        on_event("info", "faults", f"injecting {faults_spec or cfg.emulator.faults} "
+                 f"(seed {spec.seed})")
+    old = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old[sig] = signal.signal(sig, lambda signum, frame: stop.set())
+    try:
+        stats = emulator.serve(stop)
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+        bus.shutdown()
+    rejected = ", ".join(f"{k} {v}" for k, v in sorted(stats.rejected.items())) or "none"
+    injected = ", ".join(f"{k} {v}" for k, v in sorted(stats.faults.items())) or "none"
+    print(f"sma-hil emulate: {stats.samples} samples, {stats.encoder_sent} ENCODER frames sent, "
+          f"{stats.commands_applied} commands applied, watchdog trips {stats.watchdog_trips}, "
+          f"rejected: {rejected}, faults injected: {injected}", file=sys.stderr, flush=True)
+    return 0

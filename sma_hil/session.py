@@ -1,0 +1,262 @@
+"""One run of ``sma-hil run``: the bus (or the embedded emulated rig), the recorder, the
+estimator, the controller and the loop, with signals, a live status line and the summary.
+
+Exit codes: 0 the run completed; 3 the safety supervisor tripped (the cause is printed and
+logged); 130 on SIGINT and 143 on SIGTERM (128 + the signal, the shell's convention, so a
+script can tell an interrupted run from a complete one). In every case the rig is left at 0 V
+and the log is a valid, closed MCAP file. Bad input exits 2 before anything is sent.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TextIO
+
+import can
+
+from . import __version__, buses, config, ekf, faults, protocol
+from .control import make_controller
+from .emulator import Emulator
+from .errors import InputError
+from .loop import CycleStats, Loop
+from .recorder import Recorder
+
+EXIT_TRIPPED = 3
+_SWITCH_INTERVAL_S = 2e-4
+
+
+@dataclass
+class RunOptions:
+    """What the command line asks for; None takes the configuration's value."""
+
+    interface: str | None = None
+    channel: str | None = None
+    bitrate: int | None = None
+    profile: str | None = None
+    controller: str | None = None
+    reference: str | None = None
+    duration_s: float | None = None
+    rate_Hz: float | None = None
+    estimator: str | None = None
+    lockstep: bool = False
+    log: str | None = None
+    faults: str | None = None
+    live: bool = True
+
+
+@dataclass
+class RunOutcome:
+    """How a run ended."""
+
+    reason: str
+    exit_code: int
+    trip: str | None
+    trip_detail: str
+    log_path: Path
+    stats: CycleStats
+    bus: str
+    emulator_error: str | None = None
+
+
+def effective_config(cfg: config.Config, opts: RunOptions) -> config.Config:
+    """The configuration with the command line's overrides applied (and validated)."""
+    loop: dict = {}
+    if opts.duration_s is not None:
+        loop["duration_s"] = opts.duration_s
+    if opts.rate_Hz is not None:
+        loop["rate_Hz"] = opts.rate_Hz
+    if opts.lockstep:
+        loop["lockstep"] = True
+    if opts.profile is not None:
+        loop["profile"] = opts.profile
+    if opts.controller is not None:
+        loop["controller"] = opts.controller
+    if opts.reference is not None:
+        loop["reference"] = opts.reference
+    groups: dict = {"loop": loop}
+    if opts.estimator is not None:
+        groups["estimator"] = {"kind": opts.estimator}
+    if opts.faults is not None:
+        groups["emulator"] = {"faults": opts.faults}
+    bus = {k: v for k, v in (("interface", opts.interface), ("channel", opts.channel),
+                             ("bitrate", opts.bitrate)) if v}
+    if bus:
+        groups["bus"] = bus
+    return cfg.replace(**groups)
+
+
+def default_log_path(directory: str) -> Path:
+    """``DIR/<UTC timestamp>.mcap``, not overwriting an existing file."""
+    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H-%M-%SZ")
+    path = Path(directory) / f"{stamp}.mcap"
+    n = 1
+    while path.exists():
+        path = Path(directory) / f"{stamp}-{n}.mcap"
+        n += 1
+    return path
+
+
+def _embedded(cfg: config.Config) -> bool:
+    return not (cfg.bus.interface or cfg.bus.channel) and buses.configured_interface() is None
+
+
+class _Signals:
+    """SIGINT / SIGTERM set the stop event; the previous handlers come back on exit."""
+
+    def __init__(self, stop: threading.Event) -> None:
+        self.stop = stop
+        self.received: int | None = None
+        self._old: dict[int, object] = {}
+
+    def _handler(self, signum: int, frame) -> None:
+        if self.received is None:
+            self.received = signum
+        self.stop.set()
+
+    def __enter__(self) -> _Signals:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+class _StatusLine:
+    """A live status line on a terminal, from its own thread (never on the cycle)."""
+
+    def __init__(self, loop: Loop, out: TextIO, every_s: float = 0.2) -> None:
+        self.loop, self.out, self.every_s = loop, out, every_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="sma-hil-status", daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.every_s):
+            s = self.loop.status
+            self.out.write(f"\r t {s.t_s:7.2f} s  theta {s.theta_rad:+.4f} rad  "
+                           f"V {s.volts:5.2f}  T_est {s.temp_C:6.1f} C  "
+                           f"misses {s.misses}  cycles {s.cycles} ")
+            self.out.flush()
+
+    def __enter__(self) -> _StatusLine:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.out.write("\r" + " " * 100 + "\r")
+        self.out.flush()
+
+
+def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | None = None,
+            out: TextIO = sys.stderr) -> RunOutcome:
+    """Run the main job; returns its outcome (the summary is the caller's to print)."""
+    cfg = effective_config(cfg, opts)
+    lockstep = cfg.loop.lockstep
+    dt = 1.0 / cfg.loop.rate_Hz
+    codec = protocol.load()
+    fault_spec = faults.parse(cfg.emulator.faults, cfg.emulator.seed)
+    embedded = _embedded(cfg)
+    if fault_spec.active and not embedded:
+        raise InputError("--faults applies to the embedded emulated rig; on a bus, give it to "
+                         "`sma-hil emulate`")
+    controller = make_controller(cfg, dt)
+    estimator = ekf.make_estimator(cfg, dt)
+    log_path = Path(opts.log) if opts.log else default_log_path(cfg.log.dir)
+    if log_path.suffix.lower() != ".mcap":
+        raise InputError(f"run: --log must end in .mcap (got {log_path})")
+    try:
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"run: cannot create the log directory {log_path.parent}: "
+                         f"{exc.strerror}") from None
+    rig_bus: can.BusABC | None = None
+    if embedded:
+        channel = buses.virtual_channel()
+        rig_bus = can.Bus(interface="virtual", channel=channel)
+        host_bus = can.Bus(interface="virtual", channel=channel)
+        bus_text = f"embedded emulated rig on virtual channel {channel}"
+    else:
+        host_bus = buses.open_bus(cfg.bus.interface or None, cfg.bus.channel or None,
+                                  cfg.bus.bitrate or None)
+        bus_text = buses.describe(host_bus)
+    stop = stop or threading.Event()
+    recorder = Recorder(log_path, config_toml=config.dumps(cfg), bus=bus_text,
+                        attachments={protocol.DBC_NAME:
+                                     (protocol.proto_dir() / protocol.DBC_NAME).read_bytes()},
+                        queue_size=cfg.log.queue_size, chunk_size_bytes=cfg.log.chunk_size_bytes,
+                        flush_interval_s=cfg.log.flush_interval_s, can_frames=cfg.log.can_frames)
+    emulator: Emulator | None = None
+    emulator_error: list[str] = []
+    emu_stop = threading.Event()
+    emu_thread: threading.Thread | None = None
+    old_interval = sys.getswitchinterval()
+    try:
+        recorder.start()
+        loop = Loop(cfg, host_bus, estimator=estimator, controller=controller,
+                    recorder=recorder, codec=codec, lockstep=lockstep)
+        recorder.event(time.time_ns(), "info", "config",
+                       f"sma-hil {__version__}; estimator {estimator.name}; controller "
+                       f"{controller.name}; bus {bus_text}")
+        if embedded:
+            assert rig_bus is not None
+
+            def on_event(level: str, kind: str, message: str) -> None:
+                recorder.event(loop._now_ns(emulator.k if emulator else 0), level, kind, message)
+
+            emulator = Emulator(cfg, rig_bus, codec=codec, lockstep=lockstep, faults=fault_spec,
+                                on_event=on_event)
+            if fault_spec.active:
+                recorder.event(time.time_ns(), "info", "faults",
+                               f"injecting {cfg.emulator.faults} (seed {fault_spec.seed})")
+
+            def serve() -> None:
+                try:
+                    emulator.serve(emu_stop)
+                except Exception as exc:  # the host then trips on the silent bus
+                    emulator_error.append(f"{type(exc).__name__}: {exc}")
+                    recorder.event(time.time_ns(), "error", "emulator_crashed",
+                                   emulator_error[-1])
+
+            emu_thread = threading.Thread(target=serve, name="sma-hil-emulator", daemon=True)
+            emu_thread.start()
+        if not lockstep:
+            sys.setswitchinterval(_SWITCH_INTERVAL_S)
+        live = opts.live and out.isatty()
+        with _Signals(stop) as signals:
+            if live:
+                with _StatusLine(loop, out):
+                    reason = loop.run(stop)
+            else:
+                reason = loop.run(stop)
+        if emulator is not None and emulator.faults.counts and fault_spec.active:
+            injected = ", ".join(f"{k}={v}" for k, v in emulator.faults.counts.items() if v)
+            recorder.event(time.time_ns(), "info", "faults_injected", injected or "none")
+    finally:
+        sys.setswitchinterval(old_interval)
+        emu_stop.set()
+        if emu_thread is not None:
+            emu_thread.join(2.0)
+        recorder.close()
+        host_bus.shutdown()
+        if rig_bus is not None:
+            rig_bus.shutdown()
+    if signals.received is not None:
+        code = 128 + signals.received
+        reason = f"stopped by {signal.Signals(signals.received).name}"
+    elif reason == "tripped":
+        code = EXIT_TRIPPED
+    else:
+        code = 0
+    return RunOutcome(reason=reason, exit_code=code, trip=loop.safety.tripped,
+                      trip_detail=loop.safety.detail, log_path=log_path, stats=loop.stats,
+                      bus=bus_text, emulator_error=emulator_error[0] if emulator_error else None)

@@ -1,0 +1,272 @@
+"""The emulated rig on real buses: frames both ways, the model's response, lockstep
+reproducibility, the firmware watchdog, rejection of invalid frames.
+
+The same checks run over python-can's virtual bus in-process, over the SLCAN pseudo-terminal
+of an `sma-hil emulate --slcan-pty` process, and over SocketCAN vcan0 where the kernel has it.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from contextlib import contextmanager
+
+import can
+import pytest
+
+from rig_client import RigClient, lockstep_exchange
+from sma_hil import config, model, protocol
+from sma_hil.buses import open_bus, virtual_channel
+from sma_hil.emulator import Emulator
+from sma_hil.faults import parse
+
+CFG = config.Config()
+P = model.Params.from_config(CFG)
+DT = 1.0 / CFG.loop.rate_Hz
+PERIOD_US = DT * 1e6
+CODEC = protocol.load()
+
+
+def _vcan_available() -> str | None:
+    try:
+        bus = can.Bus(interface="socketcan", channel="vcan0")
+    except Exception as exc:  # the kernel has no CAN, or no vcan0
+        return f"no SocketCAN vcan0 here ({type(exc).__name__}: {exc}); tools/vcan-up.sh sets it up"
+    bus.shutdown()
+    return None
+
+
+@contextmanager
+def in_process_rig(cfg=CFG, kind="virtual", **kwargs):
+    """An Emulator thread on a fresh bus, and the host's bus on the same channel."""
+    if kind == "virtual":
+        channel = virtual_channel()
+        rig = can.Bus(interface="virtual", channel=channel)
+        host = can.Bus(interface="virtual", channel=channel)
+    else:
+        rig = can.Bus(interface="socketcan", channel="vcan0")
+        host = can.Bus(interface="socketcan", channel="vcan0")
+    emulator = Emulator(cfg, rig, codec=CODEC, **kwargs)
+    stop = threading.Event()
+    thread = threading.Thread(target=emulator.serve, args=(stop,), daemon=True)
+    thread.start()
+    try:
+        yield emulator, RigClient(host, CODEC)
+    finally:
+        stop.set()
+        thread.join(5)
+        rig.shutdown()
+        host.shutdown()
+
+
+@contextmanager
+def slcan_process_rig(*args: str):
+    """`sma-hil emulate --slcan-pty` as its own process; yields (process, host client)."""
+    proc = subprocess.Popen([sys.executable, "-m", "sma_hil", "emulate", "--slcan-pty", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        match = re.search(r"/dev/pts/\d+", line)
+        assert match, f"no pty path in {line!r}; stderr: {proc.stderr.read()}"
+        host = open_bus("slcan", match.group(0), 1_000_000)
+        try:
+            yield proc, RigClient(host, CODEC)
+        finally:
+            host.shutdown()
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            _, proc.err_text = proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            _, proc.err_text = proc.communicate()
+
+
+@contextmanager
+def rig(kind: str):
+    if kind == "slcan-pty":
+        with slcan_process_rig() as (_, client):
+            yield client
+    else:
+        if kind == "vcan":
+            reason = _vcan_available()
+            if reason:
+                pytest.skip(reason)
+        with in_process_rig(kind="virtual" if kind == "virtual" else "socketcan") as (_, client):
+            yield client
+
+
+BUSES = ["virtual", "slcan-pty", "vcan"]
+DUTIES = [0.0] * 5 + [model.volts_to_duty(P, 9.0)] * 600 + [0.0] * 200
+
+
+def _decoded(duty: float) -> float:
+    """The duty the firmware decodes from a PWM_CMD carrying ``duty``."""
+    return CODEC["PWM_CMD"].decode(CODEC["PWM_CMD"].encode(
+        {"duty": duty, "enable": 1, "answers_seq": 0})).values["duty"]
+
+
+def _expected_counts(duties: list[float]) -> list[int]:
+    """An independent run of the model with the duties the firmware decodes."""
+    s = model.initial_state(P)
+    counts = []
+    for duty in duties:
+        counts.append(round(s.theta_rad / (2 * math.pi / CFG.encoder.counts_per_rev)))
+        s = model.step(P, s, model.duty_to_volts(P, _decoded(duty)), DT)
+    counts.append(round(s.theta_rad / (2 * math.pi / CFG.encoder.counts_per_rev)))
+    return counts
+
+
+@pytest.mark.parametrize("kind", BUSES)
+def test_lockstep_follows_the_model_and_reproduces(kind):
+    with rig(kind) as client:
+        first = lockstep_exchange(client, DUTIES, PERIOD_US)
+        second = lockstep_exchange(client, DUTIES, PERIOD_US)
+    counts = [f["counts"] for f in first]
+    assert counts == [f["counts"] for f in second], "lockstep runs differ"
+    assert counts == _expected_counts(DUTIES)
+    assert [f["pwm_active"] for f in first[6:600]] == [1] * 594
+    assert all(f["lockstep"] == 1 for f in first)
+
+
+def test_lockstep_arm_moves_as_the_model_says():
+    hot = CFG.replace(plant={"temp0_C": 76.0})
+    p = model.Params.from_config(hot)
+    duties = [model.volts_to_duty(p, 9.0)] * 1500
+    with in_process_rig(hot) as (emulator, client):
+        frames = lockstep_exchange(client, duties, PERIOD_US)
+    theta = [f["counts"] * 2 * math.pi / CFG.encoder.counts_per_rev for f in frames]
+    assert theta[-1] - theta[0] > 0.3, "the arm did not rise"
+    states = [model.initial_state(p)]
+    for duty in duties:
+        states.append(model.step(p, states[-1], model.duty_to_volts(p, _decoded(duty)), DT))
+    assert theta[-1] == pytest.approx(states[-1].theta_rad,
+                                      abs=2 * math.pi / CFG.encoder.counts_per_rev)
+    truth_a = [t for t in client.truth if t["message"] == "EMU_TRUTH_A"]
+    truth_b = [t for t in client.truth if t["message"] == "EMU_TRUTH_B"]
+    assert len(truth_a) >= len(duties) and len(truth_b) >= len(duties)
+    for k in range(len(duties)):
+        assert truth_a[k]["seq8"] == k & 0xFF
+        assert abs(truth_a[k]["theta_rad"] - states[k].theta_rad) <= 5.1e-7
+        assert abs(truth_b[k]["temp_C"] - states[k].temp_C) <= 0.0051
+        assert abs(truth_b[k]["xi"] - states[k].xi) <= 0.000051
+
+
+@pytest.mark.parametrize("kind", ["virtual", "vcan"])
+def test_watchdog_drives_zero_volts_and_recovers(kind):
+    watchdog = CFG.emulator.watchdog_s
+    with rig(kind) as client:
+        client.control("start", lockstep=False)
+        duty = model.volts_to_duty(P, 6.0)
+        t_end = time.monotonic() + 0.3
+        seq = 0
+        while time.monotonic() < t_end:
+            values = client.next_encoder()
+            seq = round(values["rig_time_us"] / PERIOD_US)
+            client.command(seq, duty)
+        assert values["pwm_active"] == 1 or client.next_encoder()["pwm_active"] == 1
+        last_cmd_seq = seq
+        while True:  # commands stop here
+            values = client.next_encoder()
+            seq = round(values["rig_time_us"] / PERIOD_US)
+            if values["pwm_active"] == 0:
+                break
+            assert (seq - last_cmd_seq) * DT < watchdog + 5 * DT, "watchdog late"
+        assert values["fault"] == 1
+        assert (seq - last_cmd_seq) * DT >= watchdog - 2 * DT, "watchdog early"
+        status = client.wait_status(1.0)
+        while not status["fault_watchdog"]:
+            status = client.wait_status(1.0)
+        assert status["state"] == 3
+        client.command(seq, duty)  # a valid command clears the fault and is applied
+        for _ in range(5):
+            values = client.next_encoder()
+            client.command(round(values["rig_time_us"] / PERIOD_US), duty)
+        assert values["pwm_active"] == 1 and values["fault"] == 0
+        client.control("stop", lockstep=False)
+
+
+def test_invalid_frames_are_rejected_counted_and_never_applied():
+    with in_process_rig() as (emulator, client):
+        client.control("start", lockstep=True)
+        client.next_encoder()
+        good = bytearray(client.command(0, 0.0, enable=False))
+        client.next_encoder()
+        hot = bytearray(CODEC["PWM_CMD"].encode(
+            {"duty": 1.0, "enable": 1, "answers_seq": 1}, counter=(client.cmd_counter + 1) & 0xF))
+        hot[3] ^= 0x40  # corrupt a duty bit: the checksum no longer matches
+        client.send_raw(CODEC["PWM_CMD"].frame_id, bytes(hot))
+        client.send_raw(CODEC["PWM_CMD"].frame_id, bytes(good))  # a repeated counter
+        client.send_raw(0x123, b"\x00" * 8)  # an unknown id
+        client.send_raw(CODEC["PWM_CMD"].frame_id, bytes(good[:5]))  # a short frame
+        time.sleep(0.1)
+        assert emulator.duty == 0.0 and not emulator.enable
+        assert emulator.stats.rejected == {"bad_crc": 1, "command_repeated": 1, "unknown_id": 1,
+                                           "bad_length": 1}
+        status = client.wait_status(2.0)
+        assert status["rejected_frames"] == 4
+
+
+def test_rejected_frames_over_slcan_process():
+    with slcan_process_rig("--lockstep") as (proc, client):
+        client.control("start", lockstep=True)
+        client.next_encoder()
+        data = bytearray(client.command(0, 0.5))
+        data[4] ^= 1
+        client.send_raw(CODEC["PWM_CMD"].frame_id, bytes(data))
+        client.send_raw(CODEC["PWM_CMD"].frame_id, bytes(data[:3]))
+        frame = client.next_encoder()
+        assert frame["pwm_active"] == 1
+        time.sleep(0.2)
+        status = client.wait_status(2.0)
+        assert status["rejected_frames"] >= 2
+    assert proc.returncode == 0
+    assert "bad_crc 1" in proc.err_text and "bad_length 1" in proc.err_text
+
+
+def test_stop_after_goes_silent_and_spike_is_a_valid_frame():
+    spec = parse("stop_after=50,spike=1,spike_counts=50")
+    with in_process_rig(faults=spec) as (emulator, client):
+        frames = lockstep_exchange_until_silent(client)
+    assert len(frames) == 50
+    base = [round(model.initial_state(P).theta_rad / (2 * math.pi / CFG.encoder.counts_per_rev))]
+    assert all(f["counts"] == base[0] + 50 for f in frames)
+
+
+def lockstep_exchange_until_silent(client: RigClient) -> list[dict]:
+    client.control("start", lockstep=True)
+    frames = []
+    while True:
+        try:
+            values = client.next_encoder(timeout=0.5)
+        except TimeoutError:
+            return frames
+        frames.append(values)
+        client.command(round(values["rig_time_us"] / PERIOD_US), 0.0)
+
+
+def test_emulate_bad_input_exit_2(cli):
+    for args in (["--faults", "drop=2"], ["--faults", "bogus=1"], ["-i", "nonsense", "-c", "x"],
+                 ["--slcan-pty", "-i", "virtual"], ["--rate", "5"]):
+        res = cli("emulate", *args, timeout=30)
+        assert res.returncode == 2, (args, res.stderr)
+        assert len(res.stderr.strip().splitlines()) == 1, res.stderr
+
+
+def test_pty_closed_without_host_drops_frames_and_does_not_block():
+    from sma_hil.slcan import SlcanPtyBus
+
+    bus = SlcanPtyBus()
+    try:
+        for _ in range(10000):
+            bus.send(can.Message(arbitration_id=0x11, data=bytes(8), is_extended_id=False))
+        assert bus.dropped_tx == 10000 and not bus.is_open
+        assert os.path.exists(bus.device)
+    finally:
+        bus.shutdown()
