@@ -70,7 +70,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 def _add_bus_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("bus (python-can conventions; default: python-can's configuration)")
-    g.add_argument("-i", "--interface", help="python-can interface (socketcan, slcan, virtual, ...)")
+    g.add_argument("-i", "--interface", help="python-can interface (socketcan, slcan, ...)")
     g.add_argument("-c", "--channel", help="channel (can0, vcan0, /dev/ttyACM0, /dev/pts/N, ...)")
     g.add_argument("-b", "--bitrate", type=int, help="bitrate in bit/s")
 

@@ -19,8 +19,8 @@ from contextlib import contextmanager
 
 import can
 import pytest
-
 from rig_client import RigClient, lockstep_exchange
+
 from sma_hil import config, model, protocol
 from sma_hil.buses import open_bus, virtual_channel
 from sma_hil.emulator import Emulator
