@@ -97,13 +97,16 @@ class Pwm:
 
 @dataclass(frozen=True)
 class Estimator:
-    """The online state estimator (spec sections 4 and 5).
+    """The online state estimator (spec sections 4 and 5), in the filter's units: rad, rad/s,
+    MPa, degC.
 
     ``kind`` is ``coupled`` (full-model EKF) or ``paper`` (the 2004 paper's EKF). The
     measurement noise ``sigma_v_rad`` defaults to the encoder's quantisation noise
     (one count / sqrt(12)); ``gate_chi2`` is the NIS threshold (1 degree of freedom) above
-    which a sample is rejected. ``x0_error_*`` offsets the filter's initial state from the
-    plant's. Covariances are in the filter's units: rad, rad/s, MPa, degC.
+    which a sample is rejected. The paper's filter uses P0 = ``paper_p0`` I and, per sample,
+    Q = ``paper_q`` I. The coupled filter uses the diagonal P0 ``p0_*`` and process noise
+    spectral densities ``q_*`` (per second): its Q per sample is q dt. ``x0_error_*`` offsets the
+    filter's initial state from the plant's.
     """
 
     kind: str = "coupled"
@@ -115,10 +118,10 @@ class Estimator:
     p0_omega_rad2_s2: float = 1e-4
     p0_sigma_MPa2: float = 25.0
     p0_temp_C2: float = 100.0
-    q_theta_rad2: float = 1e-12
-    q_omega_rad2_s2: float = 1e-6
-    q_sigma_MPa2: float = 1e-4
-    q_temp_C2: float = 1e-4
+    q_theta_rad2_per_s: float = 1e-9
+    q_omega_rad2_per_s3: float = 1e-3
+    q_sigma_MPa2_per_s: float = 0.1
+    q_temp_C2_per_s: float = 0.1
     x0_error_theta_rad: float = 0.0
     x0_error_omega_rad_s: float = 0.0
     x0_error_sigma_MPa: float = 0.0
@@ -227,8 +230,8 @@ _POSITIVE = {
     "encoder": ("counts_per_rev",),
     "pwm": ("V_supply_V",),
     "estimator": ("sigma_v_rad", "gate_chi2", "paper_p0", "paper_q", "p0_theta_rad2",
-                  "p0_omega_rad2_s2", "p0_sigma_MPa2", "p0_temp_C2", "q_theta_rad2",
-                  "q_omega_rad2_s2", "q_sigma_MPa2", "q_temp_C2"),
+                  "p0_omega_rad2_s2", "p0_sigma_MPa2", "p0_temp_C2", "q_theta_rad2_per_s",
+                  "q_omega_rad2_per_s3", "q_sigma_MPa2_per_s", "q_temp_C2_per_s"),
     "safety": ("V_max_V", "encoder_timeout_s", "innovation_fail_count"),
     "loop": ("rate_Hz", "duration_s"),
     "emulator": ("watchdog_s", "status_rate_Hz"),

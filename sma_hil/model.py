@@ -166,6 +166,12 @@ def arm_accel(p: Params, theta_rad: float, omega_rad_s: float, sigma_Pa: float) 
     return torque / p.I_e_kg_m2
 
 
+def arm_accel_partials(p: Params, theta_rad: float) -> tuple[float, float, float]:
+    """Partials of :func:`arm_accel` over (theta, omega, sigma): 1/s^2, 1/s, rad/(s^2 Pa)."""
+    return ((p.mgl_N_m * math.sin(theta_rad) - p.k_s_N_m_per_rad) / p.I_e_kg_m2,
+            -p.c_N_m_s_per_rad / p.I_e_kg_m2, p.r_p_m * p.A_w_m2 / p.I_e_kg_m2)
+
+
 def xi_of(p: Params, temp_C: float, sigma_Pa: float, direction: int, xi_prev: float,
           xi_M: float, xi_A: float) -> tuple[float, float, float]:
     """Martensite fraction on the current branch and its partials (xi, dxi/dsigma, dxi/dT).
@@ -251,6 +257,19 @@ def solve_stress(p: Params, theta_rad: float, temp_C: float, direction: int, xi_
             break
         s = s_new
     return base - stiff * xi, xi
+
+
+def xi_from_stress(p: Params, theta_rad: float, temp_C: float,
+                   sigma_Pa: float) -> tuple[float, float, float, float]:
+    """The martensite fraction the constitutive law implies at (theta, T, sigma), unclamped,
+    and its partials (dxi/dtheta in 1/rad, dxi/dT in 1/degC, dxi/dsigma in 1/Pa).
+
+    The inverse of sigma = D (eps(theta) - eps_L xi) + Theta_T (T - T0) for xi.
+    """
+    stiff = p.D_Pa * p.eps_L
+    xi = (p.D_Pa * strain(p, theta_rad) + p.Theta_T_Pa_per_C * (temp_C - p.temp0_C)
+          - sigma_Pa) / stiff
+    return xi, -p.D_Pa * p.r_p_m / (p.l0_m * stiff), p.Theta_T_Pa_per_C / stiff, -1.0 / stiff
 
 
 def substep(p: Params, s: PlantState, power_W_per_m: float, h_s: float) -> PlantState:
