@@ -260,3 +260,24 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
     return RunOutcome(reason=reason, exit_code=code, trip=loop.safety.tripped,
                       trip_detail=loop.safety.detail, log_path=log_path, stats=loop.stats,
                       bus=bus_text, emulator_error=emulator_error[0] if emulator_error else None)
+
+
+def print_summary(outcome: RunOutcome, out: TextIO) -> None:
+    """The end-of-run summary: how it ended, then the log's review (the same figures as
+    ``sma-hil review``, estimate-against-truth RMS included when the rig is emulated)."""
+    from rich.console import Console
+
+    from . import review
+
+    console = Console(file=out, highlight=False)
+    s = outcome.stats
+    console.print(f"[bold]sma-hil run {outcome.reason}[/bold] after {s.cycles} cycles "
+                  f"(exit code {outcome.exit_code}); bus: {outcome.bus}")
+    if outcome.trip:
+        console.print(f"[bold red]safety trip: {outcome.trip}[/bold red]: {outcome.trip_detail}; "
+                      "the rig was left at 0 V")
+    if outcome.emulator_error:
+        console.print(f"[red]the emulated rig failed: {outcome.emulator_error}[/red]")
+    log = review.read_log(outcome.log_path)
+    console.print(review.render(log, review.summarize(log)))
+    console.print(f"log: {outcome.log_path}")
