@@ -65,6 +65,25 @@ class BufferedSlcanBus(slcanBus):
                 return None
 
 
+class Frame(can.Message):
+    """A can.Message that copies cheaply.
+
+    python-can's virtual bus deep-copies every frame for every receiver; the generic deep copy
+    of a Message costs about 8 us here (most of it copying the data bytearray), a direct copy
+    about 1 us. Every other bus just reads the attributes.
+    """
+
+    __slots__ = ()
+
+    def __deepcopy__(self, memo: dict | None) -> Frame:
+        return Frame(timestamp=self.timestamp, arbitration_id=self.arbitration_id,
+                     is_extended_id=self.is_extended_id, is_remote_frame=self.is_remote_frame,
+                     is_error_frame=self.is_error_frame, channel=self.channel, dlc=self.dlc,
+                     data=bytearray(self.data), is_fd=self.is_fd, is_rx=self.is_rx,
+                     bitrate_switch=self.bitrate_switch,
+                     error_state_indicator=self.error_state_indicator)
+
+
 def _is_pty(path: str) -> bool:
     return os.path.realpath(path).startswith("/dev/pts/")
 

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 import can
 
 from . import model, protocol, rt
+from .buses import Frame
 from .config import Config
 from .faults import FaultSpec, FrameFaults
 
@@ -117,6 +118,8 @@ class Emulator:
         self.fault_supply_low = False
         self.last_answered: int | None = None
         self.answered_k = -1
+        self._awaiting: int | None = None
+        self._awaiting_since = 0.0
         self.last_cmd_wall = time.monotonic()
         self.last_counts = round(self.plant.theta_rad / self.rad_per_count)
         self.stopped_dead = False
@@ -238,7 +241,7 @@ class Emulator:
 
     # ---- sending ----------------------------------------------------------------------------
     def _send(self, frame_id: int, data: bytes) -> None:
-        self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+        self.bus.send(Frame(arbitration_id=frame_id, data=data, is_extended_id=False))
 
     def _send_status(self) -> None:
         self._tx_counters["RIG_STATUS"] = (self._tx_counters["RIG_STATUS"] + 1) & 0xF
@@ -294,41 +297,52 @@ class Emulator:
             self._event("warning", "rig_stopped_dead", f"emulator stopped dead at sample {self.k}")
 
     # ---- serving ----------------------------------------------------------------------------
-    def _idle(self, stop: threading.Event) -> None:
-        """Not streaming: answer control frames, send RIG_STATUS at its rate."""
-        now = time.monotonic()
-        period = 1.0 / self.cfg.emulator.status_rate_Hz
-        if now - self._last_status_wall >= period:
+    def _receive(self, timeout: float) -> None:
+        msg = self.bus.recv(timeout=timeout)
+        if msg is not None:
+            self.handle(msg)
+
+    def _status_due(self, now: float) -> None:
+        """Not streaming: RIG_STATUS at its rate (wall clock)."""
+        if now - self._last_status_wall >= 1.0 / self.cfg.emulator.status_rate_Hz:
             self._last_status_wall = now
             if self.state == self.STATE["boot"]:
                 self.state = self.STATE["idle"]
             self._send_status()
-        msg = self.bus.recv(timeout=min(period, 0.02))
-        if msg is not None:
-            self.handle(msg)
 
-    def _serve_lockstep(self, stop: threading.Event) -> None:
-        k = self.k
-        intact = self._sample()
-        if intact:
-            while not stop.is_set() and self.answered_k != k and self.streaming:
-                now = time.monotonic()
-                wait = self.last_cmd_wall + self.watchdog_s - now
-                if wait <= 0:
-                    self._check_watchdog(now)
-                    if self.fault_watchdog:
-                        break
-                    continue
-                msg = self.bus.recv(timeout=wait)
-                if msg is not None:
-                    self.handle(msg)
-                if self.k != k:  # restarted by RIG_CONTROL while waiting
-                    return
-        if self.streaming and self.k == k:
+    def _lockstep_service(self, now: float) -> float:
+        """Take the lockstep step that is due, if any; returns when the next one is due
+        (monotonic seconds): now, or when the liveness watchdog would pass."""
+        if self._awaiting is None:
+            self._awaiting_since = now
+            if self._sample():
+                self._awaiting = self.k
+                return now + self.watchdog_s
             self._advance()
+            return now
+        if self.answered_k == self._awaiting or now - self._awaiting_since >= self.watchdog_s:
+            self._check_watchdog(now)
+            self._awaiting = None
+            self._advance()
+            return now
+        return self._awaiting_since + self.watchdog_s
+
+    def pump(self) -> None:
+        """Lockstep in the caller's thread, never blocking: handle every pending frame, then
+        take the next sample if one is due. The embedded rig of a lockstep run is driven this
+        way, so host and rig share one thread and a run is deterministic to the bit."""
+        while (msg := self.bus.recv(timeout=0)) is not None:
+            self.handle(msg)
+        if self.stopped_dead:
+            return
+        now = time.monotonic()
+        if not self.streaming:
+            self._status_due(now)
+        elif self.lockstep:
+            self._lockstep_service(now)
 
     def serve(self, stop: threading.Event) -> EmulatorStats:
-        """Run the rig until ``stop`` is set; returns the statistics."""
+        """Run the rig in this thread until ``stop`` is set; returns the statistics."""
         rt.tighten_timer_slack()
         clock = time.perf_counter
         t0 = None
@@ -338,10 +352,13 @@ class Emulator:
                 continue
             if not self.streaming:
                 t0 = None
-                self._idle(stop)
+                self._status_due(time.monotonic())
+                self._receive(0.02)
                 continue
             if self.lockstep:
-                self._serve_lockstep(stop)
+                wait = self._lockstep_service(time.monotonic()) - time.monotonic()
+                if wait > 0:
+                    self._receive(wait)
                 continue
             if t0 is None:
                 t0 = clock() - self.k * self.dt_s

@@ -18,11 +18,13 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import can
 
 from . import model, protocol
+from .buses import Frame
 from .config import Config
 from .control import Controller
 from .emulator import LOCKSTEP_TIMEOUT_S, choice, label
@@ -33,6 +35,7 @@ START_TIMEOUT_S = 2.0
 #: Rig faults reported this soon after the first command may predate it (RIG_STATUS is 10 Hz).
 FAULT_GRACE_S = 0.25
 _DRIFT_PPM = 20e-6
+_PUMP_IDLE_S = 2e-4
 
 
 @dataclass
@@ -66,7 +69,7 @@ class Loop:
 
     def __init__(self, cfg: Config, bus: can.BusABC, *, estimator, controller: Controller,
                  recorder, codec: protocol.Codec | None = None, lockstep: bool = False,
-                 duration_s: float | None = None) -> None:
+                 duration_s: float | None = None, pump: Callable[[], None] | None = None) -> None:
         self.cfg = cfg
         self.bus = bus
         self.codec = codec or protocol.load()
@@ -102,15 +105,18 @@ class Loop:
         self._stopping = False
         self._t0_ns = time.time_ns()
         self.sent_volts: list[float] | None = None
+        self._pump = pump
 
     # ---- helpers off the cycle ------------------------------------------------------------
-    def _now_ns(self, seq: int) -> int:
+    def log_time_ns(self, seq: int) -> int:
+        """The log time of sample ``seq``: wall clock in real time, synthetic in lockstep."""
         if self.lockstep:
             return self._t0_ns + int(round(max(seq, 0) * self.dt_s * 1e9))
         return time.time_ns()
 
     def _event(self, level: str, kind: str, message: str, seq: int | None = None) -> None:
-        self.rec.event(self._now_ns(self.last_seq if seq is None else seq), level, kind, message)
+        stamp = self.log_time_ns(self.last_seq if seq is None else seq)
+        self.rec.event(stamp, level, kind, message)
 
     def _reject(self, why: str, frame_id: int, data: bytes) -> None:
         r = self.stats.rejected
@@ -118,9 +124,9 @@ class Loop:
         self._event("warning", "frame_rejected", f"{why}: id 0x{frame_id:03X} {data.hex()}")
 
     def _send(self, codec: protocol.MessageCodec, data: bytes, seq: int) -> None:
-        self.bus.send(can.Message(arbitration_id=codec.frame_id, data=data, is_extended_id=False))
+        self.bus.send(Frame(arbitration_id=codec.frame_id, data=data, is_extended_id=False))
         self.stats.frames_tx += 1
-        self.rec.frame(self._now_ns(seq), codec.frame_id, data, "tx")
+        self.rec.frame(self.log_time_ns(seq), codec.frame_id, data, "tx")
 
     def send_control(self, command: str) -> None:
         """Send RIG_CONTROL ``command`` (start, stop, clear_faults) in this run's mode."""
@@ -142,7 +148,7 @@ class Loop:
                                 counter=self._tx_counter)
         self._send(self._cmd, data, seq)
         self.volts, self.duty = volts, duty
-        self.rec.command(self._now_ns(seq), seq, duty, volts)
+        self.rec.command(self.log_time_ns(seq), seq, duty, volts)
         if self.sent_volts is not None:
             self.sent_volts.append(volts)
 
@@ -158,7 +164,7 @@ class Loop:
             self._reject("stale_seq", self._enc.frame_id, data)
             return
         est, rec = self.est, self.rec
-        now_ns = self._now_ns(seq)
+        now_ns = self.log_time_ns(seq)
         counts = int(values["counts"])
         theta = counts * self.rad_per_count
         rec.encoder(now_ns, seq, counts, theta, rig_us)
@@ -224,7 +230,7 @@ class Loop:
         seq = ref - ((ref - seq8) & 0xFF)
         theta = pending[1]
         self.stats.truth += 1
-        self.rec.truth(self._now_ns(seq), seq, theta, pending[2], float(values["sigma_MPa"]),
+        self.rec.truth(self.log_time_ns(seq), seq, theta, pending[2], float(values["sigma_MPa"]),
                        float(values["temp_C"]), float(values["xi"]), model.strain(self.p, theta))
         self._truth_a_pending = None
 
@@ -243,11 +249,25 @@ class Loop:
             else:
                 self._event("info", "rig_fault_clear", "rig reports no fault")
 
+    def _recv(self, timeout: float) -> can.Message | None:
+        """The next frame within ``timeout`` seconds; with a pump (an embedded lockstep rig
+        sharing this thread), the rig is pumped while waiting."""
+        pump = self._pump
+        if pump is None:
+            return self.bus.recv(timeout=timeout)
+        deadline = time.perf_counter() + timeout
+        while True:
+            pump()
+            msg = self.bus.recv(timeout=0)
+            if msg is not None or time.perf_counter() >= deadline:
+                return msg
+            time.sleep(_PUMP_IDLE_S)
+
     def _await_status(self) -> None:
         """Wait for a RIG_STATUS to continue the rig's RIG_CONTROL counter sequence."""
         deadline = time.perf_counter() + START_TIMEOUT_S
         while time.perf_counter() < deadline:
-            msg = self.bus.recv(timeout=0.05)
+            msg = self._recv(0.05)
             if msg is None or msg.arbitration_id != self._status_msg.frame_id:
                 continue
             decoded = self._status_msg.decode(bytes(msg.data))
@@ -260,7 +280,7 @@ class Loop:
         """Validate one received frame and act on it."""
         data = bytes(msg.data)
         self.stats.frames_rx += 1
-        self.rec.frame(self._now_ns(self.last_seq), msg.arbitration_id, data, "rx")
+        self.rec.frame(self.log_time_ns(self.last_seq), msg.arbitration_id, data, "rx")
         decoded = self.codec.decode(msg.arbitration_id, data)
         if decoded.check != protocol.CHECK_OK:
             self._reject(decoded.check, msg.arbitration_id, data)
@@ -289,7 +309,7 @@ class Loop:
             last_valid = time.perf_counter()
             started = False
             reason = "completed"
-            recv, handle, clock = self.bus.recv, self.handle, time.perf_counter
+            recv, handle, clock = self._recv, self.handle, time.perf_counter
             while True:
                 if stop.is_set():
                     reason = "stopped"
@@ -300,7 +320,7 @@ class Loop:
                 if self.last_seq >= end_seq:
                     break
                 limit = timeout_s if started else START_TIMEOUT_S
-                msg = recv(timeout=min(limit, 0.05))
+                msg = recv(min(limit, 0.05))
                 t_rx = clock()
                 if msg is not None:
                     before = self.last_seq

@@ -345,6 +345,13 @@ def _substep_jacobian(p: Params, s: PlantState, s1: PlantState, power_W_per_m: f
     return [row_th, row_w, row_s, row_T]
 
 
+def _matmul4(a: Matrix4, b: Matrix4) -> Matrix4:
+    """a @ b for 4x4 nested lists (plain floats beat numpy at this size)."""
+    b0, b1, b2, b3 = b
+    return [[r0 * b0[c] + r1 * b1[c] + r2 * b2[c] + r3 * b3[c] for c in range(4)]
+            for r0, r1, r2, r3 in a]
+
+
 def step_with_jacobian(p: Params, s: PlantState, volts: float,
                        dt_s: float) -> tuple[PlantState, Matrix4]:
     """:func:`step` and the Jacobian of [theta, omega, sigma_Pa, temp_C] over the sample."""
@@ -355,11 +362,7 @@ def step_with_jacobian(p: Params, s: PlantState, volts: float,
     for _ in range(n):
         s1 = substep(p, s, power, h)
         j = _substep_jacobian(p, s, s1, power, h)
-        if jac is None:
-            jac = j
-        else:
-            jac = [[sum(j[r][m] * jac[m][c] for m in range(4)) for c in range(4)]
-                   for r in range(4)]
+        jac = j if jac is None else _matmul4(j, jac)
         s = s1
     assert jac is not None
     return s, jac

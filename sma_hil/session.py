@@ -202,23 +202,26 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
     old_interval = sys.getswitchinterval()
     try:
         recorder.start()
-        loop = Loop(cfg, host_bus, estimator=estimator, controller=controller,
-                    recorder=recorder, codec=codec, lockstep=lockstep)
-        recorder.event(time.time_ns(), "info", "config",
-                       f"sma-hil {__version__}; estimator {estimator.name}; controller "
-                       f"{controller.name}; bus {bus_text}")
+        loop: Loop | None = None
         if embedded:
             assert rig_bus is not None
 
             def on_event(level: str, kind: str, message: str) -> None:
-                recorder.event(loop._now_ns(emulator.k if emulator else 0), level, kind, message)
+                stamp = loop.log_time_ns(emulator.k) if loop and emulator else time.time_ns()
+                recorder.event(stamp, level, kind, message)
 
             emulator = Emulator(cfg, rig_bus, codec=codec, lockstep=lockstep, faults=fault_spec,
                                 on_event=on_event)
-            if fault_spec.active:
-                recorder.event(time.time_ns(), "info", "faults",
-                               f"injecting {cfg.emulator.faults} (seed {fault_spec.seed})")
-
+        loop = Loop(cfg, host_bus, estimator=estimator, controller=controller,
+                    recorder=recorder, codec=codec, lockstep=lockstep,
+                    pump=emulator.pump if emulator is not None and lockstep else None)
+        recorder.event(time.time_ns(), "info", "config",
+                       f"sma-hil {__version__}; estimator {estimator.name}; controller "
+                       f"{controller.name}; bus {bus_text}")
+        if fault_spec.active:
+            recorder.event(time.time_ns(), "info", "faults",
+                           f"injecting {cfg.emulator.faults} (seed {fault_spec.seed})")
+        if emulator is not None and not lockstep:
             def serve() -> None:
                 try:
                     emulator.serve(emu_stop)

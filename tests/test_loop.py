@@ -1,0 +1,212 @@
+"""The real-time loop end to end: closed-loop control, the estimator tracking the truth,
+safety trips, signals, and the default run from the console script."""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import can
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from logs import event_kinds, metadata, read_topics
+from sma_hil import config, ekf, protocol, session
+from sma_hil.buses import virtual_channel
+from sma_hil.control import Controller
+from sma_hil.emulator import Emulator
+from sma_hil.loop import Loop
+from sma_hil.recorder import Recorder
+from sma_hil.safety import Supervisor
+
+CFG = config.Config()
+V_MAX = CFG.safety.V_max_V
+#: The documented closed-loop behaviour: a 0.2 rad step is reached within 0.02 rad by 10 s.
+STEP_TOL_RAD, STEP_TIME_S = 0.02, 10.0
+
+
+def run(tmp_path, cfg=CFG, name="run.mcap", **options) -> tuple[session.RunOutcome, dict]:
+    options.setdefault("live", False)
+    outcome = session.execute(cfg, session.RunOptions(log=str(tmp_path / name), **options))
+    return outcome, read_topics(outcome.log_path)
+
+
+def by_seq(messages: list[dict], field: str) -> dict[int, float]:
+    return {m["seq"]: m[field] for m in messages}
+
+
+def assert_reaches_step(topics: dict, duration_s: float) -> None:
+    truth = topics["/plant/truth"]
+    dt = 1.0 / CFG.loop.rate_Hz
+    late = [m["theta_rad"] for m in truth if m["seq"] * dt >= STEP_TIME_S]
+    assert late and max(abs(t - 0.2) for t in late) < STEP_TOL_RAD
+    est = by_seq(topics["/ekf/state"], "theta_rad")
+    errors = [est[m["seq"]] - m["theta_rad"] for m in truth if m["seq"] in est]
+    assert len(errors) > 0.99 * duration_s / dt
+    assert math.sqrt(np.mean(np.square(errors))) < 5e-4
+
+
+def assert_safe_commands(topics: dict) -> None:
+    volts = [m["voltage_V"] for m in topics["/rig/command"]]
+    assert volts and all(0.0 <= v <= V_MAX for v in volts)
+    assert volts[-1] == 0.0, "the last command was not 0 V"
+
+
+def test_pid_step_lockstep_virtual(tmp_path):
+    outcome, topics = run(tmp_path, lockstep=True, controller="pid",
+                          reference="step:theta=0.2", duration_s=15.0)
+    assert outcome.exit_code == 0, outcome
+    assert_reaches_step(topics, 15.0)
+    assert_safe_commands(topics)
+    assert outcome.stats.deadline_misses == 0
+
+
+def test_pid_step_lockstep_across_processes_over_slcan(tmp_path):
+    emu = subprocess.Popen([sys.executable, "-m", "sma_hil", "emulate", "--slcan-pty"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        device = re.search(r"/dev/pts/\d+", emu.stdout.readline()).group(0)
+        log = tmp_path / "slcan.mcap"
+        res = subprocess.run([sys.executable, "-m", "sma_hil", "run", "-i", "slcan", "-c", device,
+                              "--lockstep", "--controller", "pid", "--reference",
+                              "step:theta=0.2", "--duration", "15", "--log", str(log), "-q"],
+                             capture_output=True, text=True, timeout=300)
+        assert res.returncode == 0, res.stdout + res.stderr
+    finally:
+        emu.send_signal(signal.SIGINT)
+        emu.communicate(timeout=10)
+    topics = read_topics(log)
+    assert_reaches_step(topics, 15.0)
+    assert_safe_commands(topics)
+    assert "slcan" in metadata(log)["sma_hil"]["bus"].lower()
+
+
+def test_lockstep_runs_are_bit_for_bit_reproducible(tmp_path):
+    _, a = run(tmp_path, name="a.mcap", lockstep=True, duration_s=3.0,
+               profile="constant:volts=9")
+    _, b = run(tmp_path, name="b.mcap", lockstep=True, duration_s=3.0,
+               profile="constant:volts=9")
+    for topic in ("/rig/encoder", "/rig/command", "/ekf/state", "/plant/truth"):
+        assert a[topic] == b[topic], topic
+
+
+@pytest.mark.parametrize("cause,cfg,options", [
+    ("over_temperature", CFG.replace(safety={"T_max_C": 45.0}),
+     {"profile": "constant:volts=9"}),
+    ("encoder_timeout", CFG, {"faults": "stop_after=800"}),
+    ("estimator_divergence", CFG, {"faults": "spike=1,spike_counts=50"}),
+    ("rig_fault", CFG, {"faults": "sag_at_s=0.5,sag_for_s=5,sag_V=8"}),
+])
+@pytest.mark.parametrize("lockstep", [True, False])
+def test_each_trip_fires_on_its_cause_and_ends_at_zero_volts(tmp_path, cause, cfg, options,
+                                                            lockstep):
+    outcome, topics = run(tmp_path, cfg, lockstep=lockstep, duration_s=4.0, **options)
+    assert outcome.trip == cause, (outcome.trip, outcome.trip_detail)
+    assert outcome.exit_code == session.EXIT_TRIPPED
+    trips = [e for e in topics["/events"] if e["kind"] == "trip"]
+    assert len(trips) == 1 and trips[0]["message"].startswith(cause)
+    assert_safe_commands(topics)
+
+
+class _Wild(Controller):
+    """A controller that outputs whatever it is given, including nonsense."""
+
+    name = "wild"
+
+    def __init__(self, outputs: list[float]) -> None:
+        self.outputs = outputs
+
+    def output(self, t_s: float, theta_rad: float, omega_rad_s: float) -> float:
+        return self.outputs[int(round(t_s * 1000)) % len(self.outputs)]
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.lists(st.one_of(st.floats(allow_nan=True, allow_infinity=True),
+                          st.floats(-1e3, 1e3)), min_size=1, max_size=50))
+def test_no_command_outside_limits_for_any_controller_output(outputs):
+    sup = Supervisor(CFG.safety)
+    assert all(0.0 <= sup.clamp(v) <= V_MAX for v in outputs)
+    channel = virtual_channel()
+    rig_bus = can.Bus(interface="virtual", channel=channel)
+    host_bus = can.Bus(interface="virtual", channel=channel)
+    codec = protocol.load()
+    emulator = Emulator(CFG, rig_bus, codec=codec, lockstep=True)
+    seen: list[float] = []
+
+    class Recording:
+        """Collects the duty of every PWM_CMD the rig receives."""
+
+        def __getattr__(self, name):
+            return lambda *a: None
+
+    original = emulator.handle
+
+    def handle(msg):
+        if msg.arbitration_id == codec["PWM_CMD"].frame_id:
+            seen.append(codec.decode(msg.arbitration_id, bytes(msg.data)).values["duty"])
+        original(msg)
+
+    emulator.handle = handle
+    loop = Loop(CFG, host_bus, estimator=ekf.make_estimator(CFG, 0.001), controller=_Wild(outputs),
+                recorder=Recording(), codec=codec, lockstep=True, duration_s=0.2,
+                pump=emulator.pump)
+    loop.run(threading.Event())
+    rig_bus.shutdown()
+    host_bus.shutdown()
+    max_duty = (V_MAX / CFG.pwm.V_supply_V) ** 2
+    assert len(seen) >= 200
+    assert all(0.0 <= d <= max_duty + 2e-5 for d in seen)
+    assert seen[-1] == 0.0
+
+
+@pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_signals_send_zero_volts_and_close_a_valid_log(tmp_path, sig, code):
+    log = tmp_path / "sig.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "sma_hil", "run", "--duration", "60",
+                             "--profile", "constant:volts=8", "--log", str(log), "-q"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(3.0)
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == code, out + err
+    assert "Traceback" not in err
+    topics = read_topics(log)  # CRCs validated
+    assert_safe_commands(topics)
+    kinds = event_kinds(topics)
+    assert "start" in kinds and "stop" in kinds
+    assert len(topics["/rig/encoder"]) > 1000
+    assert "stopped by" in out
+
+
+def test_default_run_from_the_console_script(cli, tmp_path):
+    res = cli("run", "--duration", "3", cwd=tmp_path, timeout=120)
+    assert res.returncode == 0, res.stdout + res.stderr
+    logs = list((tmp_path / "runs").glob("*.mcap"))
+    assert len(logs) == 1
+    topics = read_topics(logs[0])
+    assert len(topics["/rig/encoder"]) >= 2990
+    assert len(topics["/plant/truth"]) >= 2990
+    assert_safe_commands(topics)
+    assert "rms" in res.stdout.lower()
+    meta = metadata(logs[0])["sma_hil"]
+    assert config.loads(meta["config"]).estimator.kind == "coupled"
+
+
+@pytest.mark.parametrize("args", [
+    ["--rate", "5000"], ["--profile", "bogus"], ["--estimator", "ukf"], ["-i", "nonsense"],
+    ["-i", "slcan", "-c", "/dev/does-not-exist"], ["--log", "/proc/forbidden/x.mcap"],
+    ["--faults", "drop=7"], ["--controller", "pid", "--reference", "ramp"],
+])
+def test_run_bad_input_exit_2(cli, args, tmp_path):
+    res = cli("run", "--duration", "1", *args, cwd=tmp_path, timeout=60)
+    assert res.returncode == 2, res.stdout + res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert not os.path.exists(tmp_path / "runs") or not list((tmp_path / "runs").glob("*.mcap"))
