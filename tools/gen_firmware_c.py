@@ -32,7 +32,6 @@ import cantools
 from cantools.database.can.c_source import camel_to_snake_case as snake
 
 PROTO = Path(__file__).resolve().parent.parent / "firmware_proto"
-DBC = PROTO / "sma_rig.dbc"
 DB_NAME = "sma_rig"
 BEGIN = "<!-- generated message tables: tools/gen_firmware_c.py, do not edit by hand -->"
 END = "<!-- end of generated message tables -->"
@@ -404,15 +403,16 @@ def protocol_md(db, current: str) -> str:
     return current[:start] + message_tables(db) + current[end + len(END):]
 
 
-def generate() -> dict[str, str]:
-    """Every generated file's name and text."""
-    db = cantools.database.load_file(str(DBC), database_format="dbc")
+def generate(proto: Path) -> dict[str, str]:
+    """Every generated file's name and text, from ``proto``/sma_rig.dbc."""
+    dbc = proto / f"{DB_NAME}.dbc"
+    db = cantools.database.load_file(str(dbc), database_format="dbc")
     vec = vectors(db)
-    files = cantools_c(DBC)
+    files = cantools_c(dbc)
     files["sma_rig_e2e_table.c"] = e2e_table_c(db)
     files["test_vectors.json"] = json.dumps(vec, indent=1) + "\n"
     files["test_vectors.h"] = vectors_h(db, vec)
-    files["PROTOCOL.md"] = protocol_md(db, (PROTO / "PROTOCOL.md").read_text())
+    files["PROTOCOL.md"] = protocol_md(db, (proto / "PROTOCOL.md").read_text())
     return files
 
 
@@ -420,11 +420,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--check", action="store_true",
                     help="compare with the committed files instead of writing them")
+    ap.add_argument("--proto-dir", type=Path, default=PROTO,
+                    help="the firmware_proto directory (default: the checkout's)")
     args = ap.parse_args()
-    files = generate()
+    proto = args.proto_dir
+    files = generate(proto)
     if args.check:
         stale = [n for n, text in files.items()
-                 if not (PROTO / n).is_file() or (PROTO / n).read_text() != text]
+                 if not (proto / n).is_file() or (proto / n).read_text() != text]
         if stale:
             print(f"gen_firmware_c: out of date: {', '.join(stale)} "
                   "(run python tools/gen_firmware_c.py and commit)", file=sys.stderr)
@@ -432,8 +435,8 @@ def main() -> None:
         print(f"gen_firmware_c: {len(files)} generated files up to date")
         return
     for name, text in files.items():
-        (PROTO / name).write_text(text)
-    print(f"gen_firmware_c: wrote {', '.join(files)} in {PROTO}")
+        (proto / name).write_text(text)
+    print(f"gen_firmware_c: wrote {', '.join(files)} in {proto}")
 
 
 if __name__ == "__main__":
