@@ -340,7 +340,7 @@ struct sma_rig_rig_status_t {
     uint8_t state;
 
     /**
-     * No valid PWM_CMD for the watchdog time while RUNNING; cleared by the next valid PWM_CMD.
+     * No valid PWM_CMD for the watchdog time while RUNNING; not latched: cleared by the next valid PWM_CMD, a stop or a start.
      *
      * Range: 0..1 (0..1 -)
      * Scale: 1

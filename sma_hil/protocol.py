@@ -15,7 +15,7 @@ its high byte, then every payload byte except the crc byte, in order. Counter: 4
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import NamedTuple
 
@@ -278,7 +278,8 @@ class Codec:
     def __getitem__(self, name: str) -> MessageCodec:
         return self._by_name[name]
 
-    def __iter__(self):
+    def __iter__(self) -> Iterator[MessageCodec]:
+        """Every message codec, in DBC order."""
         return iter(self._by_name.values())
 
     def by_id(self, frame_id: int) -> MessageCodec | None:
