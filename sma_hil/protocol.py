@@ -159,7 +159,7 @@ class MessageCodec:
     """
 
     __slots__ = ("name", "frame_id", "length", "signals", "data_id", "counter_modulus",
-                 "resolution", "ranges", "_enc", "_ints", "_floats", "_crc_pos", "_crc_shift",
+                 "resolution", "ranges", "_enc", "_ints", "_floats", "_crc_pos", "_crc_seed",
                  "_crc_start", "_pre", "_post", "_counter", "_bits")
 
     def __init__(self, message: cantools.database.Message):
@@ -195,7 +195,7 @@ class MessageCodec:
         self._crc_pos = crc.start // 8
         self._pre = slice(0, self._crc_pos)
         self._post = slice(self._crc_pos + 1, self.length)
-        self._crc_shift = crc8_update(CRC8_INIT, bytes((self.data_id & 0xFF, self.data_id >> 8)))
+        self._crc_seed = crc8_update(CRC8_INIT, bytes((self.data_id & 0xFF, self.data_id >> 8)))
         if counter is None:
             self._counter = None
             self.counter_modulus: int | None = None
@@ -215,7 +215,7 @@ class MessageCodec:
 
     def _crc(self, data: bytes) -> int:
         table = CRC8_TABLE
-        crc = self._crc_shift
+        crc = self._crc_seed
         for byte in data[self._pre]:
             crc = table[crc ^ byte]
         for byte in data[self._post]:
