@@ -38,8 +38,8 @@ EventSink = Callable[[str, str, str], None]
 #: In lockstep the plant is frozen while either side waits, so timeouts guard liveness only:
 #: the firmware watchdog and the host's encoder timeout both take this long (seconds).
 LOCKSTEP_TIMEOUT_S = 1.0
-#: Supply voltage below this fraction of nominal trips the supply-low fault.
-SUPPLY_LOW_FRACTION = 0.75
+#: The firmware's supply-low fault: set below SUPPLY_LOW_V, cleared above SUPPLY_OK_V.
+SUPPLY_LOW_V, SUPPLY_OK_V = 9.0, 9.5
 
 
 @dataclass
@@ -100,6 +100,8 @@ class Emulator:
         self._tx_counters = {"ENCODER": 0, "RIG_STATUS": 0}
         self._status_every = max(1, round(cfg.loop.rate_Hz / cfg.emulator.status_rate_Hz))
         self.state = self.STATE["boot"]
+        self.fault_overcurrent = False
+        self.fault_supply_low = False
         self.streaming = False
         self.lockstep = lockstep
         self._reset_plant()
@@ -114,8 +116,6 @@ class Emulator:
         self.duty = 0.0
         self.enable = False
         self.fault_watchdog = False
-        self.fault_overcurrent = False
-        self.fault_supply_low = False
         self.last_answered: int | None = None
         self.answered_k = -1
         self._awaiting: int | None = None
@@ -148,7 +148,7 @@ class Emulator:
 
     def _update_state(self) -> None:
         supply = self.faults.supply_V(self.k * self.dt_s, self.p.V_supply_V)
-        low = supply < SUPPLY_LOW_FRACTION * self.p.V_supply_V
+        low = supply < SUPPLY_LOW_V or (self.fault_supply_low and supply <= SUPPLY_OK_V)
         if low != self.fault_supply_low:
             self.fault_supply_low = low
             self._event("warning" if low else "info", "rig_supply_low" if low else "rig_supply_ok",
@@ -161,8 +161,7 @@ class Emulator:
             self.state = self.STATE["idle"]
 
     def _check_watchdog(self, now: float) -> None:
-        if self.streaming and not self.fault_watchdog and now - self.last_cmd_wall > \
-                self.watchdog_s:
+        if self.state == self.STATE["running"] and now - self.last_cmd_wall > self.watchdog_s:
             self.fault_watchdog = True
             self.stats.watchdog_trips += 1
             self._event("warning", "rig_watchdog",
@@ -223,6 +222,7 @@ class Emulator:
             self.streaming = False
             self.enable = False
             self.duty = 0.0
+            self.fault_watchdog = False
             self._update_state()
             self._event("info", "rig_stop", f"sample stream stopped at sample {self.k}")
         elif command == self.CMD["clear_faults"]:

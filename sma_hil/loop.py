@@ -32,6 +32,9 @@ from .safety import Supervisor
 
 #: Time the rig may take to send its first ENCODER frame after RIG_CONTROL start.
 START_TIMEOUT_S = 2.0
+#: After RIG_CONTROL start, the first ENCODER taken must be from the new sequence's first
+#: 100 ms (PROTOCOL.md: frames of an earlier stream may still be in flight).
+START_WINDOW_S = 0.1
 #: Rig faults reported this soon after the first command may predate it (RIG_STATUS is 10 Hz).
 FAULT_GRACE_S = 0.25
 _DRIFT_PPM = 20e-6
@@ -154,6 +157,9 @@ class Loop:
 
     # ---- the cycle --------------------------------------------------------------------------
     def _on_encoder(self, values: dict, counter: int, data: bytes, t_rx: float) -> None:
+        if self.last_seq < 0 and values["rig_time_us"] > START_WINDOW_S * 1e6:
+            self._reject("before_start", self._enc.frame_id, data)
+            return
         verdict = self._enc_counter.classify(counter)
         if verdict in ("repeated", "stale"):
             self._reject(f"counter_{verdict}", self._enc.frame_id, data)
