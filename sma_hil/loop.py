@@ -356,6 +356,8 @@ class Loop:
             try:
                 self.send_command(max(self.last_seq, 0), 0.0)
                 self.send_control("stop")
+                if self._pump is not None:
+                    self._pump()
                 break
             except can.CanError as exc:
                 if attempt == 2:
