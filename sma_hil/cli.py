@@ -56,15 +56,65 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         _write_csv(sys.stdout, rows)
         return 0
     path = Path(out)
-    if path.suffix.lower() != ".csv":
-        raise InputError(f"simulate: --out must end in .csv (got {out})")
+    if path.suffix.lower() == ".mcap":
+        _write_mcap(path, cfg, rows, spec)
+    elif path.suffix.lower() != ".csv":
+        raise InputError(f"simulate: --out must end in .csv or .mcap (got {out})")
+    else:
+        _write_csv_file(path, rows)
+    print(f"wrote {len(rows)} samples ({duration:g} s at dt {dt:g} s, {spec}) to {out}",
+          file=sys.stderr)
+    return 0
+
+
+def _write_csv_file(path: Path, rows) -> None:
     try:
         with path.open("w", newline="", encoding="utf-8") as fh:
             _write_csv(fh, rows)
     except OSError as exc:
-        raise InputError(f"simulate: cannot write {out}: {exc.strerror}") from None
-    print(f"wrote {len(rows)} samples ({duration:g} s at dt {dt:g} s, {spec}) to {out}",
-          file=sys.stderr)
+        raise InputError(f"cannot write {path}: {exc.strerror}") from None
+
+
+def _write_mcap(path: Path, cfg: config.Config, rows, spec: str) -> None:
+    """The simulation as an sma-hil log: /plant/truth and /rig/command per sample, log time
+    t_s on a synthetic clock, seq the sample index."""
+    from .recorder import Recorder
+
+    p = model.Params.from_config(cfg)
+    t_ns = round(rows[0, 0] * 1e9)
+    with Recorder(path, config_toml=config.dumps(cfg), bus="none (offline simulation)",
+                  can_frames=False, blocking=True) as rec:
+        rec.event(t_ns, "info", "start", f"simulate {spec}")
+        for k, (t, v, th, om, sig, temp, xi, eps) in enumerate(rows.tolist()):
+            t_ns = round(t * 1e9)
+            rec.command(t_ns, k, model.volts_to_duty(p, v), v)
+            rec.truth(t_ns, k, th, om, sig, temp, xi, eps)
+        rec.event(t_ns, "info", "stop", f"simulate: {len(rows)} samples")
+    if rec.stats.error is not None:
+        raise InputError(f"cannot write {path}: {rec.stats.error}")
+
+
+def _cmd_review(args: argparse.Namespace) -> int:
+    import json
+
+    from . import review
+
+    log = review.read_log(args.file)
+    if log.recovery is not None:
+        print(f"sma-hil review: warning: {args.file}: {log.recovery.describe()}",
+              file=sys.stderr)
+    figures = review.summarize(log)
+    if args.plot:
+        from .plot import plot
+
+        plot(log, figures, args.plot)
+        print(f"wrote {args.plot}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(figures, indent=2))
+    else:
+        from rich.console import Console
+
+        Console().print(review.render(log, figures))
     return 0
 
 
@@ -90,8 +140,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--profile", metavar="P", help="voltage profile (default: loop.profile)")
     p.add_argument("--duration", type=_positive_float, metavar="S", help="seconds")
     p.add_argument("--dt", type=_positive_float, metavar="S", help="sample time in seconds")
-    p.add_argument("--out", default="-", metavar="FILE", help="FILE.csv (default: stdout)")
+    p.add_argument("--out", default="-", metavar="FILE",
+                   help="FILE.csv or FILE.mcap (default: CSV on stdout)")
     p.set_defaults(func=_cmd_simulate)
+
+    p = sub.add_parser("review", help="summarise (and plot) a run's MCAP log")
+    p.add_argument("file", metavar="FILE.mcap", help="the log")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.add_argument("--plot", metavar="FILE.png", help="also draw the review figure")
+    p.set_defaults(func=_cmd_review)
     return parser
 
 
