@@ -1,0 +1,161 @@
+"""Emulator timing: the schedule of its ENCODER frames in real time, and lockstep speed.
+
+Real time at the configured rate (1 kHz) for --seconds (60 by default): each ENCODER frame's
+arrival at a trivial responder (which answers every sample with a PWM_CMD) against the rig's
+schedule t0 + k dt (t0 from the earliest arrivals), as p50 / p99 / max deviation, and the
+period between frames, for the emulator in-process (virtual bus, its own thread) and as its own
+process (`sma-hil emulate --slcan-pty`). Lockstep: samples per second through the bus with the
+same responder, in-process (threaded and pumped) and across processes.
+
+    python tools/bench_emulator.py [--seconds S] [--lockstep-samples N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import can
+import numpy as np
+
+from sma_hil import config, protocol
+from sma_hil.buses import Frame, open_bus, virtual_channel
+from sma_hil.emulator import Emulator, choice
+
+
+class Responder:
+    """Answers each ENCODER frame with PWM_CMD at duty 0 and records arrival times."""
+
+    def __init__(self, bus: can.BusABC, codec: protocol.Codec, period_us: float) -> None:
+        self.bus, self.codec, self.period_us = bus, codec, period_us
+        self.enc, self.cmd = codec["ENCODER"], codec["PWM_CMD"]
+        self.arrivals: list[tuple[int, float]] = []
+        self.counter = 0
+
+    def start(self, lockstep: bool) -> None:
+        status = None
+        while status is None:
+            msg = self.bus.recv(1.0)
+            if msg is not None and msg.arbitration_id == self.codec["RIG_STATUS"].frame_id:
+                status = self.codec.decode(msg.arbitration_id, bytes(msg.data)).values
+        ctl = self.codec["RIG_CONTROL"]
+        data = ctl.encode({"command": choice(self.codec, "RIG_CONTROL", "command", "start"),
+                           "mode": int(lockstep)}, counter=status["control_counter"] + 1)
+        self.bus.send(Frame(arbitration_id=ctl.frame_id, data=data, is_extended_id=False))
+
+    def serve(self, samples: int, pump=None) -> None:
+        unwrap = protocol.Unwrapper(self.enc.bit_length("rig_time_us"))
+        recv, clock = self.bus.recv, time.perf_counter
+        while len(self.arrivals) < samples:
+            if pump is not None:
+                pump()
+            msg = recv(0 if pump else 1.0)
+            if msg is None:
+                if pump is None:
+                    raise TimeoutError("the emulator went silent")
+                continue
+            t = clock()
+            if msg.arbitration_id != self.enc.frame_id:
+                continue
+            values = self.enc.decode(bytes(msg.data)).values
+            seq = protocol.sample_index(unwrap.unwrap(values["rig_time_us"]), self.period_us)
+            self.arrivals.append((seq, t))
+            self.counter = (self.counter + 1) & 0xF
+            data = self.cmd.encode({"duty": 0.0, "enable": 1, "answers_seq": seq & 0xFFFF},
+                                   counter=self.counter)
+            self.bus.send(Frame(arbitration_id=self.cmd.frame_id, data=data,
+                                is_extended_id=False))
+
+
+def schedule_figures(arrivals: list[tuple[int, float]], dt: float) -> dict[str, float]:
+    seq = np.array([a[0] for a in arrivals], dtype=float)
+    t = np.array([a[1] for a in arrivals])
+    offset = np.min(t - seq * dt)
+    dev_us = (t - seq * dt - offset) * 1e6
+    period_us = np.diff(t) * 1e6
+    return {"dev_p50": np.percentile(dev_us, 50), "dev_p99": np.percentile(dev_us, 99),
+            "dev_max": dev_us.max(), "period_p50": np.percentile(period_us, 50),
+            "period_p1": np.percentile(period_us, 1), "period_p99": np.percentile(period_us, 99),
+            "lost": int(seq[-1] - seq[0] + 1 - len(seq))}
+
+
+def in_process(cfg: config.Config, samples: int, lockstep: bool, pumped: bool = False):
+    codec = protocol.load()
+    channel = virtual_channel()
+    rig, host = (can.Bus(interface="virtual", channel=channel) for _ in range(2))
+    emulator = Emulator(cfg, rig, codec=codec, lockstep=lockstep)
+    stop = threading.Event()
+    thread = None
+    if not pumped:
+        thread = threading.Thread(target=emulator.serve, args=(stop,), daemon=True)
+        thread.start()
+    responder = Responder(host, codec, 1e6 / cfg.loop.rate_Hz)
+    if pumped:
+        emulator.pump()
+        while not emulator._last_status_wall > 0:
+            emulator.pump()
+    responder.start(lockstep)
+    t0 = time.perf_counter()
+    responder.serve(samples, pump=emulator.pump if pumped else None)
+    elapsed = time.perf_counter() - t0
+    stop.set()
+    if thread is not None:
+        thread.join(2)
+    rig.shutdown()
+    host.shutdown()
+    return responder.arrivals, elapsed
+
+
+def own_process(cfg: config.Config, samples: int, lockstep: bool):
+    args = [sys.executable, "-m", "sma_hil", "emulate", "--slcan-pty"]
+    proc = subprocess.Popen(args + (["--lockstep"] if lockstep else []),
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        device = re.search(r"/dev/pts/\d+", proc.stdout.readline()).group(0)
+        bus = open_bus("slcan", device, 1_000_000)
+        responder = Responder(bus, protocol.load(), 1e6 / cfg.loop.rate_Hz)
+        responder.start(lockstep)
+        t0 = time.perf_counter()
+        responder.serve(samples)
+        elapsed = time.perf_counter() - t0
+        bus.shutdown()
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(10)
+    return responder.arrivals, elapsed
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0, help="real-time run length")
+    ap.add_argument("--lockstep-samples", type=int, default=20000)
+    args = ap.parse_args()
+    cfg = config.Config()
+    dt = 1.0 / cfg.loop.rate_Hz
+    n = int(args.seconds / dt)
+    print(f"emulator real time at {cfg.loop.rate_Hz:g} Hz for {args.seconds:g} s "
+          "(ENCODER arrival at a trivial responder; deviation from the rig's schedule, us)")
+    for name, run in (("in-process (virtual bus)", lambda: in_process(cfg, n, False)),
+                      ("own process (SLCAN pty)", lambda: own_process(cfg, n, False))):
+        arrivals, _ = run()
+        f = schedule_figures(arrivals, dt)
+        print(f"  {name:26s} deviation p50 {f['dev_p50']:7.1f}  p99 {f['dev_p99']:7.1f}  "
+              f"max {f['dev_max']:8.1f} | period p1 {f['period_p1']:7.1f}  p50 "
+              f"{f['period_p50']:7.1f}  p99 {f['period_p99']:7.1f} | lost {f['lost']}")
+    m = args.lockstep_samples
+    print(f"emulator lockstep, {m} samples with a trivial responder")
+    for name, run in (("in-process, pumped", lambda: in_process(cfg, m, True, pumped=True)),
+                      ("in-process, own thread", lambda: in_process(cfg, m, True)),
+                      ("own process (SLCAN pty)", lambda: own_process(cfg, m, True))):
+        arrivals, elapsed = run()
+        print(f"  {name:26s} {len(arrivals) / elapsed:9.0f} samples/s "
+              f"({len(arrivals) / elapsed * dt:.1f}x real time)")
+
+
+if __name__ == "__main__":
+    main()
