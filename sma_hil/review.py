@@ -39,13 +39,13 @@ from collections import Counter
 from dataclasses import dataclass, field
 from operator import itemgetter
 from pathlib import Path
+from statistics import NormalDist
 from typing import Any
 
 import numpy as np
 from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
 from mcap.records import Attachment, Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
-from scipy.stats import chi2
 
 from .errors import InputError
 from .recorder import METADATA_NAME, TOPICS
@@ -53,7 +53,9 @@ from .recorder import METADATA_NAME, TOPICS
 MAGIC = b"\x89MCAP0\r\n"
 REJECTED_KIND = "frame_rejected"
 STATES = ("theta_rad", "omega_rad_s", "sigma_MPa", "temp_C")
-NIS_BAND_95 = (float(chi2.ppf(0.025, 1)), float(chi2.ppf(0.975, 1)))
+# two-sided 95 % interval of chi-square with 1 dof: the squares of the normal's 51.25 % and
+# 98.75 % quantiles (no scipy import on the command line's path)
+NIS_BAND_95 = (NormalDist().inv_cdf(0.5125) ** 2, NormalDist().inv_cdf(0.9875) ** 2)
 _NUMERIC_TOPICS = ("/rig/encoder", "/rig/command", "/ekf/state", "/plant/truth", "/loop/timing")
 _INT_FIELDS = frozenset({"seq", "counts", "rig_time_us", "cycle"})
 
@@ -289,8 +291,9 @@ def read_log(path: str | Path) -> Log:
         raise InputError(f"{path}: corrupt MCAP file ({_why(failure)})")
     recovery = None
     if failure is not None:
+        reason = "no footer: the writer never finished" if offset == size else _why(failure)
         recovery = Recovery(acc.messages, acc.chunks, acc.start_ns or 0, acc.end_ns or 0,
-                            offset, size, _why(failure))
+                            offset, size, reason)
         if acc.messages == 0:
             raise InputError(f"{path}: truncated before the first complete chunk "
                              f"({recovery.reason}); nothing to review")

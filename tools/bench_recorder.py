@@ -1,0 +1,211 @@
+"""Recorder and review speed: hand-off cost on the cycle, write throughput, review of a long log.
+
+Prints, each a median over repeats:
+
+- hand-off: microseconds per hand-off call (the mix of one 1 kHz cycle: encoder, command, ekf,
+  truth, timing, two CAN frames), with the writer thread idle and with it running;
+- cycle jitter: how late a 1 kHz loop that hands its cycle over wakes up, with and without a
+  recorder writing in the same process, at python's default GIL switch interval and at 0.5 ms;
+- throughput: messages per second through the Recorder (hand-off, queue, writer thread, close)
+  against a plain mcap writer loop doing the same JSON serialisation, side by side;
+- review: ``read_log`` + ``summarize`` (and the plot) of a generated --minutes long 1 kHz log,
+  in messages/s and cycles/s. Targets: hand-off under 5 us; a 10-minute log under 60 s.
+
+    python tools/bench_recorder.py [--minutes M] [--repeats R]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+
+from sma_hil import config, review
+from sma_hil.recorder import TOPICS, Recorder, encode_message, schema_of
+
+CONFIG_TOML = config.dumps(config.Config())
+MESSAGES_PER_CYCLE = 7
+
+
+def _cycles(n: int, seed: int = 0) -> list[tuple]:
+    """``n`` cycles of plausible values: (t_ns, k, theta, omega, sigma, temp, v, lat, nis)."""
+    rng = np.random.default_rng(seed)
+    k = np.arange(n)
+    theta = 0.5 * np.sin(k * 1e-3) + rng.normal(0, 1e-3, n)
+    return list(zip((k * 1_000_000).tolist(), k.tolist(), theta.tolist(),
+                    np.cos(k * 1e-3).tolist(), (100 + 50 * np.sin(k * 2e-4)).tolist(),
+                    (20 + 60 * np.abs(np.sin(k * 1e-4))).tolist(), (6 + 3 * np.sin(k)).tolist(),
+                    rng.lognormal(4.0, 0.3, n).tolist(), rng.chisquare(1, n).tolist(),
+                    strict=True))
+
+
+def _hand_over(rec: Recorder, cycles: list[tuple]) -> None:
+    rx, tx = b"\x01\x02\x03\x04\x05\x06\x07\x08", b"\x10\x20\x30\x40"
+    for t, k, th, om, sig, temp, v, lat, nis in cycles:
+        rec.frame(t, 0x101, rx, "rx")
+        rec.encoder(t, k, int(th * 1273.2), th, k * 1000)
+        rec.ekf(t, k, (th, om, sig, temp, 1e-7, 1e-3, 4.0, 2.0, 1e-4, nis))
+        rec.command(t, k, v * v / 144.0, v)
+        rec.frame(t, 0x201, tx, "tx")
+        rec.truth(t, k, th, om, sig, temp, 0.5, 0.03)
+        rec.timing(t, k, lat, 1000.0, lat > 900.0)
+
+
+def _plain_writer(path: Path, cycles: list[tuple], chunk_size: int) -> None:
+    """The same messages through mcap's Writer directly, on this thread, no queue."""
+    rx, tx = b"\x01\x02\x03\x04\x05\x06\x07\x08", b"\x10\x20\x30\x40"
+    with path.open("wb") as fh:
+        w = Writer(fh, chunk_size=chunk_size, compression=CompressionType.ZSTD,
+                   enable_data_crcs=True)
+        w.start()
+        ids = {}
+        for topic in TOPICS:
+            sid = w.register_schema(TOPICS[topic][0], "jsonschema",
+                                    json.dumps(schema_of(topic)).encode())
+            ids[topic] = w.register_channel(topic, "json", sid)
+        f, e, c, ek, tr, ti = (ids[x] for x in ("/can/frames", "/rig/encoder", "/rig/command",
+                                                 "/ekf/state", "/plant/truth", "/loop/timing"))
+        add = w.add_message
+        for t, k, th, om, sig, temp, v, lat, nis in cycles:
+            add(f, t, encode_message("/can/frames", 0x101, rx, "rx"), t, k)
+            add(e, t, encode_message("/rig/encoder", k, int(th * 1273.2), th, k * 1000), t, k)
+            add(ek, t, encode_message("/ekf/state", k, (th, om, sig, temp, 1e-7, 1e-3, 4.0, 2.0,
+                                                         1e-4, nis)), t, k)
+            add(c, t, encode_message("/rig/command", k, v * v / 144.0, v), t, k)
+            add(f, t, encode_message("/can/frames", 0x201, tx, "tx"), t, k)
+            add(tr, t, encode_message("/plant/truth", k, th, om, sig, temp, 0.5, 0.03), t, k)
+            add(ti, t, encode_message("/loop/timing", k, lat, 1000.0, lat > 900.0), t, k)
+        w.finish()
+
+
+def bench_handoff(tmp: Path, repeats: int, n: int = 20000) -> tuple[list[float], list[float]]:
+    """us per hand-off call: writer idle (never started), and writer running."""
+    cycles = _cycles(n)
+    idle, running = [], []
+    for r in range(repeats):
+        rec = Recorder(tmp / "idle.mcap", config_toml="", bus="bench", queue_size=10 * n)
+        t0 = time.perf_counter()
+        _hand_over(rec, cycles)
+        idle.append((time.perf_counter() - t0) / (n * MESSAGES_PER_CYCLE) * 1e6)
+        rec = Recorder(tmp / f"run{r}.mcap", config_toml="", bus="bench", queue_size=10 * n)
+        rec.start()
+        t0 = time.perf_counter()
+        _hand_over(rec, cycles)
+        running.append((time.perf_counter() - t0) / (n * MESSAGES_PER_CYCLE) * 1e6)
+        rec.close()
+    return idle, running
+
+
+def bench_jitter(tmp: Path, seconds: float, with_recorder: bool,
+                 switch_s: float) -> np.ndarray:
+    """Wake-up lateness (us) of a 1 kHz loop that hands its cycle to a recorder."""
+    n = int(seconds * 1000)
+    cycles = _cycles(n)
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(switch_s)
+    rec = Recorder(tmp / "jitter.mcap", config_toml="", bus="bench", queue_size=10 * n)
+    if with_recorder:
+        rec.start()
+    late = np.empty(n)
+    try:
+        t_next = time.perf_counter()
+        for i, cyc in enumerate(cycles):
+            t_next += 0.001
+            dt = t_next - time.perf_counter()
+            if dt > 0:
+                time.sleep(dt)       # blocks with the GIL released, as the loop's recv does
+            late[i] = (time.perf_counter() - t_next) * 1e6
+            _hand_over(rec, [cyc])
+    finally:
+        rec.close()
+        sys.setswitchinterval(old)
+    return late
+
+
+def bench_throughput(tmp: Path, repeats: int, n: int = 30000) -> tuple[list[float], list[float]]:
+    """messages/s: Recorder (hand-off to close) and the plain writer loop, interleaved."""
+    cycles = _cycles(n)
+    rec_rates, plain_rates = [], []
+    for r in range(repeats):
+        t0 = time.perf_counter()
+        rec = Recorder(tmp / f"tp{r}.mcap", config_toml=CONFIG_TOML, bus="bench",
+                       blocking=True)
+        rec.start()
+        _hand_over(rec, cycles)
+        stats = rec.close()
+        rec_rates.append(stats.total_written / (time.perf_counter() - t0))
+        t0 = time.perf_counter()
+        _plain_writer(tmp / f"plain{r}.mcap", cycles, 262144)
+        plain_rates.append(n * MESSAGES_PER_CYCLE / (time.perf_counter() - t0))
+    return rec_rates, plain_rates
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--minutes", type=float, default=10.0, help="length of the review log")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--jitter-s", type=float, default=3.0, help="seconds per jitter run")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        idle, running = bench_handoff(tmp, args.repeats)
+        print(f"hand-off, us per call ({MESSAGES_PER_CYCLE} calls a cycle, {args.repeats} x "
+              "20000 cycles; target < 5 us)")
+        print(f"  writer idle:    median {statistics.median(idle):.3f}  max {max(idle):.3f}")
+        print(f"  writer running: median {statistics.median(running):.3f}  "
+              f"max {max(running):.3f}")
+
+        print(f"1 kHz loop wake-up lateness, us ({args.jitter_s:g} s each; hand-off included)")
+        for switch in (sys.getswitchinterval(), 0.0005):
+            for with_rec in (False, True):
+                late = bench_jitter(tmp, args.jitter_s, with_rec, switch)
+                p50, p99, p999 = np.percentile(late, [50, 99, 99.9])
+                print(f"  switch interval {switch * 1e3:.1f} ms, recorder "
+                      f"{'writing' if with_rec else 'absent '}: p50 {p50:6.1f}  p99 {p99:7.1f}"
+                      f"  p99.9 {p999:7.1f}  max {late.max():7.1f}")
+
+        rec_rates, plain_rates = bench_throughput(tmp, max(3, args.repeats // 2 + 1))
+        rr, pr = statistics.median(rec_rates), statistics.median(plain_rates)
+        print(f"write throughput, messages/s ({len(rec_rates)} x 30000 cycles, side by side)")
+        print(f"  Recorder (queue + writer thread): median {rr:,.0f}")
+        print(f"  plain mcap writer loop:           median {pr:,.0f}")
+        print(f"  ratio Recorder / plain: {rr / pr:.2f}   (1 kHz needs "
+              f"{1000 * MESSAGES_PER_CYCLE:,} messages/s: headroom {rr / 7000:.0f}x)")
+
+        cycles_n = int(args.minutes * 60 * 1000)
+        path = tmp / "long.mcap"
+        t0 = time.perf_counter()
+        with Recorder(path, config_toml=CONFIG_TOML, bus="bench", blocking=True) as rec:
+            for start in range(0, cycles_n, 50000):
+                _hand_over(rec, _cycles(min(50000, cycles_n - start), seed=start))
+        gen_s = time.perf_counter() - t0
+        messages = rec.stats.total_written
+        size_mb = path.stat().st_size / 1e6
+        print(f"review of a {args.minutes:g}-minute 1 kHz log: {cycles_n:,} cycles, "
+              f"{messages:,} messages, {size_mb:.0f} MB (recorded in {gen_s:.1f} s, "
+              f"{messages / gen_s:,.0f} messages/s)")
+        t0 = time.perf_counter()
+        log = review.read_log(path)
+        figures = review.summarize(log)
+        review_s = time.perf_counter() - t0
+        assert figures["cycles"] == cycles_n and log.messages == messages
+        print(f"  read_log + summarize: {review_s:.1f} s  ({messages / review_s:,.0f} "
+              f"messages/s, {cycles_n / review_s:,.0f} cycles/s; target < 60 s)")
+        from sma_hil.plot import plot
+
+        t0 = time.perf_counter()
+        plot(log, figures, tmp / "long.png")
+        print(f"  plot: {time.perf_counter() - t0:.1f} s")
+        assert math.isfinite(figures["latency_us"]["p50"])
+
+
+if __name__ == "__main__":
+    main()
