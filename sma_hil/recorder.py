@@ -5,12 +5,13 @@ of DESIGN.md's log contract, :data:`TOPICS`), a metadata record ``sma_hil`` (ver
 configuration TOML, bus, whether CAN frames are recorded) and attachments (the DBC).
 
 The hand-off methods (:meth:`Recorder.encoder`, :meth:`~Recorder.command`, ...) run on the
-control cycle: each builds one tuple and appends it to a bounded queue (about a microsecond, no
-JSON, no disk, no lock). A writer thread drains the queue in batches, formats JSON, and writes
-through the ``mcap`` library. When the queue is full a message is dropped and counted, and the
-writer logs an event of kind ``queue_overflow`` carrying the count; a message that does not fit
-the contract (a NaN log time, a snapshot of the wrong length, an unknown level) is counted and
-logged as ``invalid_message``. Nothing is lost silently.
+control cycle: each builds one tuple and appends it to a bounded queue (under a microsecond; no
+JSON, no disk, no lock; safe from several threads). A writer thread drains the queue in
+batches, formats JSON, and writes through the ``mcap`` library. When the queue is full a
+message is dropped and counted, and the writer logs an event of kind ``queue_overflow``
+carrying the count; a message that does not fit the contract (a NaN log time, a snapshot of the
+wrong length, an unknown level) is counted and logged as ``invalid_message``. Nothing is
+lost silently.
 
 Crash safety: the writer closes the current chunk and flushes and fsyncs the file at least every
 ``flush_interval_s``, so a killed process leaves every completed chunk readable and loses at most
@@ -166,11 +167,15 @@ def _is_number(v: Any) -> bool:
     return dtype is not None and dtype.kind in "iuf"
 
 
+_PLAIN_NUMBERS = frozenset({float, int})
+
+
 def _check_numbers(values: tuple[Any, ...]) -> tuple[Any, ...]:
     """``values`` if each formats as a JSON number or null (a bool or a string would not)."""
-    for v in values:
-        if not _is_number(v):
-            raise TypeError(f"not a number: {v!r}")
+    if not _PLAIN_NUMBERS.issuperset(map(type, values)):
+        for v in values:
+            if not _is_number(v):
+                raise TypeError(f"not a number: {v!r}")
     return values
 
 
@@ -248,7 +253,7 @@ class RecorderStats:
 
 
 _NO_ATTACHMENTS: Mapping[str, bytes] = MappingProxyType({})
-_BATCH = 128           # messages serialised between voluntary GIL releases
+_BATCH = 32            # messages serialised between voluntary GIL releases
 _POLL_S = 0.01         # writer sleep when the queue is empty
 _TIME_LIMIT = 1 << 64  # MCAP times are unsigned 64-bit
 
@@ -398,6 +403,9 @@ class Recorder:
         except OSError as exc:
             self._fh.close()
             raise InputError(f"cannot write {self.path}: {exc.strerror}") from None
+        except BaseException:
+            self._fh.close()
+            raise
         self._thread = threading.Thread(target=self._run, name=f"recorder:{self.path.name}",
                                         daemon=True)
         self._thread.start()
