@@ -93,7 +93,8 @@ def _state_panel(ax: Any, log: Log, name: str, p: model.Params | None) -> None:
     drew = False
     if len(truth):
         sl = _stride(len(truth))
-        ax.plot(_seconds(log, truth)[sl], truth[name][sl], color=_TRUTH, lw=1.0, label="truth")
+        ax.plot(_seconds(log, truth)[sl], truth[name][sl], color=_TRUTH, lw=0.9, label="truth",
+                zorder=3)
         drew = True
     elif name == "theta_rad" and len(log.series["/rig/encoder"]):
         enc = log.series["/rig/encoder"]
@@ -223,8 +224,8 @@ def _hysteresis_panel(ax: Any, fig: Any, log: Log, p: model.Params | None) -> No
     if len(ekf) and p is not None:
         sl = _stride(len(ekf))
         strain = np.array([model.strain(p, th) for th in ekf["theta_rad"][sl]])
-        ax.plot(100.0 * strain, ekf["sigma_MPa"][sl], color="#ff7f0e", lw=0.6, alpha=0.7,
-                label="estimate (strain of the estimated angle)", zorder=2)
+        ax.scatter(100.0 * strain, ekf["sigma_MPa"][sl], color="#ff7f0e", s=1, alpha=0.35,
+                   label="estimate (strain of the estimated angle)", zorder=2, rasterized=True)
         drew = True
     if drew:
         ax.set_xlabel("wire strain [%]", fontsize=9)
@@ -295,7 +296,8 @@ def plot(log: Log, figures: dict[str, Any], out: str | Path) -> Path:
     title = (f"{log.path.name}   ·   bus {meta.get('bus', '?')}   ·   sma-hil "
              f"{meta.get('version', '?')}   ·   {figures['duration_s']:.2f} s")
     if log.recovery is not None:
-        title += f"\nTRUNCATED: {log.recovery.describe()}"
+        text = log.recovery.describe()
+        title += f"\n{text[0].upper()}{text[1:]}"
     fig.suptitle(title, fontsize=12, color="#b00000" if log.recovery else "black")
     try:
         fig.savefig(out)
