@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
-from mcap.records import Attachment, Channel, Chunk, Message, Metadata, Schema
+from mcap.records import Attachment, Channel, Chunk, Message, Metadata
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from .errors import InputError
@@ -170,7 +170,6 @@ class _Reader:
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self.schemas: dict[int, Schema] = {}
         self.channels: dict[int, Channel] = {}
         self.metadata: dict[str, str] | None = None
         self.attachments: list[str] = []
@@ -187,8 +186,6 @@ class _Reader:
         if inner is not None:
             self.chunks += 1
             self.messages_of(inner)
-        elif isinstance(record, Schema):
-            self.schemas[record.id] = record
         elif isinstance(record, Channel):
             self.channels[record.id] = record
         elif isinstance(record, Metadata) and record.name == METADATA_NAME:
@@ -207,8 +204,6 @@ class _Reader:
                     entry = by_channel[r.channel_id] = ([], [])
                 entry[0].append(r.log_time)
                 entry[1].append(r.data)
-            elif isinstance(r, Schema):
-                self.schemas[r.id] = r
             elif isinstance(r, Channel):
                 self.channels[r.id] = r
         for channel_id, (times, datas) in by_channel.items():
@@ -230,6 +225,8 @@ class _Reader:
 
     def _decode(self, topic: str, times: list[int], datas: list[bytes]) -> None:
         rows = json.loads(b"[" + b",".join(datas) + b"]")
+        if len(rows) != len(datas):
+            raise ValueError("a message is not one JSON value")
         if topic in self.columns:
             self.columns[topic].add(times, rows)
         elif topic == "/can/frames":
