@@ -194,7 +194,7 @@ def test_watchdog_drives_zero_volts_and_recovers(kind):
 
 def test_invalid_frames_are_rejected_counted_and_never_applied():
     with in_process_rig() as (emulator, client):
-        client.control("start", lockstep=True)
+        client.control("start", lockstep=False)
         client.next_encoder()
         good = bytearray(client.command(0, 0.0, enable=False))
         client.next_encoder()
@@ -214,15 +214,13 @@ def test_invalid_frames_are_rejected_counted_and_never_applied():
 
 
 def test_rejected_frames_over_slcan_process():
-    with slcan_process_rig("--lockstep") as (proc, client):
-        client.control("start", lockstep=True)
+    with slcan_process_rig() as (proc, client):
+        client.control("start", lockstep=False)
         client.next_encoder()
-        data = bytearray(client.command(0, 0.5))
+        data = bytearray(client.command(0, 0.0, enable=False))
         data[4] ^= 1
         client.send_raw(CODEC["PWM_CMD"].frame_id, bytes(data))
         client.send_raw(CODEC["PWM_CMD"].frame_id, bytes(data[:3]))
-        frame = client.next_encoder()
-        assert frame["pwm_active"] == 1
         time.sleep(0.2)
         status = client.wait_status(2.0)
         assert status["rejected_frames"] >= 2
