@@ -221,9 +221,11 @@ def test_rejected_frames_over_slcan_process():
         data[4] ^= 1
         client.send_raw(CODEC["PWM_CMD"].frame_id, bytes(data))
         client.send_raw(CODEC["PWM_CMD"].frame_id, bytes(data[:3]))
-        time.sleep(0.2)
+        deadline = time.monotonic() + 3.0
         status = client.wait_status(2.0)
-        assert status["rejected_frames"] >= 2
+        while status["rejected_frames"] < 2 and time.monotonic() < deadline:
+            status = client.wait_status(2.0)
+        assert status["rejected_frames"] == 2
     assert proc.returncode == 0
     assert "bad_crc 1" in proc.err_text and "bad_length 1" in proc.err_text
 
