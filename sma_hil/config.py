@@ -111,17 +111,17 @@ class Estimator:
 
     kind: str = "coupled"
     sigma_v_rad: float = 2.27e-4
-    gate_chi2: float = 15.13
+    gate_chi2: float = 25.0
     paper_p0: float = 1.0
     paper_q: float = 1e-6
-    p0_theta_rad2: float = 1e-6
-    p0_omega_rad2_s2: float = 1e-4
+    p0_theta_rad2: float = 1e-2
+    p0_omega_rad2_s2: float = 1.0
     p0_sigma_MPa2: float = 25.0
     p0_temp_C2: float = 100.0
     q_theta_rad2_per_s: float = 1e-9
     q_omega_rad2_per_s3: float = 1e-3
     q_sigma_MPa2_per_s: float = 0.1
-    q_temp_C2_per_s: float = 0.1
+    q_temp_C2_per_s: float = 10.0
     x0_error_theta_rad: float = 0.0
     x0_error_omega_rad_s: float = 0.0
     x0_error_sigma_MPa: float = 0.0

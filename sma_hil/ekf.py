@@ -150,7 +150,9 @@ class PaperEKF(Estimator):
     """The paper's EKF (spec section 4): P0 = p0 I, Q = q I per sample, R = sigma_v^2.
 
     It remembers the estimate before the last (angle and velocity) for its velocity and
-    acceleration differences; before the first step that is the initial state.
+    acceleration differences. The paper leaves that estimate undefined at the first step; there
+    it is the current estimate moved back one sample at its own velocity (x1 - dt x2, x2), so
+    the first step predicts the estimate's own velocity and zero acceleration.
     """
 
     name = "paper"
@@ -160,11 +162,13 @@ class PaperEKF(Estimator):
         super().__init__(dt_s, x0, (p0, p0, p0, p0), sigma_v_rad, gate_chi2)
         self._p = p
         self._q = float(q)
-        self._older = (self._x[0], self._x[1])
+        self._older: tuple[float, float] | None = None
 
     def predict(self, volts: float) -> None:
         dt = self.dt_s
         x = self._x
+        if self._older is None:
+            self._older = (x[0] - dt * x[1], x[1])
         theta_older, omega_older = self._older
         self._older = (x[0], x[1])
         self._x, A = paper_transition(self._p, dt, x, theta_older, (x[1] - omega_older) / dt,
