@@ -375,30 +375,33 @@ def simulate_truth(cfg: Config, voltage: Callable[[float], float], duration_s: f
     p = Params.from_config(cfg)
     n = int(round(duration_s / dt_s)) + 1
     s = model.initial_state(p) if start is None else start
-    counts = cfg.encoder.counts_per_rev
     t = np.arange(n) * dt_s
-    volts = np.array([voltage(float(tk)) for tk in t])
-    x = np.empty((n, 4))
-    xi = np.empty(n)
+    volts = [voltage(tk) for tk in t.tolist()]
+    noise = None
     if q_per_s is not None:
-        assert rng is not None
-        w = rng.standard_normal((n, 4)) * np.sqrt(np.asarray(q_per_s) * dt_s)
-        w[:, 2] *= PA_PER_MPA
+        if rng is None:
+            raise ValueError("simulate_truth: process noise needs rng")
+        scale = np.sqrt(np.asarray(q_per_s) * dt_s) * (1.0, 1.0, PA_PER_MPA, 1.0)
+        noise = (rng.standard_normal((n, 4)) * scale).tolist()
+    rows = []
     for k in range(n):
-        x[k] = (s.theta_rad, s.omega_rad_s, s.sigma_Pa / PA_PER_MPA, s.temp_C)
-        xi[k] = s.xi
-        s = model.step(p, s, float(volts[k]), dt_s)
-        if q_per_s is not None:
-            wk = w[k]
-            s = consistent_state(p, s, s.theta_rad + wk[0], s.omega_rad_s + wk[1],
-                                 s.sigma_Pa + wk[2], s.temp_C + wk[3])
+        rows.append((s.theta_rad, s.omega_rad_s, s.sigma_Pa / PA_PER_MPA, s.temp_C, s.xi))
+        s = model.step(p, s, volts[k], dt_s)
+        if noise is not None:
+            w = noise[k]
+            s = consistent_state(p, s, s.theta_rad + w[0], s.omega_rad_s + w[1],
+                                 s.sigma_Pa + w[2], s.temp_C + w[3])
+    table = np.array(rows)
+    x = table[:, :4]
     z = x[:, 0].copy()
     if quantise:
-        z = np.array([quantise_angle(v, counts) for v in z])
+        counts = cfg.encoder.counts_per_rev
+        z = np.array([quantise_angle(v, counts) for v in z.tolist()])
     if sigma_v_rad > 0:
-        assert rng is not None
+        if rng is None:
+            raise ValueError("simulate_truth: measurement noise needs rng")
         z = z + rng.normal(0.0, sigma_v_rad, n)
-    return Truth(t, volts, x, xi, z)
+    return Truth(t, np.array(volts), x, table[:, 4].copy(), z)
 
 
 def run_estimator(est: Estimator, volts: np.ndarray, z_rad: np.ndarray) -> np.ndarray:

@@ -1,0 +1,396 @@
+"""The estimators against finite differences, independent matrix algebra and their own contracts
+(spec/model.md sections 4 and 5)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sma_hil import config, ekf, model, profiles
+
+CFG = config.Config()
+P = model.Params.from_config(CFG)
+DT = 0.001
+COUNT_RAD = 2 * math.pi / CFG.encoder.counts_per_rev
+FD_STEPS = np.array([1e-6, 1e-4, 1e-3, 1e-3])  # rad, rad/s, MPa, degC
+
+
+def _state_at(volts, t_s: float) -> model.PlantState:
+    s = model.initial_state(P)
+    for k in range(int(round(t_s / DT))):
+        s = model.step(P, s, volts(k * DT), DT)
+    return s
+
+
+def _x_of(s: model.PlantState) -> np.ndarray:
+    return np.array([s.theta_rad, s.omega_rad_s, s.sigma_Pa * 1e-6, s.temp_C])
+
+
+def _column_errors(jac: np.ndarray, fd: np.ndarray) -> np.ndarray:
+    """Relative error per column; a column that is zero by finite differences must be zero."""
+    out = []
+    for j in range(4):
+        scale = np.linalg.norm(fd[:, j])
+        err = np.linalg.norm(jac[:, j] - fd[:, j])
+        out.append(err / scale if scale > 0 else err)
+    return np.array(out)
+
+
+@pytest.fixture(scope="module")
+def default_run() -> ekf.Truth:
+    """The default run: switching-step, 30 s at 1 kHz, encoder-quantised angle."""
+    return ekf.simulate_truth(CFG, profiles.voltage_profile(CFG.loop.profile),
+                              CFG.loop.duration_s, 1.0 / CFG.loop.rate_Hz)
+
+
+# --- Jacobians against central finite differences of each filter's own f ---------------------
+
+@pytest.mark.parametrize("x,theta_older,accel,volts", [
+    ((-0.70, 0.30, 120.0, 70.0), -0.7003, 2.0, 9.0),
+    ((0.40, -0.20, 160.0, 95.0), 0.4002, -5.0, 0.0),
+    ((-0.785, 0.0, 98.1, 20.0), -0.785, 0.0, 6.0),
+])
+def test_paper_jacobian_matches_central_differences(x, theta_older, accel, volts):
+    x = np.array(x)
+
+    def f(v: np.ndarray) -> np.ndarray:
+        return np.array(ekf.paper_transition(P, DT, tuple(v), theta_older, accel, volts)[0])
+
+    fd = np.column_stack([(f(x + e) - f(x - e)) / (2 * e[j])
+                          for j, e in enumerate(np.diag(FD_STEPS))])
+    A = np.array(ekf.paper_transition(P, DT, tuple(x), theta_older, accel, volts)[1])
+    assert np.all(_column_errors(A, fd) < 1e-5), _column_errors(A, fd)
+    # the paper's structure: A21 = 1/dt, A32 = c / (r_p A_w) in MPa, temperature decoupled
+    assert A[1, 0] == pytest.approx(1 / DT)
+    assert A[2, 1] == pytest.approx(CFG.arm.c_N_m_s_per_rad / (P.r_p_m * P.A_w_m2) * 1e-6)
+    assert np.all(A[3, :3] == 0) and np.all(A[:3, 3] == 0)
+
+
+def _held_state() -> model.PlantState:
+    """Cooling with xi strictly between its branches (xi_A < xi < xi_M) and above M_s.
+
+    A state reached by a reversal lies on the new branch itself (the rescaled branch passes
+    through it), which is a one-sided min/max kink; this one is not.
+    """
+    theta, temp, xi = -0.12, 66.0, 0.5
+    sigma, _ = model.solve_stress(P, theta, temp, 0, xi, 0.9, 0.2, 0.0)
+    return model.PlantState(theta, 0.1, sigma, temp, xi, 0.9, 0.2, -1)
+
+
+@pytest.mark.parametrize("case,volts", [("heating band", 9.0), ("cooling band", 0.0),
+                                        ("held", 0.0)])
+def test_coupled_jacobian_matches_central_differences(case, volts):
+    switching = profiles.voltage_profile("switching-step")
+    s = {"heating band": lambda: _state_at(switching, 6.0),
+         "cooling band": lambda: _state_at(switching, 23.5),
+         "held": _held_state}[case]()
+    new = model.step(P, s, volts, DT)
+    assert 0.02 < s.xi < 0.98
+    assert (new.xi == s.xi) == (case == "held"), "the state is not in the intended regime"
+
+    def f(v: np.ndarray) -> np.ndarray:
+        start = ekf.consistent_state(P, s, v[0], v[1], v[2] * 1e6, v[3])
+        return _x_of(ekf.coupled_transition(P, DT, start, volts)[0])
+
+    x = _x_of(s)
+    fd = np.column_stack([(f(x + e) - f(x - e)) / (2 * e[j])
+                          for j, e in enumerate(np.diag(FD_STEPS))])
+    new_s, F = ekf.coupled_transition(P, DT, s, volts)
+    assert new_s == new
+    errors = _column_errors(np.array(F), fd)
+    assert np.all(errors < 1e-5), errors
+
+
+# --- the filters' covariance arithmetic against independent matrix algebra -------------------
+
+def _joseph(Pm: np.ndarray, R: float) -> tuple[np.ndarray, np.ndarray]:
+    H = np.array([[1.0, 0.0, 0.0, 0.0]])
+    K = Pm @ H.T / (H @ Pm @ H.T + R)
+    IKH = np.eye(4) - K @ H
+    return IKH @ Pm @ IKH.T + R * K @ K.T, K[:, 0]
+
+
+def _jacobian_of_next_predict(est: ekf.Estimator, volts: float) -> np.ndarray:
+    """The F the next predict linearises with: A depends on x(k-1) only, F on the plant state."""
+    if isinstance(est, ekf.PaperEKF):
+        return np.array(ekf.paper_transition(P, est.dt_s, tuple(est.x), 0.0, 0.0, volts)[1])
+    assert isinstance(est, ekf.CoupledEKF)
+    return np.array(ekf.coupled_transition(P, est.dt_s, est.plant_state, volts)[1])
+
+
+@pytest.mark.parametrize("kind", ["paper", "coupled"])
+def test_predict_and_update_match_the_textbook_equations(kind):
+    """P- = F P F^T + Q and the Joseph-form update, x+ = x- + K (z - theta-), from numpy."""
+    e = CFG.estimator
+    est = ekf.make_estimator(CFG, DT, kind)
+    q = (np.full(4, e.paper_q) if kind == "paper" else
+         np.array([e.q_theta_rad2_per_s, e.q_omega_rad2_per_s3, e.q_sigma_MPa2_per_s,
+                   e.q_temp_C2_per_s]) * DT)
+    R = e.sigma_v_rad ** 2
+    H = np.array([[1.0, 0.0, 0.0, 0.0]])
+    profile = profiles.voltage_profile("switching-step")
+    rng = np.random.default_rng(3)
+    s = model.initial_state(P)
+    checked_x = 0
+    for k in range(1, 8001):
+        volts = profile((k - 1) * DT)
+        s = model.step(P, s, volts, DT)
+        F, P_post = _jacobian_of_next_predict(est, volts), est.P
+        est.predict(volts)
+        prior_x, prior_P = est.x, est.P
+        assert np.allclose(prior_P, F @ P_post @ F.T + np.diag(q), rtol=1e-9,
+                           atol=1e-12 * np.abs(prior_P).max())
+        z = s.theta_rad + rng.normal(0.0, e.sigma_v_rad)
+        assert est.update(z)
+        K = prior_P @ H.T / (prior_P[0, 0] + R)
+        IKH = np.eye(4) - K @ H
+        joseph = IKH @ prior_P @ IKH.T + R * K @ K.T
+        y = z - prior_x[0]
+        assert est.innovation_rad == pytest.approx(y, rel=1e-12, abs=1e-18)
+        assert est.nis == pytest.approx(y * y / (prior_P[0, 0] + R), rel=1e-12)
+        if kind == "coupled" and not 0.0 < est.plant_state.xi < 1.0:
+            continue  # projected onto a bound of xi: checked separately
+        checked_x += 1
+        assert np.allclose(est.x, prior_x + K[:, 0] * y, rtol=1e-12, atol=1e-12)
+        assert np.allclose(est.P, joseph, rtol=1e-8, atol=1e-12 * np.abs(joseph).max())
+    assert checked_x > 1000
+
+
+# --- what the filters' structure implies ------------------------------------------------------
+
+def test_paper_filter_never_corrects_temperature(default_run):
+    """Its A decouples temperature and P0 is diagonal, so the temperature gain is exactly 0:
+    the estimate is the heat equation run open loop from the initial temperature."""
+    est = ekf.make_estimator(CFG, DT, "paper")
+    temp = CFG.plant.temp0_C
+    for k, z in enumerate(default_run.z_rad.tolist()):
+        if k:
+            volts = float(default_run.volts[k - 1])
+            est.predict(volts)
+            temp += DT * model.temp_rate(P, temp, model.joule_power(P, volts))
+        before = est.x[3]
+        assert est.update(z)
+        assert est.x[3] == before
+        assert est.P[0, 3] == 0.0 and est.P[3, 0] == 0.0
+        assert est.x[3] == pytest.approx(temp, rel=1e-12)
+
+
+def test_coupled_filter_corrects_temperature_from_the_angle(default_run):
+    est = ekf.make_estimator(CFG, DT, "coupled")
+    moves = []
+    for k, z in enumerate(default_run.z_rad[:8000].tolist()):
+        if k:
+            est.predict(float(default_run.volts[k - 1]))
+        before = est.x[3]
+        assert est.update(z)
+        moves.append(abs(est.x[3] - before))
+    assert est.P[0, 3] != 0.0
+    assert max(moves) > 1e-3 and np.count_nonzero(moves) > 0.9 * len(moves)
+
+
+# --- missing samples and gating -----------------------------------------------------------------
+
+def _settled(kind: str, steps: int = 3000) -> tuple[ekf.Estimator, model.PlantState]:
+    """A filter run on the arm at rest, heated at 4 V (below the transformation)."""
+    est = ekf.make_estimator(CFG, DT, kind)
+    s = model.initial_state(P)
+    for _ in range(steps):
+        s = model.step(P, s, 4.0, DT)
+        est.predict(4.0)
+        est.update(ekf.quantise_angle(s.theta_rad, CFG.encoder.counts_per_rev))
+    return est, s
+
+
+@pytest.mark.parametrize("kind", ["paper", "coupled"])
+def test_missing_samples_grow_the_covariance(kind):
+    est, s = _settled(kind)
+    rejected = est.rejected
+    variances = [np.diag(est.P)]
+    for _ in range(20):
+        est.predict(4.0)
+        assert est.update(None) is False
+        assert math.isnan(est.innovation_rad) and math.isnan(est.nis)
+        variances.append(np.diag(est.P))
+    growth = np.diff(np.array(variances)[:, 0])
+    assert np.all(growth > 0), "the angle variance must grow at every predict-only step"
+    assert np.all(np.linalg.eigvalsh(est.P) > 0)
+    assert est.rejected == rejected, "a missing sample is not a rejected one"
+    s = model.step(P, s, 4.0, DT)
+    est.predict(4.0)
+    grown = est.P[0, 0]
+    assert est.update(ekf.quantise_angle(s.theta_rad, CFG.encoder.counts_per_rev))
+    assert est.P[0, 0] < grown
+
+
+@pytest.mark.parametrize("kind", ["paper", "coupled"])
+def test_a_spike_of_50_counts_is_gated_out(kind):
+    est, s = _settled(kind)
+    twin, _ = _settled(kind)
+    s = model.step(P, s, 4.0, DT)
+    for f in (est, twin):
+        f.predict(4.0)
+    x_before, P_before, rejected = est.x, est.P, est.rejected
+    spike = ekf.quantise_angle(s.theta_rad, CFG.encoder.counts_per_rev) + 50 * COUNT_RAD
+    assert est.update(spike) is False
+    assert est.rejected == rejected + 1
+    assert est.nis > CFG.estimator.gate_chi2
+    assert est.innovation_rad == pytest.approx(spike - x_before[0])
+    assert np.array_equal(est.x, x_before) and np.array_equal(est.P, P_before)
+    twin.update(None)
+    for _ in range(200):  # afterwards it runs exactly as if the sample had been missing
+        s = model.step(P, s, 4.0, DT)
+        z = ekf.quantise_angle(s.theta_rad, CFG.encoder.counts_per_rev)
+        for f in (est, twin):
+            f.predict(4.0)
+            assert f.update(z)
+    assert np.array_equal(est.x, twin.x) and np.array_equal(est.P, twin.P)
+
+
+@pytest.mark.parametrize("kind", ["paper", "coupled"])
+def test_non_finite_angle_is_rejected(kind):
+    est, _ = _settled(kind, steps=10)
+    x_before = est.x
+    est.predict(4.0)
+    prior = est.x
+    assert est.update(math.nan) is False
+    assert np.array_equal(est.x, prior) and not np.array_equal(prior, x_before)
+
+
+# --- convergence from a wrong initial state (the paper's figure 10) ---------------------------
+
+@pytest.mark.parametrize("kind", ["paper", "coupled"])
+def test_wrong_initial_angle_and_velocity_converge_within_five_steps(kind):
+    cfg = CFG.replace(estimator={"x0_error_theta_rad": 0.05, "x0_error_omega_rad_s": 0.5})
+    truth = ekf.simulate_truth(cfg, lambda t: 7.0, 0.02, DT)
+    est = ekf.make_estimator(cfg, DT, kind)
+    assert est.x[0] - truth.x[0, 0] == pytest.approx(0.05)
+    out = ekf.run_estimator(est, truth.volts, truth.z_rad)
+    err = out[:, :2] - truth.x[:, :2]
+    assert est.rejected == 0
+    assert np.all(np.abs(err[5:, 0]) < COUNT_RAD), "angle within a count after five steps"
+    assert np.all(np.abs(err[5:, 1]) < 0.05), "velocity within 0.05 rad/s (from 0.5)"
+
+
+# --- the default run -------------------------------------------------------------------------
+
+def test_default_filter_tracks_the_default_run_without_gating(default_run):
+    assert CFG.estimator.kind == "coupled"
+    coupled = ekf.make_estimator(CFG, 1.0 / CFG.loop.rate_Hz)
+    paper = ekf.make_estimator(CFG, 1.0 / CFG.loop.rate_Hz, "paper")
+    rms = {}
+    for est in (coupled, paper):
+        out = ekf.run_estimator(est, default_run.volts, default_run.z_rad)
+        assert est.rejected == 0, f"{est.name} gated out a normal sample"
+        rms[est.name] = np.sqrt(np.mean((out[:, :4] - default_run.x) ** 2, axis=0))
+    raw = np.sqrt(np.mean((default_run.z_rad - default_run.x[:, 0]) ** 2))
+    assert rms["coupled"][0] < raw, "the filtered angle is no better than the raw encoder"
+    # velocity and stress: the coupled filter beats the paper's finite differences tenfold
+    assert np.all(rms["coupled"][1:3] * 10 < rms["paper"][1:3])
+    assert rms["coupled"][3] < 2.0
+
+
+# --- interface and helpers ---------------------------------------------------------------------
+
+def test_make_estimator_kind_and_initial_state():
+    cfg = CFG.replace(estimator={"kind": "paper", "x0_error_theta_rad": 0.01,
+                                 "x0_error_omega_rad_s": -0.2, "x0_error_sigma_MPa": 3.0,
+                                 "x0_error_temp_C": 4.0})
+    plant = _x_of(model.initial_state(P))
+    paper = ekf.make_estimator(cfg, DT)
+    assert paper.name == "paper" and paper.dt_s == DT
+    assert np.allclose(paper.x, plant + [0.01, -0.2, 3.0, 4.0], rtol=1e-12)
+    assert np.array_equal(paper.P, np.eye(4) * cfg.estimator.paper_p0)
+    coupled = ekf.make_estimator(cfg, DT, "coupled")
+    assert isinstance(coupled, ekf.CoupledEKF)
+    s = coupled.plant_state
+    assert coupled.x[[0, 1, 3]] == pytest.approx(plant[[0, 1, 3]] + [0.01, -0.2, 4.0])
+    # the coupled filter's initial state obeys the constitutive law with xi in [0, 1]
+    assert 0.0 <= s.xi <= 1.0
+    assert s.sigma_Pa == pytest.approx(model.solve_stress(P, s.theta_rad, s.temp_C, 0, s.xi,
+                                                          s.xi, s.xi, 0.0)[0], rel=1e-12)
+    for est in (paper, coupled):
+        assert math.isnan(est.innovation_rad) and math.isnan(est.nis) and est.rejected == 0
+        snap = est.snapshot()
+        assert len(snap) == len(ekf.SNAPSHOT_FIELDS)
+        assert all(type(v) is float for v in snap)
+        assert snap[:4] == tuple(est.x) and snap[4:8] == tuple(np.diag(est.P))
+    with pytest.raises(ValueError, match="unknown estimator kind"):
+        ekf.make_estimator(cfg, DT, "ukf")
+
+
+def test_x_and_P_are_copies():
+    est = ekf.make_estimator(CFG, DT)
+    est.x[0] = 99.0
+    est.P[0, 0] = -1.0
+    assert est.x[0] != 99.0 and est.P[0, 0] > 0
+
+
+@pytest.mark.parametrize("theta,temp,sigma_MPa", [(-0.785, 20.0, 98.1), (0.2, 85.0, 170.0),
+                                                  (0.5, 100.0, 160.0)])
+def test_xi_from_stress_inverts_the_constitutive_law(theta, temp, sigma_MPa):
+    xi, d_theta, d_temp, d_sigma = model.xi_from_stress(P, theta, temp, sigma_MPa * 1e6)
+    back, _ = model.solve_stress(P, theta, temp, 0, xi, xi, xi, 0.0)
+    assert back == pytest.approx(sigma_MPa * 1e6, rel=1e-12)
+    for i, (h, d) in enumerate(((1e-4, d_theta), (1e-2, d_temp), (1e3, d_sigma))):
+        args = [theta, temp, sigma_MPa * 1e6]
+        up, down = list(args), list(args)
+        up[i] += h
+        down[i] -= h
+        fd = (model.xi_from_stress(P, *up)[0] - model.xi_from_stress(P, *down)[0]) / (2 * h)
+        assert d == pytest.approx(fd, rel=1e-6)
+
+
+def test_arm_accel_partials_match_central_differences():
+    theta, omega, sigma = 0.3, -0.4, 150e6
+    d = model.arm_accel_partials(P, theta)
+    for i, h in enumerate((1e-6, 1e-6, 1e2)):
+        args = [theta, omega, sigma]
+        up, down = list(args), list(args)
+        up[i] += h
+        down[i] -= h
+        fd = (model.arm_accel(P, *up) - model.arm_accel(P, *down)) / (2 * h)
+        assert d[i] == pytest.approx(fd, rel=1e-7)
+
+
+def test_consistent_state_clamps_xi_onto_the_law():
+    s = model.initial_state(P)
+    for delta_MPa, bound in ((-5.0, 1.0), (-5000.0, 1.0), (5000.0, 0.0)):
+        c = ekf.consistent_state(P, s, s.theta_rad, 0.0, s.sigma_Pa + delta_MPa * 1e6, 20.0)
+        assert c.xi == bound
+        assert c.sigma_Pa == pytest.approx(model.solve_stress(P, c.theta_rad, c.temp_C, 0, bound,
+                                                              bound, bound, 0.0)[0], rel=1e-12)
+    inside = ekf.consistent_state(P, s, s.theta_rad, 0.0, s.sigma_Pa + 5e6, 20.0)
+    assert 0.0 < inside.xi < 1.0 and inside.sigma_Pa == s.sigma_Pa + 5e6
+    assert (inside.xi_M, inside.xi_A, inside.direction) == (s.xi_M, s.xi_A, s.direction)
+
+
+def test_coupled_projection_onto_a_bound_keeps_P_positive_definite_and_shrinks_it():
+    """Cold, fully martensitic wire read 0.25 count low: the stress cannot fall below the
+    bound xi = 1, so the corrections are projected back onto it. The estimate then has no
+    variance left across the bound, and the low reading is explained by a cooler wire (a
+    correction of the stress alone, clamped back, would heat it without limit)."""
+    est = ekf.make_estimator(CFG, DT)
+    s = model.initial_state(P)
+    projected = 0
+    for _ in range(3000):
+        s = model.step(P, s, 0.0, DT)
+        est.predict(0.0)
+        prior = est.P
+        est.update(s.theta_rad - 0.25 * COUNT_RAD)
+        x, Pk = est.x, est.P
+        xi, d_theta, d_temp, d_sigma = model.xi_from_stress(P, x[0], x[3], x[2] * 1e6)
+        assert 0.0 <= xi <= 1.0 + 1e-9
+        c = np.array([d_theta, 0.0, d_sigma * 1e6, d_temp])
+        if est.plant_state.xi == 1.0:
+            projected += 1
+            assert c @ Pk @ c < 10 * ekf.XI_BOUND_VAR
+        assert np.all(np.linalg.eigvalsh(Pk) > 0)
+        assert np.all(np.diag(Pk) <= np.diag(prior) * (1 + 1e-12))
+    assert projected > 1000
+    stiffness = -model.arm_accel_partials(P, s.theta_rad)[0] * P.I_e_kg_m2  # spring, gravity
+    wire = P.r_p_m * P.A_w_m2 * P.D_Pa * P.r_p_m / P.l0_m  # N m/rad of the wire at fixed xi
+    lift = P.r_p_m * P.A_w_m2 * P.Theta_T_Pa_per_C / (stiffness + wire)  # rad per degC
+    expected_temp = s.temp_C - 0.25 * COUNT_RAD / lift
+    assert est.x[3] == pytest.approx(expected_temp, abs=0.5)
