@@ -1,0 +1,173 @@
+"""Estimator step cost: predict + update per sample, against filterpy's ExtendedKalmanFilter.
+
+Each filter and its filterpy peer run the same model functions (the peers call the same
+transition functions, :func:`sma_hil.ekf.paper_transition` and
+:func:`sma_hil.ekf.coupled_transition`, and the coupled peer rebuilds its plant state the same
+way) on the same default run (switching-step, 1 kHz, encoder-quantised angle), in alternating
+batches so both see the same machine load. Prints the median microseconds per step, the ratio
+measured side by side, a per-step p99 of our filters against the 50 us budget (5% of a 1 ms
+cycle), and the steps per second of an offline replay (:func:`sma_hil.ekf.run_estimator`).
+
+Targets: paper >= 10x faster than its filterpy peer, coupled >= 3x, both well inside 50 us.
+
+    python tools/bench_estimators.py [--samples N] [--repeats R]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+from sma_hil import config, ekf, model, profiles
+
+H = np.array([[1.0, 0.0, 0.0, 0.0]])
+
+
+def _h_jacobian(x: np.ndarray) -> np.ndarray:
+    return H
+
+
+def _hx(x: np.ndarray) -> np.ndarray:
+    return x[:1]
+
+
+class PaperPeer(ExtendedKalmanFilter):
+    """The paper's filter written on filterpy: same f and A, filterpy's matrix algebra."""
+
+    def __init__(self, cfg: config.Config, dt_s: float) -> None:
+        super().__init__(dim_x=4, dim_z=1)
+        e = cfg.estimator
+        self.p = model.Params.from_config(cfg)
+        self.dt = dt_s
+        self.x = ekf.make_estimator(cfg, dt_s, "paper").x.reshape(4, 1)
+        self.P = np.eye(4) * e.paper_p0
+        self.Q = np.eye(4) * e.paper_q
+        self.R = np.array([[e.sigma_v_rad ** 2]])
+        self.older = (self.x[0, 0] - dt_s * self.x[1, 0], self.x[1, 0])
+
+    def predict_x(self, u: float = 0.0) -> None:
+        x = tuple(self.x[:, 0].tolist())
+        theta_older, omega_older = self.older
+        self.older = (x[0], x[1])
+        x1, A = ekf.paper_transition(self.p, self.dt, x, theta_older,
+                                     (x[1] - omega_older) / self.dt, u)
+        self.F = np.array(A)
+        self.x = np.array(x1).reshape(4, 1)
+
+    def step(self, volts: float, z: float) -> None:
+        self.predict(u=volts)
+        self.update(z, _h_jacobian, _hx)
+
+
+class CoupledPeer(ExtendedKalmanFilter):
+    """The coupled filter written on filterpy: same model step, Jacobian and state rebuild."""
+
+    def __init__(self, cfg: config.Config, dt_s: float) -> None:
+        super().__init__(dim_x=4, dim_z=1)
+        e = cfg.estimator
+        ours = ekf.make_estimator(cfg, dt_s, "coupled")
+        assert isinstance(ours, ekf.CoupledEKF)
+        self.p = model.Params.from_config(cfg)
+        self.dt = dt_s
+        self.s = ours.plant_state
+        self.x = ours.x.reshape(4, 1)
+        self.P = ours.P
+        self.Q = np.diag([e.q_theta_rad2_per_s, e.q_omega_rad2_per_s3, e.q_sigma_MPa2_per_s,
+                          e.q_temp_C2_per_s]) * dt_s
+        self.R = np.array([[e.sigma_v_rad ** 2]])
+
+    def predict_x(self, u: float = 0.0) -> None:
+        self.s, F = ekf.coupled_transition(self.p, self.dt, self.s, u)
+        self.F = np.array(F)
+        s = self.s
+        self.x = np.array([[s.theta_rad], [s.omega_rad_s], [s.sigma_Pa * 1e-6], [s.temp_C]])
+
+    def step(self, volts: float, z: float) -> None:
+        self.predict(u=volts)
+        self.update(z, _h_jacobian, _hx)
+        theta, omega, sigma_MPa, temp = self.x[:, 0].tolist()
+        self.s = ekf.consistent_state(self.p, self.s, theta, omega, sigma_MPa * 1e6, temp)
+
+
+def _time_ours(est: ekf.Estimator, volts: list[float], z: list[float]) -> float:
+    predict, update = est.predict, est.update
+    t0 = time.perf_counter()
+    for v, zk in zip(volts, z, strict=True):
+        predict(v)
+        update(zk)
+    return (time.perf_counter() - t0) / len(z) * 1e6
+
+
+def _time_peer(peer: PaperPeer | CoupledPeer, volts: list[float], z: list[float]) -> float:
+    step = peer.step
+    t0 = time.perf_counter()
+    for v, zk in zip(volts, z, strict=True):
+        step(v, zk)
+    return (time.perf_counter() - t0) / len(z) * 1e6
+
+
+def _p99_per_step(est: ekf.Estimator, volts: list[float], z: list[float]) -> float:
+    clock = time.perf_counter_ns
+    times = []
+    for v, zk in zip(volts, z, strict=True):
+        t0 = clock()
+        est.predict(v)
+        est.update(zk)
+        times.append(clock() - t0)
+    return float(np.percentile(times, 99)) / 1e3
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--samples", type=int, default=3000, help="samples per timed batch")
+    ap.add_argument("--repeats", type=int, default=7, help="alternating batches per filter")
+    args = ap.parse_args()
+    cfg = config.Config()
+    dt = 1.0 / cfg.loop.rate_Hz
+    truth = ekf.simulate_truth(cfg, profiles.voltage_profile(cfg.loop.profile),
+                               cfg.loop.duration_s, dt)
+    volts_all, z_all = truth.volts.tolist(), truth.z_rad.tolist()
+    n = len(z_all) - 1
+    print(f"default run: {cfg.loop.profile}, {cfg.loop.duration_s:g} s at "
+          f"{cfg.loop.rate_Hz:g} Hz, quantised angle; {args.repeats} alternating batches of "
+          f"{args.samples} steps per filter")
+    peers = {"paper": PaperPeer, "coupled": CoupledPeer}
+    targets = {"paper": 10.0, "coupled": 3.0}
+    for kind in ("paper", "coupled"):
+        ours_t, peer_t = [], []
+        for r in range(args.repeats):
+            start = (r * args.samples) % max(1, n - args.samples)
+            volts = volts_all[start:start + args.samples]
+            z = z_all[start + 1:start + 1 + args.samples]
+            est = ekf.make_estimator(cfg, dt, kind)
+            peer = peers[kind](cfg, dt)
+            ours_t.append(_time_ours(est, volts, z))
+            peer_t.append(_time_peer(peer, volts, z))
+        ours_med, peer_med = statistics.median(ours_t), statistics.median(peer_t)
+        p99 = _p99_per_step(ekf.make_estimator(cfg, dt, kind), volts_all[:n], z_all[1:])
+        print(f"{kind:8s} ours {ours_med:6.2f} us/step  filterpy {peer_med:6.2f} us/step  "
+              f"ratio {peer_med / ours_med:5.1f}x (target >= {targets[kind]:g}x)  "
+              f"p99 {p99:5.1f} us (budget 50 us)")
+    p = model.Params.from_config(cfg)
+    s = model.initial_state(p)
+    t0 = time.perf_counter()
+    for v in volts_all[:args.samples]:
+        s, _ = model.step_with_jacobian(p, s, v, dt)
+    swj = (time.perf_counter() - t0) / args.samples * 1e6
+    print(f"  of which model.step_with_jacobian: {swj:.2f} us/step "
+          f"({model.substeps_for(p, dt)} substeps), shared by the coupled filter and its peer")
+    for kind in ("paper", "coupled"):
+        est = ekf.make_estimator(cfg, dt, kind)
+        t0 = time.perf_counter()
+        ekf.run_estimator(est, truth.volts, truth.z_rad)
+        rate = len(z_all) / (time.perf_counter() - t0)
+        print(f"offline replay ({kind}, ekf.run_estimator with snapshots): {rate:,.0f} steps/s "
+              f"({rate * dt:,.0f}x real time)")
+
+
+if __name__ == "__main__":
+    main()
