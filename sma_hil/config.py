@@ -102,11 +102,14 @@ class Estimator:
 
     ``kind`` is ``coupled`` (full-model EKF) or ``paper`` (the 2004 paper's EKF). The
     measurement noise ``sigma_v_rad`` defaults to the encoder's quantisation noise
-    (one count / sqrt(12)); ``gate_chi2`` is the NIS threshold (1 degree of freedom) above
-    which a sample is rejected. The paper's filter uses P0 = ``paper_p0`` I and, per sample,
-    Q = ``paper_q`` I. The coupled filter uses the diagonal P0 ``p0_*`` and process noise
-    spectral densities ``q_*`` (per second): its Q per sample is q dt. ``x0_error_*`` offsets the
-    filter's initial state from the plant's.
+    (one count / sqrt(12)). ``gate_chi2`` is the NIS threshold (1 degree of freedom) above
+    which a sample is rejected: 25 (5 sigma), since quantisation alone gives innovations of up
+    to about one count (NIS 12) while a glitch of two counts is at 48. The paper's filter uses
+    P0 = ``paper_p0`` I and, per sample, Q = ``paper_q`` I. The coupled filter uses the
+    diagonal P0 ``p0_*`` and process noise spectral densities ``q_*`` (per second; Q per
+    sample is q dt, so the tuning holds at any loop rate); its temperature density is large
+    enough to follow a convection coefficient 20% off. ``x0_error_*`` offsets the filter's
+    initial state from the plant's.
     """
 
     kind: str = "coupled"
