@@ -12,13 +12,16 @@ voltage and the measured arm angle z = theta + v (H = [1, 0, 0, 0], R = sigma_v^
 
 Per sample the caller runs ``predict(volts)`` with the voltage applied over the last sample,
 then ``update(theta_rad)`` with the new angle, or ``update(None)`` when there is none (a
-predict-only step). A sample whose normalised innovation squared exceeds the gate leaves x and
-P unchanged and counts in ``rejected``. The covariance update is the cancellation-free form for
-H = e0 (the measured row scaled by R/S, the rest the Schur complement), computed on one
-triangle, so P stays exactly symmetric and positive definite.
+predict-only step). A sample whose normalised innovation squared exceeds the gate (or that is
+not finite) leaves x and P unchanged and counts in ``rejected``. The covariance update is the
+cancellation-free form for H = e0 (the measured row scaled by R/S, the rest the Schur
+complement), computed on one triangle, so P stays exactly symmetric and positive definite.
+Where a correction would take the coupled filter's xi beyond 0 or 1, its x and P are projected
+onto the bound.
 
 The hot path is plain float arithmetic on tuples, several times faster than numpy for a 4x4
 filter; :attr:`Estimator.x` and :attr:`Estimator.P` build numpy arrays only when read.
+:func:`simulate_truth` and :func:`run_estimator` serve offline studies, tests and tools.
 """
 
 from __future__ import annotations
@@ -313,7 +316,7 @@ class CoupledEKF(Estimator):
                    p33 - v3 * v3 / denom)
 
 
-def initial_state(cfg: Config) -> PlantState:
+def filter_initial_state(cfg: Config) -> PlantState:
     """The filter's initial plant state: the plant's, offset by ``cfg.estimator.x0_error_*``."""
     p, e = Params.from_config(cfg), cfg.estimator
     s = model.initial_state(p)
@@ -331,7 +334,7 @@ def make_estimator(cfg: Config, dt_s: float, kind: str | None = None) -> Estimat
     e = cfg.estimator
     kind = e.kind if kind is None else kind
     p = Params.from_config(cfg)
-    s = initial_state(cfg)
+    s = filter_initial_state(cfg)
     if kind == "paper":
         return PaperEKF(p, dt_s, (s.theta_rad, s.omega_rad_s, s.sigma_Pa / PA_PER_MPA,
                                   s.temp_C), e.paper_p0, e.paper_q, e.sigma_v_rad, e.gate_chi2)
