@@ -12,13 +12,16 @@ voltage and the measured arm angle z = theta + v (H = [1, 0, 0, 0], R = sigma_v^
 
 Per sample the caller runs ``predict(volts)`` with the voltage applied over the last sample,
 then ``update(theta_rad)`` with the new angle, or ``update(None)`` when there is none (a
-predict-only step). A sample whose normalised innovation squared exceeds the gate leaves x and
-P unchanged and counts in ``rejected``. The covariance update is the cancellation-free form for
-H = e0 (the measured row scaled by R/S, the rest the Schur complement), computed on one
-triangle, so P stays exactly symmetric and positive definite.
+predict-only step). A sample whose normalised innovation squared exceeds the gate (or that is
+not finite) leaves x and P unchanged and counts in ``rejected``. The covariance update is the
+cancellation-free form for H = e0 (the measured row scaled by R/S, the rest the Schur
+complement), computed on one triangle, so P stays exactly symmetric and positive definite.
+Where a correction would take the coupled filter's xi beyond 0 or 1, its x and P are projected
+onto the bound.
 
 The hot path is plain float arithmetic on tuples, several times faster than numpy for a 4x4
 filter; :attr:`Estimator.x` and :attr:`Estimator.P` build numpy arrays only when read.
+:func:`simulate_truth` and :func:`run_estimator` serve offline studies, tests and tools.
 """
 
 from __future__ import annotations
@@ -150,7 +153,9 @@ class PaperEKF(Estimator):
     """The paper's EKF (spec section 4): P0 = p0 I, Q = q I per sample, R = sigma_v^2.
 
     It remembers the estimate before the last (angle and velocity) for its velocity and
-    acceleration differences; before the first step that is the initial state.
+    acceleration differences. The paper leaves that estimate undefined at the first step; there
+    it is the current estimate moved back one sample at its own velocity (x1 - dt x2, x2), so
+    the first step predicts the estimate's own velocity and zero acceleration.
     """
 
     name = "paper"
@@ -160,11 +165,13 @@ class PaperEKF(Estimator):
         super().__init__(dt_s, x0, (p0, p0, p0, p0), sigma_v_rad, gate_chi2)
         self._p = p
         self._q = float(q)
-        self._older = (self._x[0], self._x[1])
+        self._older: tuple[float, float] | None = None
 
     def predict(self, volts: float) -> None:
         dt = self.dt_s
         x = self._x
+        if self._older is None:
+            self._older = (x[0] - dt * x[1], x[1])
         theta_older, omega_older = self._older
         self._older = (x[0], x[1])
         self._x, A = paper_transition(self._p, dt, x, theta_older, (x[1] - omega_older) / dt,
@@ -309,7 +316,7 @@ class CoupledEKF(Estimator):
                    p33 - v3 * v3 / denom)
 
 
-def initial_state(cfg: Config) -> PlantState:
+def filter_initial_state(cfg: Config) -> PlantState:
     """The filter's initial plant state: the plant's, offset by ``cfg.estimator.x0_error_*``."""
     p, e = Params.from_config(cfg), cfg.estimator
     s = model.initial_state(p)
@@ -327,7 +334,7 @@ def make_estimator(cfg: Config, dt_s: float, kind: str | None = None) -> Estimat
     e = cfg.estimator
     kind = e.kind if kind is None else kind
     p = Params.from_config(cfg)
-    s = initial_state(cfg)
+    s = filter_initial_state(cfg)
     if kind == "paper":
         return PaperEKF(p, dt_s, (s.theta_rad, s.omega_rad_s, s.sigma_Pa / PA_PER_MPA,
                                   s.temp_C), e.paper_p0, e.paper_q, e.sigma_v_rad, e.gate_chi2)
@@ -371,30 +378,33 @@ def simulate_truth(cfg: Config, voltage: Callable[[float], float], duration_s: f
     p = Params.from_config(cfg)
     n = int(round(duration_s / dt_s)) + 1
     s = model.initial_state(p) if start is None else start
-    counts = cfg.encoder.counts_per_rev
     t = np.arange(n) * dt_s
-    volts = np.array([voltage(float(tk)) for tk in t])
-    x = np.empty((n, 4))
-    xi = np.empty(n)
+    volts = [voltage(tk) for tk in t.tolist()]
+    noise = None
     if q_per_s is not None:
-        assert rng is not None
-        w = rng.standard_normal((n, 4)) * np.sqrt(np.asarray(q_per_s) * dt_s)
-        w[:, 2] *= PA_PER_MPA
+        if rng is None:
+            raise ValueError("simulate_truth: process noise needs rng")
+        scale = np.sqrt(np.asarray(q_per_s) * dt_s) * (1.0, 1.0, PA_PER_MPA, 1.0)
+        noise = (rng.standard_normal((n, 4)) * scale).tolist()
+    rows = []
     for k in range(n):
-        x[k] = (s.theta_rad, s.omega_rad_s, s.sigma_Pa / PA_PER_MPA, s.temp_C)
-        xi[k] = s.xi
-        s = model.step(p, s, float(volts[k]), dt_s)
-        if q_per_s is not None:
-            wk = w[k]
-            s = consistent_state(p, s, s.theta_rad + wk[0], s.omega_rad_s + wk[1],
-                                 s.sigma_Pa + wk[2], s.temp_C + wk[3])
+        rows.append((s.theta_rad, s.omega_rad_s, s.sigma_Pa / PA_PER_MPA, s.temp_C, s.xi))
+        s = model.step(p, s, volts[k], dt_s)
+        if noise is not None:
+            w = noise[k]
+            s = consistent_state(p, s, s.theta_rad + w[0], s.omega_rad_s + w[1],
+                                 s.sigma_Pa + w[2], s.temp_C + w[3])
+    table = np.array(rows)
+    x = table[:, :4]
     z = x[:, 0].copy()
     if quantise:
-        z = np.array([quantise_angle(v, counts) for v in z])
+        counts = cfg.encoder.counts_per_rev
+        z = np.array([quantise_angle(v, counts) for v in z.tolist()])
     if sigma_v_rad > 0:
-        assert rng is not None
+        if rng is None:
+            raise ValueError("simulate_truth: measurement noise needs rng")
         z = z + rng.normal(0.0, sigma_v_rad, n)
-    return Truth(t, volts, x, xi, z)
+    return Truth(t, np.array(volts), x, table[:, 4].copy(), z)
 
 
 def run_estimator(est: Estimator, volts: np.ndarray, z_rad: np.ndarray) -> np.ndarray:
