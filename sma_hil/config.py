@@ -122,7 +122,7 @@ class Estimator:
     p0_sigma_MPa2: float = 25.0
     p0_temp_C2: float = 100.0
     q_theta_rad2_per_s: float = 1e-9
-    q_omega_rad2_per_s3: float = 1e-3
+    q_omega_rad2_per_s3: float = 0.1
     q_sigma_MPa2_per_s: float = 0.1
     q_temp_C2_per_s: float = 10.0
     x0_error_theta_rad: float = 0.0

@@ -203,7 +203,7 @@ def consistent_state(p: Params, memory: PlantState, theta_rad: float, omega_rad_
         xi = 1.0 if xi > 1.0 else 0.0
         sigma_Pa = model.solve_stress(p, theta_rad, temp_C, 0, xi, xi, xi, sigma_Pa)[0]
     return PlantState(theta_rad, omega_rad_s, sigma_Pa, temp_C, xi, memory.xi_M, memory.xi_A,
-                      memory.direction)
+                      memory.direction, memory.temp_turn_C)
 
 
 def coupled_transition(p: Params, dt_s: float, s: PlantState,

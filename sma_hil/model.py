@@ -26,8 +26,11 @@ import numpy as np
 
 from .config import AUTO, Config
 
-#: |dT/dt| below this (degC/s) counts as no temperature change: xi keeps its value.
-TDOT_DEADBAND_C_PER_S = 1e-6
+#: A reversal of the transformation direction is taken only once the temperature has moved
+#: this far (degC) back from its extreme on the current branch. Without it, a temperature that
+#: dithers (a controller holding a position) would rescale the memory at every wiggle and
+#: ratchet xi along; the spec's sign-of-dT/dt rule is the limit of a zero hysteresis.
+REVERSAL_HYSTERESIS_C = 0.05
 _STRESS_TOL_PA = 1e-6
 _MAX_ITER = 100
 
@@ -106,7 +109,9 @@ class Params:
 
 
 class PlantState(NamedTuple):
-    """The plant's state. ``direction`` is the sign of the last nonzero dT/dt (0 before any)."""
+    """The plant's state. ``direction`` is the current transformation branch: +1 heating
+    (reverse), -1 cooling (forward), 0 before the temperature first moved;
+    ``temp_turn_C`` is the temperature's extreme on that branch (degC)."""
 
     theta_rad: float
     omega_rad_s: float
@@ -116,12 +121,13 @@ class PlantState(NamedTuple):
     xi_M: float
     xi_A: float
     direction: int
+    temp_turn_C: float
 
 
 def initial_state(p: Params) -> PlantState:
     """The rig at rest in its initial state (spec section 3)."""
     return PlantState(p.theta0_rad, p.omega0_rad_s, p.sigma0_Pa, p.temp0_C, p.xi0, p.xi0,
-                      p.xi0, 0)
+                      p.xi0, 0, p.temp0_C)
 
 
 def strain(p: Params, theta_rad: float) -> float:
@@ -279,18 +285,23 @@ def substep(p: Params, s: PlantState, power_W_per_m: float, h_s: float) -> Plant
     temp1 = temp + h_s * tdot
     omega1 = s.omega_rad_s + h_s * arm_accel(p, s.theta_rad, s.omega_rad_s, s.sigma_Pa)
     theta1 = s.theta_rad + h_s * omega1
-    if tdot > TDOT_DEADBAND_C_PER_S:
-        branch = 1
-    elif tdot < -TDOT_DEADBAND_C_PER_S:
+    direction, turn = s.direction, s.temp_turn_C
+    if direction >= 0 and temp1 < turn - REVERSAL_HYSTERESIS_C:
         branch = -1
+    elif direction <= 0 and temp1 > turn + REVERSAL_HYSTERESIS_C:
+        branch = 1
     else:
-        branch = 0
-    xi_M, xi_A, direction = s.xi_M, s.xi_A, s.direction
-    if branch != 0 and branch != direction:
+        branch = direction
+    xi_M, xi_A = s.xi_M, s.xi_A
+    if branch != direction:
         xi_M, xi_A = rescale_memory(p, temp, s.sigma_Pa, s.xi, branch, xi_M, xi_A)
-        direction = branch
+        turn = temp1
+    elif branch > 0:
+        turn = max(turn, temp1)
+    elif branch < 0:
+        turn = min(turn, temp1)
     sigma1, xi1 = solve_stress(p, theta1, temp1, branch, s.xi, xi_M, xi_A, s.sigma_Pa)
-    return PlantState(theta1, omega1, sigma1, temp1, xi1, xi_M, xi_A, direction)
+    return PlantState(theta1, omega1, sigma1, temp1, xi1, xi_M, xi_A, branch, turn)
 
 
 def substeps_for(p: Params, dt_s: float) -> int:
@@ -329,8 +340,7 @@ def _substep_jacobian(p: Params, s: PlantState, s1: PlantState, power_W_per_m: f
     row_w = [dw_dth, dw_dw, dw_ds, 0.0]
     row_th = [1.0 + h_s * dw_dth, h_s * dw_dw, h_s * dw_ds, 0.0]
     row_T = [0.0, 0.0, 0.0, dT1_dT]
-    tdot = temp_rate(p, temp, power_W_per_m)
-    branch = 1 if tdot > TDOT_DEADBAND_C_PER_S else -1 if tdot < -TDOT_DEADBAND_C_PER_S else 0
+    branch = s1.direction
     xi1, dxi_ds, dxi_dT = xi_of(p, s1.temp_C, s1.sigma_Pa, branch, s.xi, s1.xi_M, s1.xi_A)
     if branch != 0 and xi1 != s.xi:
         denom = 1.0 + stiff * dxi_ds

@@ -194,7 +194,8 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
                         attachments={protocol.DBC_NAME:
                                      (protocol.proto_dir() / protocol.DBC_NAME).read_bytes()},
                         queue_size=cfg.log.queue_size, chunk_size_bytes=cfg.log.chunk_size_bytes,
-                        flush_interval_s=cfg.log.flush_interval_s, can_frames=cfg.log.can_frames)
+                        flush_interval_s=cfg.log.flush_interval_s, can_frames=cfg.log.can_frames,
+                        blocking=lockstep)
     emulator: Emulator | None = None
     emulator_error: list[str] = []
     emu_stop = threading.Event()

@@ -76,7 +76,7 @@ def _held_state() -> model.PlantState:
     """
     theta, temp, xi = -0.12, 66.0, 0.5
     sigma, _ = model.solve_stress(P, theta, temp, 0, xi, 0.9, 0.2, 0.0)
-    return model.PlantState(theta, 0.1, sigma, temp, xi, 0.9, 0.2, -1)
+    return model.PlantState(theta, 0.1, sigma, temp, xi, 0.9, 0.2, -1, temp)
 
 
 @pytest.mark.parametrize("case,volts", [("heating band", 9.0), ("cooling band", 0.0),

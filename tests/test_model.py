@@ -98,11 +98,57 @@ def _partial_cycle() -> np.ndarray:
 
 
 def test_hysteresis_monotone_branches():
-    rows = _partial_cycle()
-    temp, xi = col(rows, "temp_C"), col(rows, "xi")
-    dT, dxi = np.diff(temp), np.diff(xi)
-    assert np.all(dxi[dT > 0] <= 1e-12), "heating raised xi"
-    assert np.all(dxi[dT < 0] >= -1e-12), "cooling lowered xi"
+    """Substep by substep: on the heating branch xi never rises, on the cooling branch it never
+    falls; a branch turns only once the temperature is REVERSAL_HYSTERESIS_C past its extreme."""
+    h = CFG.plant.max_substep_s
+    s = model.initial_state(P)
+    branches = set()
+    for k in range(int(70 / h)):
+        t = k * h
+        power = model.joule_power(P, 7.0 if t < 13.0 or 18.0 <= t < 30.0 else 0.0)
+        s1 = model.substep(P, s, power, h)
+        if s1.direction > 0:
+            assert s1.xi <= s.xi + 1e-12, f"heating raised xi at {t:.4f} s"
+        elif s1.direction < 0:
+            assert s1.xi >= s.xi - 1e-12, f"cooling lowered xi at {t:.4f} s"
+        if s1.direction != s.direction and s.direction != 0:
+            assert abs(s1.temp_C - s.temp_turn_C) >= model.REVERSAL_HYSTERESIS_C
+        branches.add(s1.direction)
+        s = s1
+    assert {1, -1} <= branches
+
+
+def _equilibrium_volts(temp_C: float) -> float:
+    """The voltage whose heat balance holds the wire at ``temp_C`` (spec eqs. 6-7)."""
+    h = CFG.heat
+    loss = (h.h0_W_per_m2_C + h.h2_W_per_m2_C3 * temp_C**2) * h.A_c_m2_per_m * (temp_C - h.T_inf_C)
+    return math.sqrt(loss * CFG.wire.R_ohm_per_m) * CFG.wire.l0_m
+
+
+def _xi_drift_under_dither() -> float:
+    s = model.initial_state(P)
+    for _ in range(int(13 / DT)):
+        s = model.step(P, s, 7.0, DT)
+    hold = _equilibrium_volts(s.temp_C)
+    for _ in range(int(5 / DT)):  # settle at the holding voltage
+        s = model.step(P, s, hold, DT)
+    assert 0.2 < s.xi < 0.9
+    xi0, temps = s.xi, []
+    for k in range(int(5 / DT)):
+        s = model.step(P, s, hold + (0.05 if (k // 10) % 2 else -0.05), DT)
+        temps.append(s.temp_C)
+    assert np.count_nonzero(np.diff(np.sign(np.diff(temps))) != 0) > 200, "no dither"
+    return abs(s.xi - xi0)
+
+
+def test_dithering_temperature_does_not_ratchet_xi(monkeypatch):
+    """A controller holding a position makes the temperature dither about a fixed value: the
+    transformation must not creep along with every wiggle. With no reversal hysteresis (the
+    spec's bare sign-of-dT/dt rule) each wiggle rescales the memory and xi ratchets."""
+    held = _xi_drift_under_dither()
+    assert held < 5e-4
+    monkeypatch.setattr(model, "REVERSAL_HYSTERESIS_C", 0.0)
+    assert _xi_drift_under_dither() > 5 * held
 
 
 def test_hysteresis_no_jump_at_reversals():
@@ -222,7 +268,7 @@ def _held(direction: int) -> model.PlantState:
     """A state with xi strictly between its branch curves (no transformation this step)."""
     theta, temp, xi = -0.12, 66.0, 0.5  # about 130 MPa, between M_s and A_s
     sigma, _ = model.solve_stress(P, theta, temp, 0, xi, 0.9, 0.2, 0.0)
-    return model.PlantState(theta, 0.1, sigma, temp, xi, 0.9, 0.2, direction)
+    return model.PlantState(theta, 0.1, sigma, temp, xi, 0.9, 0.2, direction, temp)
 
 
 @pytest.mark.parametrize("case,volts", [
