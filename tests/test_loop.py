@@ -17,14 +17,13 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
 from logs import event_kinds, metadata, read_topics
+
 from sma_hil import config, ekf, protocol, session
 from sma_hil.buses import virtual_channel
 from sma_hil.control import Controller
 from sma_hil.emulator import Emulator
 from sma_hil.loop import Loop
-from sma_hil.recorder import Recorder
 from sma_hil.safety import Supervisor
 
 CFG = config.Config()
