@@ -94,6 +94,12 @@ def _write_mcap(path: Path, cfg: config.Config, rows, spec: str) -> None:
         raise InputError(f"cannot write {path}: {rec.stats.error}")
 
 
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from . import replay
+
+    return replay.main(args.file, args.estimator, args.out)
+
+
 def _cmd_review(args: argparse.Namespace) -> int:
     import json
 
@@ -207,6 +213,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--plot", metavar="FILE.png", help="also draw the review figure")
     p.set_defaults(func=_cmd_review)
+
+    p = sub.add_parser("replay", help="re-run an estimator offline over a run's log")
+    p.add_argument("file", metavar="FILE.mcap", help="the log")
+    p.add_argument("--estimator", choices=("paper", "coupled"),
+                   help="the estimator to replay (default: the run's)")
+    p.add_argument("--out", metavar="FILE.mcap", help="write a log with the replayed estimates")
+    p.set_defaults(func=_cmd_replay)
     return parser
 
 

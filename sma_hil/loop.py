@@ -104,6 +104,7 @@ class Loop:
         self._last_rx = 0.0
         self._first_cmd_wall: float | None = None
         self._truth_a_pending: tuple[int, float, float] | None = None
+        self._last_truth_seq = -1
         self._rig_faults = ""
         self._stopping = False
         self._t0_ns = time.time_ns()
@@ -232,8 +233,9 @@ class Loop:
         pending = self._truth_a_pending
         if pending is None or pending[0] != seq8:
             return
-        ref = self.last_seq + 1
+        ref = max(self.last_seq, self._last_truth_seq) + 1
         seq = ref - ((ref - seq8) & 0xFF)
+        self._last_truth_seq = seq
         theta = pending[1]
         self.stats.truth += 1
         self.rec.truth(self.log_time_ns(seq), seq, theta, pending[2], float(values["sigma_MPa"]),
