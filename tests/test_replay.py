@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from logs import read_topics
+
 from sma_hil import config, review, session
 from sma_hil.replay import replay
 
