@@ -108,7 +108,9 @@ class Loop:
         self._rig_faults = ""
         self._stopping = False
         self._t0_ns = time.time_ns()
-        self.sent_volts: list[float] | None = None
+        #: Set to a list to collect (rx, decoded, estimated, controlled, sent, recorded)
+        #: perf_counter times per cycle (benchmarks).
+        self.stage_log: list[tuple[float, ...]] | None = None
         self._pump = pump
 
     # ---- helpers off the cycle ------------------------------------------------------------
@@ -142,22 +144,25 @@ class Loop:
                                     counter=self._control_tx)
         self._send(self._control, data, max(self.last_seq, 0))
 
-    def send_command(self, seq: int, volts: float) -> None:
-        """Send PWM_CMD answering ``seq`` at ``volts`` (already clamped); disabled once tripped
-        or stopping."""
+    def _command_frame(self, seq: int, volts: float) -> bytes:
+        """The PWM_CMD payload answering ``seq`` at ``volts`` (already clamped), disabled once
+        tripped or stopping; it becomes the voltage in force for the next prediction."""
         duty = model.volts_to_duty(self.p, volts)
         enable = 1 if self.safety.tripped is None and not self._stopping else 0
         self._tx_counter = (self._tx_counter + 1) & 0xF
-        data = self._cmd.encode({"duty": duty, "enable": enable, "answers_seq": seq & 0xFFFF},
-                                counter=self._tx_counter)
-        self._send(self._cmd, data, seq)
         self.volts, self.duty = volts, duty
-        self.rec.command(self.log_time_ns(seq), seq, duty, volts)
-        if self.sent_volts is not None:
-            self.sent_volts.append(volts)
+        return self._cmd.encode({"duty": duty, "enable": enable, "answers_seq": seq},
+                                counter=self._tx_counter)
+
+    def send_command(self, seq: int, volts: float) -> None:
+        """Send and log PWM_CMD answering ``seq`` at ``volts`` (off the cycle: the final 0 V)."""
+        data = self._command_frame(seq, volts)
+        self._send(self._cmd, data, seq)
+        self.rec.command(self.log_time_ns(seq), seq, self.duty, volts)
 
     # ---- the cycle --------------------------------------------------------------------------
-    def _on_encoder(self, values: dict, counter: int, data: bytes, t_rx: float) -> None:
+    def _on_encoder(self, values: dict, counter: int, data: bytes, t_rx: float,
+                    t_decoded: float) -> None:
         if self.last_seq < 0 and values["rig_time_us"] > START_WINDOW_S * 1e6:
             self._reject("before_start", self._enc.frame_id, data)
             return
@@ -165,64 +170,76 @@ class Loop:
         if verdict in ("repeated", "stale"):
             self._reject(f"counter_{verdict}", self._enc.frame_id, data)
             return
-        rig_us = self._rig_clock.unwrap(int(values["rig_time_us"]))
+        rig_us = self._rig_clock.unwrap(values["rig_time_us"])
         seq = protocol.sample_index(rig_us, self._period_us)
-        if seq <= self.last_seq:
+        last = self.last_seq
+        if seq <= last:
             self._reject("stale_seq", self._enc.frame_id, data)
             return
-        est, rec = self.est, self.rec
-        now_ns = self.log_time_ns(seq)
-        counts = int(values["counts"])
+        est, clock = self.est, time.perf_counter
+        counts = values["counts"]
         theta = counts * self.rad_per_count
-        rec.encoder(now_ns, seq, counts, theta, rig_us)
-        gap = seq - self.last_seq - 1
-        if gap:
-            self.stats.missing_samples += gap
-            self._event("warning", "sample_missing",
-                        f"{gap} sample(s) missing before {seq}: predict-only", seq)
-        steps = seq - max(self.last_seq, 0)
+        steps = seq - max(last, 0)
         for _ in range(steps - 1):
             est.predict(self.volts)
             est.update(None)
         if steps > 0:
             est.predict(self.volts)
         accepted = est.update(theta)
-        if not accepted:
-            self.stats.gated += 1
-            self._event("warning", "sample_gated",
-                        f"sample {seq}: innovation {est.innovation_rad:.3g} rad, NIS "
-                        f"{est.nis:.3g} above the gate", seq)
         self.last_seq = seq
-        x = est.x
+        snap = est.snapshot()
+        t_est = clock()
         safety = self.safety
-        if safety.check_estimate(float(x[3]), accepted, True):
-            self._event("error", "trip", f"{safety.tripped}: {safety.detail}", seq)
-        if values["fault"] and self._first_cmd_wall is not None and \
-                t_rx - self._first_cmd_wall > FAULT_GRACE_S:
-            if safety.trip("rig_fault", f"the rig reports a fault {self._rig_faults}".strip()):
-                self._event("error", "trip", f"rig_fault: {safety.detail}", seq)
+        tripped = safety.check_estimate(snap[3], accepted, True)
+        rig_fault = values["fault"] and self._first_cmd_wall is not None and \
+            t_rx - self._first_cmd_wall > FAULT_GRACE_S
+        if rig_fault:
+            tripped = safety.trip("rig_fault",
+                                  f"the rig reports a fault {self._rig_faults}".strip()) or tripped
         t_s = seq * self.dt_s
-        volts = safety.clamp(self.controller.output(t_s, float(x[0]), float(x[1])))
-        self.send_command(seq, volts)
-        t_tx = time.perf_counter()
+        volts = safety.clamp(self.controller.output(t_s, snap[0], snap[1]))
+        t_ctl = clock()
+        data_tx = self._command_frame(seq, volts)
+        self.bus.send(Frame(arbitration_id=self._cmd.frame_id, data=data_tx,
+                            is_extended_id=False))
+        t_tx = clock()
+        # Everything below is bookkeeping: the command is already on the bus.
+        st, rec = self.stats, self.rec
+        st.frames_tx += 1
+        st.cycles += 1
+        now_ns = self.log_time_ns(seq)
         if self._first_cmd_wall is None:
             self._first_cmd_wall = t_tx
-        rec.ekf(now_ns, seq, est.snapshot())
-        st = self.stats
-        st.cycles += 1
-        latency_us = (t_tx - t_rx) * 1e6
-        period_us = (t_rx - self._last_rx) * 1e6 if st.cycles > 1 else math.nan
-        self._last_rx = t_rx
         miss = False
         if not self.lockstep:
             self._offset_s = min(self._offset_s + _DRIFT_PPM * self.dt_s, t_rx - t_s)
             miss = t_tx > self._offset_s + t_s + self.dt_s
             if miss:
                 st.deadline_misses += 1
-        rec.timing(now_ns, st.cycles, latency_us, period_us, miss)
+        rec.encoder(now_ns, seq, counts, theta, rig_us)
+        rec.command(now_ns, seq, self.duty, volts)
+        rec.frame(now_ns, self._cmd.frame_id, data_tx, "tx")
+        rec.ekf(now_ns, seq, snap)
+        period_us = (t_rx - self._last_rx) * 1e6 if st.cycles > 1 else math.nan
+        rec.timing(now_ns, st.cycles, (t_tx - t_rx) * 1e6, period_us, miss)
+        self._last_rx = t_rx
+        if seq - last > 1:
+            gap = seq - last - 1
+            st.missing_samples += gap
+            self._event("warning", "sample_missing",
+                        f"{gap} sample(s) missing before {seq}: predict-only", seq)
+        if not accepted:
+            st.gated += 1
+            self._event("warning", "sample_gated",
+                        f"sample {seq}: innovation {est.innovation_rad:.3g} rad, NIS "
+                        f"{est.nis:.3g} above the gate", seq)
+        if tripped:
+            self._event("error", "trip", f"{safety.tripped}: {safety.detail}", seq)
         status = self.status
         status.t_s, status.theta_rad, status.volts = t_s, theta, volts
-        status.temp_C, status.misses, status.cycles = float(x[3]), st.deadline_misses, st.cycles
+        status.temp_C, status.misses, status.cycles = snap[3], st.deadline_misses, st.cycles
+        if self.stage_log is not None:
+            self.stage_log.append((t_rx, t_decoded, t_est, t_ctl, t_tx, clock()))
 
     def _on_truth(self, name: str, values: dict) -> None:
         seq8 = int(values["seq8"])
@@ -295,7 +312,7 @@ class Loop:
             return
         name = decoded.message
         if name == self._enc.name:
-            self._on_encoder(decoded.values, decoded.counter, data, t_rx)
+            self._on_encoder(decoded.values, decoded.counter, data, t_rx, time.perf_counter())
         elif name == self._truth_a.name or name == self._truth_b.name:
             self._on_truth(name, decoded.values)
         elif name == self._status_msg.name:

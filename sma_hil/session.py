@@ -28,7 +28,9 @@ from .loop import CycleStats, Loop
 from .recorder import Recorder
 
 EXIT_TRIPPED = 3
-_SWITCH_INTERVAL_S = 2e-4
+#: The interpreter switch interval in real time: a thread waiting for the GIL (the cycle woken
+#: by a frame) gets it within this time, not the default 5 ms.
+SWITCH_INTERVAL_S = 2e-4
 
 
 @dataclass
@@ -234,7 +236,7 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
             emu_thread = threading.Thread(target=serve, name="sma-hil-emulator", daemon=True)
             emu_thread.start()
         if not lockstep:
-            sys.setswitchinterval(_SWITCH_INTERVAL_S)
+            sys.setswitchinterval(SWITCH_INTERVAL_S)
         live = opts.live and out.isatty()
         with _Signals(stop) as signals:
             if live:

@@ -1,0 +1,152 @@
+"""The whole loop: real-time latency, misses and per-stage split; lockstep speed.
+
+Real time at the configured rate (1 kHz) for --seconds (60 by default), the default profile
+and the coupled EKF, with the recorder writing its log, in two set-ups: the emulator in-process
+on a virtual bus (its own thread), and the emulator in its own process over the SLCAN
+pseudo-terminal. For each: latency from frame received to command sent (p50, p99, p99.9, max),
+deadline misses, and the per-stage split (decode, estimator, control and safety, encode and
+send, recorder hand-off), medians and p99 in microseconds. Then lockstep: simulated seconds per
+wall second for the whole stack with logging (embedded rig, and the SLCAN process).
+
+    python tools/bench_loop.py [--seconds S] [--lockstep-seconds S]
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sma_hil import buses, config, control, ekf, protocol, session
+from sma_hil.loop import Loop
+from sma_hil.recorder import Recorder
+
+STAGES = ("decode", "estimator", "control+safety", "encode+send", "recorder hand-off")
+
+
+def _report(name: str, loop: Loop) -> None:
+    log = np.array(loop.stage_log)
+    lat = (log[:, 4] - log[:, 0]) * 1e6
+    p50, p99, p999 = np.percentile(lat, [50, 99, 99.9])
+    n = loop.stats.cycles
+    print(f"  {name}: {n} cycles, latency p50 {p50:.1f}  p99 {p99:.1f}  p99.9 {p999:.1f}  "
+          f"max {lat.max():.1f} us; misses {loop.stats.deadline_misses} "
+          f"({100 * loop.stats.deadline_misses / max(n, 1):.3f} %)")
+    split = np.diff(log, axis=1) * 1e6
+    cells = "  ".join(f"{s} {np.median(split[:, i]):.1f}/{np.percentile(split[:, i], 99):.1f}"
+                      for i, s in enumerate(STAGES))
+    print(f"    per stage, median/p99 us: {cells}")
+
+
+def _loop(cfg: config.Config, bus, path: Path, lockstep: bool, pump=None) -> tuple[Loop,
+                                                                                   Recorder]:
+    dt = 1.0 / cfg.loop.rate_Hz
+    rec = Recorder(path, config_toml=config.dumps(cfg), bus=buses.describe(bus),
+                   blocking=lockstep)
+    rec.start()
+    loop = Loop(cfg, bus, estimator=ekf.make_estimator(cfg, dt),
+                controller=control.make_controller(cfg, dt), recorder=rec,
+                codec=protocol.load(), lockstep=lockstep, pump=pump)
+    loop.stage_log = []
+    return loop, rec
+
+
+def realtime_in_process(cfg: config.Config, tmp: Path) -> None:
+    import can
+
+    from sma_hil.emulator import Emulator
+
+    channel = buses.virtual_channel()
+    rig, host = (can.Bus(interface="virtual", channel=channel) for _ in range(2))
+    emulator = Emulator(cfg, rig)
+    stop = threading.Event()
+    thread = threading.Thread(target=emulator.serve, args=(stop,), daemon=True)
+    thread.start()
+    loop, rec = _loop(cfg, host, tmp / "rt.mcap", False)
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(session.SWITCH_INTERVAL_S)
+    try:
+        loop.run(threading.Event())
+    finally:
+        sys.setswitchinterval(old)
+        stop.set()
+        thread.join(2)
+        rec.close()
+        rig.shutdown()
+        host.shutdown()
+    _report("in-process (virtual bus)", loop)
+
+
+def _slcan_emulator(*args: str) -> tuple[subprocess.Popen, str]:
+    proc = subprocess.Popen([sys.executable, "-m", "sma_hil", "emulate", "--slcan-pty", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    return proc, re.search(r"/dev/pts/\d+", proc.stdout.readline()).group(0)
+
+
+def realtime_own_process(cfg: config.Config, tmp: Path) -> None:
+    proc, device = _slcan_emulator()
+    bus = buses.open_bus("slcan", device, 1_000_000)
+    loop, rec = _loop(cfg, bus, tmp / "rt-slcan.mcap", False)
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(session.SWITCH_INTERVAL_S)
+    try:
+        loop.run(threading.Event())
+    finally:
+        sys.setswitchinterval(old)
+        rec.close()
+        bus.shutdown()
+        proc.send_signal(signal.SIGINT)
+        proc.wait(10)
+    _report("own process (SLCAN pty)", loop)
+
+
+def lockstep(cfg: config.Config, tmp: Path) -> None:
+    t0 = time.perf_counter()
+    outcome = session.execute(cfg, session.RunOptions(lockstep=True, log=str(tmp / "ls.mcap"),
+                                                      live=False))
+    wall = time.perf_counter() - t0
+    sim = outcome.stats.cycles / cfg.loop.rate_Hz
+    print(f"  embedded rig, logging: {sim:.1f} s simulated in {wall:.2f} s wall: "
+          f"{sim / wall:.1f}x real time ({outcome.stats.cycles / wall:,.0f} cycles/s)")
+    proc, device = _slcan_emulator()
+    try:
+        t0 = time.perf_counter()
+        outcome = session.execute(cfg, session.RunOptions(
+            interface="slcan", channel=device, lockstep=True, log=str(tmp / "ls-slcan.mcap"),
+            live=False))
+        wall = time.perf_counter() - t0
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(10)
+    sim = outcome.stats.cycles / cfg.loop.rate_Hz
+    print(f"  SLCAN process, logging: {sim:.1f} s simulated in {wall:.2f} s wall: "
+          f"{sim / wall:.1f}x real time")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0, help="real-time run length")
+    ap.add_argument("--lockstep-seconds", type=float, default=30.0)
+    args = ap.parse_args()
+    base = config.Config()
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = base.replace(loop={"duration_s": args.seconds})
+        print(f"real time at {cfg.loop.rate_Hz:g} Hz for {args.seconds:g} s, "
+              f"{cfg.loop.profile}, {cfg.estimator.kind} EKF, logging; targets: p99 latency "
+              f"< {0.1e6 / cfg.loop.rate_Hz:.0f} us, misses < 0.1 %")
+        realtime_in_process(cfg, Path(tmp))
+        realtime_own_process(cfg, Path(tmp))
+        print(f"lockstep, {args.lockstep_seconds:g} s simulated (target >= 10x real time)")
+        lockstep(base.replace(loop={"duration_s": args.lockstep_seconds}), Path(tmp))
+
+
+if __name__ == "__main__":
+    main()
