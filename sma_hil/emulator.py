@@ -35,9 +35,6 @@ from .faults import FaultSpec, FrameFaults
 
 EventSink = Callable[[str, str, str], None]
 
-#: In lockstep the plant is frozen while either side waits, so timeouts guard liveness only:
-#: the firmware watchdog and the host's encoder timeout both take this long (seconds).
-LOCKSTEP_TIMEOUT_S = 1.0
 #: The firmware's supply-low fault: set below SUPPLY_LOW_V, cleared above SUPPLY_OK_V.
 SUPPLY_LOW_V, SUPPLY_OK_V = 9.0, 9.5
 
@@ -52,21 +49,6 @@ class EmulatorStats:
     rejected: dict[str, int] = field(default_factory=dict)
     watchdog_trips: int = 0
     faults: dict[str, int] = field(default_factory=dict)
-
-
-def choice(codec: protocol.Codec, message: str, signal: str, name: str) -> int:
-    """The raw value of a named enum entry of a DBC signal (nothing hard-coded)."""
-    choices = codec.db.get_message_by_name(message).get_signal_by_name(signal).choices or {}
-    for value, text in choices.items():
-        if str(text) == name:
-            return int(value)
-    raise KeyError(f"{message}.{signal} has no value named {name!r}")
-
-
-def label(codec: protocol.Codec, message: str, signal: str, value: int) -> str:
-    """The name of a raw enum value of a DBC signal (the number itself when it has none)."""
-    choices = codec.db.get_message_by_name(message).get_signal_by_name(signal).choices or {}
-    return str(choices.get(value, value))
 
 
 class Emulator:
@@ -89,11 +71,11 @@ class Emulator:
         self._enc, self._cmd, self._status = c["ENCODER"], c["PWM_CMD"], c["RIG_STATUS"]
         self._truth_a, self._truth_b, self._control = (c["EMU_TRUTH_A"], c["EMU_TRUTH_B"],
                                                        c["RIG_CONTROL"])
-        self.STATE = {n: choice(c, "RIG_STATUS", "state", n)
+        self.STATE = {n: self._status.choice("state", n)
                       for n in ("boot", "idle", "running", "fault")}
-        self.CMD = {n: choice(c, "RIG_CONTROL", "command", n)
+        self.CMD = {n: self._control.choice("command", n)
                     for n in ("none", "start", "stop", "clear_faults")}
-        self.MODE_LOCKSTEP = choice(c, "RIG_CONTROL", "mode", "lockstep")
+        self.MODE_LOCKSTEP = self._control.choice("mode", "lockstep")
         self._seq_bits = self._cmd.bit_length("answers_seq")
         self._cmd_counter = protocol.CounterTracker()
         self._control_counter = protocol.CounterTracker()
@@ -135,7 +117,7 @@ class Emulator:
     def watchdog_s(self) -> float:
         """The firmware watchdog time (wall clock) in the current mode."""
         if self.lockstep:
-            return max(self.cfg.emulator.watchdog_s, LOCKSTEP_TIMEOUT_S)
+            return max(self.cfg.emulator.watchdog_s, protocol.LOCKSTEP_TIMEOUT_S)
         return self.cfg.emulator.watchdog_s
 
     @property

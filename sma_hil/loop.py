@@ -27,7 +27,6 @@ from . import model, protocol
 from .buses import Frame
 from .config import Config
 from .control import Controller
-from .emulator import LOCKSTEP_TIMEOUT_S, choice, label
 from .safety import Supervisor
 
 #: Time the rig may take to send its first ENCODER frame after RIG_CONTROL start.
@@ -137,11 +136,10 @@ class Loop:
     def send_control(self, command: str) -> None:
         """Send RIG_CONTROL ``command`` (start, stop, clear_faults) in this run's mode."""
         self._control_tx = (self._control_tx + 1) & 0xF
-        mode = choice(self.codec, "RIG_CONTROL", "mode",
-                      "lockstep" if self.lockstep else "real_time")
-        data = self._control.encode({"command": choice(self.codec, "RIG_CONTROL", "command",
-                                                       command), "mode": mode},
-                                    counter=self._control_tx)
+        ctl = self._control
+        mode = ctl.choice("mode", "lockstep" if self.lockstep else "real_time")
+        data = ctl.encode({"command": ctl.choice("command", command), "mode": mode},
+                          counter=self._control_tx)
         self._send(self._control, data, max(self.last_seq, 0))
 
     def _command_frame(self, seq: int, volts: float) -> bytes:
@@ -269,7 +267,7 @@ class Loop:
         if text != self._rig_faults:
             self._rig_faults = text
             if text:
-                state = label(self.codec, "RIG_STATUS", "state", int(values["state"]))
+                state = self._status_msg.label("state", values["state"])
                 self._event("warning", "rig_fault", f"rig reports {text}; state {state}")
             else:
                 self._event("info", "rig_fault_clear", "rig reports no fault")
@@ -327,7 +325,7 @@ class Loop:
         self._event("info", "start", f"run started: {'lockstep' if self.lockstep else 'real time'}"
                     f" at {self.cfg.loop.rate_Hz:g} Hz for {self.duration_s:g} s", 0)
         end_seq = int(round(self.duration_s / self.dt_s))
-        timeout_s = LOCKSTEP_TIMEOUT_S if self.lockstep else self.safety.encoder_timeout_s
+        timeout_s = protocol.LOCKSTEP_TIMEOUT_S if self.lockstep else self.safety.encoder_timeout_s
         try:
             self._await_status()
             self.send_control("start")

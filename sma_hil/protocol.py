@@ -33,6 +33,10 @@ CRC8_POLY = 0x1D
 CRC8_INIT = 0xFF
 CRC8_XOR_OUT = 0xFF
 
+#: In lockstep the plant is frozen while either side waits, so timeouts guard liveness only:
+#: the firmware's watchdog and the host's encoder timeout both take this long (PROTOCOL.md).
+LOCKSTEP_TIMEOUT_S = 1.0
+
 CHECK_OK = "ok"
 CHECK_BAD_LENGTH = "bad_length"
 CHECK_UNKNOWN_ID = "unknown_id"
@@ -160,7 +164,7 @@ class MessageCodec:
 
     __slots__ = ("name", "frame_id", "length", "signals", "data_id", "counter_modulus",
                  "resolution", "ranges", "_enc", "_ints", "_floats", "_crc_pos", "_crc_seed",
-                 "_crc_start", "_pre", "_post", "_counter", "_bits")
+                 "_crc_start", "_pre", "_post", "_counter", "_bits", "_choices")
 
     def __init__(self, message: cantools.database.Message):
         attrs = message.dbc.attributes if message.dbc is not None else {}
@@ -186,6 +190,8 @@ class MessageCodec:
         self.resolution: dict[str, float] = {f.name: f.scale for f in every}
         self.ranges: dict[str, tuple[float, float]] = {f.name: (f.lo, f.hi) for f in every}
         self._bits = {f.name: f.mask.bit_length() for f in every}
+        self._choices = {s.name: {str(label): int(value) for value, label in s.choices.items()}
+                         for s in message.signals if s.choices}
         self._enc = tuple((f.name, f.start, f.mask, f.scale, f.offset, f.lo, f.hi, f.wraps,
                            f.is_int) for f in payload)
         self._ints = tuple((f.name, f.start, f.mask, f.sign) for f in every if f.is_int)
@@ -206,6 +212,20 @@ class MessageCodec:
     def bit_length(self, signal: str) -> int:
         """The number of bits of ``signal`` (e.g. the wrap of a timestamp is 2**bits)."""
         return self._bits[signal]
+
+    def choice(self, signal: str, name: str) -> int:
+        """The raw value of the named entry of ``signal``'s value table (the DBC's VAL_)."""
+        try:
+            return self._choices[signal][name]
+        except KeyError:
+            raise KeyError(f"{self.name}.{signal} has no value named {name!r}") from None
+
+    def label(self, signal: str, value: int) -> str:
+        """The name of a raw value of ``signal``'s value table (the number when it has none)."""
+        for name, raw in self._choices.get(signal, {}).items():
+            if raw == value:
+                return name
+        return str(value)
 
     def counter_tracker(self) -> CounterTracker:
         """A fresh tracker for a stream of this message (its counter must exist)."""

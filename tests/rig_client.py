@@ -12,7 +12,6 @@ import time
 import can
 
 from sma_hil import protocol
-from sma_hil.emulator import choice
 
 
 class RigClient:
@@ -36,9 +35,9 @@ class RigClient:
         if self.ctl_counter is None:
             self.ctl_counter = int(self.wait_status(2.0)["control_counter"])
         self.ctl_counter = (self.ctl_counter + 1) & 0xF
-        mode = choice(self.codec, "RIG_CONTROL", "mode", "lockstep" if lockstep else "real_time")
-        data = self.ctl.encode({"command": choice(self.codec, "RIG_CONTROL", "command", command),
-                                "mode": mode}, counter=self.ctl_counter)
+        mode = self.ctl.choice("mode", "lockstep" if lockstep else "real_time")
+        data = self.ctl.encode({"command": self.ctl.choice("command", command), "mode": mode},
+                               counter=self.ctl_counter)
         self.send_raw(self.ctl.frame_id, data)
 
     def command(self, seq: int, duty: float, enable: bool = True) -> bytes:

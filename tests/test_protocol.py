@@ -277,3 +277,19 @@ def test_proto_dir_falls_back_to_the_installed_package(tmp_path):
                          capture_output=True, text=True, check=True).stdout.split()
     assert Path(out[0]) == (pkg / "firmware_proto").resolve()
     assert int(out[1]) == len(CODEC.db.messages)
+
+
+def test_value_tables_name_and_number_both_ways():
+    codec = protocol.load()
+    tables = 0
+    for message in codec.db.messages:
+        mc = codec[message.name]
+        for signal in message.signals:
+            for value, name in (signal.choices or {}).items():
+                tables += 1
+                assert mc.choice(signal.name, str(name)) == int(value)
+                assert mc.label(signal.name, int(value)) == str(name)
+    assert tables >= 10
+    with pytest.raises(KeyError):
+        codec["RIG_CONTROL"].choice("command", "explode")
+    assert codec["RIG_STATUS"].label("state", 99) == "99"

@@ -25,7 +25,7 @@ import numpy as np
 
 from sma_hil import config, protocol
 from sma_hil.buses import Frame, open_bus, virtual_channel
-from sma_hil.emulator import Emulator, choice
+from sma_hil.emulator import Emulator
 
 
 class Responder:
@@ -44,7 +44,7 @@ class Responder:
             if msg is not None and msg.arbitration_id == self.codec["RIG_STATUS"].frame_id:
                 status = self.codec.decode(msg.arbitration_id, bytes(msg.data)).values
         ctl = self.codec["RIG_CONTROL"]
-        data = ctl.encode({"command": choice(self.codec, "RIG_CONTROL", "command", "start"),
+        data = ctl.encode({"command": ctl.choice("command", "start"),
                            "mode": int(lockstep)}, counter=status["control_counter"] + 1)
         self.bus.send(Frame(arbitration_id=ctl.frame_id, data=data, is_extended_id=False))
 
