@@ -333,10 +333,8 @@ def _substep_jacobian(p: Params, s: PlantState, s1: PlantState, power_W_per_m: f
     stiff = p.D_Pa * p.eps_L
     theta, temp = s.theta_rad, s.temp_C
     dT1_dT = 1.0 + h_s * temp_rate_dT(p, temp)
-    inv_I = h_s / p.I_e_kg_m2
-    dw_dth = inv_I * (p.mgl_N_m * math.sin(theta) - p.k_s_N_m_per_rad)
-    dw_dw = 1.0 - inv_I * p.c_N_m_s_per_rad
-    dw_ds = inv_I * p.r_p_m * p.A_w_m2
+    a_th, a_w, a_s = arm_accel_partials(p, theta)
+    dw_dth, dw_dw, dw_ds = h_s * a_th, 1.0 + h_s * a_w, h_s * a_s
     row_w = [dw_dth, dw_dw, dw_ds, 0.0]
     row_th = [1.0 + h_s * dw_dth, h_s * dw_dw, h_s * dw_ds, 0.0]
     row_T = [0.0, 0.0, 0.0, dT1_dT]
