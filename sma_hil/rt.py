@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 _PR_SET_TIMERSLACK = 29
 #: Sleep to this far before a deadline, then spin (seconds).
@@ -24,6 +27,22 @@ def tighten_timer_slack(slack_ns: int = 1000) -> bool:
         return libc.prctl(_PR_SET_TIMERSLACK, slack_ns, 0, 0, 0) == 0
     except (OSError, AttributeError):
         return False
+
+
+#: The interpreter switch interval in real time: a thread waiting for the GIL (the cycle woken
+#: by a frame) gets it within this time instead of the default 5 ms.
+SWITCH_INTERVAL_S = 2e-4
+
+
+@contextmanager
+def switch_interval(seconds: float = SWITCH_INTERVAL_S) -> Iterator[None]:
+    """Run the block with the interpreter's thread switch interval set to ``seconds``."""
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(seconds)
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(old)
 
 
 def wait_until(deadline: float, clock=time.perf_counter) -> float:

@@ -14,13 +14,14 @@ import signal
 import sys
 import threading
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
 import can
 
-from . import __version__, buses, config, ekf, faults, protocol
+from . import __version__, buses, config, ekf, faults, protocol, rt
 from .control import make_controller
 from .emulator import Emulator
 from .errors import InputError
@@ -28,9 +29,6 @@ from .loop import CycleStats, Loop
 from .recorder import Recorder
 
 EXIT_TRIPPED = 3
-#: The interpreter switch interval in real time: a thread waiting for the GIL (the cycle woken
-#: by a frame) gets it within this time, not the default 5 ms.
-SWITCH_INTERVAL_S = 2e-4
 
 
 @dataclass
@@ -202,7 +200,6 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
     emulator_error: list[str] = []
     emu_stop = threading.Event()
     emu_thread: threading.Thread | None = None
-    old_interval = sys.getswitchinterval()
     try:
         recorder.start()
         loop: Loop | None = None
@@ -235,10 +232,9 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
 
             emu_thread = threading.Thread(target=serve, name="sma-hil-emulator", daemon=True)
             emu_thread.start()
-        if not lockstep:
-            sys.setswitchinterval(SWITCH_INTERVAL_S)
         live = opts.live and out.isatty()
-        with _Signals(stop) as signals:
+        timing = nullcontext() if lockstep else rt.switch_interval()
+        with _Signals(stop) as signals, timing:
             if live:
                 with _StatusLine(loop, out):
                     reason = loop.run(stop)
@@ -248,7 +244,6 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
             injected = ", ".join(f"{k}={v}" for k, v in emulator.faults.counts.items() if v)
             recorder.event(time.time_ns(), "info", "faults_injected", injected or "none")
     finally:
-        sys.setswitchinterval(old_interval)
         emu_stop.set()
         if emu_thread is not None:
             emu_thread.join(2.0)

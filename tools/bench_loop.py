@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sma_hil import buses, config, control, ekf, protocol, session
+from sma_hil import buses, config, control, ekf, protocol, rt, session
 from sma_hil.loop import Loop
 from sma_hil.recorder import Recorder
 
@@ -71,12 +71,10 @@ def realtime_in_process(cfg: config.Config, tmp: Path) -> None:
     thread = threading.Thread(target=emulator.serve, args=(stop,), daemon=True)
     thread.start()
     loop, rec = _loop(cfg, host, tmp / "rt.mcap", False)
-    old = sys.getswitchinterval()
-    sys.setswitchinterval(session.SWITCH_INTERVAL_S)
     try:
-        loop.run(threading.Event())
+        with rt.switch_interval():
+            loop.run(threading.Event())
     finally:
-        sys.setswitchinterval(old)
         stop.set()
         thread.join(2)
         rec.close()
@@ -95,12 +93,10 @@ def realtime_own_process(cfg: config.Config, tmp: Path) -> None:
     proc, device = _slcan_emulator()
     bus = buses.open_bus("slcan", device, 1_000_000)
     loop, rec = _loop(cfg, bus, tmp / "rt-slcan.mcap", False)
-    old = sys.getswitchinterval()
-    sys.setswitchinterval(session.SWITCH_INTERVAL_S)
     try:
-        loop.run(threading.Event())
+        with rt.switch_interval():
+            loop.run(threading.Event())
     finally:
-        sys.setswitchinterval(old)
         rec.close()
         bus.shutdown()
         proc.send_signal(signal.SIGINT)
