@@ -196,61 +196,62 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
                         queue_size=cfg.log.queue_size, chunk_size_bytes=cfg.log.chunk_size_bytes,
                         flush_interval_s=cfg.log.flush_interval_s, can_frames=cfg.log.can_frames,
                         blocking=lockstep)
-    emulator: Emulator | None = None
-    emulator_error: list[str] = []
-    emu_stop = threading.Event()
-    emu_thread: threading.Thread | None = None
-    try:
-        recorder.start()
-        loop: Loop | None = None
-        if embedded:
-            assert rig_bus is not None
+    signals = _Signals(stop)
+    with signals:  # from here on SIGINT / SIGTERM end the run cleanly at 0 V
+        emulator: Emulator | None = None
+        emulator_error: list[str] = []
+        emu_stop = threading.Event()
+        emu_thread: threading.Thread | None = None
+        try:
+            recorder.start()
+            loop: Loop | None = None
+            if embedded:
+                assert rig_bus is not None
 
-            def on_event(level: str, kind: str, message: str) -> None:
-                stamp = loop.log_time_ns(emulator.k) if loop and emulator else time.time_ns()
-                recorder.event(stamp, level, kind, message)
+                def on_event(level: str, kind: str, message: str) -> None:
+                    stamp = loop.log_time_ns(emulator.k) if loop and emulator else time.time_ns()
+                    recorder.event(stamp, level, kind, message)
 
-            emulator = Emulator(cfg, rig_bus, codec=codec, lockstep=lockstep, faults=fault_spec,
-                                on_event=on_event)
-        loop = Loop(cfg, host_bus, estimator=estimator, controller=controller,
-                    recorder=recorder, codec=codec, lockstep=lockstep,
-                    pump=emulator.pump if emulator is not None and lockstep else None)
-        recorder.event(time.time_ns(), "info", "config",
-                       f"sma-hil {__version__}; estimator {estimator.name}; controller "
-                       f"{controller.name}; bus {bus_text}")
-        if fault_spec.active:
-            recorder.event(time.time_ns(), "info", "faults",
-                           f"injecting {cfg.emulator.faults} (seed {fault_spec.seed})")
-        if emulator is not None and not lockstep:
-            def serve() -> None:
-                try:
-                    emulator.serve(emu_stop)
-                except Exception as exc:  # the host then trips on the silent bus
-                    emulator_error.append(f"{type(exc).__name__}: {exc}")
-                    recorder.event(time.time_ns(), "error", "emulator_crashed",
-                                   emulator_error[-1])
+                emulator = Emulator(cfg, rig_bus, codec=codec, lockstep=lockstep, faults=fault_spec,
+                                    on_event=on_event)
+            loop = Loop(cfg, host_bus, estimator=estimator, controller=controller,
+                        recorder=recorder, codec=codec, lockstep=lockstep,
+                        pump=emulator.pump if emulator is not None and lockstep else None)
+            recorder.event(time.time_ns(), "info", "config",
+                           f"sma-hil {__version__}; estimator {estimator.name}; controller "
+                           f"{controller.name}; bus {bus_text}")
+            if fault_spec.active:
+                recorder.event(time.time_ns(), "info", "faults",
+                               f"injecting {cfg.emulator.faults} (seed {fault_spec.seed})")
+            if emulator is not None and not lockstep:
+                def serve() -> None:
+                    try:
+                        emulator.serve(emu_stop)
+                    except Exception as exc:  # the host then trips on the silent bus
+                        emulator_error.append(f"{type(exc).__name__}: {exc}")
+                        recorder.event(time.time_ns(), "error", "emulator_crashed",
+                                       emulator_error[-1])
 
-            emu_thread = threading.Thread(target=serve, name="sma-hil-emulator", daemon=True)
-            emu_thread.start()
-        live = opts.live and out.isatty()
-        timing = nullcontext() if lockstep else rt.switch_interval()
-        with _Signals(stop) as signals, timing:
-            if live:
-                with _StatusLine(loop, out):
+                emu_thread = threading.Thread(target=serve, name="sma-hil-emulator", daemon=True)
+                emu_thread.start()
+            live = opts.live and out.isatty()
+            with nullcontext() if lockstep else rt.switch_interval():
+                if live:
+                    with _StatusLine(loop, out):
+                        reason = loop.run(stop)
+                else:
                     reason = loop.run(stop)
-            else:
-                reason = loop.run(stop)
-        if emulator is not None and emulator.faults.counts and fault_spec.active:
-            injected = ", ".join(f"{k}={v}" for k, v in emulator.faults.counts.items() if v)
-            recorder.event(time.time_ns(), "info", "faults_injected", injected or "none")
-    finally:
-        emu_stop.set()
-        if emu_thread is not None:
-            emu_thread.join(2.0)
-        recorder.close()
-        host_bus.shutdown()
-        if rig_bus is not None:
-            rig_bus.shutdown()
+            if emulator is not None and emulator.faults.counts and fault_spec.active:
+                injected = ", ".join(f"{k}={v}" for k, v in emulator.faults.counts.items() if v)
+                recorder.event(time.time_ns(), "info", "faults_injected", injected or "none")
+        finally:
+            emu_stop.set()
+            if emu_thread is not None:
+                emu_thread.join(2.0)
+            recorder.close()
+            host_bus.shutdown()
+            if rig_bus is not None:
+                rig_bus.shutdown()
     if signals.received is not None:
         code = 128 + signals.received
         reason = f"stopped by {signal.Signals(signals.received).name}"
