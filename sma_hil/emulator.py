@@ -320,8 +320,11 @@ class Emulator:
         now = time.monotonic()
         if not self.streaming:
             self._status_due(now)
-        elif self.lockstep:
-            self._lockstep_service(now)
+            return
+        while self.lockstep and self.streaming and not self.stopped_dead and \
+                self._lockstep_service(now) <= now:
+            if self._awaiting is not None:
+                return
 
     def serve(self, stop: threading.Event) -> EmulatorStats:
         """Run the rig in this thread until ``stop`` is set; returns the statistics."""

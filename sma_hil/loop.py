@@ -278,13 +278,16 @@ class Loop:
         pump = self._pump
         if pump is None:
             return self.bus.recv(timeout=timeout)
+        msg = self.bus.recv(timeout=0)
         deadline = time.perf_counter() + timeout
-        while True:
+        while msg is None:
             pump()
             msg = self.bus.recv(timeout=0)
-            if msg is not None or time.perf_counter() >= deadline:
-                return msg
-            time.sleep(_PUMP_IDLE_S)
+            if msg is None:
+                if time.perf_counter() >= deadline:
+                    return None
+                time.sleep(_PUMP_IDLE_S)
+        return msg
 
     def _await_status(self) -> None:
         """Wait for a RIG_STATUS to continue the rig's RIG_CONTROL counter sequence."""
