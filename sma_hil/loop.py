@@ -164,7 +164,9 @@ class Loop:
         if self.last_seq < 0 and values["rig_time_us"] > START_WINDOW_S * 1e6:
             self._reject("before_start", self._enc.frame_id, data)
             return
-        verdict = self._enc_counter.classify(counter)
+        tracker = self._enc_counter
+        reference = tracker.last, tracker.lost
+        verdict = tracker.classify(counter)
         if verdict in ("repeated", "stale"):
             self._reject(f"counter_{verdict}", self._enc.frame_id, data)
             return
@@ -172,6 +174,8 @@ class Loop:
         seq = protocol.sample_index(rig_us, self._period_us)
         last = self.last_seq
         if seq <= last:
+            # a rejected frame leaves the counter reference where it was (PROTOCOL.md)
+            tracker.last, tracker.lost = reference
             self._reject("stale_seq", self._enc.frame_id, data)
             return
         est, clock = self.est, time.perf_counter

@@ -1,0 +1,98 @@
+"""Shared pieces of the reliability tests: a run in-process, the emulator as its own process, and
+the checks every case makes on what a run sent and logged.
+
+The commands are checked on the wire: every PWM_CMD the host put on the bus (its /can/frames
+"tx" record) is decoded with cantools straight from the DBC, independently of sma_hil's codec.
+"""
+
+from __future__ import annotations
+
+import re
+import signal
+import subprocess
+import sys
+from contextlib import contextmanager
+from pathlib import Path
+
+import cantools
+from logs import read_topics
+
+from sma_hil import config, protocol, session
+
+CFG = config.Config()
+DBC = cantools.database.load_file(str(protocol.proto_dir() / protocol.DBC_NAME))
+PWM_CMD = DBC.get_message_by_name("PWM_CMD")
+
+
+def run(tmp_path: Path, cfg: config.Config = CFG, name: str = "run.mcap",
+        **options) -> tuple[session.RunOutcome, dict]:
+    """``session.execute`` with a log in ``tmp_path``; the outcome and the log by topic."""
+    options.setdefault("live", False)
+    outcome = session.execute(cfg, session.RunOptions(log=str(tmp_path / name), **options))
+    return outcome, read_topics(outcome.log_path)
+
+
+def wire_commands(topics: dict) -> list[dict]:
+    """Every PWM_CMD the host sent, decoded from the DBC: duty, enable, answers_seq."""
+    return [DBC.decode_message(PWM_CMD.frame_id, bytes.fromhex(f["data_hex"]))
+            for f in topics["/can/frames"] if f["dir"] == "tx" and f["id"] == PWM_CMD.frame_id]
+
+
+def assert_safe(topics: dict, cfg: config.Config = CFG, *, final_zero: bool = True) -> None:
+    """No command outside [0, V_max] in the log or on the wire; the last one 0 V, disabled."""
+    volts = [m["voltage_V"] for m in topics["/rig/command"]]
+    assert volts and all(0.0 <= v <= cfg.safety.V_max_V for v in volts)
+    duty_max = (cfg.safety.V_max_V / cfg.pwm.V_supply_V) ** 2
+    wire = wire_commands(topics)
+    assert len(wire) == len(volts), "a command on the wire is missing from /rig/command"
+    # the DBC's duty resolution is 1/65535; a clamped command may round up by half of it
+    assert all(0.0 <= c["duty"] <= duty_max + 1e-5 for c in wire)
+    if final_zero:
+        assert volts[-1] == 0.0, "the last command was not 0 V"
+        assert wire[-1]["duty"] == 0.0 and wire[-1]["enable"] == 0
+
+
+def events_of(topics: dict, kind: str) -> list[dict]:
+    return [e for e in topics["/events"] if e["kind"] == kind]
+
+
+def rejected_reasons(topics: dict) -> dict[str, int]:
+    """frame_rejected events by reason (the event message starts with ``reason:``)."""
+    out: dict[str, int] = {}
+    for e in events_of(topics, "frame_rejected"):
+        why = e["message"].split(":", 1)[0]
+        out[why] = out.get(why, 0) + 1
+    return out
+
+
+def injected(topics: dict) -> dict[str, int]:
+    """The emulator's count per injected fault (the faults_injected event: ``k=v, ...``)."""
+    (event,) = events_of(topics, "faults_injected")
+    return {k: int(v) for k, v in re.findall(r"(\w+)=(\d+)", event["message"])}
+
+
+def cli_command() -> list[str]:
+    return [sys.executable, "-m", "sma_hil"]
+
+
+@contextmanager
+def emulate_process(*args: str):
+    """``sma-hil emulate --slcan-pty ARGS`` as its own process; yields (process, device).
+
+    On exit the process gets SIGINT (if still alive) and its stderr is kept in ``proc.err_text``.
+    """
+    proc = subprocess.Popen([*cli_command(), "emulate", "--slcan-pty", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        match = re.search(r"/dev/pts/\d+", line)
+        assert match, f"no pty path in {line!r}"
+        yield proc, match.group(0)
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+        try:
+            _, proc.err_text = proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            _, proc.err_text = proc.communicate()
