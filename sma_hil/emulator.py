@@ -170,12 +170,16 @@ class Emulator:
     def _on_command(self, values: dict, counter: int) -> None:
         if self.faults.drop_command():
             return
-        verdict = self._cmd_counter.classify(counter)
+        tracker = self._cmd_counter
+        reference = tracker.last, tracker.lost
+        verdict = tracker.classify(counter)
         if verdict in ("repeated", "stale"):
             self._reject(f"command_{verdict}")
             return
         answers = int(values["answers_seq"])
         if protocol.seq_is_stale(answers, self.last_answered, self._seq_bits):
+            # a rejected frame leaves the counter reference where it was (PROTOCOL.md)
+            tracker.last, tracker.lost = reference
             self._reject("command_stale_seq")
             return
         self.last_answered = answers

@@ -11,13 +11,16 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 from contextlib import contextmanager
 from pathlib import Path
 
+import can
 import cantools
 from logs import read_topics
 
 from sma_hil import config, protocol, session
+from sma_hil.buses import virtual_channel
 
 CFG = config.Config()
 DBC = cantools.database.load_file(str(protocol.proto_dir() / protocol.DBC_NAME))
@@ -96,3 +99,22 @@ def emulate_process(*args: str):
         except subprocess.TimeoutExpired:
             proc.kill()
             _, proc.err_text = proc.communicate()
+
+
+@contextmanager
+def rig_thread(cfg: config.Config = CFG, **kwargs):
+    """An Emulator serving in a thread on a fresh virtual channel; yields (emulator, channel)."""
+    from sma_hil.emulator import Emulator
+
+    channel = virtual_channel()
+    bus = can.Bus(interface="virtual", channel=channel)
+    emulator = Emulator(cfg, bus, **kwargs)
+    stop = threading.Event()
+    thread = threading.Thread(target=emulator.serve, args=(stop,), daemon=True)
+    thread.start()
+    try:
+        yield emulator, channel
+    finally:
+        stop.set()
+        thread.join(5)
+        bus.shutdown()
