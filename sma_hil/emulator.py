@@ -271,7 +271,7 @@ class Emulator:
         if k % self._status_every == 0:
             self._send_status()
         self.stats.samples += 1
-        return bool(frames) and frames[0] == payload
+        return payload in frames  # also when a delayed frame went out first
 
     def _advance(self) -> None:
         """Integrate the plant over one sample at the voltage in force, to sample k+1."""

@@ -8,7 +8,7 @@ import can
 from rig_client import RigClient
 from runs import CFG, rig_thread
 
-from sma_hil import protocol
+from sma_hil import faults, protocol
 
 CODEC = protocol.load()
 PERIOD_US = 1e6 / CFG.loop.rate_Hz
@@ -47,3 +47,33 @@ def test_a_stale_command_leaves_the_counter_reference_where_it_was():
             client.control("stop", lockstep=False)
             client.bus.shutdown()
 
+
+def test_lockstep_waits_for_the_answer_to_a_frame_sent_after_a_delayed_one():
+    """PROTOCOL.md: in lockstep the rig advances past sample k only on the command answering k,
+    unless its own fault injection kept k's frame off the bus. A delayed frame of an earlier
+    sample sent just before k's does not make k unanswerable."""
+    spec = faults.parse("delay=0.2,delay_periods=2,seed=21")
+    with rig_thread(codec=CODEC, lockstep=True, faults=spec) as (emulator, channel):
+        client = RigClient(can.Bus(interface="virtual", channel=channel), CODEC)
+        try:
+            client.control("start", lockstep=True)
+            newest, previous_late, checked = -1, False, 0
+            while newest < 300:
+                seq = _seq(client.next_encoder())
+                if seq <= newest:                      # a delayed frame: never answered
+                    previous_late = True
+                    continue
+                newest = seq
+                if previous_late:                      # k's frame came right after a late one
+                    early = []
+                    while (d := client.recv(0.03)) is not None:
+                        if d.message == "ENCODER":
+                            early.append(_seq(d.values))
+                    assert early == [], f"sample {seq} not awaited: the rig sent {early}"
+                    checked += 1
+                previous_late = False
+                client.command(seq, 0.0)
+            assert checked >= 10
+        finally:
+            client.control("stop", lockstep=True)
+            client.bus.shutdown()
