@@ -251,6 +251,8 @@ class Emulator:
             if f.counts["stuck"] == 0 or not f.stuck(t_s - self.dt_s):
                 f.counts["stuck"] += 1
             counts = self.last_counts
+        if f.sagging(t_s) and (f.counts["sag"] == 0 or not f.sagging(t_s - self.dt_s)):
+            f.counts["sag"] += 1
         self.last_counts = counts
         counts += f.spike_counts()
         self._tx_counters["ENCODER"] = (self._tx_counters["ENCODER"] + 1) & 0xF

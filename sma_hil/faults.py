@@ -164,9 +164,11 @@ class FrameFaults:
         s = self.spec
         return s.stuck_at_s >= 0 and s.stuck_at_s <= t_s < s.stuck_at_s + s.stuck_for_s
 
+    def sagging(self, t_s: float) -> bool:
+        """True while the supply sags."""
+        s = self.spec
+        return s.sag_at_s >= 0 and s.sag_at_s <= t_s < s.sag_at_s + s.sag_for_s
+
     def supply_V(self, t_s: float, nominal_V: float) -> float:
         """The supply voltage at rig time t_s."""
-        s = self.spec
-        if s.sag_at_s >= 0 and s.sag_at_s <= t_s < s.sag_at_s + s.sag_for_s:
-            return s.sag_V
-        return nominal_V
+        return self.spec.sag_V if self.sagging(t_s) else nominal_V

@@ -7,6 +7,7 @@ The commands are checked on the wire: every PWM_CMD the host put on the bus (its
 
 from __future__ import annotations
 
+import json
 import re
 import signal
 import subprocess
@@ -18,6 +19,7 @@ from pathlib import Path
 import can
 import cantools
 from logs import read_topics
+from mcap.reader import make_reader
 
 from sma_hil import config, protocol, session
 from sma_hil.buses import virtual_channel
@@ -118,3 +120,18 @@ def rig_thread(cfg: config.Config = CFG, **kwargs):
         stop.set()
         thread.join(5)
         bus.shutdown()
+
+
+def timed(path: str | Path, topic: str) -> list[tuple[int, dict]]:
+    """(log_time_ns, message) of every message on ``topic``, read with the mcap library."""
+    with open(path, "rb") as fh:
+        return [(m.log_time, json.loads(m.data)) for _, _, m in
+                make_reader(fh).iter_messages(topics=[topic], log_time_order=True)]
+
+
+def event_seq(path: str | Path, kind: str, cfg: config.Config = CFG) -> list[int]:
+    """The samples the ``kind`` events of a lockstep run belong to: lockstep log times are
+    sample 0's plus k * dt (DESIGN.md), so k = (t - t0) * rate."""
+    t0 = timed(path, "/rig/encoder")[0][0]
+    return [round((t - t0) * cfg.loop.rate_Hz / 1e9) for t, e in timed(path, "/events")
+            if e["kind"] == kind]

@@ -31,10 +31,12 @@ HOT_RT = HOT.replace(emulator={"watchdog_s": 0.5}, safety={"encoder_timeout_s": 
 
 @pytest.fixture(scope="module")
 def clean(tmp_path_factory):
-    """The same run without faults: the reference for the estimator's figures."""
+    """The same run without faults: the reference for the estimator's figures and the truth."""
     outcome, topics = run(tmp_path_factory.mktemp("clean"), HOT, lockstep=True, **MOVING)
     assert outcome.exit_code == 0 and outcome.stats.cycles == END_SEQ + 1
-    return review.summary(outcome.log_path)
+    summary = review.summary(outcome.log_path)
+    summary["truth_temp_C"] = {m["seq"]: m["temp_C"] for m in topics["/plant/truth"]}
+    return summary
 
 
 FRAME_FAULTS = {
@@ -99,3 +101,23 @@ def test_frame_faults_real_time(tmp_path, spec):
     check_frame_fault_run(outcome, topics, spec, None)
     rms = review.summary(outcome.log_path)["rms_error"]["theta_rad"]
     assert rms < 5e-4
+
+
+
+def test_supply_sag_above_the_threshold_is_ridden_through(tmp_path, clean):
+    """A sag to 9.3 V (above the firmware's 9.0 V limit) is no fault: the wire gets less power
+    for a second, the rig keeps running, and the estimator follows the cooler wire."""
+    outcome, topics = run(tmp_path, HOT, lockstep=True, faults="sag_at_s=1,sag_for_s=1,"
+                          "sag_V=9.3", **MOVING)
+    assert outcome.exit_code == 0 and outcome.trip is None
+    assert injected(topics) == {"sag": 1}
+    kinds = {e["kind"] for e in topics["/events"]}
+    assert not kinds & {"rig_supply_low", "rig_fault", "trip", "sample_gated"}
+    clean_temp = clean["truth_temp_C"]
+    temp = {m["seq"]: m["temp_C"] for m in topics["/plant/truth"]}
+    assert all(temp[k] == clean_temp[k] for k in range(1000)), "the sag came early"
+    assert temp[2000] < clean_temp[2000] - 1.0, "the sag did not reach the wire"
+    summary = review.summary(outcome.log_path)
+    assert summary["rms_error"]["temp_C"] < 1.5 * clean["rms_error"]["temp_C"]
+    assert summary["rms_error"]["theta_rad"] < 1.5 * clean["rms_error"]["theta_rad"]
+    assert_safe(topics)
