@@ -34,7 +34,8 @@ START_TIMEOUT_S = 2.0
 #: After RIG_CONTROL start, the first ENCODER taken must be from the new sequence's first
 #: 100 ms (PROTOCOL.md: frames of an earlier stream may still be in flight).
 START_WINDOW_S = 0.1
-#: Rig faults reported this soon after the first command may predate it (RIG_STATUS is 10 Hz).
+#: Rig faults reported this soon after the first command may predate it (RIG_STATUS is 10 Hz);
+#: counted in rig time, so a lockstep run trips on the same sample whatever the machine's speed.
 FAULT_GRACE_S = 0.25
 _DRIFT_PPM = 20e-6
 _PUMP_IDLE_S = 2e-4
@@ -101,7 +102,7 @@ class Loop:
         self.duty = 0.0
         self._offset_s = math.inf
         self._last_rx = 0.0
-        self._first_cmd_wall: float | None = None
+        self._first_cmd_seq = -1
         self._truth_a_pending: tuple[int, float, float] | None = None
         self._last_truth_seq = -1
         self._rig_faults = ""
@@ -193,8 +194,8 @@ class Loop:
         t_est = clock()
         safety = self.safety
         tripped = safety.check_estimate(snap[3], accepted, True)
-        rig_fault = values["fault"] and self._first_cmd_wall is not None and \
-            t_rx - self._first_cmd_wall > FAULT_GRACE_S
+        rig_fault = values["fault"] and self._first_cmd_seq >= 0 and \
+            (seq - self._first_cmd_seq) * self.dt_s > FAULT_GRACE_S
         if rig_fault:
             tripped = safety.trip("rig_fault",
                                   f"the rig reports a fault {self._rig_faults}".strip()) or tripped
@@ -210,8 +211,8 @@ class Loop:
         st.frames_tx += 1
         st.cycles += 1
         now_ns = self.log_time_ns(seq)
-        if self._first_cmd_wall is None:
-            self._first_cmd_wall = t_tx
+        if self._first_cmd_seq < 0:
+            self._first_cmd_seq = seq
         miss = False
         if not self.lockstep:
             self._offset_s = min(self._offset_s + _DRIFT_PPM * self.dt_s, t_rx - t_s)

@@ -14,7 +14,7 @@ import re
 
 import pytest
 import reception
-from runs import CFG, assert_safe, events_of, injected, rejected_reasons, run
+from runs import CFG, assert_safe, event_seq, events_of, injected, rejected_reasons, run
 
 from sma_hil import review
 
@@ -102,6 +102,26 @@ def test_frame_faults_real_time(tmp_path, spec):
     rms = review.summary(outcome.log_path)["rms_error"]["theta_rad"]
     assert rms < 5e-4
 
+
+
+@pytest.mark.parametrize("lockstep", [True, False], ids=["lockstep", "real time"])
+def test_supply_sag_below_the_threshold_trips_at_its_first_sample(tmp_path, lockstep):
+    """The rig drives 0 V and flags FAULT in the ENCODER frame of the first sample whose supply
+    is below 9.0 V; the host trips rig_fault on that very frame, in both modes (the grace for
+    faults that predate the run is counted in rig time, so lockstep is deterministic)."""
+    cfg = HOT if lockstep else HOT_RT
+    outcome, topics = run(tmp_path, cfg, lockstep=lockstep, faults="sag_at_s=1,sag_for_s=0.5,"
+                          "sag_V=8", **MOVING)
+    assert outcome.exit_code == 3 and outcome.trip == "rig_fault", outcome.trip_detail
+    seqs = [m["seq"] for m in topics["/rig/encoder"]]
+    assert seqs == list(range(1001)), "the run did not end on the sample the sag began"
+    if lockstep:
+        assert event_seq(outcome.log_path, "trip") == [1000]
+    assert len(events_of(topics, "trip")) == 1
+    (low,) = events_of(topics, "rig_supply_low")
+    assert low["message"] == "supply 8.00 V at sample 1000"
+    assert injected(topics) == {"sag": 1}
+    assert_safe(topics)
 
 
 def test_supply_sag_above_the_threshold_is_ridden_through(tmp_path, clean):
