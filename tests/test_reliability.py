@@ -10,13 +10,25 @@ once, signals on the embedded rig, the controller's output clamp) are not repeat
 
 from __future__ import annotations
 
+import math
 import re
+import threading
+import time
+from contextlib import contextmanager
 
+import can
 import pytest
 import reception
+from can.interfaces.virtual import VirtualBus
+from logs import read_topics
 from runs import CFG, assert_safe, event_seq, events_of, injected, rejected_reasons, run
 
-from sma_hil import review
+from sma_hil import config, ekf, protocol, review
+from sma_hil.buses import virtual_channel
+from sma_hil.control import make_controller
+from sma_hil.emulator import Emulator
+from sma_hil.loop import Loop
+from sma_hil.recorder import Recorder
 
 #: A rig that starts hot, so under 9 V the arm rises through 0.9 rad in 3 s: the estimator has
 #: motion to track and a lost or wrong sample matters.
@@ -141,3 +153,146 @@ def test_supply_sag_above_the_threshold_is_ridden_through(tmp_path, clean):
     assert summary["rms_error"]["temp_C"] < 1.5 * clean["rms_error"]["temp_C"]
     assert summary["rms_error"]["theta_rad"] < 1.5 * clean["rms_error"]["theta_rad"]
     assert_safe(topics)
+
+
+def test_encoder_spikes_of_50_counts_are_gated_one_by_one(tmp_path, clean):
+    """Each 50-count spike is a valid frame with a wrong angle: the innovation test gates that
+    sample (an event each), the filter predicts through it and the run carries on."""
+    outcome, topics = run(tmp_path, HOT, lockstep=True, faults="spike=0.01,spike_counts=50,"
+                          "seed=12", **MOVING)
+    assert outcome.exit_code == 0 and outcome.trip is None
+    per_count = 2 * math.pi / HOT.encoder.counts_per_rev
+    truth = {m["seq"]: round(m["theta_rad"] / per_count) for m in topics["/plant/truth"]}
+    offset = {m["seq"]: m["counts"] - truth[m["seq"]] for m in topics["/rig/encoder"]
+              if m["seq"] in truth}
+    spiked = sorted(k for k, d in offset.items() if abs(d - 50) <= 1)
+    assert all(abs(d) <= 1 for k, d in offset.items() if k not in spiked)
+    assert len(spiked) > 10
+    assert len(spiked) <= injected(topics)["spike"] <= len(spiked) + 3   # + after the last cycle
+    gated = [int(re.match(r"sample (\d+):", e["message"]).group(1))
+             for e in events_of(topics, "sample_gated")]
+    assert gated == spiked
+    nis = {m["seq"]: m["nis"] for m in topics["/ekf/state"]}
+    gate = HOT.estimator.gate_chi2
+    assert all(nis[k] > gate for k in spiked)
+    assert all(nis[k] <= gate for k in nis if k not in spiked and nis[k] is not None)
+    summary = review.summary(outcome.log_path)
+    assert summary["events"]["sample_gated"] == len(spiked) and outcome.stats.gated == len(spiked)
+    assert summary["rms_error"]["theta_rad"] < 1.5 * clean["rms_error"]["theta_rad"]
+    assert_safe(topics)
+
+
+def test_a_stuck_encoder_on_a_moving_arm_trips_when_it_resumes(tmp_path):
+    """The encoder freezes for 0.5 s while the arm rises at about 0.4 rad/s. A frozen reading
+    passes the innovation test sample by sample (the filter takes it for an arm that stopped);
+    when the reading resumes 0.1 rad away, every sample fails the test and the run trips
+    estimator_divergence after innovation_fail_count of them, at 0 V.
+
+    Known limitation (docs/RELIABILITY.md): while the encoder is stuck the coupled EKF pulls its
+    temperature estimate below the truth, so T_max is checked against too low a temperature."""
+    outcome, topics = run(tmp_path, HOT, lockstep=True, faults="stuck_at_s=1.5,stuck_for_s=0.5",
+                          **MOVING)
+    assert outcome.exit_code == 3 and outcome.trip == "estimator_divergence"
+    counts = {m["seq"]: m["counts"] for m in topics["/rig/encoder"]}
+    assert len({counts[k] for k in range(1500, 2000)}) == 1, "the encoder was not stuck"
+    truth = {m["seq"]: m["theta_rad"] for m in topics["/plant/truth"]}
+    assert truth[1999] - truth[1500] > 0.2, "the arm did not move while the encoder was stuck"
+    fails = HOT.safety.innovation_fail_count
+    gated = [int(re.match(r"sample (\d+):", e["message"]).group(1))
+             for e in events_of(topics, "sample_gated")]
+    assert gated == list(range(2000, 2000 + fails))
+    assert event_seq(outcome.log_path, "trip") == [2000 + fails - 1]
+    assert max(counts) == 2000 + fails - 1
+    est = {m["seq"]: m["temp_C"] for m in topics["/ekf/state"]}
+    true_temp = {m["seq"]: m["temp_C"] for m in topics["/plant/truth"]}
+    assert true_temp[1999] - est[1999] > 3.0, "limitation fixed? update docs/RELIABILITY.md"
+    assert_safe(topics)
+
+
+def test_a_stuck_encoder_on_a_resting_arm_is_harmless(tmp_path):
+    """Stuck while the cold arm barely moves (the first second of the switching step): the
+    frozen reading is within a few counts of the truth, the few samples after it resumes are
+    gated, and the run completes."""
+    outcome, topics = run(tmp_path, CFG, lockstep=True, faults="stuck_at_s=0.5,stuck_for_s=1",
+                          duration_s=2.0)
+    assert outcome.exit_code == 0 and outcome.trip is None
+    assert injected(topics) == {"stuck": 1}
+    gated = [int(re.match(r"sample (\d+):", e["message"]).group(1))
+             for e in events_of(topics, "sample_gated")]
+    assert gated and gated == list(range(1500, 1500 + len(gated)))
+    assert len(gated) < CFG.safety.innovation_fail_count
+    assert_safe(topics)
+
+
+class FlakyBus(VirtualBus):
+    """python-can's virtual bus whose send raises on the chosen sends (1-based), as a SocketCAN
+    send raises when the kernel's transmit queue is full (ENOBUFS)."""
+
+    def __init__(self, channel: str, fail_sends: set[int]) -> None:
+        super().__init__(channel=channel)
+        self.fail_sends = fail_sends
+        self.sends = 0
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.sends += 1
+        if self.sends in self.fail_sends:
+            raise can.CanOperationError("Failed to transmit: No buffer space available", 105)
+        super().send(msg, timeout)
+
+
+@contextmanager
+def host_and_rig(tmp_path, cfg, host_bus, rig_bus, *, lockstep: bool, duration_s: float,
+                 profile: str = "constant:volts=9"):
+    """The loop on ``host_bus`` against an emulator on ``rig_bus`` (pumped in lockstep, its own
+    thread in real time), as session.execute assembles them; yields (loop, emulator, events):
+    the emulator's events with the monotonic time each was raised."""
+    codec = protocol.load()
+    dt = 1.0 / cfg.loop.rate_Hz
+    rec = Recorder(tmp_path / "run.mcap", config_toml=config.dumps(cfg), bus="virtual (test)",
+                   blocking=lockstep)
+    rig_events: list[tuple[float, str, str]] = []
+    emulator = Emulator(cfg, rig_bus, codec=codec, lockstep=lockstep,
+                        on_event=lambda level, kind, text: rig_events.append(
+                            (time.monotonic(), kind, text)))
+    loop = Loop(cfg, host_bus, estimator=ekf.make_estimator(cfg, dt),
+                controller=make_controller(cfg, dt, profile=profile), recorder=rec, codec=codec,
+                lockstep=lockstep, duration_s=duration_s,
+                pump=emulator.pump if lockstep else None)
+    stop = threading.Event()
+    thread = None
+    if not lockstep:
+        thread = threading.Thread(target=emulator.serve, args=(stop,), daemon=True)
+        thread.start()
+    rec.start()
+    try:
+        yield loop, emulator, rig_events
+    finally:
+        rec.close()
+        stop.set()
+        if thread is not None:
+            thread.join(5)
+        for bus in (host_bus, rig_bus):
+            bus.shutdown()
+
+
+def test_a_send_that_raises_trips_bus_error_and_the_stop_still_goes_out(tmp_path):
+    """One PWM_CMD send fails (the bus raises can.CanOperationError): the loop trips
+    bus_error at once; the safe stop's 0 V command and RIG_CONTROL stop go out on the retry."""
+    channel = virtual_channel()
+    host = FlakyBus(channel, fail_sends={1001})     # send 1 is RIG_CONTROL start: cycle 999
+    rig = can.Bus(interface="virtual", channel=channel)
+    with host_and_rig(tmp_path, HOT, host, rig, lockstep=True, duration_s=3.0) as (
+            loop, emulator, _):
+        assert loop.run(threading.Event()) == "tripped"
+    assert loop.safety.tripped == "bus_error"
+    assert "No buffer space available" in loop.safety.detail
+    assert loop.stats.cycles == 999
+    topics = read_topics(tmp_path / "run.mcap")
+    assert [m["seq"] for m in topics["/rig/command"]] == [*range(999), 999]
+    (trip,) = events_of(topics, "trip")
+    assert trip["message"].startswith("bus_error: bus failed:")
+    assert not events_of(topics, "safe_stop_failed")
+    assert_safe(topics, HOT)
+    assert not emulator.streaming and not emulator.enable and emulator.volts == 0.0
+    assert emulator.state == emulator.STATE["idle"]
+
