@@ -377,15 +377,17 @@ class Loop:
     def safe_stop(self) -> None:
         """Leave the rig at 0 V: a disabled 0 V command, then RIG_CONTROL stop."""
         self._stopping = True
+        outcome = "0 V could not be sent"
         for attempt in range(3):
             try:
                 self.send_command(max(self.last_seq, 0), 0.0)
                 self.send_control("stop")
                 if self._pump is not None:
                     self._pump()
+                outcome = "0 V sent"
                 break
             except can.CanError as exc:
                 if attempt == 2:
                     self._event("error", "safe_stop_failed", f"could not send 0 V: {exc}")
                 time.sleep(0.01)
-        self._event("info", "stop", f"run stopped after {self.stats.cycles} cycles; 0 V sent")
+        self._event("info", "stop", f"run stopped after {self.stats.cycles} cycles; {outcome}")

@@ -296,3 +296,31 @@ def test_a_send_that_raises_trips_bus_error_and_the_stop_still_goes_out(tmp_path
     assert not emulator.streaming and not emulator.enable and emulator.volts == 0.0
     assert emulator.state == emulator.STATE["idle"]
 
+
+def test_a_bus_shut_down_under_the_host_leaves_the_rig_to_its_watchdog(tmp_path):
+    """The host's bus goes away mid-run (shut down from another thread): the next receive
+    raises, the loop trips bus_error, and the safe stop cannot send (safe_stop_failed, and the
+    stop event says so). The rig, still running, hears no command and its own watchdog drives
+    0 V within the watchdog time. The log is a valid, closed file."""
+    cfg = HOT.replace(safety={"encoder_timeout_s": 0.5})     # so the cause is the bus error
+    channel = virtual_channel()
+    host = can.Bus(interface="virtual", channel=channel)
+    rig = can.Bus(interface="virtual", channel=channel)
+    with host_and_rig(tmp_path, cfg, host, rig, lockstep=False, duration_s=5.0) as (
+            loop, emulator, rig_events):
+        threading.Timer(0.6, host.shutdown).start()
+        assert loop.run(threading.Event()) == "tripped"
+        time.sleep(0.3)
+        assert loop.safety.tripped == "bus_error"
+        assert "closed bus" in loop.safety.detail
+        assert emulator.fault_watchdog and emulator.state == emulator.STATE["fault"]
+        assert emulator.volts == 0.0 and emulator.stats.watchdog_trips == 1
+        (t_trip,) = [t for t, kind, _ in rig_events if kind == "rig_watchdog"]
+        late_s = t_trip - emulator.last_cmd_wall
+        assert cfg.emulator.watchdog_s <= late_s < cfg.emulator.watchdog_s + 0.05
+    topics = read_topics(tmp_path / "run.mcap")
+    assert len(events_of(topics, "safe_stop_failed")) == 1
+    (stop,) = events_of(topics, "stop")
+    assert "0 V could not be sent" in stop["message"]
+    assert_safe(topics, cfg, final_zero=False)
+    assert topics["/rig/command"][-1]["voltage_V"] == 9.0     # the rig's watchdog made it 0 V
