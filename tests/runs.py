@@ -18,10 +18,11 @@ from pathlib import Path
 
 import can
 import cantools
+import reception
 from logs import read_topics
 from mcap.reader import make_reader
 
-from sma_hil import config, protocol, session
+from sma_hil import config, protocol, review, session
 from sma_hil.buses import virtual_channel
 
 CFG = config.Config()
@@ -135,3 +136,28 @@ def event_seq(path: str | Path, kind: str, cfg: config.Config = CFG) -> list[int
     t0 = timed(path, "/rig/encoder")[0][0]
     return [round((t - t0) * cfg.loop.rate_Hz / 1e9) for t, e in timed(path, "/events")
             if e["kind"] == kind]
+
+
+def check_reception(path: Path, topics: dict, spec: str, end_seq: int,
+                    injected_counts: dict[str, int]) -> reception.Reception:
+    """A run with frame faults ``spec`` took exactly the frames :mod:`reception` works out, logged
+    one event per rejected frame (with its reason) and per gap, counted them in the summary and
+    sent nothing unsafe; ``injected_counts`` is what the emulator says it injected."""
+    want = reception.expected(spec, end_seq)
+    assert [m["seq"] for m in topics["/rig/encoder"]] == want.taken
+    assert rejected_reasons(topics) == dict(want.rejected)
+    gaps = events_of(topics, "sample_missing")
+    assert len(gaps) == want.gaps
+    assert sum(int(re.match(r"(\d+) sample", e["message"]).group(1)) for e in gaps) == \
+        want.missing
+    # the emulator injected what the replayed stream did, plus what it sent after the host's
+    # last sample and before the host's stop reached it
+    for kind, n in want.injected.items():
+        assert n <= injected_counts[kind] <= n + 3, (kind, injected_counts)
+    summary = review.summary(path)
+    assert summary["frames"]["rejected"] == sum(want.rejected.values())
+    assert summary["events"].get("sample_missing", 0) == want.gaps
+    assert summary["events"].get("trip", 0) == 0
+    assert summary["cycles"] == len(want.taken)
+    assert_safe(topics)
+    return want

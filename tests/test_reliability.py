@@ -18,10 +18,9 @@ from contextlib import contextmanager
 
 import can
 import pytest
-import reception
 from can.interfaces.virtual import VirtualBus
 from logs import read_topics
-from runs import CFG, assert_safe, event_seq, events_of, injected, rejected_reasons, run
+from runs import CFG, assert_safe, check_reception, event_seq, events_of, injected, run
 
 from sma_hil import config, ekf, protocol, review
 from sma_hil.buses import virtual_channel
@@ -70,32 +69,16 @@ FRAME_FAULTS = {
 def check_frame_fault_run(outcome, topics, spec: str, clean: dict | None) -> None:
     """The run took exactly the frames PROTOCOL.md says, logged every rejection and gap, and
     carried on (exit 0, no trip) with an estimator as good as without the faults."""
-    want = reception.expected(spec, END_SEQ)
     assert outcome.exit_code == 0 and outcome.trip is None, (outcome.trip, outcome.trip_detail)
-    seqs = [m["seq"] for m in topics["/rig/encoder"]]
-    assert seqs == want.taken
+    want = check_reception(outcome.log_path, topics, spec, END_SEQ, injected(topics))
     assert outcome.stats.cycles == len(want.taken)
-    assert rejected_reasons(topics) == dict(want.rejected)
     assert outcome.stats.rejected == dict(want.rejected)
     assert outcome.stats.missing_samples == want.missing
-    gaps = events_of(topics, "sample_missing")
-    assert len(gaps) == want.gaps
-    assert sum(int(re.match(r"(\d+) sample", e["message"]).group(1)) for e in gaps) == want.missing
-    # the emulator injected what the replayed stream did, plus what it sent after the host's
-    # last sample and before the host's stop reached it
-    counts = injected(topics)
-    for kind, n in want.injected.items():
-        assert n <= counts[kind] <= n + 3, (kind, counts)
-    summary = review.summary(outcome.log_path)
-    assert summary["frames"]["rejected"] == sum(want.rejected.values())
-    assert summary["events"].get("sample_missing", 0) == want.gaps
-    assert summary["events"].get("trip", 0) == 0
-    assert summary["cycles"] == len(want.taken)
     if clean is not None:
+        summary = review.summary(outcome.log_path)
         for state in ("theta_rad", "temp_C"):
             assert summary["rms_error"][state] < 1.5 * clean["rms_error"][state], state
         assert summary["nis"]["within_95"] > 0.9 * clean["nis"]["within_95"]
-    assert_safe(topics)
 
 
 @pytest.mark.parametrize("spec", FRAME_FAULTS.values(), ids=FRAME_FAULTS.keys())
