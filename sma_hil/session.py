@@ -102,6 +102,15 @@ def default_log_path(directory: str) -> Path:
     return path
 
 
+def _shutdown(bus: can.BusABC) -> None:
+    """Close a bus. One whose device is gone (the rig's pty closed by a killed emulator) fails
+    to close; the run has already logged what that meant (encoder_timeout, safe_stop_failed)."""
+    try:
+        bus.shutdown()
+    except (can.CanError, OSError):
+        pass
+
+
 def _embedded(cfg: config.Config) -> bool:
     return not (cfg.bus.interface or cfg.bus.channel) and buses.configured_interface() is None
 
@@ -249,9 +258,9 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
             if emu_thread is not None:
                 emu_thread.join(2.0)
             recorder.close()
-            host_bus.shutdown()
+            _shutdown(host_bus)
             if rig_bus is not None:
-                rig_bus.shutdown()
+                _shutdown(rig_bus)
     if signals.received is not None:
         code = 128 + signals.received
         reason = f"stopped by {signal.Signals(signals.received).name}"
@@ -273,13 +282,17 @@ def print_summary(outcome: RunOutcome, out: TextIO) -> None:
 
     console = Console(file=out, highlight=False)
     s = outcome.stats
+    log = review.read_log(outcome.log_path)
     console.print(f"[bold]sma-hil run {outcome.reason}[/bold] after {s.cycles} cycles "
                   f"(exit code {outcome.exit_code}); bus: {outcome.bus}")
+    if any(e.kind == "safe_stop_failed" for e in log.events):
+        left = "the final 0 V could not be sent: the rig's own watchdog drives 0 V"
+    else:
+        left = "the rig was left at 0 V"
     if outcome.trip:
         console.print(f"[bold red]safety trip: {outcome.trip}[/bold red]: {outcome.trip_detail}; "
-                      "the rig was left at 0 V")
+                      f"{left}")
     if outcome.emulator_error:
         console.print(f"[red]the emulated rig failed: {outcome.emulator_error}[/red]")
-    log = review.read_log(outcome.log_path)
     console.print(review.render(log, review.summarize(log)))
     console.print(f"log: {outcome.log_path}")

@@ -9,18 +9,22 @@ on the same pty.
 from __future__ import annotations
 
 import re
+import signal
 import subprocess
+import time
 
 import pytest
 from logs import read_topics
 from rig_client import RigClient
 from runs import (
+    CFG,
     assert_safe,
     check_reception,
     cli_command,
     emulate_process,
     event_seq,
     events_of,
+    timed,
 )
 
 from sma_hil import review
@@ -102,3 +106,42 @@ def test_supply_sag_trips_across_processes(tmp_path, hot):
     assert "rig_supply_low: supply 8.00 V at sample 1000" in rig.err_text
     assert_safe(topics)
 
+
+@pytest.mark.parametrize("lockstep", [False, True], ids=["real time", "lockstep"])
+def test_the_rig_process_killed_mid_run_trips_within_the_timeout(tmp_path, lockstep):
+    """SIGKILL the emulator mid-run: its pty closes and no frame comes, so the host trips
+    encoder_timeout once the encoder timeout has passed (1 s in lockstep); or, when the kill
+    catches it answering the rig's last frame, its write to the closed pty fails and it trips
+    bus_error at once. Either way it exits 3 and closes a valid log; the final 0 V cannot be
+    sent (the rig is gone): safe_stop_failed is logged."""
+    log = tmp_path / "run.mcap"
+    timeout_s = 1.0 if lockstep else CFG.safety.encoder_timeout_s
+    with emulate_process() as (rig, device):
+        run = host_process(device, log, "--profile", "constant:volts=8", "--duration", "60",
+                           *(["--lockstep"] if lockstep else []))
+        time.sleep(4.0)
+        rig.kill()
+        out, err = run.communicate(timeout=30)
+    assert rig.returncode == -signal.SIGKILL
+    assert run.returncode == 3, out + err
+    assert "Traceback" not in err
+    assert review.read_log(log).recovery is None          # complete: footer and index
+    topics = read_topics(log)
+    (trip,) = events_of(topics, "trip")
+    cause = trip["message"].split(":", 1)[0]
+    assert f"safety trip: {cause}" in out
+    assert "the final 0 V could not be sent: the rig's own watchdog drives 0 V" in \
+        " ".join(out.split())
+    if cause == "encoder_timeout":
+        silent_ms = int(re.search(r"for (\d+) ms", trip["message"]).group(1))
+        assert timeout_s * 1e3 <= silent_ms < timeout_s * 1e3 + 100
+    else:
+        assert trip["message"] == "bus_error: bus failed: Could not write to serial device"
+    if not lockstep:                                         # wall-clock log times
+        last_rx = timed(log, "/rig/encoder")[-1][0]
+        trip_t = next(t for t, e in timed(log, "/events") if e["kind"] == "trip")
+        assert (trip_t - last_rx) / 1e9 < timeout_s + 0.1
+    assert len(topics["/rig/encoder"]) > 1000
+    assert len(events_of(topics, "safe_stop_failed")) == 1
+    assert "0 V could not be sent" in events_of(topics, "stop")[0]["message"]
+    assert_safe(topics, final_zero=False)
