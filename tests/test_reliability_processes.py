@@ -145,3 +145,97 @@ def test_the_rig_process_killed_mid_run_trips_within_the_timeout(tmp_path, locks
     assert len(events_of(topics, "safe_stop_failed")) == 1
     assert "0 V could not be sent" in events_of(topics, "stop")[0]["message"]
     assert_safe(topics, final_zero=False)
+
+
+def wait_for_cycles(log, n: int, proc: subprocess.Popen, timeout_s: float = 30.0) -> None:
+    """Wait until the run's log holds ``n`` cycles on disk (its writer flushes every second)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            if review.read_log(log).messages and \
+                    len(review.read_log(log).series["/loop/timing"]) >= n:
+                return
+        except Exception:  # the head is not on disk yet
+            pass
+        time.sleep(0.25)
+    raise AssertionError(f"the run did not reach {n} cycles")
+
+
+def rig_state(device: str) -> tuple[dict, list[dict], list[float]]:
+    """From a fresh host client, over 0.5 s: the rig's latest RIG_STATUS, its ENCODER frames and
+    the true wire temperature the emulator sends with them. (The pty may still hold a few frames
+    sent to the host before it died; the latest ones are the rig's state now.)"""
+    client = fresh_client(device)
+    try:
+        frames = []
+        deadline = time.monotonic() + 0.5
+        while time.monotonic() < deadline:
+            d = client.recv(0.1)
+            if d is not None and d.message == "ENCODER":
+                frames.append(d.values)
+        temps = [t["temp_C"] for t in client.truth if t["message"] == "EMU_TRUTH_B"]
+        return client.status[-1], frames[-300:], temps[-300:]
+    finally:
+        client.bus.shutdown()
+
+
+def test_the_runtime_killed_leaves_the_rig_to_its_watchdog(tmp_path):
+    """SIGKILL the host mid-run (real time, 8 V on the wire): the emulated firmware hears no
+    command for its watchdog time and drives 0 V by itself. A fresh host client on the same pty
+    finds it in FAULT with fault_watchdog set, the PWM stage off, the wire cooling; the killed
+    run's log is recoverable by review."""
+    log = tmp_path / "run.mcap"
+    with emulate_process() as (rig, device):
+        run = host_process(device, log, "--profile", "constant:volts=8", "--duration", "60")
+        wait_for_cycles(log, 2000, run)
+        run.kill()
+        run.wait(10)
+        assert run.returncode == -signal.SIGKILL
+        status, frames, temps = rig_state(device)
+    state = {v: k for k, v in {"boot": 0, "idle": 1, "running": 2, "fault": 3}.items()}
+    assert state[status["state"]] == "fault" and status["fault_watchdog"] == 1
+    assert all(f["pwm_active"] == 0 and f["fault"] == 1 for f in frames)
+    assert temps[-1] < temps[0], "the wire is still heated"
+    assert "rig_watchdog: no valid PWM_CMD for 50 ms: 0 V" in rig.err_text
+    assert "watchdog trips 1" in rig.err_text
+    recovered = review.read_log(log)
+    assert recovered.recovery is not None and recovered.recovery.chunks >= 1
+    assert len(recovered.series["/loop/timing"]) >= 1000
+    res = subprocess.run([*cli_command(), "review", str(log), "--json"], capture_output=True,
+                         text=True, timeout=60)
+    assert res.returncode == 0
+    assert "truncated" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    volts = recovered.series["/rig/command"]["voltage_V"]
+    assert ((volts >= 0) & (volts <= CFG.safety.V_max_V)).all()
+
+
+@pytest.mark.parametrize("sig,code,lockstep", [(signal.SIGTERM, 143, False),
+                                               (signal.SIGINT, 130, True)],
+                         ids=["SIGTERM real time", "SIGINT lockstep"])
+def test_the_runtime_stopped_by_a_signal_leaves_the_rig_idle(tmp_path, sig, code, lockstep):
+    """SIGINT or SIGTERM of the host over the pty: the run sends its 0 V command and
+    RIG_CONTROL stop, exits 128 + the signal and closes a valid log; a fresh client finds the
+    rig IDLE, no fault flag, the PWM stage off."""
+    log = tmp_path / "run.mcap"
+    with emulate_process() as (rig, device):
+        run = host_process(device, log, "--profile", "constant:volts=8", "--duration", "600",
+                           *(["--lockstep"] if lockstep else []))
+        wait_for_cycles(log, 2000, run)
+        run.send_signal(sig)
+        out, err = run.communicate(timeout=30)
+        assert run.returncode == code, out + err
+        client = fresh_client(device)
+        try:
+            status = client.wait_status(2.0)
+            with pytest.raises(TimeoutError):   # stopped: the rig streams no ENCODER frames
+                client.next_encoder(timeout=0.3)
+        finally:
+            client.bus.shutdown()
+    assert "Traceback" not in err and "stopped by" in out
+    assert status["state"] == 1 and not (status["fault_watchdog"] or status["fault_supply_low"])
+    assert review.read_log(log).recovery is None
+    topics = read_topics(log)
+    assert_safe(topics)
+    assert "0 V sent" in events_of(topics, "stop")[0]["message"]
+    assert "rig_stop" in rig.err_text and "watchdog trips 0" in rig.err_text
+
