@@ -401,7 +401,10 @@ class Recorder:
         try:
             self._write_head()
         except OSError as exc:
-            self._fh.close()
+            try:
+                self._fh.close()            # flushes the buffered head: fails the same way
+            except OSError:
+                pass
             raise InputError(f"cannot write {self.path}: {exc.strerror}") from None
         except BaseException:
             self._fh.close()

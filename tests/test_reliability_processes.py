@@ -239,3 +239,23 @@ def test_the_runtime_stopped_by_a_signal_leaves_the_rig_idle(tmp_path, sig, code
     assert "0 V sent" in events_of(topics, "stop")[0]["message"]
     assert "rig_stop" in rig.err_text and "watchdog trips 0" in rig.err_text
 
+
+def test_a_log_that_cannot_be_written_is_exit_2_before_anything_is_sent(tmp_path):
+    """Every way the log's path can fail at the start (its directory cannot be made, the file
+    cannot be created, the path is a directory, the disk is full at the first write) is one
+    line and exit code 2, and the rig on the other end of the pty never hears a frame."""
+    (tmp_path / "taken.mcap").mkdir()
+    (tmp_path / "full.mcap").symlink_to("/dev/full")
+    logs = {"/proc/forbidden/x.mcap": "cannot create the log directory",
+            "/proc/self/x.mcap": "cannot write",
+            str(tmp_path / "taken.mcap"): "cannot write",
+            str(tmp_path / "full.mcap"): "No space left on device"}
+    with emulate_process() as (rig, device):
+        for log, words in logs.items():
+            res = host(device, log, "--duration", "5")
+            assert res.returncode == 2, (log, res.stdout, res.stderr)
+            (line,) = res.stderr.strip().splitlines()
+            assert words in line and res.stdout == "", (log, line)
+    assert " 0 samples, 0 ENCODER frames sent, 0 commands applied" in rig.err_text
+    assert "rig_start" not in rig.err_text and "rejected: none" in rig.err_text
+
