@@ -2,9 +2,12 @@
 estimator, the controller and the loop, with signals, a live status line and the summary.
 
 Exit codes: 0 the run completed; 3 the safety supervisor tripped (the cause is printed and
-logged); 130 on SIGINT and 143 on SIGTERM (128 + the signal, the shell's convention, so a
-script can tell an interrupted run from a complete one). In every case the rig is left at 0 V
-and the log is a valid, closed MCAP file. Bad input exits 2 before anything is sent.
+logged); 4 the run ended but its log is incomplete (the recorder stopped, e.g. the disk filled:
+the cause is printed; what was written is readable); 130 on SIGINT and 143 on SIGTERM (128 + the
+signal, the shell's convention, so a script can tell an interrupted run from a complete one). In
+every case the rig is left at 0 V and the log is a valid, closed MCAP file (unless the disk
+fails); when the bus fails too, the rig's own watchdog drives 0 V. Bad input exits 2 before
+anything is sent.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from .loop import CycleStats, Loop
 from .recorder import Recorder
 
 EXIT_TRIPPED = 3
+EXIT_LOG_INCOMPLETE = 4
 
 
 @dataclass
@@ -62,6 +66,7 @@ class RunOutcome:
     stats: CycleStats
     bus: str
     emulator_error: str | None = None
+    log_error: str | None = None
 
 
 def effective_config(cfg: config.Config, opts: RunOptions) -> config.Config:
@@ -266,11 +271,14 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
         reason = f"stopped by {signal.Signals(signals.received).name}"
     elif reason == "tripped":
         code = EXIT_TRIPPED
+    elif recorder.stats.error is not None:
+        code = EXIT_LOG_INCOMPLETE
     else:
         code = 0
     return RunOutcome(reason=reason, exit_code=code, trip=loop.safety.tripped,
                       trip_detail=loop.safety.detail, log_path=log_path, stats=loop.stats,
-                      bus=bus_text, emulator_error=emulator_error[0] if emulator_error else None)
+                      bus=bus_text, emulator_error=emulator_error[0] if emulator_error else None,
+                      log_error=recorder.stats.error)
 
 
 def print_summary(outcome: RunOutcome, out: TextIO) -> None:
@@ -282,9 +290,17 @@ def print_summary(outcome: RunOutcome, out: TextIO) -> None:
 
     console = Console(file=out, highlight=False)
     s = outcome.stats
-    log = review.read_log(outcome.log_path)
     console.print(f"[bold]sma-hil run {outcome.reason}[/bold] after {s.cycles} cycles "
                   f"(exit code {outcome.exit_code}); bus: {outcome.bus}")
+    if outcome.log_error:
+        console.print(f"[bold red]the log is incomplete: the recorder stopped "
+                      f"({outcome.log_error})[/bold red]; {outcome.log_path} holds what it wrote "
+                      "before")
+    try:
+        log = review.read_log(outcome.log_path)
+    except InputError as exc:  # a recorder that stopped before its first chunk
+        console.print(f"[red]no review: {exc}[/red]")
+        return
     if any(e.kind == "safe_stop_failed" for e in log.events):
         left = "the final 0 V could not be sent: the rig's own watchdog drives 0 V"
     else:

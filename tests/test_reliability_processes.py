@@ -9,6 +9,7 @@ on the same pty.
 from __future__ import annotations
 
 import re
+import resource
 import signal
 import subprocess
 import time
@@ -259,3 +260,40 @@ def test_a_log_that_cannot_be_written_is_exit_2_before_anything_is_sent(tmp_path
     assert " 0 samples, 0 ENCODER frames sent, 0 commands applied" in rig.err_text
     assert "rig_start" not in rig.err_text and "rejected: none" in rig.err_text
 
+
+def _file_size_limit(limit_bytes: int):
+    def apply() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)      # writes fail with EFBIG instead
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
+    return apply
+
+
+@pytest.mark.parametrize("limit_bytes", [300_000, 20_000], ids=["after chunks", "before any"])
+def test_the_disk_filling_mid_run_is_reported_and_the_run_ends_at_zero_volts(tmp_path,
+                                                                            limit_bytes):
+    """The log stops growing at a file size limit (the disk is full), after some chunks or
+    before the first. The run carries on to its end at 0 V (the control does not depend on the
+    log), then says the log is incomplete and exits 4; what was written is recoverable."""
+    log = tmp_path / "run.mcap"
+    with emulate_process() as (rig, device):
+        res = subprocess.run([*cli_command(), "run", "-i", "slcan", "-c", device, "--lockstep",
+                              "--duration", "5", "--log", str(log), "-q"], capture_output=True,
+                             text=True, timeout=120, preexec_fn=_file_size_limit(limit_bytes))
+    assert res.returncode == 4, res.stdout + res.stderr
+    # the rig applied all 5001 cycles' commands and the final 0 V, then took the stop
+    assert "5002 commands applied, watchdog trips 0" in rig.err_text
+    assert re.search(r"rig_stop: sample stream stopped at sample 500[01]\n", rig.err_text)
+    assert res.stderr == ""
+    text = " ".join(res.stdout.split())
+    assert "sma-hil run completed after 5001 cycles" in text
+    assert "the log is incomplete: the recorder stopped (OSError: [Errno 27] File too large)" \
+        in text
+    assert log.stat().st_size == limit_bytes
+    if limit_bytes == 20_000:
+        assert "no review:" in text and "truncated before the first complete chunk" in text
+        return
+    recovered = review.read_log(log)
+    assert recovered.recovery is not None
+    assert 100 < len(recovered.series["/loop/timing"]) < 5001
+    volts = recovered.series["/rig/command"]["voltage_V"]
+    assert ((volts >= 0) & (volts <= CFG.safety.V_max_V)).all()
