@@ -131,11 +131,16 @@ class _Progress:
         self._p.stop()
 
 
-def write(result: ReplayResult, log: Log, out_path: str | Path) -> None:
-    """A log with the replayed estimates and the run's encoder, command and truth."""
+def _out_path(out_path: str | Path) -> Path:
     path = Path(out_path)
     if path.suffix.lower() != ".mcap":
         raise InputError(f"replay: --out must end in .mcap (got {out_path})")
+    return path
+
+
+def write(result: ReplayResult, log: Log, out_path: str | Path) -> None:
+    """A log with the replayed estimates and the run's encoder, command and truth."""
+    path = _out_path(out_path)
     cfg = _config_of(log)
     rec = Recorder(path, config_toml=config.dumps(cfg.replace(estimator={"kind": result.kind})),
                    bus=f"replay of {log.path.name}: {log.metadata.get('bus', '')}",
@@ -167,11 +172,15 @@ def write(result: ReplayResult, log: Log, out_path: str | Path) -> None:
         raise InputError(f"replay: cannot write {out_path}: {stats.error}")
 
 
-def main(path: str, kind: str | None, out: str | None, stream: TextIO = sys.stdout) -> int:
-    """``sma-hil replay``: replay, print the comparison, optionally write ``out``."""
+def main(path: str, kind: str | None, out: str | None, stream: TextIO | None = None) -> int:
+    """``sma-hil replay``: replay, print the comparison (on ``stream``, default stdout),
+    optionally write ``out``."""
+    stream = stream or sys.stdout
     from rich.console import Console
     from rich.table import Table
 
+    if out:
+        _out_path(out)              # a bad name is bad input: before any work or output
     log = read_log(path)
     if log.recovery is not None:
         print(f"sma-hil replay: warning: {log.recovery.describe()}", file=sys.stderr)
