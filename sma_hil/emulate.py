@@ -26,6 +26,8 @@ def serve_forever(cfg: Config, *, interface: str | None = None, channel: str | N
     """Serve the emulated rig until stopped; returns the exit code."""
     if rate_Hz is not None:
         cfg = cfg.replace(loop={"rate_Hz": rate_Hz})
+    if bitrate is not None:         # validated as `run` validates it
+        cfg = cfg.replace(bus={"bitrate": bitrate})
     spec = faults.parse(faults_spec if faults_spec is not None else cfg.emulator.faults,
                         cfg.emulator.seed)
     if slcan_pty:
