@@ -17,6 +17,13 @@ from sma_hil import cli as entry
 from sma_hil.recorder import METADATA_NAME, TOPICS
 
 
+@pytest.fixture(autouse=True)
+def in_tmp(tmp_path, monkeypatch):
+    """Run each case in its own directory: a run makes its log directory (runs/) in the current
+    one before it fails on a bad bus."""
+    monkeypatch.chdir(tmp_path)
+
+
 def sma_hil(capsys, *args: str, cli=None) -> tuple[int, str]:
     """``sma-hil ARGS`` in-process: the exit code and stderr (stdout must stay empty). With the
     ``cli`` fixture, as a subprocess with a timeout instead: for ``emulate``, which on input it

@@ -19,8 +19,8 @@ from contextlib import contextmanager
 import can
 import pytest
 from can.interfaces.virtual import VirtualBus
+from harness import CFG, assert_safe, check_reception, event_seq, events_of, injected, run
 from logs import read_topics
-from runs import CFG, assert_safe, check_reception, event_seq, events_of, injected, run
 
 from sma_hil import config, ekf, protocol, review
 from sma_hil.buses import virtual_channel

@@ -15,9 +15,7 @@ import subprocess
 import time
 
 import pytest
-from logs import read_topics
-from rig_client import RigClient
-from runs import (
+from harness import (
     CFG,
     assert_safe,
     check_reception,
@@ -27,9 +25,12 @@ from runs import (
     events_of,
     timed,
 )
+from logs import read_topics
+from rig_client import RigClient
 
 from sma_hil import review
 from sma_hil.buses import open_bus
+from sma_hil.replay import replay
 
 pytestmark = pytest.mark.slow
 HOT_TOML = "[plant]\ntemp0_C = 70.0\n"
@@ -208,6 +209,8 @@ def test_the_runtime_killed_leaves_the_rig_to_its_watchdog(tmp_path):
     assert "truncated" in res.stderr and len(res.stderr.strip().splitlines()) == 1
     volts = recovered.series["/rig/command"]["voltage_V"]
     assert ((volts >= 0) & (volts <= CFG.safety.V_max_V)).all()
+    # what was recovered is whole: the online estimates replay to the bit from it
+    assert all(d == 0.0 for d in replay(recovered).max_diff_online.values())
 
 
 @pytest.mark.parametrize("sig,code,lockstep", [(signal.SIGTERM, 143, False),

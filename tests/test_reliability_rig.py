@@ -5,8 +5,8 @@ tests/test_emulator.py; these are the cases around them."""
 from __future__ import annotations
 
 import can
+from harness import CFG, rig_thread
 from rig_client import RigClient
-from runs import CFG, rig_thread
 
 from sma_hil import faults, protocol
 
