@@ -247,11 +247,12 @@ class Emulator:
         f = self.faults
         t_s = k * self.dt_s
         counts = round(s.theta_rad / self.rad_per_count)
+        t_prev = (k - 1) * self.dt_s        # not t_s - dt: that can round below the window
         if f.stuck(t_s):
-            if f.counts["stuck"] == 0 or not f.stuck(t_s - self.dt_s):
+            if f.counts["stuck"] == 0 or not f.stuck(t_prev):
                 f.counts["stuck"] += 1
             counts = self.last_counts
-        if f.sagging(t_s) and (f.counts["sag"] == 0 or not f.sagging(t_s - self.dt_s)):
+        if f.sagging(t_s) and (f.counts["sag"] == 0 or not f.sagging(t_prev)):
             f.counts["sag"] += 1
         self.last_counts = counts
         counts += f.spike_counts()

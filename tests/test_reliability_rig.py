@@ -5,10 +5,13 @@ tests/test_emulator.py; these are the cases around them."""
 from __future__ import annotations
 
 import can
+import pytest
 from harness import CFG, rig_thread
 from rig_client import RigClient
 
 from sma_hil import faults, protocol
+from sma_hil.buses import virtual_channel
+from sma_hil.emulator import Emulator
 
 CODEC = protocol.load()
 PERIOD_US = 1e6 / CFG.loop.rate_Hz
@@ -77,3 +80,20 @@ def test_lockstep_waits_for_the_answer_to_a_frame_sent_after_a_delayed_one():
         finally:
             client.control("stop", lockstep=True)
             client.bus.shutdown()
+
+
+@pytest.mark.parametrize("window", ["stuck_at_s=5.985,stuck_for_s=0.1",
+                                    "sag_at_s=5.985,sag_for_s=0.1,sag_V=10"])
+def test_a_fault_window_is_counted_once(window):
+    """A stuck or sag window is one injected fault, also where k * dt - dt rounds below the
+    window's start while (k - 1) * dt does not (5.985 s at 1 kHz)."""
+    rig = Emulator(CFG, can.Bus(interface="virtual", channel=virtual_channel()), codec=CODEC,
+                   faults=faults.parse(window))
+    try:
+        for _ in range(6200):
+            rig._sample()
+            rig._advance()
+    finally:
+        rig.bus.shutdown()
+    kind = window.split("_", 1)[0]
+    assert rig.faults.counts[kind] == 1
