@@ -146,7 +146,7 @@ def test_bad_run_options(capsys, files, args, words):
 @pytest.mark.parametrize("args,words", [
     (["--rate", "3000"], "loop.rate_Hz must be in [100, 2000]"),
     (["--faults", "stuck_at_s=soon"], "stuck_at_s must be a number"),
-])
+], ids=["rate out of range", "fault not a number"])
 def test_bad_emulate_options(capsys, cli, args, words):
     assert_one_line(*sma_hil(capsys, "emulate", *args, cli=cli), words)
 

@@ -168,7 +168,7 @@ def test_encoder_spikes_of_50_counts_are_gated_one_by_one(tmp_path, clean):
 def test_a_stuck_encoder_on_a_moving_arm_trips_when_it_resumes(tmp_path):
     """The encoder freezes for 0.5 s while the arm rises at about 0.4 rad/s. A frozen reading
     passes the innovation test sample by sample (the filter takes it for an arm that stopped);
-    when the reading resumes 0.1 rad away, every sample fails the test and the run trips
+    when the reading resumes 0.25 rad away, every sample fails the test and the run trips
     estimator_divergence after innovation_fail_count of them, at 0 V.
 
     Known limitation (docs/RELIABILITY.md): while the encoder is stuck the coupled EKF pulls its
@@ -307,3 +307,29 @@ def test_a_bus_shut_down_under_the_host_leaves_the_rig_to_its_watchdog(tmp_path)
     assert "0 V could not be sent" in stop["message"]
     assert_safe(topics, cfg, final_zero=False)
     assert topics["/rig/command"][-1]["voltage_V"] == 9.0     # the rig's watchdog made it 0 V
+
+
+def test_lost_commands_in_real_time_are_ridden_through(tmp_path):
+    """5 % of the PWM_CMD frames are lost before the firmware sees them: the previous duty holds
+    for one more period, the watchdog (50 ms) never fires, and the run completes."""
+    outcome, topics = run(tmp_path, HOT_RT.replace(emulator={"watchdog_s": 0.05}),
+                          faults="cmd_drop=0.05,seed=13", **MOVING)
+    assert outcome.exit_code == 0 and outcome.trip is None, outcome.trip_detail
+    lost = injected(topics)["cmd_drop"]
+    assert abs(lost - 0.05 * outcome.stats.cycles) < 5 * math.sqrt(0.05 * outcome.stats.cycles)
+    assert not events_of(topics, "rig_watchdog") and not events_of(topics, "rig_fault")
+    assert_safe(topics)
+
+
+def test_a_lost_command_in_lockstep_stalls_the_rig_into_its_watchdog(tmp_path):
+    """In lockstep the rig waits for the command answering each sample; one that is lost never
+    comes, so after the liveness timeout (1 s of wall time) the rig advances at 0 V with its
+    watchdog fault, and the host trips rig_fault on the next frame."""
+    outcome, topics = run(tmp_path, HOT, lockstep=True, faults="cmd_drop=0.0005,seed=14",
+                          **MOVING)
+    assert outcome.exit_code == 3 and outcome.trip == "rig_fault"
+    assert injected(topics)["cmd_drop"] == 1
+    assert len(events_of(topics, "rig_watchdog")) == 1
+    (trip,) = event_seq(outcome.log_path, "trip")
+    assert trip == topics["/rig/encoder"][-1]["seq"]
+    assert_safe(topics)

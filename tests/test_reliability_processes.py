@@ -202,7 +202,7 @@ def test_the_runtime_killed_leaves_the_rig_to_its_watchdog(tmp_path):
     assert "watchdog trips 1" in rig.err_text
     recovered = review.read_log(log)
     assert recovered.recovery is not None and recovered.recovery.chunks >= 1
-    assert len(recovered.series["/loop/timing"]) >= 1000
+    assert len(recovered.series["/loop/timing"]) >= 2000       # what was on disk at the kill
     res = subprocess.run([*cli_command(), "review", str(log), "--json"], capture_output=True,
                          text=True, timeout=60)
     assert res.returncode == 0
