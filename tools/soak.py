@@ -249,6 +249,7 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--keep", metavar="DIR", help="keep the segments' logs in DIR")
     args = ap.parse_args()
+    sys.stdout.reconfigure(line_buffering=True)     # each segment as it ends, also into a file
     rng = random.Random(args.seed)
     cfg = config.Config()
     codec = protocol.load()
