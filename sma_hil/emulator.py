@@ -52,7 +52,8 @@ class EmulatorStats:
 
 
 class Emulator:
-    """The emulated rig on ``bus``; call :meth:`serve` (blocking) until ``stop`` is set."""
+    """The emulated rig on ``bus``: :meth:`serve` runs it in a thread of its own until ``stop``
+    is set; :meth:`pump` serves it from a caller's loop."""
 
     def __init__(self, cfg: Config, bus: can.BusABC, *, codec: protocol.Codec | None = None,
                  lockstep: bool = False, faults: FaultSpec | None = None,
@@ -102,7 +103,9 @@ class Emulator:
         self.answered_k = -1
         self._awaiting: int | None = None
         self._awaiting_since = 0.0
-        self.last_cmd_wall = time.monotonic()
+        self._rt_t0: float | None = None
+        self._rt_sent = False
+        self.last_cmd_wall = time.perf_counter()
         self.last_counts = round(self.plant.theta_rad / self.rad_per_count)
         self.stopped_dead = False
 
@@ -185,7 +188,7 @@ class Emulator:
         self.last_answered = answers
         self.duty = float(values["duty"])
         self.enable = bool(values["enable"])
-        self.last_cmd_wall = time.monotonic()
+        self.last_cmd_wall = time.perf_counter()
         self.stats.commands_applied += 1
         if self.fault_watchdog:
             self.fault_watchdog = False
@@ -206,6 +209,8 @@ class Emulator:
                         f"sample stream started ({'lockstep' if self.lockstep else 'real time'})")
         elif command == self.CMD["stop"]:
             self.streaming = False
+            self._rt_t0 = None
+            self._rt_sent = False
             self.enable = False
             self.duty = 0.0
             self.fault_watchdog = False
@@ -214,16 +219,6 @@ class Emulator:
         elif command == self.CMD["clear_faults"]:
             self.fault_overcurrent = False
             self._update_state()
-
-    def _drain(self, until: float, clock: Callable[[], float]) -> None:
-        """Receive and handle frames until ``clock()`` is within rt.SPIN_S of ``until``."""
-        while True:
-            remaining = until - clock() - rt.SPIN_S
-            if remaining <= 0:
-                return
-            msg = self.bus.recv(timeout=remaining)
-            if msg is not None:
-                self.handle(msg)
 
     # ---- sending ----------------------------------------------------------------------------
     def _send(self, frame_id: int, data: bytes) -> None:
@@ -291,17 +286,19 @@ class Emulator:
         if msg is not None:
             self.handle(msg)
 
-    def _status_due(self, now: float) -> None:
-        """Not streaming: RIG_STATUS at its rate (wall clock)."""
-        if now - self._last_status_wall >= 1.0 / self.cfg.emulator.status_rate_Hz:
+    def _status_due(self, now: float) -> float:
+        """Not streaming: RIG_STATUS at its rate; returns when the next one is due."""
+        period = 1.0 / self.cfg.emulator.status_rate_Hz
+        if now - self._last_status_wall >= period:
             self._last_status_wall = now
             if self.state == self.STATE["boot"]:
                 self.state = self.STATE["idle"]
             self._send_status()
+        return self._last_status_wall + period
 
     def _lockstep_service(self, now: float) -> float:
-        """Take the lockstep step that is due, if any; returns when the next one is due
-        (monotonic seconds): now, or when the liveness watchdog would pass."""
+        """Take the lockstep step that is due, if any; returns when the next one is due:
+        now, or when the liveness watchdog would pass."""
         if self._awaiting is None:
             self._awaiting_since = now
             if self._sample():
@@ -316,56 +313,59 @@ class Emulator:
             return now
         return self._awaiting_since + self.watchdog_s
 
-    def pump(self) -> None:
-        """Lockstep in the caller's thread, never blocking: handle every pending frame, then
-        take the next sample if one is due. The embedded rig of a lockstep run is driven this
-        way, so host and rig share one thread and a run is deterministic to the bit."""
+    def _realtime_service(self, now: float) -> float:
+        """Send sample k at its deadline t0 + k dt, then advance the plant to k+1 at the next;
+        returns when the next step is due. Deadlines are absolute: a late call catches up
+        with a burst, the schedule never drifts."""
+        if self._rt_t0 is None:
+            self._rt_t0 = now - self.k * self.dt_s
+        deadline = self._rt_t0 + self.k * self.dt_s
+        if not self._rt_sent:
+            if now < deadline:
+                return deadline
+            self._check_watchdog(now)
+            self._sample()
+            self._rt_sent = True
+            if self.schedule_error_s is not None:
+                self.schedule_error_s.append(time.perf_counter() - deadline)
+        following = deadline + self.dt_s
+        if now < following:
+            return following
+        self._advance()
+        self._rt_sent = False
+        return now
+
+    def pump(self) -> float:
+        """Serve the rig in the caller's thread, never blocking: handle every pending frame,
+        then take every step that is due. Returns when the next step is due (perf_counter
+        seconds). The embedded rig of a run is driven this way, host and rig sharing one
+        thread: in lockstep a run is then deterministic to the bit, in real time no thread
+        switch or GIL hand-off sits between the rig's frame and the cycle."""
         while (msg := self.bus.recv(timeout=0)) is not None:
             self.handle(msg)
+        now = time.perf_counter()
         if self.stopped_dead:
-            return
-        now = time.monotonic()
+            return now + 0.01
         if not self.streaming:
-            self._status_due(now)
-            return
-        while self.lockstep and self.streaming and not self.stopped_dead and \
-                self._lockstep_service(now) <= now:
-            if self._awaiting is not None:
-                return
+            return self._status_due(now)
+        service = self._lockstep_service if self.lockstep else self._realtime_service
+        due = service(now)
+        while due <= now and self.streaming and not self.stopped_dead:
+            if self.lockstep and self._awaiting is not None:
+                break
+            due = service(now)
+        return due
 
     def serve(self, stop: threading.Event) -> EmulatorStats:
         """Run the rig in this thread until ``stop`` is set; returns the statistics."""
         rt.tighten_timer_slack()
         clock = time.perf_counter
-        t0 = None
         while not stop.is_set():
-            if self.stopped_dead:
-                stop.wait(0.01)
-                continue
-            if not self.streaming:
-                t0 = None
-                self._status_due(time.monotonic())
-                self._receive(0.02)
-                continue
-            if self.lockstep:
-                wait = self._lockstep_service(time.monotonic()) - time.monotonic()
-                if wait > 0:
-                    self._receive(wait)
-                continue
-            if t0 is None:
-                t0 = clock() - self.k * self.dt_s
-            k = self.k
-            self._check_watchdog(time.monotonic())
-            self._sample()
-            deadline = t0 + (k + 1) * self.dt_s
-            self._drain(deadline, clock)
-            if not self.streaming or self.k != k:
-                continue
-            self._advance()
-            if self.stopped_dead:
-                continue
-            woke = rt.wait_until(deadline, clock)
-            if self.schedule_error_s is not None:
-                self.schedule_error_s.append(woke - deadline)
+            due = self.pump()
+            wait = due - clock()
+            if wait > rt.SPIN_S:
+                self._receive(wait - rt.SPIN_S)
+            elif wait > 0:
+                rt.wait_until(due, clock)
         self.stats.faults = {k: v for k, v in self.faults.counts.items() if v}
         return self.stats

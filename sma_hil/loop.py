@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import can
 
-from . import model, protocol
+from . import model, protocol, rt
 from .buses import Frame
 from .config import Config
 from .control import Controller
@@ -38,7 +38,8 @@ START_WINDOW_S = 0.1
 #: counted in rig time, so a lockstep run trips on the same sample whatever the machine's speed.
 FAULT_GRACE_S = 0.25
 _DRIFT_PPM = 20e-6
-_PUMP_IDLE_S = 2e-4
+#: With a pumped rig, the longest the loop waits between pumps when nothing is due.
+_PUMP_IDLE_S = 0.005
 
 
 @dataclass
@@ -72,7 +73,7 @@ class Loop:
 
     def __init__(self, cfg: Config, bus: can.BusABC, *, estimator, controller: Controller,
                  recorder, codec: protocol.Codec | None = None, lockstep: bool = False,
-                 duration_s: float | None = None, pump: Callable[[], None] | None = None) -> None:
+                 duration_s: float | None = None, pump: Callable[[], float] | None = None) -> None:
         self.cfg = cfg
         self.bus = bus
         self.codec = codec or protocol.load()
@@ -283,15 +284,17 @@ class Loop:
         pump = self._pump
         if pump is None:
             return self.bus.recv(timeout=timeout)
-        msg = self.bus.recv(timeout=0)
-        deadline = time.perf_counter() + timeout
+        recv, clock = self.bus.recv, time.perf_counter
+        msg = recv(timeout=0)
+        deadline = clock() + timeout
         while msg is None:
-            pump()
-            msg = self.bus.recv(timeout=0)
+            due = pump()
+            msg = recv(timeout=0)
             if msg is None:
-                if time.perf_counter() >= deadline:
+                now = clock()
+                if now >= deadline:
                     return None
-                time.sleep(_PUMP_IDLE_S)
+                rt.wait_until(min(due, deadline, now + _PUMP_IDLE_S), clock)
         return msg
 
     def _await_status(self) -> None:

@@ -1,6 +1,10 @@
 """One run of ``sma-hil run``: the bus (or the embedded emulated rig), the recorder, the
 estimator, the controller and the loop, with signals, a live status line and the summary.
 
+The embedded rig shares the loop's thread (:meth:`Emulator.pump`): it sends its frames on its
+own absolute schedule (real time) or per answered command (lockstep), and no thread switch or
+GIL hand-off sits between a frame and the cycle that answers it.
+
 Exit codes: 0 the run completed; 3 the safety supervisor tripped (the cause is printed and
 logged); 4 the run ended but its log is incomplete (the recorder stopped, e.g. the disk filled:
 the cause is printed; what was written is readable); 130 on SIGINT and 143 on SIGTERM (128 + the
@@ -65,7 +69,6 @@ class RunOutcome:
     log_path: Path
     stats: CycleStats
     bus: str
-    emulator_error: str | None = None
     log_error: str | None = None
 
 
@@ -213,9 +216,6 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
     signals = _Signals(stop)
     with signals:  # from here on SIGINT / SIGTERM end the run cleanly at 0 V
         emulator: Emulator | None = None
-        emulator_error: list[str] = []
-        emu_stop = threading.Event()
-        emu_thread: threading.Thread | None = None
         try:
             recorder.start()
             loop: Loop | None = None
@@ -230,24 +230,13 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
                                     on_event=on_event)
             loop = Loop(cfg, host_bus, estimator=estimator, controller=controller,
                         recorder=recorder, codec=codec, lockstep=lockstep,
-                        pump=emulator.pump if emulator is not None and lockstep else None)
+                        pump=emulator.pump if emulator is not None else None)
             recorder.event(time.time_ns(), "info", "config",
                            f"sma-hil {__version__}; estimator {estimator.name}; controller "
                            f"{controller.name}; bus {bus_text}")
             if fault_spec.active:
                 recorder.event(time.time_ns(), "info", "faults",
                                f"injecting {cfg.emulator.faults} (seed {fault_spec.seed})")
-            if emulator is not None and not lockstep:
-                def serve() -> None:
-                    try:
-                        emulator.serve(emu_stop)
-                    except Exception as exc:  # the host then trips on the silent bus
-                        emulator_error.append(f"{type(exc).__name__}: {exc}")
-                        recorder.event(time.time_ns(), "error", "emulator_crashed",
-                                       emulator_error[-1])
-
-                emu_thread = threading.Thread(target=serve, name="sma-hil-emulator", daemon=True)
-                emu_thread.start()
             live = opts.live and out.isatty()
             with nullcontext() if lockstep else rt.switch_interval():
                 if live:
@@ -259,9 +248,6 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
                 injected = ", ".join(f"{k}={v}" for k, v in emulator.faults.counts.items() if v)
                 recorder.event(time.time_ns(), "info", "faults_injected", injected or "none")
         finally:
-            emu_stop.set()
-            if emu_thread is not None:
-                emu_thread.join(2.0)
             recorder.close()
             _shutdown(host_bus)
             if rig_bus is not None:
@@ -277,8 +263,7 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
         code = 0
     return RunOutcome(reason=reason, exit_code=code, trip=loop.safety.tripped,
                       trip_detail=loop.safety.detail, log_path=log_path, stats=loop.stats,
-                      bus=bus_text, emulator_error=emulator_error[0] if emulator_error else None,
-                      log_error=recorder.stats.error)
+                      bus=bus_text, log_error=recorder.stats.error)
 
 
 def print_summary(outcome: RunOutcome, out: TextIO) -> None:
@@ -308,7 +293,5 @@ def print_summary(outcome: RunOutcome, out: TextIO) -> None:
     if outcome.trip:
         console.print(f"[bold red]safety trip: {outcome.trip}[/bold red]: {outcome.trip_detail}; "
                       f"{left}")
-    if outcome.emulator_error:
-        console.print(f"[red]the emulated rig failed: {outcome.emulator_error}[/red]")
     console.print(review.render(log, review.summarize(log)))
     console.print(f"log: {outcome.log_path}")

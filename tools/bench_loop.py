@@ -1,12 +1,13 @@
 """The whole loop: real-time latency, misses and per-stage split; lockstep speed.
 
 Real time at the configured rate (1 kHz) for --seconds (60 by default), the default profile
-and the coupled EKF, with the recorder writing its log, in two set-ups: the emulator in-process
-on a virtual bus (its own thread), and the emulator in its own process over the SLCAN
-pseudo-terminal. For each: latency from frame received to command sent (p50, p99, p99.9, max),
-deadline misses, and the per-stage split (decode, estimator, control and safety, encode and
-send, recorder hand-off), medians and p99 in microseconds. Then lockstep: simulated seconds per
-wall second for the whole stack with logging (embedded rig, and the SLCAN process).
+and the coupled EKF, with the recorder writing its log, in two set-ups: the emulator
+in-process on a virtual bus (pumped in the loop's thread, as `sma-hil run` does), and the
+emulator in its own process over the SLCAN pseudo-terminal. For each: latency from frame
+received to command sent (p50, p99, p99.9, max), deadline misses, and the per-stage split
+(decode, estimator, control and safety, encode and send, recorder hand-off), medians and p99
+in microseconds. Then lockstep: simulated seconds per wall second for the whole stack with
+logging (embedded rig, and the SLCAN process).
 
     python tools/bench_loop.py [--seconds S] [--lockstep-seconds S]
 """
@@ -67,20 +68,15 @@ def realtime_in_process(cfg: config.Config, tmp: Path) -> None:
     channel = buses.virtual_channel()
     rig, host = (can.Bus(interface="virtual", channel=channel) for _ in range(2))
     emulator = Emulator(cfg, rig)
-    stop = threading.Event()
-    thread = threading.Thread(target=emulator.serve, args=(stop,), daemon=True)
-    thread.start()
-    loop, rec = _loop(cfg, host, tmp / "rt.mcap", False)
+    loop, rec = _loop(cfg, host, tmp / "rt.mcap", False, pump=emulator.pump)
     try:
         with rt.switch_interval():
             loop.run(threading.Event())
     finally:
-        stop.set()
-        thread.join(2)
         rec.close()
         rig.shutdown()
         host.shutdown()
-    _report("in-process (virtual bus)", loop)
+    _report("in-process (virtual bus, pumped rig)", loop)
 
 
 def _slcan_emulator(*args: str) -> tuple[subprocess.Popen, str]:
