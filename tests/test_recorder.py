@@ -5,7 +5,8 @@ from __future__ import annotations
 import io
 import json
 import math
-import sys
+import os
+import signal
 import time
 
 import jsonschema
@@ -146,19 +147,20 @@ def test_encode_message_matches_what_is_written():
 
 
 def test_queue_overflow_is_counted_and_reported(tmp_path):
+    """The writer process stalls (SIGSTOP, as on a hung disk): its pipe fills, the hand-offs
+    beyond the queue are dropped and counted, and once it runs again it logs the loss."""
     path = tmp_path / "overflow.mcap"
-    handed = 20000
+    handed = 100000                 # ~3.5 MB pickled: more than the pipe (at most 1 MiB) holds
     rec = Recorder(path, config_toml="", bus="none", queue_size=64)
     rec.start()
-    old = sys.getswitchinterval()
-    sys.setswitchinterval(1.0)    # keep the writer thread off the GIL during the burst
+    os.kill(rec.writer_pid, signal.SIGSTOP)
     try:
         for k in range(handed):
             rec.command(k, k, 0.5, 6.0)
     finally:
-        sys.setswitchinterval(old)
+        os.kill(rec.writer_pid, signal.SIGCONT)
     stats = rec.close()
-    assert stats.dropped > 0
+    assert stats.dropped > 0 and stats.error is None
     assert stats.written["/rig/command"] + stats.dropped == handed
     got = _read_all(path)
     assert len(got["/rig/command"]) == stats.written["/rig/command"]

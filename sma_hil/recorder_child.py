@@ -1,0 +1,317 @@
+"""The recorder's writer process: batches of hand-offs in, the MCAP file out.
+
+Started by :class:`sma_hil.recorder.Recorder` as ``python -P -m sma_hil.recorder_child``.
+
+- stdin: frames of :data:`~sma_hil.recorder.FRAME_HEADER` (payload bytes, message count) and a
+  pickle. The first is the file's specification (path, configuration TOML, bus, attachments,
+  chunk size, flush interval, whether CAN frames are recorded); each later one a batch
+  ``(messages, dropped per topic so far, latest dropped log time, final)``.
+- stdout: JSON lines. The answer to the specification (``{"started": true}``, or
+  ``{"strerror": ...}`` when the file cannot be written), a progress report after every flush
+  (``written`` per topic, ``invalid``, ``error``; skipped while nobody reads them), and the
+  final report (``"final": true``) once the summary and index are written.
+
+The writer closes the current chunk and flushes and fsyncs the file at least every flush
+interval. SIGINT and SIGTERM are ignored: it stops when its input ends, because the recorder
+closed it or because the recording process died, and finishes the file either way; in the
+second case it first logs a ``recorder_input_lost`` event (the batch the recorder still held
+is lost, and a batch cut off mid-write is counted).
+"""
+
+from __future__ import annotations
+
+import json
+import operator
+import os
+import pickle
+import select
+import signal
+import sys
+import time
+from typing import Any
+
+from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
+
+from . import __version__
+from .recorder import (
+    _ENCODERS,
+    _EVENT,
+    _TOPIC_NAMES,
+    FRAME_HEADER,
+    METADATA_NAME,
+    TOPICS,
+    UNSENDABLE,
+    _encode_event,
+    schema_of,
+)
+
+_READ_BYTES = 1 << 20
+_TIME_LIMIT = 1 << 64          # MCAP times are unsigned 64-bit
+_REPORT_ERROR_CHARS = 1000     # keeps a report line under PIPE_BUF: written whole or not at all
+
+
+def _media_type(name: str) -> str:
+    return "text/plain" if name.lower().endswith((".dbc", ".toml", ".txt", ".md")) else \
+        "application/octet-stream"
+
+
+class _Input:
+    """Frames arriving on a file descriptor."""
+
+    def __init__(self, fd: int) -> None:
+        self.fd = fd
+        self.buf = bytearray()
+        self.ended = False
+
+    def read(self, timeout_s: float | None) -> None:
+        """Wait up to ``timeout_s`` (None: forever) for input and take what is there."""
+        if select.select([self.fd], [], [], timeout_s)[0]:
+            chunk = os.read(self.fd, _READ_BYTES)
+            if chunk:
+                self.buf += chunk
+            else:
+                self.ended = True
+
+    def frames(self) -> list[tuple[bytes, int]]:
+        """Take the complete frames received so far: (payload, message count) each."""
+        buf, pos, size = self.buf, 0, FRAME_HEADER.size
+        out = []
+        while len(buf) - pos >= size:
+            length, count = FRAME_HEADER.unpack_from(buf, pos)
+            end = pos + size + length
+            if len(buf) < end:
+                break
+            out.append((bytes(buf[pos + size:end]), count))
+            pos = end
+        del buf[:pos]
+        return out
+
+    def cut_off(self) -> int | None:
+        """Messages in a frame cut off by the end of the input (None: no partial frame)."""
+        if not self.buf:
+            return None
+        if len(self.buf) < FRAME_HEADER.size:
+            return 0
+        return FRAME_HEADER.unpack_from(self.buf)[1]
+
+
+class _FileWriter:
+    """The MCAP file of one run, written from batches of hand-offs."""
+
+    def __init__(self, spec: dict[str, Any]) -> None:
+        self.spec = spec
+        n = len(_TOPIC_NAMES)
+        self.written = [0] * n
+        self.invalid = 0
+        self.invalid_reported = 0
+        self.invalid_last = ""
+        self.dropped = [0] * n
+        self.reported_drops = [0] * n
+        self.drop_time_ns = 0
+        self.last_time_ns = 0
+        self.final = False
+        self.error: str | None = None
+        self.unwritten = 0
+        self.channel_ids = [0] * n
+        self.fh: Any = None
+        self.writer: Writer | None = None
+
+    def open(self) -> str | None:
+        """Open the file and write its head; the OS's reason (strerror) when that fails."""
+        try:
+            self.fh = open(self.spec["path"], "wb")  # noqa: SIM115 (closed in finish)
+            self._write_head()
+        except OSError as exc:
+            if self.fh is not None:
+                self.fh.close()
+            return exc.strerror or str(exc)
+        return None
+
+    def _write_head(self) -> None:
+        spec = self.spec
+        w = Writer(self.fh, chunk_size=spec["chunk_size_bytes"],
+                   compression=CompressionType.ZSTD, enable_data_crcs=True)
+        w.start(profile="", library=f"sma-hil/{__version__}; {LIBRARY_IDENTIFIER}")
+        for code, topic in enumerate(_TOPIC_NAMES):
+            schema_id = w.register_schema(TOPICS[topic][0], "jsonschema",
+                                          json.dumps(schema_of(topic)).encode())
+            self.channel_ids[code] = w.register_channel(topic, "json", schema_id)
+        w.add_metadata(METADATA_NAME, {
+            "version": __version__, "config": spec["config_toml"], "bus": spec["bus"],
+            "can_frames": "true" if spec["can_frames"] else "false"})
+        now = time.time_ns()
+        for name, data in spec["attachments"].items():
+            w.add_attachment(now, now, name, _media_type(name), data)
+        self.fh.flush()
+        self.writer = w
+
+    def batch(self, payload: bytes, count: int) -> None:
+        """Write one batch of ``count`` messages (or count them, once the file has failed)."""
+        if self.error is not None:
+            self.unwritten += count
+            return
+        try:
+            items, dropped, drop_time_ns, final = pickle.loads(payload)
+        except Exception as exc:  # e.g. a value of a class this process cannot import
+            self.invalid += count
+            self.invalid_last = f"a batch of {count} messages could not be read: {exc}"
+            items = ()
+        else:
+            self.dropped, self.drop_time_ns = list(dropped), drop_time_ns
+            self.final = self.final or final
+        try:
+            self._write(items)
+            self._report_losses()
+        except Exception as exc:  # a full disk, ...: reported through the stats' error
+            self._fail(exc)
+
+    def _write(self, items: Any) -> None:
+        add = self.writer.add_message
+        encoders, channels, written = _ENCODERS, self.channel_ids, self.written
+        for item in items:
+            code = item[0]
+            try:
+                if code == UNSENDABLE:
+                    code = item[1]
+                    raise ValueError(item[2])
+                t = operator.index(item[1])
+                if not 0 <= t < _TIME_LIMIT:
+                    raise ValueError(f"log time {t} ns out of range")
+                data = encoders[code](item)
+            except (TypeError, ValueError, OverflowError) as exc:
+                self.invalid += 1
+                self.invalid_last = f"{_TOPIC_NAMES[code]}: {exc}"
+                continue
+            add(channels[code], t, data, t, written[code] & 0xFFFFFFFF)
+            written[code] += 1
+            if t > self.last_time_ns:
+                self.last_time_ns = t
+
+    def _report_losses(self) -> None:
+        dropped = self.dropped
+        if dropped != self.reported_drops:
+            new = [d - r for d, r in zip(dropped, self.reported_drops, strict=True)]
+            self.reported_drops = dropped
+            parts = ", ".join(f"{_TOPIC_NAMES[i]} {k}" for i, k in enumerate(new) if k)
+            self._own_event(
+                max(self.drop_time_ns, self.last_time_ns), "warning", "queue_overflow",
+                f"recorder queue full: dropped {sum(new)} messages ({parts}); "
+                f"{sum(dropped)} in total")
+        if self.invalid != self.invalid_reported:
+            new_invalid = self.invalid - self.invalid_reported
+            self.invalid_reported = self.invalid
+            self._own_event(
+                self.last_time_ns, "error", "invalid_message",
+                f"{new_invalid} messages did not fit the log contract and were not written "
+                f"(last: {self.invalid_last}); {self.invalid} in total")
+
+    def _own_event(self, log_time_ns: int, level: str, kind: str, message: str) -> None:
+        data = _encode_event((_EVENT, log_time_ns, level, kind, message))
+        self.writer.add_message(self.channel_ids[_EVENT], log_time_ns, data, log_time_ns,
+                                self.written[_EVENT] & 0xFFFFFFFF)
+        self.written[_EVENT] += 1
+
+    def flush(self) -> None:
+        """Close the open chunk, flush and fsync."""
+        if self.error is None:
+            try:
+                self.writer.flush()
+                self._sync()
+            except Exception as exc:
+                self._fail(exc)
+
+    def finish(self, cut_off: int | None) -> None:
+        """Write the summary and index and close the file. Without the recorder's final batch
+        (its process died), first log what was lost."""
+        if self.error is None:
+            try:
+                if not self.final:
+                    partial = "" if cut_off is None else \
+                        f"; a batch of {cut_off} messages was cut off mid-write"
+                    self._own_event(
+                        self.last_time_ns, "warning", "recorder_input_lost",
+                        "the recording process ended without closing the recorder: the "
+                        f"messages it had not yet passed on are lost{partial}")
+                self.writer.finish()
+                self._sync()
+            except Exception as exc:
+                self._fail(exc)
+        if self.fh is not None:
+            self.fh.close()
+
+    def _sync(self) -> None:
+        self.fh.flush()
+        os.fsync(self.fh.fileno())
+
+    def _fail(self, exc: Exception) -> None:
+        self.error = f"{type(exc).__name__}: {exc}"
+        try:
+            self.fh.close()
+        except OSError:
+            pass                    # the file is already failing; the first error is kept
+
+    def report(self) -> dict[str, Any]:
+        error = self.error
+        if error is not None and self.unwritten:
+            error = f"{error}; {self.unwritten} messages after it not written"
+        if error is not None:
+            error = error[:_REPORT_ERROR_CHARS]
+        return {"written": self.written, "invalid": self.invalid, "error": error}
+
+
+def _report(fd: int, report: dict[str, Any], wait: bool) -> None:
+    """Write one report line; without ``wait``, skip it if the pipe is full."""
+    line = memoryview(json.dumps(report).encode() + b"\n")
+    try:
+        while line:
+            line = line[os.write(fd, line):]
+    except BlockingIOError:
+        if wait:
+            raise
+    except BrokenPipeError:
+        pass                        # the recorder's process is gone: nobody to tell
+
+
+def main() -> int:
+    """Serve one recorder: open the file, write batches until the input ends, finish."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    inp, out = _Input(sys.stdin.fileno()), sys.stdout.fileno()
+    frames: list[tuple[bytes, int]] = []
+    while not frames:
+        if inp.ended:
+            return 1
+        inp.read(None)
+        frames = inp.frames()
+    spec = pickle.loads(frames.pop(0)[0])
+    writer = _FileWriter(spec)
+    strerror = writer.open()
+    _report(out, {"strerror": strerror} if strerror else {"started": True}, wait=True)
+    if strerror:
+        return 0
+    os.set_blocking(out, False)
+    interval = spec["flush_interval_s"]
+    next_flush = time.monotonic() + interval
+    while True:
+        for payload, count in frames:
+            writer.batch(payload, count)
+            if time.monotonic() >= next_flush:   # on time even while a backlog is written
+                writer.flush()
+                _report(out, writer.report(), wait=False)
+                next_flush = time.monotonic() + interval
+        if inp.ended:
+            break
+        inp.read(max(0.0, next_flush - time.monotonic()))
+        frames = inp.frames()
+        if time.monotonic() >= next_flush:
+            writer.flush()
+            _report(out, writer.report(), wait=False)
+            next_flush = time.monotonic() + interval
+    writer.finish(inp.cut_off())
+    os.set_blocking(out, True)
+    _report(out, {**writer.report(), "final": True}, wait=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
