@@ -6,12 +6,16 @@ configuration TOML, bus, whether CAN frames are recorded) and attachments (the D
 
 The hand-off methods (:meth:`Recorder.encoder`, :meth:`~Recorder.command`, ...) run on the
 control cycle: each appends one tuple to a local list (no JSON, no disk, no lock; safe from
-several threads). Every ``_BATCH`` messages the hand-off that completes a batch pickles the
+several threads). Once ``_BATCH`` messages are held, the next data hand-off (encoder, command,
+ekf, truth, timing: on the loop's cycle they all come after the command is sent) pickles the
 list and writes it to a pipe read by a writer process (:mod:`sma_hil.recorder_child`), which
 formats JSON and writes through the ``mcap`` library with its own interpreter on its own core:
-the serialisation no longer holds this process's GIL. A small flusher thread passes on what has
-been held longer than ``_HOLD_S`` (hand-offs that stopped or come too slowly to fill a batch);
-it wakes at 1 / ``_HOLD_S`` and mostly finds nothing to do. The pipe's write end is
+the serialisation no longer holds this process's GIL. :meth:`~Recorder.frame` and
+:meth:`~Recorder.event` only append (a received frame and a rejection come before the command;
+the emulator thread logs events): they pass the list on only when it reaches ``queue_size``. A
+small flusher thread passes on what has been held longer than ``_HOLD_S`` (hand-offs that
+stopped or come too slowly to fill a batch); it wakes at 1 / ``_HOLD_S`` and mostly finds
+nothing to do. The pipe's write end is
 non-blocking: while it is full (the writer stalls) messages stay in the list, and beyond
 ``queue_size`` of them a message is dropped and counted; the writer logs an event of kind
 ``queue_overflow`` carrying the count. A message that does not fit the contract (a NaN log
@@ -395,14 +399,14 @@ class Recorder:
             return
         buf = self._buf
         buf.append((_FRAME, log_time_ns, frame_id, data, direction))
-        if len(buf) >= self._send_at:
+        if len(buf) >= self._cap:
             self._send()
 
     def event(self, log_time_ns: int, level: str, kind: str, message: str) -> None:
         """An event: ``level`` "info", "warning" or "error"; ``kind`` e.g. "trip", "fault"."""
         buf = self._buf
         buf.append((_EVENT, log_time_ns, level, kind, message))
-        if len(buf) >= self._send_at:
+        if len(buf) >= self._cap:
             self._send()
 
     # -- passing batches on (the hand-off that finds a batch due) --------------------------------

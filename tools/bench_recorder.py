@@ -3,11 +3,14 @@
 Prints, each a median over repeats:
 
 - hand-off: microseconds per hand-off call (the mix of one 1 kHz cycle: encoder, command, ekf,
-  truth, timing, two CAN frames), with the writer thread idle and with it running;
+  truth, timing, two CAN frames) in a burst, with the recorder never started (the calls only
+  append) and with its writer process running (every 256th call pickles a batch and writes it
+  to the pipe: the cost the cycle really pays, amortised);
 - cycle jitter: how late a 1 kHz loop that hands its cycle over wakes up, with and without a
-  recorder writing in the same process, at python's default GIL switch interval and at 0.5 ms;
-- throughput: messages per second through the Recorder (hand-off, queue, writer thread, close)
-  against a plain mcap writer loop doing the same JSON serialisation, side by side;
+  recorder writing, at python's default GIL switch interval and at 0.5 ms, and what the cycle's
+  hand-off costs there (p50, p99, max of the 7 calls: the batch writes are the spikes);
+- throughput: messages per second through the Recorder (start, hand-off, pipe, writer process,
+  close) against a plain mcap writer loop doing the same JSON serialisation, side by side;
 - review: ``read_log`` + ``summarize`` (and the plot) of a generated --minutes long 1 kHz log,
   in messages/s and cycles/s. Targets: hand-off under 5 us; a 10-minute log under 60 s.
 
@@ -87,7 +90,7 @@ def _plain_writer(path: Path, cycles: list[tuple], chunk_size: int) -> None:
 
 
 def bench_handoff(tmp: Path, repeats: int, n: int = 20000) -> tuple[list[float], list[float]]:
-    """us per hand-off call: writer idle (never started), and writer running."""
+    """us per hand-off call: recorder never started, and its writer process running."""
     cycles = _cycles(n)
     idle, running = [], []
     for r in range(repeats):
@@ -105,8 +108,9 @@ def bench_handoff(tmp: Path, repeats: int, n: int = 20000) -> tuple[list[float],
 
 
 def bench_jitter(tmp: Path, seconds: float, with_recorder: bool,
-                 switch_s: float) -> np.ndarray:
-    """Wake-up lateness (us) of a 1 kHz loop that hands its cycle to a recorder."""
+                 switch_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Wake-up lateness (us) of a 1 kHz loop that hands its cycle to a recorder, and the time
+    (us) each cycle's hand-off took."""
     n = int(seconds * 1000)
     cycles = _cycles(n)
     old = sys.getswitchinterval()
@@ -115,6 +119,7 @@ def bench_jitter(tmp: Path, seconds: float, with_recorder: bool,
     if with_recorder:
         rec.start()
     late = np.empty(n)
+    cost = np.empty(n)
     try:
         t_next = time.perf_counter()
         for i, cyc in enumerate(cycles):
@@ -122,12 +127,14 @@ def bench_jitter(tmp: Path, seconds: float, with_recorder: bool,
             dt = t_next - time.perf_counter()
             if dt > 0:
                 time.sleep(dt)       # blocks with the GIL released, as the loop's recv does
-            late[i] = (time.perf_counter() - t_next) * 1e6
+            t0 = time.perf_counter()
+            late[i] = (t0 - t_next) * 1e6
             _hand_over(rec, [cyc])
+            cost[i] = (time.perf_counter() - t0) * 1e6
     finally:
         rec.close()
         sys.setswitchinterval(old)
-    return late
+    return late, cost
 
 
 def bench_throughput(tmp: Path, repeats: int, n: int = 30000) -> tuple[list[float], list[float]]:
@@ -159,23 +166,25 @@ def main() -> None:
         idle, running = bench_handoff(tmp, args.repeats)
         print(f"hand-off, us per call ({MESSAGES_PER_CYCLE} calls a cycle, {args.repeats} x "
               "20000 cycles; target < 5 us)")
-        print(f"  writer idle:    median {statistics.median(idle):.3f}  max {max(idle):.3f}")
+        print(f"  not started:    median {statistics.median(idle):.3f}  max {max(idle):.3f}")
         print(f"  writer running: median {statistics.median(running):.3f}  "
               f"max {max(running):.3f}")
 
         print(f"1 kHz loop wake-up lateness, us ({args.jitter_s:g} s each; hand-off included)")
         for switch in (sys.getswitchinterval(), 0.0005):
             for with_rec in (False, True):
-                late = bench_jitter(tmp, args.jitter_s, with_rec, switch)
+                late, cost = bench_jitter(tmp, args.jitter_s, with_rec, switch)
                 p50, p99, p999 = np.percentile(late, [50, 99, 99.9])
+                c50, c99 = np.percentile(cost, [50, 99])
                 print(f"  switch interval {switch * 1e3:.1f} ms, recorder "
                       f"{'writing' if with_rec else 'absent '}: p50 {p50:6.1f}  p99 {p99:7.1f}"
-                      f"  p99.9 {p999:7.1f}  max {late.max():7.1f}")
+                      f"  p99.9 {p999:7.1f}  max {late.max():7.1f};  hand-off per cycle p50 "
+                      f"{c50:.1f}  p99 {c99:.1f}  max {cost.max():.1f}")
 
         rec_rates, plain_rates = bench_throughput(tmp, max(3, args.repeats // 2 + 1))
         rr, pr = statistics.median(rec_rates), statistics.median(plain_rates)
         print(f"write throughput, messages/s ({len(rec_rates)} x 30000 cycles, side by side)")
-        print(f"  Recorder (queue + writer thread): median {rr:,.0f}")
+        print(f"  Recorder (pipe + writer process): median {rr:,.0f}")
         print(f"  plain mcap writer loop:           median {pr:,.0f}")
         print(f"  ratio Recorder / plain: {rr / pr:.2f}   (1 kHz needs "
               f"{1000 * MESSAGES_PER_CYCLE:,} messages/s: headroom {rr / 7000:.0f}x)")
