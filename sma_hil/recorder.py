@@ -345,7 +345,9 @@ class Recorder:
         self._stderr: BinaryIO | None = None
         self._written = [0] * n
         self._invalid = 0
-        self._error: str | None = None
+        self._writer_error: str | None = None   # as the writer last reported it
+        self._gone: str | None = None            # why writing to the writer failed
+        self._error: str | None = None           # the final word, at close
         self._finished = False             # the writer's final report arrived
         self._closed = False
         self._done = False
@@ -511,13 +513,17 @@ class Recorder:
         self._send_by = _monotonic() + self._hold_s
 
     def _writer_gone(self, exc: OSError) -> None:
+        """The pipe broke: the writer died. What is held or half-sent is lost (counted)."""
         os.close(self._wfd)
         self._wfd = None
-        self._lost += self._pending_n if self._pending is not None else 0
+        buf = self._buf
+        n = len(buf)
+        del buf[:n]
+        self._lost += n + (self._pending_n if self._pending is not None else 0)
         self._pending = None
-        self._hold()
-        if self._error is None:
-            self._error = f"the writer process ended early ({exc.strerror or exc})"
+        self._send_at = self._batch
+        self._send_by = float("inf")
+        self._gone = f"the writer process ended early ({exc.strerror or exc})"
 
     # -- life cycle ---------------------------------------------------------------------------
 
@@ -584,7 +590,7 @@ class Recorder:
     def _start_failure(self, reply: dict | bool | None) -> str:
         if self._proc is not None and self._proc.poll() is None and not reply:
             return f"no answer within {_START_TIMEOUT_S:g} s"
-        return self._stderr_tail() or self._error or "it exited"
+        return self._stderr_tail() or self._gone or "it exited"
 
     def _stderr_tail(self) -> str:
         if self._stderr is None:
@@ -643,7 +649,7 @@ class Recorder:
                 report = json.loads(line)
                 self._written = report["written"]
                 self._invalid = report["invalid"]
-                self._error = report["error"]
+                self._writer_error = report["error"]
                 self._finished = self._finished or report.get("final", False)
 
     def close(self) -> RecorderStats:
@@ -663,14 +669,19 @@ class Recorder:
             if self._wfd is not None:
                 os.close(self._wfd)
                 self._wfd = None
+            else:                   # the writer is gone: what is held is lost
+                self._lost += len(self._buf)
             del self._buf[:]
         self._poll_reports(until_end=True)
         code = self._proc.wait()
+        error = self._writer_error
         if not self._finished:
-            self._error = (f"the writer process ended without finishing the file (exit code "
-                           f"{code}): {self._stderr_tail() or self._error or 'no message'}")
+            tail = self._stderr_tail()
+            error = f"the writer process ended without finishing the file (exit code {code})" \
+                f"{': ' + tail if tail else ''}"
         if self._lost:
-            self._error = f"{self._error}; {self._lost} messages not written"
+            error = f"{error}; {self._lost} messages not written"
+        self._error = error
         self._stderr.close()
         self._done = True
         atexit.unregister(self.close)
@@ -694,6 +705,6 @@ class Recorder:
         finally at close), dropped and invalid counts, writer error."""
         if not self._done:
             self._poll_reports(until_end=False)
+        error = self._error if self._done else self._writer_error or self._gone
         return RecorderStats(written=dict(zip(_TOPIC_NAMES, self._written, strict=True)),
-                             dropped=sum(self._dropped), invalid=self._invalid,
-                             error=self._error)
+                             dropped=sum(self._dropped), invalid=self._invalid, error=error)

@@ -7,6 +7,7 @@ import json
 import math
 import os
 import signal
+import threading
 import time
 
 import jsonschema
@@ -17,7 +18,7 @@ from mcap.reader import NonSeekingReader, make_reader
 from mcap.stream_reader import StreamReader
 
 import sma_hil
-from sma_hil import config
+from sma_hil import config, review
 from sma_hil.errors import InputError
 from sma_hil.recorder import TOPICS, Recorder, encode_message, schema_of
 
@@ -262,3 +263,64 @@ def test_open_file_is_readable_up_to_the_last_flush(tmp_path):
             if type(record).__name__ == "Message":
                 seqs.append(json.loads(record.data)["seq"])
     assert seqs == list(range(200))
+
+
+def test_hand_offs_from_several_threads_are_each_written_once(tmp_path):
+    """Four threads hand over at once (the loop and the emulator thread do): every message is
+    written exactly once, none dropped, whichever thread happens to pass a batch on."""
+    path = tmp_path / "threads.mcap"
+    per_thread, threads = 20000, 4
+    rec = Recorder(path, config_toml="", bus="none", queue_size=10**6)
+    rec.start()
+
+    def produce(j: int) -> None:
+        for k in range(j * per_thread, (j + 1) * per_thread):
+            rec.command(k, k, 0.5, 6.0)
+            if k % 50 == 0:
+                rec.event(k, "info", "tick", str(k))
+
+    workers = [threading.Thread(target=produce, args=(j,)) for j in range(threads)]
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join()
+    stats = rec.close()
+    assert stats.dropped == 0 and stats.invalid == 0 and stats.error is None
+    got = _read_all(path)
+    seqs = sorted(m["seq"] for _, m in got["/rig/command"])
+    assert seqs == list(range(threads * per_thread))
+    ticks = sorted(int(m["message"]) for _, m in got["/events"])
+    assert ticks == list(range(0, threads * per_thread, 50))
+
+
+def _wait_until_exited(pid: int) -> None:
+    """Until ``pid`` (a child of this process, not yet reaped) is a zombie."""
+    for _ in range(200):
+        with open(f"/proc/{pid}/stat") as fh:
+            if fh.read().rsplit(")", 1)[1].split()[0] == "Z":
+                return
+        time.sleep(0.01)
+    pytest.fail(f"process {pid} did not exit")
+
+
+def test_writer_process_death_is_reported_with_the_loss(tmp_path):
+    """The writer is killed mid-run: hand-offs go on without blocking, close says what
+    happened and how many messages were not written; the file keeps what was flushed."""
+    path = tmp_path / "dead.mcap"
+    rec = Recorder(path, config_toml="", bus="none", flush_interval_s=0.1)
+    rec.start()
+    for k in range(1000):
+        rec.command(k, k, 0.5, 6.0)
+    time.sleep(0.6)                 # passed on by the flusher, flushed by the writer
+    pid = rec.writer_pid
+    os.kill(pid, signal.SIGKILL)
+    _wait_until_exited(pid)
+    for k in range(1000, 3000):
+        rec.command(k, k, 0.5, 6.0)
+    stats = rec.close()
+    assert stats.error is not None and "exit code -9" in stats.error
+    assert stats.error.endswith("; 2000 messages not written")
+    assert rec.close() == stats
+    log = review.read_log(path)
+    assert log.recovery is not None
+    assert list(log.series["/rig/command"]["seq"]) == list(range(1000))
