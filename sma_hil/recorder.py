@@ -10,17 +10,17 @@ several threads). Once ``_BATCH`` messages are held, the next data hand-off (enc
 ekf, truth, timing: on the loop's cycle they all come after the command is sent) pickles the
 list and writes it to a pipe read by a writer process (:mod:`sma_hil.recorder_child`), which
 formats JSON and writes through the ``mcap`` library with its own interpreter on its own core:
-the serialisation no longer holds this process's GIL. :meth:`~Recorder.frame` and
+the serialisation does not hold this process's GIL. :meth:`~Recorder.frame` and
 :meth:`~Recorder.event` only append (a received frame and a rejection come before the command;
-the emulator thread logs events): they pass the list on only when it reaches ``queue_size``. A
-small flusher thread passes on what has been held longer than ``_HOLD_S`` (hand-offs that
-stopped or come too slowly to fill a batch); it wakes at 1 / ``_HOLD_S`` and mostly finds
-nothing to do. The pipe's write end is
-non-blocking: while it is full (the writer stalls) messages stay in the list, and beyond
-``queue_size`` of them a message is dropped and counted; the writer logs an event of kind
-``queue_overflow`` carrying the count. A message that does not fit the contract (a NaN log
-time, a snapshot of the wrong length, an unknown level, a value that cannot be pickled) is
-counted and logged as ``invalid_message``. Nothing is lost silently.
+the emulator thread logs events) unless ``queue_size`` messages are held. A small flusher
+thread passes on what has been held longer than ``_HOLD_S`` (hand-offs that stopped, or come
+too slowly to fill a batch); it wakes every ``_HOLD_S`` and mostly finds nothing to do.
+
+The pipe's write end is non-blocking: while it is full (the writer stalls) messages stay in
+the list, and beyond ``queue_size`` of them the newest are dropped and counted; the writer logs
+an event of kind ``queue_overflow`` carrying the count. A message that does not fit the
+contract (a NaN log time, a snapshot of the wrong length, an unknown level, a value that cannot
+be pickled) is counted and logged as ``invalid_message``. Nothing is lost silently.
 
 Crash safety: the writer closes the current chunk and flushes and fsyncs the file at least every
 ``flush_interval_s``. :meth:`Recorder.close` (idempotent, also run at interpreter exit) passes
@@ -270,7 +270,7 @@ class RecorderStats:
 _NO_ATTACHMENTS: Mapping[str, bytes] = MappingProxyType({})
 _BATCH = 256           # messages per pipe write
 _MAX_FRAME = 4096      # most messages pickled into one frame (bounds one hand-off's work)
-_HOLD_S = 0.05         # longest a message waits here for a batch (checked at each hand-off)
+_HOLD_S = 0.05         # longest a message waits here for a batch (the flusher's period)
 _PIPE_BYTES = 1 << 20  # pipe capacity asked for (Linux; the default is 64 kB)
 _START_TIMEOUT_S = 60.0
 _PROTOCOL = pickle.HIGHEST_PROTOCOL
@@ -411,7 +411,7 @@ class Recorder:
         if len(buf) >= self._cap:
             self._send()
 
-    # -- passing batches on (the hand-off that finds a batch due) --------------------------------
+    # -- passing batches on (a hand-off that finds a batch due, or the flusher) ---------------
 
     def _send(self) -> None:
         if not self._lock.acquire(self._blocking):

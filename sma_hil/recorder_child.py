@@ -292,21 +292,23 @@ def main() -> int:
     os.set_blocking(out, False)
     interval = spec["flush_interval_s"]
     next_flush = time.monotonic() + interval
-    while True:
-        for payload, count in frames:
-            writer.batch(payload, count)
-            if time.monotonic() >= next_flush:   # on time even while a backlog is written
-                writer.flush()
-                _report(out, writer.report(), wait=False)
-                next_flush = time.monotonic() + interval
-        if inp.ended:
-            break
-        inp.read(max(0.0, next_flush - time.monotonic()))
-        frames = inp.frames()
+
+    def flush_if_due() -> None:
+        nonlocal next_flush
         if time.monotonic() >= next_flush:
             writer.flush()
             _report(out, writer.report(), wait=False)
             next_flush = time.monotonic() + interval
+
+    while True:
+        for payload, count in frames:
+            writer.batch(payload, count)
+            flush_if_due()                  # on time even while a backlog is written
+        if inp.ended:
+            break
+        inp.read(max(0.0, next_flush - time.monotonic()))
+        frames = inp.frames()
+        flush_if_due()
     writer.finish(inp.cut_off())
     os.set_blocking(out, True)
     _report(out, {**writer.report(), "final": True}, wait=True)
