@@ -192,15 +192,16 @@ def test_invalid_messages_are_counted_not_written(tmp_path):
         rec.command(math.nan, 0, 0.5, 6.0)              # not an integer time
         rec.command(5, 0, "0.5", 6.0)                   # a string is not a number
         rec.truth(5, 0, True, 0.0, 0.0, 20.0, 1.0, 0.0)  # nor is a bool
+        rec.command(5, 0, lambda: 0.5, 6.0)             # cannot even be pickled
         rec.command(6, 1, 0.5, 6.0)
     stats = rec.stats
-    assert stats.invalid == 7
+    assert stats.invalid == 8
     got = _read_all(path)
     assert [m for _, m in got["/rig/command"]] == [{"seq": 1, "duty": 0.5, "voltage_V": 6.0}]
     assert got["/ekf/state"] == [] and got["/plant/truth"] == [] and got["/can/frames"] == []
     (event,) = [m for _, m in got["/events"]]
     assert event["kind"] == "invalid_message" and event["level"] == "error"
-    assert "7 in total" in event["message"]
+    assert "8 in total" in event["message"]
 
 
 def test_can_frames_off_ignores_frames(tmp_path):
