@@ -4,7 +4,7 @@ One cycle: validate and decode the frame (checksum, rolling counter, sample inde
 update (predict-only steps for missing samples; a gated sample counts as a failed innovation
 test), voltage from the controller, the safety supervisor's clamp and trips, encode and send
 PWM_CMD, and hand every signal to the recorder's queue. Nothing slow runs here: no JSON, no
-disk, no printing; the recorder's writer thread and the status line's thread do that.
+disk, no printing; the recorder's writer process and the status line's thread do that.
 
 Timing: in real time the rig is the clock master; the loop tracks the rig's sample schedule
 from the frames' arrival (the earliest arrival per sample, allowing the clocks 20 ppm of

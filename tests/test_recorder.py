@@ -5,7 +5,9 @@ from __future__ import annotations
 import io
 import json
 import math
-import sys
+import os
+import signal
+import threading
 import time
 
 import jsonschema
@@ -16,7 +18,7 @@ from mcap.reader import NonSeekingReader, make_reader
 from mcap.stream_reader import StreamReader
 
 import sma_hil
-from sma_hil import config
+from sma_hil import config, review
 from sma_hil.errors import InputError
 from sma_hil.recorder import TOPICS, Recorder, encode_message, schema_of
 
@@ -146,19 +148,20 @@ def test_encode_message_matches_what_is_written():
 
 
 def test_queue_overflow_is_counted_and_reported(tmp_path):
+    """The writer process stalls (SIGSTOP, as on a hung disk): its pipe fills, the hand-offs
+    beyond the queue are dropped and counted, and once it runs again it logs the loss."""
     path = tmp_path / "overflow.mcap"
-    handed = 20000
+    handed = 100000                 # ~3.5 MB pickled: more than the pipe (at most 1 MiB) holds
     rec = Recorder(path, config_toml="", bus="none", queue_size=64)
     rec.start()
-    old = sys.getswitchinterval()
-    sys.setswitchinterval(1.0)    # keep the writer thread off the GIL during the burst
+    os.kill(rec.writer_pid, signal.SIGSTOP)
     try:
         for k in range(handed):
             rec.command(k, k, 0.5, 6.0)
     finally:
-        sys.setswitchinterval(old)
+        os.kill(rec.writer_pid, signal.SIGCONT)
     stats = rec.close()
-    assert stats.dropped > 0
+    assert stats.dropped > 0 and stats.error is None
     assert stats.written["/rig/command"] + stats.dropped == handed
     got = _read_all(path)
     assert len(got["/rig/command"]) == stats.written["/rig/command"]
@@ -189,15 +192,16 @@ def test_invalid_messages_are_counted_not_written(tmp_path):
         rec.command(math.nan, 0, 0.5, 6.0)              # not an integer time
         rec.command(5, 0, "0.5", 6.0)                   # a string is not a number
         rec.truth(5, 0, True, 0.0, 0.0, 20.0, 1.0, 0.0)  # nor is a bool
+        rec.command(5, 0, lambda: 0.5, 6.0)             # cannot even be pickled
         rec.command(6, 1, 0.5, 6.0)
     stats = rec.stats
-    assert stats.invalid == 7
+    assert stats.invalid == 8
     got = _read_all(path)
     assert [m for _, m in got["/rig/command"]] == [{"seq": 1, "duty": 0.5, "voltage_V": 6.0}]
     assert got["/ekf/state"] == [] and got["/plant/truth"] == [] and got["/can/frames"] == []
     (event,) = [m for _, m in got["/events"]]
     assert event["kind"] == "invalid_message" and event["level"] == "error"
-    assert "7 in total" in event["message"]
+    assert "8 in total" in event["message"]
 
 
 def test_can_frames_off_ignores_frames(tmp_path):
@@ -260,3 +264,64 @@ def test_open_file_is_readable_up_to_the_last_flush(tmp_path):
             if type(record).__name__ == "Message":
                 seqs.append(json.loads(record.data)["seq"])
     assert seqs == list(range(200))
+
+
+def test_hand_offs_from_several_threads_are_each_written_once(tmp_path):
+    """Four threads hand over at once (the loop and the emulator thread do): every message is
+    written exactly once, none dropped, whichever thread happens to pass a batch on."""
+    path = tmp_path / "threads.mcap"
+    per_thread, threads = 20000, 4
+    rec = Recorder(path, config_toml="", bus="none", queue_size=10**6)
+    rec.start()
+
+    def produce(j: int) -> None:
+        for k in range(j * per_thread, (j + 1) * per_thread):
+            rec.command(k, k, 0.5, 6.0)
+            if k % 50 == 0:
+                rec.event(k, "info", "tick", str(k))
+
+    workers = [threading.Thread(target=produce, args=(j,)) for j in range(threads)]
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join()
+    stats = rec.close()
+    assert stats.dropped == 0 and stats.invalid == 0 and stats.error is None
+    got = _read_all(path)
+    seqs = sorted(m["seq"] for _, m in got["/rig/command"])
+    assert seqs == list(range(threads * per_thread))
+    ticks = sorted(int(m["message"]) for _, m in got["/events"])
+    assert ticks == list(range(0, threads * per_thread, 50))
+
+
+def _wait_until_exited(pid: int) -> None:
+    """Until ``pid`` (a child of this process, not yet reaped) is a zombie."""
+    for _ in range(200):
+        with open(f"/proc/{pid}/stat") as fh:
+            if fh.read().rsplit(")", 1)[1].split()[0] == "Z":
+                return
+        time.sleep(0.01)
+    pytest.fail(f"process {pid} did not exit")
+
+
+def test_writer_process_death_is_reported_with_the_loss(tmp_path):
+    """The writer is killed mid-run: hand-offs go on without blocking, close says what
+    happened and how many messages were not written; the file keeps what was flushed."""
+    path = tmp_path / "dead.mcap"
+    rec = Recorder(path, config_toml="", bus="none", flush_interval_s=0.1)
+    rec.start()
+    for k in range(1000):
+        rec.command(k, k, 0.5, 6.0)
+    time.sleep(0.6)                 # passed on by the flusher, flushed by the writer
+    pid = rec.writer_pid
+    os.kill(pid, signal.SIGKILL)
+    _wait_until_exited(pid)
+    for k in range(1000, 3000):
+        rec.command(k, k, 0.5, 6.0)
+    stats = rec.close()
+    assert stats.error is not None and "exit code -9" in stats.error
+    assert stats.error.endswith("; 2000 messages not written")
+    assert rec.close() == stats
+    log = review.read_log(path)
+    assert log.recovery is not None
+    assert list(log.series["/rig/command"]["seq"]) == list(range(1000))
