@@ -200,13 +200,16 @@ def test_the_runtime_killed_leaves_the_rig_to_its_watchdog(tmp_path):
     assert temps[-1] < temps[0], "the wire is still heated"
     assert "rig_watchdog: no valid PWM_CMD for 50 ms: 0 V" in rig.err_text
     assert "watchdog trips 1" in rig.err_text
+    # The recorder's writer process outlives the killed run: it sees its input end, logs that
+    # and finishes the file (a truncated file, were it killed too, is recovered by review:
+    # tests/test_recorder_kill.py).
     recovered = review.read_log(log)
-    assert recovered.recovery is not None and recovered.recovery.chunks >= 1
-    assert len(recovered.series["/loop/timing"]) >= 2000       # what was on disk at the kill
+    assert recovered.recovery is None
+    assert [e.kind for e in recovered.events][-1] == "recorder_input_lost"
+    assert len(recovered.series["/loop/timing"]) >= 2000       # what was handed over
     res = subprocess.run([*cli_command(), "review", str(log), "--json"], capture_output=True,
                          text=True, timeout=60)
-    assert res.returncode == 0
-    assert "truncated" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    assert res.returncode == 0 and res.stderr == ""
     volts = recovered.series["/rig/command"]["voltage_V"]
     assert ((volts >= 0) & (volts <= CFG.safety.V_max_V)).all()
     # what was recovered is whole: the online estimates replay to the bit from it
