@@ -17,6 +17,7 @@ anything is sent.
 from __future__ import annotations
 
 import datetime as _dt
+import gc
 import signal
 import sys
 import threading
@@ -238,6 +239,7 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
                 recorder.event(time.time_ns(), "info", "faults",
                                f"injecting {cfg.emulator.faults} (seed {fault_spec.seed})")
             live = opts.live and out.isatty()
+            gc.freeze()  # what setup made is never scanned again: full collections stay short
             with nullcontext() if lockstep else rt.switch_interval():
                 if live:
                     with _StatusLine(loop, out):
