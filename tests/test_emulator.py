@@ -9,16 +9,13 @@ from __future__ import annotations
 
 import math
 import os
-import re
-import signal
-import subprocess
-import sys
 import threading
 import time
 from contextlib import contextmanager
 
 import can
 import pytest
+from harness import emulate_process
 from rig_client import RigClient, lockstep_exchange
 
 from sma_hil import config, model, protocol
@@ -68,24 +65,12 @@ def in_process_rig(cfg=CFG, kind="virtual", **kwargs):
 @contextmanager
 def slcan_process_rig(*args: str):
     """`sma-hil emulate --slcan-pty` as its own process; yields (process, host client)."""
-    proc = subprocess.Popen([sys.executable, "-m", "sma_hil", "emulate", "--slcan-pty", *args],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        line = proc.stdout.readline()
-        match = re.search(r"/dev/pts/\d+", line)
-        assert match, f"no pty path in {line!r}; stderr: {proc.stderr.read()}"
-        host = open_bus("slcan", match.group(0), 1_000_000)
+    with emulate_process(*args) as (proc, device):
+        host = open_bus("slcan", device, 1_000_000)
         try:
             yield proc, RigClient(host, CODEC)
         finally:
             host.shutdown()
-    finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            _, proc.err_text = proc.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            _, proc.err_text = proc.communicate()
 
 
 @contextmanager

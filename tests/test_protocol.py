@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from crc_reference import bitwise_crc8
 
 from sma_hil import protocol
 
@@ -19,14 +20,6 @@ VECTORS = json.loads((protocol.proto_dir() / "test_vectors.json").read_text())
 CODEC = protocol.load()
 
 
-def bitwise_crc8(data: bytes) -> int:
-    """CRC-8 SAE J1850 bit by bit, independent of the codec's table."""
-    crc = 0xFF
-    for byte in data:
-        crc ^= byte
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
-    return crc ^ 0xFF
 
 
 def test_crc_matches_the_published_check_value_and_a_bitwise_implementation():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+from crc_reference import bitwise_crc8
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -14,13 +15,6 @@ MESSAGES = [mc.name for mc in CODEC]
 KNOWN_IDS = {mc.frame_id for mc in CODEC}
 
 
-def bitwise_crc8(data: bytes) -> int:
-    crc = 0xFF
-    for byte in data:
-        crc ^= byte
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
-    return crc ^ 0xFF
 
 
 def signal_value(signal) -> st.SearchStrategy:
