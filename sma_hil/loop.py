@@ -279,8 +279,8 @@ class Loop:
                 self._event("info", "rig_fault_clear", "rig reports no fault")
 
     def _recv(self, timeout: float) -> can.Message | None:
-        """The next frame within ``timeout`` seconds; with a pump (an embedded lockstep rig
-        sharing this thread), the rig is pumped while waiting."""
+        """The next frame within ``timeout`` seconds; with a pump (the embedded rig sharing
+        this thread), the rig is served while waiting, waking when its next step is due."""
         pump = self._pump
         if pump is None:
             return self.bus.recv(timeout=timeout)
