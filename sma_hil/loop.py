@@ -1,10 +1,14 @@
 """The real-time control cycle, driven by the arrival of each ENCODER frame.
 
-One cycle: validate and decode the frame (checksum, rolling counter, sample index), estimator
-update (predict-only steps for missing samples; a gated sample counts as a failed innovation
-test), voltage from the controller, the safety supervisor's clamp and trips, encode and send
-PWM_CMD, and hand every signal to the recorder's queue. Nothing slow runs here: no JSON, no
-disk, no printing; the recorder's writer process and the status line's thread do that.
+One cycle: validate and decode the frame (checksum, rolling counter, sample index), the
+estimator's correction with the new angle (predict-only steps first for missing samples; a
+gated sample counts as a failed innovation test), voltage from the controller, the safety
+supervisor's clamp and trips, encode and send PWM_CMD; then, with the command on the bus, the
+estimator's prediction to the next sample (with the voltage just sent: the filter's sequence
+of operations is the usual predict-correct one, but the model step and covariance propagation,
+most of its cost, are off the frame-to-command latency) and every signal to the recorder's
+queue. Nothing slow runs here: no JSON, no disk, no printing; the recorder's writer process
+and the status line's thread do that.
 
 Timing: in real time the rig is the clock master; the loop tracks the rig's sample schedule
 from the frames' arrival (the earliest arrival per sample, allowing the clocks 20 ppm of
@@ -109,8 +113,10 @@ class Loop:
         self._rig_faults = ""
         self._stopping = False
         self._t0_ns = time.time_ns()
-        #: Set to a list to collect (rx, decoded, estimated, controlled, sent, recorded)
-        #: perf_counter times per cycle (benchmarks).
+        #: The sample the estimator's prior is for (its prediction runs after each send).
+        self._prior_seq = 0
+        #: Set to a list to collect (rx, decoded, corrected, controlled, sent, predicted,
+        #: recorded) perf_counter times per cycle (benchmarks).
         self.stage_log: list[tuple[float, ...]] | None = None
         self._pump = pump
 
@@ -183,12 +189,10 @@ class Loop:
         est, clock = self.est, time.perf_counter
         counts = values["counts"]
         theta = counts * self.rad_per_count
-        steps = seq - max(last, 0)
-        for _ in range(steps - 1):
-            est.predict(self.volts)
+        while self._prior_seq < seq:
             est.update(None)
-        if steps > 0:
             est.predict(self.volts)
+            self._prior_seq += 1
         accepted = est.update(theta)
         self.last_seq = seq
         snap = est.snapshot()
@@ -207,7 +211,12 @@ class Loop:
         self.bus.send(Frame(arbitration_id=self._cmd.frame_id, data=data_tx,
                             is_extended_id=False))
         t_tx = clock()
-        # Everything below is bookkeeping: the command is already on the bus.
+        # The command is on the bus: now the prediction to the next sample, with the voltage
+        # just sent (the filter's order is unchanged, only its cost is off the latency path).
+        est.predict(volts)
+        self._prior_seq = seq + 1
+        t_pred = clock()
+        # Everything below is bookkeeping.
         st, rec = self.stats, self.rec
         st.frames_tx += 1
         st.cycles += 1
@@ -243,7 +252,7 @@ class Loop:
         status.t_s, status.theta_rad, status.volts = t_s, theta, volts
         status.temp_C, status.misses, status.cycles = snap[3], st.deadline_misses, st.cycles
         if self.stage_log is not None:
-            self.stage_log.append((t_rx, t_decoded, t_est, t_ctl, t_tx, clock()))
+            self.stage_log.append((t_rx, t_decoded, t_est, t_ctl, t_tx, t_pred, clock()))
 
     def _on_truth(self, name: str, values: dict) -> None:
         seq8 = int(values["seq8"])

@@ -5,8 +5,8 @@ and the coupled EKF, with the recorder writing its log, in two set-ups: the emul
 in-process on a virtual bus (pumped in the loop's thread, as `sma-hil run` does), and the
 emulator in its own process over the SLCAN pseudo-terminal. For each: latency from frame
 received to command sent (p50, p99, p99.9, max), deadline misses, and the per-stage split
-(decode, estimator, control and safety, encode and send, recorder hand-off), medians and p99
-in microseconds. Then lockstep: simulated seconds per wall second for the whole stack with
+(decode, estimator correction, control and safety, encode and send, then after the send the
+estimator's prediction and the recorder hand-off), medians and p99 in microseconds. Then lockstep: simulated seconds per wall second for the whole stack with
 logging (embedded rig, and the SLCAN process).
 
     python tools/bench_loop.py [--seconds S] [--lockstep-seconds S]
@@ -30,7 +30,8 @@ from sma_hil import buses, config, control, ekf, protocol, rt, session
 from sma_hil.loop import Loop
 from sma_hil.recorder import Recorder
 
-STAGES = ("decode", "estimator", "control+safety", "encode+send", "recorder hand-off")
+STAGES = ("decode", "correct", "control+safety", "encode+send", "predict",
+          "recorder hand-off")
 
 
 def _report(name: str, loop: Loop) -> None:
