@@ -7,10 +7,12 @@ any other python-can interface. :func:`open_bus` takes python-can's conventions
 ``~/.canrc``); bad names become one-line :class:`InputError`.
 
 For ``slcan`` it opens :class:`BufferedSlcanBus`: python-can's own slcan bus with a reader that
-takes every available byte per system call. python-can 4.6.1 reads one byte per call (about
-190 us per frame on this machine, too slow for three frames a millisecond); the same fix is
-merged upstream (python-can pull request 2028) and this subclass steps aside once a python-can
-release carries it.
+takes every available byte per system call and a writer that does not wait for the tty to
+drain. python-can 4.6.1 reads one byte per call (about 190 us per frame on this machine, too
+slow for three frames a millisecond; the same fix is merged upstream, python-can pull request
+2028) and follows every frame sent with pyserial's flush, a tcdrain() that waits until the
+device has taken the bytes (74 us median a frame on the pseudo-terminal here, 32 us without;
+on USB serial adapters tcdrain has been measured at milliseconds).
 """
 
 from __future__ import annotations
@@ -21,13 +23,37 @@ import time
 import uuid
 
 import can
+import serial
 from can.interfaces.slcan import slcanBus
 
 from .errors import InputError
 
 
 class BufferedSlcanBus(slcanBus):
-    """python-can's slcan bus, reading all available bytes at once (python-can PR 2028)."""
+    """python-can's slcan bus, reading all available bytes at once (python-can PR 2028) and
+    writing without waiting for the tty to drain (it drains once, at shutdown)."""
+
+    def _write(self, string: str) -> None:
+        data = string.encode() + self.LINE_TERMINATOR
+        port = self.serialPortOrig
+        fd = port.fileno()
+        while data:
+            try:
+                data = data[os.write(fd, data):]
+            except BlockingIOError:
+                pass
+            except OSError as exc:
+                raise can.CanOperationError(f"could not write to serial device: {exc}",
+                                            exc.errno) from exc
+            if data and not select.select([], [fd], [], port.write_timeout)[1]:
+                raise can.CanOperationError("could not write to serial device: timed out")
+
+    def shutdown(self) -> None:
+        try:
+            self.serialPortOrig.flush()
+        except (OSError, serial.SerialException):
+            pass
+        super().shutdown()
 
     def _take_line(self) -> str | None:
         buf = self._buffer
