@@ -319,45 +319,48 @@ def step(p: Params, s: PlantState, volts: float, dt_s: float) -> PlantState:
     return s
 
 
-Matrix4 = list[list[float]]
+Row4 = tuple[float, float, float, float]
+Matrix4 = tuple[Row4, Row4, Row4, Row4]
 
 
-def _substep_jacobian(p: Params, s: PlantState, s1: PlantState, power_W_per_m: float,
-                      h_s: float) -> Matrix4:
+def _substep_jacobian(p: Params, s: PlantState, s1: PlantState, h_s: float) -> Matrix4:
     """d[theta1, omega1, sigma1, T1] / d[theta, omega, sigma, T] of the substep s -> s1.
 
     xi is the function of (theta, sigma, T) that the constitutive law implies, and the
     hysteresis memory is held constant (its rescaling at a reversal is not differentiated).
+    Rows are theta1, omega1, sigma1, T1 (omega1 and theta1 do not depend on T, T1 only on T).
     """
-    k = p.r_p_m / p.l0_m
-    stiff = p.D_Pa * p.eps_L
-    theta, temp = s.theta_rad, s.temp_C
-    dT1_dT = 1.0 + h_s * temp_rate_dT(p, temp)
-    a_th, a_w, a_s = arm_accel_partials(p, theta)
+    dT1_dT = 1.0 + h_s * temp_rate_dT(p, s.temp_C)
+    a_th, a_w, a_s = arm_accel_partials(p, s.theta_rad)
     dw_dth, dw_dw, dw_ds = h_s * a_th, 1.0 + h_s * a_w, h_s * a_s
-    row_w = [dw_dth, dw_dw, dw_ds, 0.0]
-    row_th = [1.0 + h_s * dw_dth, h_s * dw_dw, h_s * dw_ds, 0.0]
-    row_T = [0.0, 0.0, 0.0, dT1_dT]
+    th0, th1, th2 = 1.0 + h_s * dw_dth, h_s * dw_dw, h_s * dw_ds
+    dk = p.D_Pa * (p.r_p_m / p.l0_m)
     branch = s1.direction
     xi1, dxi_ds, dxi_dT = xi_of(p, s1.temp_C, s1.sigma_Pa, branch, s.xi, s1.xi_M, s1.xi_A)
     if branch != 0 and xi1 != s.xi:
+        stiff = p.D_Pa * p.eps_L
         denom = 1.0 + stiff * dxi_ds
-        c_th = -p.D_Pa * k / denom
-        c_T = (p.Theta_T_Pa_per_C - stiff * dxi_dT) / denom
-        row_s = [c_th * row_th[j] + c_T * row_T[j] for j in range(4)]
+        c_th = -dk / denom
+        row_s = (c_th * th0, c_th * th1, c_th * th2,
+                 (p.Theta_T_Pa_per_C - stiff * dxi_dT) / denom * dT1_dT)
     else:
-        dk = p.D_Pa * k
-        th_T = p.Theta_T_Pa_per_C
-        row_s = [-dk * (row_th[0] - 1.0), -dk * row_th[1], 1.0 - dk * row_th[2],
-                 th_T * (dT1_dT - 1.0)]
-    return [row_th, row_w, row_s, row_T]
+        row_s = (-dk * (th0 - 1.0), -dk * th1, 1.0 - dk * th2,
+                 p.Theta_T_Pa_per_C * (dT1_dT - 1.0))
+    return ((th0, th1, th2, 0.0), (dw_dth, dw_dw, dw_ds, 0.0), row_s, (0.0, 0.0, 0.0, dT1_dT))
 
 
 def _matmul4(a: Matrix4, b: Matrix4) -> Matrix4:
-    """a @ b for 4x4 nested lists (plain floats beat numpy at this size)."""
-    b0, b1, b2, b3 = b
-    return [[r0 * b0[c] + r1 * b1[c] + r2 * b2[c] + r3 * b3[c] for c in range(4)]
-            for r0, r1, r2, r3 in a]
+    """a @ b for 4x4 tuples, written out (plain floats beat numpy at this size)."""
+    (b00, b01, b02, b03), (b10, b11, b12, b13), (b20, b21, b22, b23), \
+        (b30, b31, b32, b33) = b
+
+    def row(r0: float, r1: float, r2: float, r3: float) -> Row4:
+        return (r0 * b00 + r1 * b10 + r2 * b20 + r3 * b30,
+                r0 * b01 + r1 * b11 + r2 * b21 + r3 * b31,
+                r0 * b02 + r1 * b12 + r2 * b22 + r3 * b32,
+                r0 * b03 + r1 * b13 + r2 * b23 + r3 * b33)
+
+    return row(*a[0]), row(*a[1]), row(*a[2]), row(*a[3])
 
 
 def step_with_jacobian(p: Params, s: PlantState, volts: float,
@@ -366,14 +369,12 @@ def step_with_jacobian(p: Params, s: PlantState, volts: float,
     n = substeps_for(p, dt_s)
     h = dt_s / n
     power = joule_power(p, volts)
-    jac: Matrix4 | None = None
-    for _ in range(n):
-        s1 = substep(p, s, power, h)
-        j = _substep_jacobian(p, s, s1, power, h)
-        jac = j if jac is None else _matmul4(j, jac)
-        s = s1
-    assert jac is not None
-    return s, jac
+    s1 = substep(p, s, power, h)
+    jac = _substep_jacobian(p, s, s1, h)
+    for _ in range(n - 1):
+        s, s1 = s1, substep(p, s1, power, h)
+        jac = _matmul4(_substep_jacobian(p, s, s1, h), jac)
+    return s1, jac
 
 
 SIM_COLUMNS = ("t_s", "voltage_V", "theta_rad", "omega_rad_s", "sigma_MPa", "temp_C", "xi",
