@@ -192,11 +192,6 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
     log_path = Path(opts.log) if opts.log else default_log_path(cfg.log.dir)
     if log_path.suffix.lower() != ".mcap":
         raise InputError(f"run: --log must end in .mcap (got {log_path})")
-    try:
-        log_path.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError(f"run: cannot create the log directory {log_path.parent}: "
-                         f"{exc.strerror}") from None
     rig_bus: can.BusABC | None = None
     if embedded:
         channel = buses.virtual_channel()
@@ -207,6 +202,14 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
         host_bus = buses.open_bus(cfg.bus.interface or None, cfg.bus.channel or None,
                                   cfg.bus.bitrate or None)
         bus_text = buses.describe(host_bus)
+    try:  # after the bus: a run that cannot open its bus leaves no empty log directory
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        _shutdown(host_bus)
+        if rig_bus is not None:
+            _shutdown(rig_bus)
+        raise InputError(f"run: cannot create the log directory {log_path.parent}: "
+                         f"{exc.strerror}") from None
     stop = stop or threading.Event()
     recorder = Recorder(log_path, config_toml=config.dumps(cfg), bus=bus_text,
                         attachments={protocol.DBC_NAME:

@@ -19,8 +19,7 @@ from sma_hil.recorder import METADATA_NAME, TOPICS
 
 @pytest.fixture(autouse=True)
 def in_tmp(tmp_path, monkeypatch):
-    """Run each case in its own directory: a run makes its log directory (runs/) in the current
-    one before it fails on a bad bus."""
+    """Run each case in its own directory (the current one, where a run makes runs/)."""
     monkeypatch.chdir(tmp_path)
 
 
@@ -114,9 +113,10 @@ def test_bad_configuration_files(capsys, cli, files, command, name):
     (["-b", "fast"], "invalid int value: 'fast'"),
 ], ids=["no channel", "not a tty", "no such pty", "no such interface", "negative bitrate",
         "bitrate not a number"])
-def test_bad_bus_options(capsys, cli, command, bus, words):
+def test_bad_bus_options(capsys, cli, command, bus, words, tmp_path):
     assert_one_line(*sma_hil(capsys, command, *bus, cli=cli if command == "emulate" else None),
                     words)
+    assert list(tmp_path.iterdir()) == []  # no empty runs/ left behind
 
 
 @pytest.mark.parametrize("args,words", [
