@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import os
 import select
+import termios
 import time
 import uuid
 
@@ -51,8 +52,8 @@ class BufferedSlcanBus(slcanBus):
     def shutdown(self) -> None:
         try:
             self.serialPortOrig.flush()
-        except (OSError, serial.SerialException):
-            pass
+        except (OSError, termios.error, serial.SerialException):
+            pass                        # the device is gone: nothing left to drain
         super().shutdown()
 
     def _take_line(self) -> str | None:

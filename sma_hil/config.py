@@ -143,7 +143,7 @@ class Safety:
 
 @dataclass(frozen=True)
 class Loop:
-    """The real-time loop: its rate, duration and input."""
+    """The real-time loop: its rate, duration, input and CPU."""
 
     rate_Hz: float = 1000.0
     duration_s: float = 30.0
@@ -151,6 +151,10 @@ class Loop:
     controller: str = "none"
     reference: str = "step:theta=0.2"
     lockstep: bool = False
+    #: Pin the cycle's thread to one CPU and keep the log writer's process off it.
+    pin_cpu: bool = True
+    #: That CPU; -1: the last CPU the process may run on.
+    cpu: int = -1
 
 
 @dataclass(frozen=True)
@@ -287,6 +291,9 @@ def _check_values(cfg: Config) -> None:
                           f"(got {cfg.arm.theta_s_rad!r})")
     if not 100 <= cfg.loop.rate_Hz <= 2000:
         raise ConfigError(f"config: loop.rate_Hz must be in [100, 2000] (got {cfg.loop.rate_Hz})")
+    if cfg.loop.cpu < -1:
+        raise ConfigError(f"config: loop.cpu must be -1 (the last CPU) or a CPU number "
+                          f"(got {cfg.loop.cpu})")
     if not cfg.safety.V_max_V <= cfg.pwm.V_supply_V:
         raise ConfigError(f"config: safety.V_max_V must be <= pwm.V_supply_V "
                           f"(got {cfg.safety.V_max_V} > {cfg.pwm.V_supply_V})")

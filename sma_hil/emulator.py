@@ -9,9 +9,10 @@ firmware_proto/PROTOCOL.md says.
 Timing: in real time samples are taken on absolute deadlines ``t0 + k * dt`` (no drift); in
 lockstep the emulator sends sample k and advances to k+1 only when the valid PWM_CMD answering
 k arrives, or when the liveness watchdog (the longer of the watchdog time and
-``protocol.LOCKSTEP_TIMEOUT_S``) passes in wall-clock time (then at 0 V with the fault flag). A sample whose ENCODER frame the emulator's own fault injection kept off the bus (drop,
-delay, reorder, corrupt) cannot be answered, so lockstep advances past it at once, as if its
-command had been lost too.
+``protocol.LOCKSTEP_TIMEOUT_S``) passes in wall-clock time (then at 0 V with the fault flag).
+A sample whose ENCODER frame the emulator's own fault injection kept off the bus (drop, delay,
+reorder, corrupt) cannot be answered, so lockstep advances past it at once, as if its command
+had been lost too.
 
 The rig streams ENCODER and truth frames only between a RIG_CONTROL start (which, in this
 emulator, also resets the plant to its initial state so runs are reproducible) and a stop;

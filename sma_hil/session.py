@@ -3,7 +3,9 @@ estimator, the controller and the loop, with signals, a live status line and the
 
 The embedded rig shares the loop's thread (:meth:`Emulator.pump`): it sends its frames on its
 own absolute schedule (real time) or per answered command (lockstep), and no thread switch or
-GIL hand-off sits between a frame and the cycle that answers it.
+GIL hand-off sits between a frame and the cycle that answers it. With ``loop.pin_cpu`` (the
+default) the loop's thread runs on one CPU (``loop.cpu``) and the recorder's writer process on
+the others (:func:`sma_hil.rt.pinned`, :func:`sma_hil.rt.keep_off`).
 
 Exit codes: 0 the run completed; 3 the safety supervisor tripped (the cause is printed and
 logged); 4 the run ended but its log is incomplete (the recorder stopped, e.g. the disk filled:
@@ -189,6 +191,10 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
                          "`sma-hil emulate`")
     controller = make_controller(cfg, dt)
     estimator = ekf.make_estimator(cfg, dt)
+    try:
+        cpu = rt.cycle_cpu(cfg.loop.cpu) if cfg.loop.pin_cpu else None
+    except ValueError as exc:
+        raise InputError(f"run: loop.cpu: {exc}") from None
     log_path = Path(opts.log) if opts.log else default_log_path(cfg.log.dir)
     if log_path.suffix.lower() != ".mcap":
         raise InputError(f"run: --log must end in .mcap (got {log_path})")
@@ -222,6 +228,7 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
         emulator: Emulator | None = None
         try:
             recorder.start()
+            rt.keep_off(recorder.writer_pid, cpu)
             loop: Loop | None = None
             if embedded:
                 assert rig_bus is not None
@@ -244,10 +251,7 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
             live = opts.live and out.isatty()
             gc.freeze()  # what setup made is never scanned again: full collections stay short
             with nullcontext() if lockstep else rt.switch_interval():
-                if live:
-                    with _StatusLine(loop, out):
-                        reason = loop.run(stop)
-                else:
+                with _StatusLine(loop, out) if live else nullcontext(), rt.pinned(cpu):
                     reason = loop.run(stop)
             if emulator is not None and emulator.faults.counts and fault_spec.active:
                 injected = ", ".join(f"{k}={v}" for k, v in emulator.faults.counts.items() if v)

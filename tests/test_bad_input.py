@@ -72,6 +72,8 @@ def files(tmp_path):
     write("range.toml", b"[safety]\nV_max_V = 50\n")
     write("type.toml", b"[safety]\nT_max_C = \"hot\"\n")
     write("binary.toml", b"\xff\xfe[loop]\n")
+    write("cpuneg.toml", b"[loop]\ncpu = -3\n")
+    write("cpu.toml", b"[loop]\ncpu = 4096\n")
     write("header.csv", b"t_s,voltage_V\n")
     write("columns.csv", b"time,volts\n0,1\n")
     write("row.csv", b"t_s,voltage_V\n0,1\nx,y\n")
@@ -92,7 +94,8 @@ def files(tmp_path):
 
 CONFIGS = {"malformed.toml": "malformed TOML", "unknown.toml": "unknown key loop.ratez",
            "range.toml": "safety.V_max_V must be <=", "type.toml": "safety.T_max_C",
-           "binary.toml": "cannot read", "missing": "cannot read", "dir": "cannot read"}
+           "binary.toml": "cannot read", "missing": "cannot read", "dir": "cannot read",
+           "cpuneg.toml": "loop.cpu must be -1"}
 
 
 @pytest.mark.parametrize("command", ["run", "emulate"])
@@ -101,6 +104,12 @@ def test_bad_configuration_files(capsys, cli, files, command, name):
     assert_one_line(*sma_hil(capsys, command, "--config", str(files[name]),
                              cli=cli if command == "emulate" else None),
                     CONFIGS[name], f"sma-hil {command}:")
+
+
+def test_a_cpu_the_run_may_not_use(capsys, files, tmp_path):
+    assert_one_line(*sma_hil(capsys, "run", "--config", str(files["cpu.toml"])),
+                    "loop.cpu: CPU 4096 is not one this process may run on")
+    assert not (tmp_path / "runs").exists()
 
 
 @pytest.mark.parametrize("command", ["run", "emulate"])

@@ -1,21 +1,28 @@
 """The whole loop: real-time latency, misses and per-stage split; lockstep speed.
 
-Real time at the configured rate (1 kHz) for --seconds (60 by default), the default profile
-and the coupled EKF, with the recorder writing its log, in two set-ups: the emulator
-in-process on a virtual bus (pumped in the loop's thread, as `sma-hil run` does), and the
-emulator in its own process over the SLCAN pseudo-terminal. For each: latency from frame
-received to command sent (p50, p99, p99.9, max), deadline misses, and the per-stage split
-(decode, estimator correction, control and safety, encode and send, then after the send the
-estimator's prediction and the recorder hand-off), medians and p99 in microseconds. Then lockstep: simulated seconds per wall second for the whole stack with
-logging (embedded rig, and the SLCAN process).
+Real time at the configured rate (1 kHz) for --seconds (60 by default), the default profile and
+the coupled EKF, with the recorder writing its log, in two set-ups: the emulator in-process on
+a virtual bus (pumped in the loop's thread, as `sma-hil run` does), and the emulator in its own
+process over the SLCAN pseudo-terminal. Both run as `sma-hil run` does: the loop pinned to one
+CPU with the log writer off it, unless --no-pin (the emulator process is left to the scheduler:
+on two CPUs there is none to spare for it). For each: latency from frame received to command
+sent (p50, p99, p99.9, max), deadline misses, and the per-stage split (decode, estimator
+correction, control and safety, encode and send, then after the send the estimator's prediction
+and the recorder hand-off), medians and p99 in microseconds. Beside them, the machine's floor
+for the same length of time: cyclictest's 1 kHz wake-ups (tools/bench_floor.py), and the loop's
+misses as a multiple of its. Then lockstep: simulated seconds per wall second for the whole
+stack with logging (embedded rig, and the SLCAN process).
 
-    python tools/bench_loop.py [--seconds S] [--lockstep-seconds S]
+    python tools/bench_loop.py [--seconds S] [--lockstep-seconds S] [--no-pin] [--no-floor]
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import re
+import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -24,6 +31,7 @@ import threading
 import time
 from pathlib import Path
 
+import bench_floor
 import numpy as np
 
 from sma_hil import buses, config, control, ekf, protocol, rt, session
@@ -34,26 +42,28 @@ STAGES = ("decode", "correct", "control+safety", "encode+send", "predict",
           "recorder hand-off")
 
 
-def _report(name: str, loop: Loop) -> None:
+def _report(name: str, loop: Loop, floor_pct: float | None) -> None:
     log = np.array(loop.stage_log)
     lat = (log[:, 4] - log[:, 0]) * 1e6
     p50, p99, p999 = np.percentile(lat, [50, 99, 99.9])
     n = loop.stats.cycles
+    pct = 100 * loop.stats.deadline_misses / max(n, 1)
+    ratio = f", {pct / floor_pct:.2f}x cyclictest's" if floor_pct else ""
     print(f"  {name}: {n} cycles, latency p50 {p50:.1f}  p99 {p99:.1f}  p99.9 {p999:.1f}  "
-          f"max {lat.max():.1f} us; misses {loop.stats.deadline_misses} "
-          f"({100 * loop.stats.deadline_misses / max(n, 1):.3f} %)")
+          f"max {lat.max():.1f} us; misses {loop.stats.deadline_misses} ({pct:.3f} %{ratio})")
     split = np.diff(log, axis=1) * 1e6
     cells = "  ".join(f"{s} {np.median(split[:, i]):.1f}/{np.percentile(split[:, i], 99):.1f}"
                       for i, s in enumerate(STAGES))
     print(f"    per stage, median/p99 us: {cells}")
 
 
-def _loop(cfg: config.Config, bus, path: Path, lockstep: bool, pump=None) -> tuple[Loop,
-                                                                                   Recorder]:
+def _loop(cfg: config.Config, bus, path: Path, lockstep: bool, cpu: int | None,
+          pump=None) -> tuple[Loop, Recorder]:
     dt = 1.0 / cfg.loop.rate_Hz
     rec = Recorder(path, config_toml=config.dumps(cfg), bus=buses.describe(bus),
                    blocking=lockstep)
     rec.start()
+    rt.keep_off(rec.writer_pid, cpu)
     loop = Loop(cfg, bus, estimator=ekf.make_estimator(cfg, dt),
                 controller=control.make_controller(cfg, dt), recorder=rec,
                 codec=protocol.load(), lockstep=lockstep, pump=pump)
@@ -61,7 +71,16 @@ def _loop(cfg: config.Config, bus, path: Path, lockstep: bool, pump=None) -> tup
     return loop, rec
 
 
-def realtime_in_process(cfg: config.Config, tmp: Path) -> None:
+def _run(loop: Loop, cpu: int | None) -> None:
+    """Run as ``sma-hil run`` does: setup frozen out of the gc, short switch interval, pinned."""
+    gc.collect()
+    gc.freeze()
+    with rt.switch_interval(), rt.pinned(cpu):
+        loop.run(threading.Event())
+
+
+def realtime_in_process(cfg: config.Config, tmp: Path, cpu: int | None,
+                        floor_pct: float | None) -> None:
     import can
 
     from sma_hil.emulator import Emulator
@@ -69,15 +88,14 @@ def realtime_in_process(cfg: config.Config, tmp: Path) -> None:
     channel = buses.virtual_channel()
     rig, host = (can.Bus(interface="virtual", channel=channel) for _ in range(2))
     emulator = Emulator(cfg, rig)
-    loop, rec = _loop(cfg, host, tmp / "rt.mcap", False, pump=emulator.pump)
+    loop, rec = _loop(cfg, host, tmp / "rt.mcap", False, cpu, pump=emulator.pump)
     try:
-        with rt.switch_interval():
-            loop.run(threading.Event())
+        _run(loop, cpu)
     finally:
         rec.close()
         rig.shutdown()
         host.shutdown()
-    _report("in-process (virtual bus, pumped rig)", loop)
+    _report("in-process (virtual bus, pumped rig)", loop, floor_pct)
 
 
 def _slcan_emulator(*args: str) -> tuple[subprocess.Popen, str]:
@@ -86,19 +104,36 @@ def _slcan_emulator(*args: str) -> tuple[subprocess.Popen, str]:
     return proc, re.search(r"/dev/pts/\d+", proc.stdout.readline()).group(0)
 
 
-def realtime_own_process(cfg: config.Config, tmp: Path) -> None:
+def realtime_own_process(cfg: config.Config, tmp: Path, cpu: int | None,
+                         floor_pct: float | None) -> None:
     proc, device = _slcan_emulator()
     bus = buses.open_bus("slcan", device, 1_000_000)
-    loop, rec = _loop(cfg, bus, tmp / "rt-slcan.mcap", False)
+    loop, rec = _loop(cfg, bus, tmp / "rt-slcan.mcap", False, cpu)
     try:
-        with rt.switch_interval():
-            loop.run(threading.Event())
+        _run(loop, cpu)
     finally:
         rec.close()
         bus.shutdown()
         proc.send_signal(signal.SIGINT)
         proc.wait(10)
-    _report("own process (SLCAN pty)", loop)
+    _report("own process (SLCAN pty)", loop, floor_pct)
+
+
+def machine_floor(seconds: float) -> float | None:
+    """cyclictest's miss percentage over ``seconds`` (tools/bench_floor.py), or None."""
+    if shutil.which("cyclictest") is None:
+        print("  machine floor: cyclictest not on PATH (apt-get install rt-tests); skipped")
+        return None
+    cpu0 = bench_floor.cpu_times()
+    cmd, late, error = bench_floor.run_cyclictest(max(1, round(seconds)))
+    if late is None:
+        print(f"  machine floor: cyclictest could not run ({error}); skipped")
+        return None
+    f = bench_floor.figures(late, bench_floor.cpu_times() - cpu0)
+    print(f"  machine floor, {shlex.join(cmd)}: wake latency p50 {f.p50:.0f}  p99 {f.p99:.0f}  "
+          f"max {f.max:.0f} us; misses {f.missed} ({f.miss_pct:.3f} %), stalls > 3 ms "
+          f"{f.stalls} (longest {f.longest_ms:.1f} ms)")
+    return f.miss_pct or None
 
 
 def lockstep(cfg: config.Config, tmp: Path) -> None:
@@ -128,15 +163,21 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0, help="real-time run length")
     ap.add_argument("--lockstep-seconds", type=float, default=30.0)
+    ap.add_argument("--no-pin", action="store_true",
+                    help="leave the loop and the log writer to the scheduler (loop.pin_cpu off)")
+    ap.add_argument("--no-floor", action="store_true", help="skip the cyclictest floor")
     args = ap.parse_args()
     base = config.Config()
+    cpu = None if args.no_pin else rt.cycle_cpu(base.loop.cpu)
     with tempfile.TemporaryDirectory() as tmp:
         cfg = base.replace(loop={"duration_s": args.seconds})
         print(f"real time at {cfg.loop.rate_Hz:g} Hz for {args.seconds:g} s, "
-              f"{cfg.loop.profile}, {cfg.estimator.kind} EKF, logging; targets: p99 latency "
-              f"< {0.1e6 / cfg.loop.rate_Hz:.0f} us, misses < 0.1 %")
-        realtime_in_process(cfg, Path(tmp))
-        realtime_own_process(cfg, Path(tmp))
+              f"{cfg.loop.profile}, {cfg.estimator.kind} EKF, logging, loop "
+              f"{'unpinned' if cpu is None else f'on CPU {cpu}, log writer off it'}; "
+              f"targets: p99 latency < {0.1e6 / cfg.loop.rate_Hz:.0f} us, misses < 0.1 %")
+        floor_pct = None if args.no_floor else machine_floor(args.seconds)
+        realtime_in_process(cfg, Path(tmp), cpu, floor_pct)
+        realtime_own_process(cfg, Path(tmp), cpu, floor_pct)
         print(f"lockstep, {args.lockstep_seconds:g} s simulated (target >= 10x real time)")
         lockstep(base.replace(loop={"duration_s": args.lockstep_seconds}), Path(tmp))
 

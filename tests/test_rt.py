@@ -1,0 +1,100 @@
+"""CPU pinning of the control cycle (sma_hil.rt) on this machine's real CPUs and processes."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from sma_hil import rt
+
+CPUS = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+needs_two = pytest.mark.skipif(len(CPUS) < 2, reason="needs two CPUs this process may run on "
+                               f"(has {len(CPUS)})")
+
+
+def _allowed(pid: int, tid: int | None = None) -> set[int]:
+    """The CPUs of a task, read back from /proc (independent of os.sched_getaffinity)."""
+    path = f"/proc/{pid}/task/{tid or pid}/status"
+    with open(path) as fh:
+        text = re.search(r"^Cpus_allowed_list:\s*(\S+)", fh.read(), re.M).group(1)
+    out: set[int] = set()
+    for part in text.split(","):
+        lo, _, hi = part.partition("-")
+        out.update(range(int(lo), int(hi or lo) + 1))
+    return out
+
+
+@needs_two
+def test_cycle_cpu_picks_the_last_allowed_and_rejects_others():
+    assert rt.cycle_cpu(-1) == CPUS[-1]
+    assert rt.cycle_cpu(CPUS[0]) == CPUS[0]
+    with pytest.raises(ValueError, match="not one this process may run on"):
+        rt.cycle_cpu(max(CPUS) + 1000)
+
+
+@needs_two
+def test_pinned_holds_the_thread_on_one_cpu_and_restores_it():
+    before = _allowed(os.getpid(), threading.get_native_id())
+    seen: list[set[int]] = []
+    with rt.pinned(CPUS[0]):
+        seen.append(_allowed(os.getpid(), threading.get_native_id()))
+        worker = threading.Thread(target=lambda: seen.append(
+            _allowed(os.getpid(), threading.get_native_id())))
+        worker.start()
+        worker.join()
+    assert seen == [{CPUS[0]}, {CPUS[0]}]          # a thread started inside inherits it
+    assert _allowed(os.getpid(), threading.get_native_id()) == before
+
+
+def test_pinned_none_changes_nothing():
+    before = _allowed(os.getpid(), threading.get_native_id())
+    with rt.pinned(None):
+        assert _allowed(os.getpid(), threading.get_native_id()) == before
+
+
+@needs_two
+def test_keep_off_moves_a_process_off_the_cpu():
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        rt.keep_off(child.pid, CPUS[-1])
+        assert _allowed(child.pid) == set(CPUS) - {CPUS[-1]}
+    finally:
+        child.kill()
+        child.wait()
+    rt.keep_off(child.pid, CPUS[-1])                # gone: nothing to do, no error
+
+
+@needs_two
+def test_a_real_run_puts_its_cycle_and_its_log_writer_on_different_cpus(tmp_path):
+    """`sma-hil run` in real time: its main thread (the cycle) on loop.cpu alone, the
+    recorder's writer process on the other CPUs, read from /proc while it runs."""
+    from conftest import _command
+
+    proc = subprocess.Popen([*_command(), "run", "--duration", "4", "-q",
+                             "--log", str(tmp_path / "run.mcap")],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        writer = None
+        deadline = time.monotonic() + 20
+        while writer is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+            with open(f"/proc/{proc.pid}/task/{proc.pid}/children") as fh:
+                kids = [int(k) for k in fh.read().split()]
+            for kid in kids:
+                with open(f"/proc/{kid}/cmdline", "rb") as fh:
+                    if b"sma_hil.recorder_child" in fh.read():
+                        writer = kid
+            if writer is not None and _allowed(proc.pid) != {CPUS[-1]}:
+                writer = None                        # the cycle has not started yet
+        assert writer is not None, "no recorder writer with the cycle pinned seen"
+        assert _allowed(proc.pid) == {CPUS[-1]}
+        assert _allowed(writer) == set(CPUS) - {CPUS[-1]}
+    finally:
+        _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
