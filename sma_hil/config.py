@@ -139,6 +139,8 @@ class Safety:
     T_max_C: float = 120.0
     encoder_timeout_s: float = 0.05
     innovation_fail_count: int = 50
+    #: Also trip when the heat balance driven by the commanded voltage alone passes T_max.
+    heat_balance_check: bool = True
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,8 @@ One cycle: validate and decode the frame (checksum, rolling counter, sample inde
 estimator's correction with the new angle (predict-only steps first for missing samples; a
 gated sample counts as a failed innovation test), voltage from the controller, the safety
 supervisor's clamp and trips, encode and send PWM_CMD; then, with the command on the bus, the
-estimator's prediction to the next sample (with the voltage just sent: the filter's sequence
+estimator's prediction to the next sample and the supervisor's heat bound
+(:class:`~sma_hil.safety.HeatBound`), both with the voltage just sent (the filter's sequence
 of operations is the usual predict-correct one, but the model step and covariance propagation,
 most of its cost, are off the frame-to-command latency) and every signal to the recorder's
 queue. Nothing slow runs here: no JSON, no disk, no printing; the recorder's writer process
@@ -31,7 +32,7 @@ from . import model, protocol, rt
 from .buses import Frame
 from .config import Config
 from .control import Controller
-from .safety import Supervisor
+from .safety import HeatBound, Supervisor
 
 #: Time the rig may take to send its first ENCODER frame after RIG_CONTROL start.
 START_TIMEOUT_S = 2.0
@@ -88,7 +89,8 @@ class Loop:
         self.duration_s = cfg.loop.duration_s if duration_s is None else duration_s
         self.dt_s = 1.0 / cfg.loop.rate_Hz
         self.p = model.Params.from_config(cfg)
-        self.safety = Supervisor(cfg.safety)
+        self.safety = Supervisor(cfg.safety, HeatBound(self.p, self.dt_s)
+                                 if cfg.safety.heat_balance_check else None)
         self.stats = CycleStats()
         self.status = Status()
         self.rad_per_count = 2 * math.pi / cfg.encoder.counts_per_rev
@@ -167,6 +169,14 @@ class Loop:
         self.rec.command(self.log_time_ns(seq), seq, self.duty, volts)
 
     # ---- the cycle --------------------------------------------------------------------------
+    def _advance(self, volts: float) -> None:
+        """The estimator's prediction and the heat bound, one sample at ``volts``."""
+        self.est.predict(volts)
+        heat = self.safety.heat
+        if heat is not None:
+            heat.advance(volts)
+        self._prior_seq += 1
+
     def _on_encoder(self, values: dict, counter: int, data: bytes, t_rx: float,
                     t_decoded: float) -> None:
         if self.last_seq < 0 and values["rig_time_us"] > START_WINDOW_S * 1e6:
@@ -191,8 +201,7 @@ class Loop:
         theta = counts * self.rad_per_count
         while self._prior_seq < seq:
             est.update(None)
-            est.predict(self.volts)
-            self._prior_seq += 1
+            self._advance(self.volts)
         accepted = est.update(theta)
         self.last_seq = seq
         snap = est.snapshot()
@@ -213,8 +222,7 @@ class Loop:
         t_tx = clock()
         # The command is on the bus: now the prediction to the next sample, with the voltage
         # just sent (the filter's order is unchanged, only its cost is off the latency path).
-        est.predict(volts)
-        self._prior_seq = seq + 1
+        self._advance(volts)
         t_pred = clock()
         # Everything below is bookkeeping.
         st, rec = self.stats, self.rec

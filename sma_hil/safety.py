@@ -3,7 +3,9 @@
 Every command passes :meth:`Supervisor.clamp`: a hard clamp to [0, V_max] (a non-finite value
 is 0 V), and 0 V once tripped. A trip latches, has one cause, and ends the run at 0 V:
 
-- ``over_temperature``: the estimated wire temperature passed T_max;
+- ``over_temperature``: the estimated wire temperature passed T_max, or (with
+  ``safety.heat_balance_check``) the temperature of the heat balance driven by the commanded
+  voltage alone, :class:`HeatBound`, did;
 - ``encoder_timeout``: no valid ENCODER frame for the encoder timeout;
 - ``estimator_divergence``: the innovation test failed on that many consecutive samples;
 - ``rig_fault``: the rig reported a fault (its watchdog, over-current, supply low);
@@ -14,16 +16,51 @@ from __future__ import annotations
 
 import math
 
+from . import model
 from .config import Safety
+from .model import Params
 
 TRIP_CAUSES = ("over_temperature", "encoder_timeout", "estimator_divergence", "rig_fault",
                "bus_error")
 
 
-class Supervisor:
-    """Clamps every command and decides trips; ``tripped`` holds the cause once tripped."""
+class HeatBound:
+    """The wire temperature from the heat balance alone (spec eqs. 6-7), driven by the voltage
+    commanded over each sample and by no measurement, from the configured initial temperature.
 
-    def __init__(self, cfg: Safety) -> None:
+    The estimator's temperature is corrected through the measured angle, so a wrong angle can
+    drag it down: a stuck encoder on a moving arm pulls the coupled EKF's estimate several
+    degrees below the truth in half a second. This bound cannot be fooled that way. It
+    integrates like the plant model (its substeps, :func:`sma_hil.model.temp_rate`), so on the
+    emulated rig it is the true temperature to within the PWM duty's resolution; on a real rig
+    a supply below nominal makes it read high (a safe error), a wire cooled better than the
+    model makes it read low (no worse than without it).
+    """
+
+    def __init__(self, p: Params, dt_s: float) -> None:
+        self.p = p
+        self.substeps = model.substeps_for(p, dt_s)
+        self.h_s = dt_s / self.substeps
+        self.temp_C = p.temp0_C
+
+    def advance(self, volts: float) -> None:
+        """One sample at the effective voltage ``volts``."""
+        p, h, temp = self.p, self.h_s, self.temp_C
+        power = model.joule_power(p, volts)
+        for _ in range(self.substeps):
+            temp += h * model.temp_rate(p, temp, power)
+        self.temp_C = temp
+
+
+class Supervisor:
+    """Clamps every command and decides trips; ``tripped`` holds the cause once tripped.
+
+    ``heat`` (optional) is the :class:`HeatBound` checked against T_max beside the estimate;
+    its owner advances it each sample.
+    """
+
+    def __init__(self, cfg: Safety, heat: HeatBound | None = None) -> None:
+        self.heat = heat
         self.V_max_V = cfg.V_max_V
         self.T_max_C = cfg.T_max_C
         self.encoder_timeout_s = cfg.encoder_timeout_s
@@ -57,6 +94,11 @@ class Supervisor:
         if not temp_C <= self.T_max_C:
             return self.trip("over_temperature",
                              f"estimated wire temperature {temp_C:.1f} C above {self.T_max_C:g} C")
+        heat = self.heat
+        if heat is not None and not heat.temp_C <= self.T_max_C:
+            return self.trip("over_temperature",
+                             f"wire temperature from the heat balance {heat.temp_C:.1f} C above "
+                             f"{self.T_max_C:g} C (estimated {temp_C:.1f} C)")
         return False
 
     def check_silence(self, silent_s: float) -> bool:

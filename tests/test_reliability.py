@@ -172,7 +172,8 @@ def test_a_stuck_encoder_on_a_moving_arm_trips_when_it_resumes(tmp_path):
     estimator_divergence after innovation_fail_count of them, at 0 V.
 
     Known limitation (docs/RELIABILITY.md): while the encoder is stuck the coupled EKF pulls its
-    temperature estimate below the truth, so T_max is checked against too low a temperature."""
+    temperature estimate below the truth; T_max is checked against the heat balance too, see
+    test_a_stuck_encoder_cannot_hide_an_over_temperature."""
     outcome, topics = run(tmp_path, HOT, lockstep=True, faults="stuck_at_s=1.5,stuck_for_s=0.5",
                           **MOVING)
     assert outcome.exit_code == 3 and outcome.trip == "estimator_divergence"
@@ -190,6 +191,36 @@ def test_a_stuck_encoder_on_a_moving_arm_trips_when_it_resumes(tmp_path):
     true_temp = {m["seq"]: m["temp_C"] for m in topics["/plant/truth"]}
     assert true_temp[1999] - est[1999] > 3.0, "limitation fixed? update docs/RELIABILITY.md"
     assert_safe(topics)
+
+
+def test_a_stuck_encoder_cannot_hide_an_over_temperature(tmp_path):
+    """The same stuck encoder with T_max where the true temperature crosses it while the
+    encoder is stuck and the coupled EKF's estimate lags degrees below. Without the heat
+    balance check the run heats on until the reading resumes and the innovation test trips;
+    with it (the default) the supervisor's heat balance (commanded voltage, no measurement)
+    trips over_temperature on the sample the truth crosses T_max (give or take one)."""
+    t_max = 86.5
+    runs = {}
+    for check in (False, True):
+        cfg = HOT.replace(safety={"T_max_C": t_max, "heat_balance_check": check})
+        outcome, topics = run(tmp_path, cfg, name=f"check-{check}.mcap", lockstep=True,
+                              faults="stuck_at_s=1.5,stuck_for_s=0.5", **MOVING)
+        (trip_seq,) = event_seq(outcome.log_path, "trip")
+        est = {m["seq"]: m["temp_C"] for m in topics["/ekf/state"]}
+        runs[check] = outcome, topics, trip_seq, est
+        assert_safe(topics, cfg)
+    outcome, topics, trip_seq, est = runs[False]
+    truth = {m["seq"]: m["temp_C"] for m in topics["/plant/truth"]}
+    crossing = min(k for k, temp in truth.items() if temp > t_max)
+    assert 1500 < crossing < 2000, "the truth did not cross T_max while the encoder was stuck"
+    assert outcome.trip == "estimator_divergence" and trip_seq >= 2000
+    assert max(est.values()) < t_max
+    outcome, topics, trip_seq, est = runs[True]
+    assert outcome.trip == "over_temperature" and "heat balance" in outcome.trip_detail
+    # the bound is the truth to within the PWM duty's resolution (3e-4 C here): a sample off
+    # where the truth passes T_max by less than that
+    assert abs(trip_seq - crossing) <= 1
+    assert est[trip_seq] < t_max - 3.0, "the estimate alone would have tripped"
 
 
 def test_a_stuck_encoder_on_a_resting_arm_is_harmless(tmp_path):
