@@ -51,6 +51,17 @@ def _report(name: str, loop: Loop, floor_pct: float | None) -> None:
     ratio = f", {pct / floor_pct:.2f}x cyclictest's" if floor_pct else ""
     print(f"  {name}: {n} cycles, latency p50 {p50:.1f}  p99 {p99:.1f}  p99.9 {p999:.1f}  "
           f"max {lat.max():.1f} us; misses {loop.stats.deadline_misses} ({pct:.3f} %{ratio})")
+    # Where the misses come from: a frame that arrives most of a period after its slot in the
+    # rig's schedule (phase: the earliest arrival, as the loop counts) leaves no time to answer.
+    period = loop.dt_s
+    k = np.arange(len(log))
+    phase = np.min(log[:, 0] - k * period)
+    slot = phase + k * period
+    missed = log[:, 4] - slot > period
+    late = log[:, 0] - slot > 0.9 * period
+    print(f"    recounted from the stage times: {int(missed.sum())} misses, of which "
+          f"{int((missed & late).sum())} answered frames that came more than 0.9 periods late "
+          "(the process was not running, or the rig sent late)")
     split = np.diff(log, axis=1) * 1e6
     cells = "  ".join(f"{s} {np.median(split[:, i]):.1f}/{np.percentile(split[:, i], 99):.1f}"
                       for i, s in enumerate(STAGES))
