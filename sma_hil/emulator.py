@@ -16,7 +16,10 @@ had been lost too.
 
 The rig streams ENCODER and truth frames only between a RIG_CONTROL start (which, in this
 emulator, also resets the plant to its initial state so runs are reproducible) and a stop;
-RIG_STATUS flows always.
+RIG_STATUS flows always. An emulator in the host's own process (the embedded rig of a run)
+hands each sample's truth to :attr:`Emulator.truth_sink` instead of the EMU_TRUTH_A/B
+frames: exact, where the frames round it to their resolution, and two frames a sample fewer
+to encode, send, receive and decode (a fifth of a lockstep cycle's cost).
 """
 
 from __future__ import annotations
@@ -92,6 +95,8 @@ class Emulator:
         self._last_status_wall = -1.0
         #: Set to an array.array("d") to record each real-time wake's lateness (benchmarks).
         self.schedule_error_s = None
+        #: Set to a callable (sample k, true state) to take the truth off the bus.
+        self.truth_sink: Callable[[int, model.PlantState], None] | None = None
 
     # ---- firmware state -------------------------------------------------------------------
     def _reset_plant(self) -> None:
@@ -262,11 +267,14 @@ class Emulator:
         for data in frames:
             self._send(self._enc.frame_id, data)
         self.stats.encoder_sent += len(frames)
-        seq8 = k & 0xFF
-        self._send(self._truth_a.frame_id, self._truth_a.encode(
-            {"seq8": seq8, "theta_rad": s.theta_rad, "omega_rad_s": s.omega_rad_s}))
-        self._send(self._truth_b.frame_id, self._truth_b.encode(
-            {"seq8": seq8, "sigma_MPa": s.sigma_Pa * 1e-6, "temp_C": s.temp_C, "xi": s.xi}))
+        if self.truth_sink is not None:
+            self.truth_sink(k, s)
+        else:
+            seq8 = k & 0xFF
+            self._send(self._truth_a.frame_id, self._truth_a.encode(
+                {"seq8": seq8, "theta_rad": s.theta_rad, "omega_rad_s": s.omega_rad_s}))
+            self._send(self._truth_b.frame_id, self._truth_b.encode(
+                {"seq8": seq8, "sigma_MPa": s.sigma_Pa * 1e-6, "temp_C": s.temp_C, "xi": s.xi}))
         if k % self._status_every == 0:
             self._send_status()
         self.stats.samples += 1

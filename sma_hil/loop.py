@@ -111,6 +111,7 @@ class Loop:
         self._last_rx = 0.0
         self._first_cmd_seq = -1
         self._truth_a_pending: tuple[int, float, float] | None = None
+        self._truth_held: list[tuple[int, int, model.PlantState]] = []
         self._last_truth_seq = -1
         self._rig_faults = ""
         self._stopping = False
@@ -243,6 +244,8 @@ class Loop:
         rec.ekf(now_ns, seq, snap)
         period_us = (t_rx - self._last_rx) * 1e6 if st.cycles > 1 else math.nan
         rec.timing(now_ns, st.cycles, (t_tx - t_rx) * 1e6, period_us, miss)
+        if self._truth_held:
+            self._pass_truth_on()
         self._last_rx = t_rx
         if seq - last > 1:
             gap = seq - last - 1
@@ -261,6 +264,21 @@ class Loop:
         status.temp_C, status.misses, status.cycles = snap[3], st.deadline_misses, st.cycles
         if self.stage_log is not None:
             self.stage_log.append((t_rx, t_decoded, t_est, t_ctl, t_tx, t_pred, clock()))
+
+    def record_truth(self, seq: int, state: model.PlantState) -> None:
+        """The true state at sample ``seq`` from an emulator in this process (its
+        ``truth_sink``): held, and handed to the recorder with the next cycle's signals, after
+        its command is sent."""
+        self._truth_held.append((self.log_time_ns(seq), seq, state))
+
+    def _pass_truth_on(self) -> None:
+        held = self._truth_held
+        rec, p = self.rec, self.p
+        for stamp, seq, s in held:
+            rec.truth(stamp, seq, s.theta_rad, s.omega_rad_s, s.sigma_Pa / 1e6, s.temp_C, s.xi,
+                      model.strain(p, s.theta_rad))
+        self.stats.truth += len(held)
+        held.clear()
 
     def _on_truth(self, name: str, values: dict) -> None:
         seq8 = int(values["seq8"])
@@ -410,4 +428,5 @@ class Loop:
                 if attempt == 2:
                     self._event("error", "safe_stop_failed", f"could not send 0 V: {exc}")
                 time.sleep(0.01)
+        self._pass_truth_on()
         self._event("info", "stop", f"run stopped after {self.stats.cycles} cycles; {outcome}")

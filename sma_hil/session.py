@@ -242,6 +242,8 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
             loop = Loop(cfg, host_bus, estimator=estimator, controller=controller,
                         recorder=recorder, codec=codec, lockstep=lockstep,
                         pump=emulator.pump if emulator is not None else None)
+            if emulator is not None:
+                emulator.truth_sink = loop.record_truth
             recorder.event(time.time_ns(), "info", "config",
                            f"sma-hil {__version__}; estimator {estimator.name}; controller "
                            f"{controller.name}; bus {bus_text}")

@@ -19,7 +19,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from logs import event_kinds, metadata, read_topics
 
-from sma_hil import config, ekf, protocol, session
+from sma_hil import config, ekf, model, protocol, session
 from sma_hil.buses import virtual_channel
 from sma_hil.control import Controller
 from sma_hil.emulator import Emulator
@@ -86,6 +86,30 @@ def test_pid_step_lockstep_across_processes_over_slcan(tmp_path):
     assert_reaches_step(topics, 15.0)
     assert_safe_commands(topics)
     assert "slcan" in metadata(log)["sma_hil"]["bus"].lower()
+
+
+def test_the_embedded_rigs_truth_is_exact_and_off_the_bus(tmp_path):
+    """The embedded rig hands its truth to the loop, not to EMU_TRUTH frames: every sample's
+    true state is logged exactly as an independent run of the plant model gives it under the
+    commands the rig received (decoded from the logged PWM_CMD frames)."""
+    outcome, topics = run(tmp_path, lockstep=True, duration_s=1.0, profile="constant:volts=9")
+    codec = protocol.load()
+    cmd, truth_ids = codec["PWM_CMD"], {codec["EMU_TRUTH_A"].frame_id,
+                                        codec["EMU_TRUTH_B"].frame_id}
+    assert not [f for f in topics["/can/frames"] if f["id"] in truth_ids]
+    p = model.Params.from_config(CFG)
+    volts = {}
+    for f in topics["/can/frames"]:
+        if f["dir"] == "tx" and f["id"] == cmd.frame_id:
+            v = cmd.decode(bytes.fromhex(f["data_hex"])).values
+            volts[v["answers_seq"]] = model.duty_to_volts(p, v["duty"]) if v["enable"] else 0.0
+    truth = sorted(topics["/plant/truth"], key=lambda m: m["seq"])
+    assert [m["seq"] for m in truth] == list(range(outcome.stats.cycles))
+    s = model.initial_state(p)
+    for m in truth:
+        assert (m["theta_rad"], m["omega_rad_s"], m["sigma_MPa"], m["temp_C"], m["xi"]) == (
+            s.theta_rad, s.omega_rad_s, s.sigma_Pa / 1e6, s.temp_C, s.xi), m["seq"]
+        s = model.step(p, s, volts[m["seq"]], 1.0 / CFG.loop.rate_Hz)
 
 
 def test_lockstep_runs_are_bit_for_bit_reproducible(tmp_path):

@@ -100,6 +100,7 @@ def realtime_in_process(cfg: config.Config, tmp: Path, cpu: int | None,
     rig, host = (can.Bus(interface="virtual", channel=channel) for _ in range(2))
     emulator = Emulator(cfg, rig)
     loop, rec = _loop(cfg, host, tmp / "rt.mcap", False, cpu, pump=emulator.pump)
+    emulator.truth_sink = loop.record_truth
     try:
         _run(loop, cpu)
     finally:
