@@ -320,17 +320,16 @@ class Loop:
         if pump is None:
             return self.bus.recv(timeout=timeout)
         recv, clock = self.bus.recv, time.perf_counter
-        msg = recv(timeout=0)
         deadline = clock() + timeout
-        while msg is None:
-            due = pump()
+        while True:
+            due = pump()    # first: the rig answers only once served (no empty poll before)
             msg = recv(timeout=0)
-            if msg is None:
-                now = clock()
-                if now >= deadline:
-                    return None
-                rt.wait_until(min(due, deadline, now + _PUMP_IDLE_S), clock)
-        return msg
+            if msg is not None:
+                return msg
+            now = clock()
+            if now >= deadline:
+                return None
+            rt.wait_until(min(due, deadline, now + _PUMP_IDLE_S), clock)
 
     def _await_status(self) -> None:
         """Wait for a RIG_STATUS to continue the rig's RIG_CONTROL counter sequence."""
