@@ -11,7 +11,9 @@ correction, control and safety, encode and send, then after the send the estimat
 and the recorder hand-off), medians and p99 in microseconds. Beside them, the machine's floor
 for the same length of time: cyclictest's 1 kHz wake-ups (tools/bench_floor.py), and the loop's
 misses as a multiple of its. Then lockstep: simulated seconds per wall second for the whole
-stack with logging (embedded rig, and the SLCAN process).
+stack with logging (embedded rig: the median of three runs, beside the plant model step's cost
+measured just before as a reference of the machine's speed, which drifts; and the SLCAN
+process).
 
     python tools/bench_loop.py [--seconds S] [--lockstep-seconds S] [--no-pin] [--no-floor]
 """
@@ -24,6 +26,7 @@ import re
 import shlex
 import shutil
 import signal
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -32,6 +35,7 @@ import time
 from pathlib import Path
 
 import bench_floor
+import bench_model
 import numpy as np
 
 from sma_hil import buses, config, control, ekf, protocol, rt, session
@@ -148,14 +152,20 @@ def machine_floor(seconds: float) -> float | None:
     return f.miss_pct or None
 
 
-def lockstep(cfg: config.Config, tmp: Path) -> None:
-    t0 = time.perf_counter()
-    outcome = session.execute(cfg, session.RunOptions(lockstep=True, log=str(tmp / "ls.mcap"),
-                                                      live=False))
-    wall = time.perf_counter() - t0
-    sim = outcome.stats.cycles / cfg.loop.rate_Hz
-    print(f"  embedded rig, logging: {sim:.1f} s simulated in {wall:.2f} s wall: "
-          f"{sim / wall:.1f}x real time ({outcome.stats.cycles / wall:,.0f} cycles/s)")
+def lockstep(cfg: config.Config, tmp: Path, repeats: int = 3) -> None:
+    # This machine's speed drifts by half over minutes: the plant step's cost, measured here,
+    # tells a slow phase from a slow change (tools/bench_model.py; 4.47 us on 2026-12-14).
+    step_us = statistics.median(bench_model.bench(20000, 3))
+    print(f"  machine reference: plant model step {step_us:.2f} us/sample (bench_model)")
+    factors = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        outcome = session.execute(cfg, session.RunOptions(
+            lockstep=True, log=str(tmp / "ls.mcap"), live=False))
+        factors.append(outcome.stats.cycles / cfg.loop.rate_Hz / (time.perf_counter() - t0))
+    print(f"  embedded rig, logging: median {statistics.median(factors):.1f}x real time "
+          f"(runs: {', '.join(f'{f:.1f}' for f in factors)}; "
+          f"{cfg.loop.duration_s:g} s simulated each, start and close included)")
     proc, device = _slcan_emulator()
     try:
         t0 = time.perf_counter()
