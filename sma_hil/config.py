@@ -157,6 +157,8 @@ class Loop:
     pin_cpu: bool = True
     #: That CPU; -1: the last CPU the process may run on.
     cpu: int = -1
+    #: Real time: the cycle's thread under SCHED_FIFO at this priority where permitted; 0: off.
+    rt_priority: int = 50
 
 
 @dataclass(frozen=True)
@@ -293,6 +295,9 @@ def _check_values(cfg: Config) -> None:
                           f"(got {cfg.arm.theta_s_rad!r})")
     if not 100 <= cfg.loop.rate_Hz <= 2000:
         raise ConfigError(f"config: loop.rate_Hz must be in [100, 2000] (got {cfg.loop.rate_Hz})")
+    if not 0 <= cfg.loop.rt_priority <= 99:
+        raise ConfigError(f"config: loop.rt_priority must be in [0, 99] "
+                          f"(got {cfg.loop.rt_priority})")
     if cfg.loop.cpu < -1:
         raise ConfigError(f"config: loop.cpu must be -1 (the last CPU) or a CPU number "
                           f"(got {cfg.loop.cpu})")

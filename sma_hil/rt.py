@@ -9,7 +9,10 @@ rest, so a schedule of absolute deadlines does not drift and each wake is within
 (no privileges needed): the cycle's thread runs on one CPU and the log writer's process on the
 others. Left to the scheduler, the writer, woken by the cycle's pipe writes, tends to be placed
 on the cycle's CPU and delays the cycle's next wake by milliseconds; on this 2-CPU machine the
-separation cut deadline misses from 1.6-2.3 % to 0.3-0.95 % (20 s runs).
+separation cut deadline misses from 1.6-2.3 % to 0.3-0.95 % (20 s runs). :func:`fifo` runs the
+cycle's thread under SCHED_FIFO where the process may (root, CAP_SYS_NICE or RLIMIT_RTPRIO):
+pinned and FIFO, misses fell to 0.28-0.34 % and the p99 latency to 83-107 us, the level of
+cyclictest's own floor here.
 """
 
 from __future__ import annotations
@@ -104,6 +107,27 @@ def keep_off(pid: int | None, cpu: int | None) -> None:
             os.sched_setaffinity(pid, others)
     except (ProcessLookupError, PermissionError):
         pass
+
+
+@contextmanager
+def fifo(priority: int) -> Iterator[str]:
+    """Run the block with the calling thread under SCHED_FIFO at ``priority`` (1 to 99; 0: as
+    it is), its policy restored after; yields what the thread runs under, for the log:
+    "SCHED_FIFO 50", or normal scheduling and why."""
+    if priority <= 0 or not hasattr(os, "sched_setscheduler"):
+        yield "normal scheduling"
+        return
+    before = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as exc:
+        yield (f"normal scheduling: SCHED_FIFO {priority} not permitted ({exc.strerror}; it "
+               "needs root, CAP_SYS_NICE or an RLIMIT_RTPRIO of at least the priority)")
+        return
+    try:
+        yield f"SCHED_FIFO {priority}"
+    finally:
+        os.sched_setscheduler(0, *before)
 
 
 class SyntheticClock:

@@ -5,7 +5,9 @@ The embedded rig shares the loop's thread (:meth:`Emulator.pump`): it sends its 
 own absolute schedule (real time) or per answered command (lockstep), and no thread switch or
 GIL hand-off sits between a frame and the cycle that answers it. With ``loop.pin_cpu`` (the
 default) the loop's thread runs on one CPU (``loop.cpu``) and the recorder's writer process on
-the others (:func:`sma_hil.rt.pinned`, :func:`sma_hil.rt.keep_off`).
+the others (:func:`sma_hil.rt.pinned`, :func:`sma_hil.rt.keep_off`); in real time it runs under
+SCHED_FIFO at ``loop.rt_priority`` where permitted (:func:`sma_hil.rt.fifo`), and the log's
+``scheduling`` event says what it ran under.
 
 Exit codes: 0 the run completed; 3 the safety supervisor tripped (the cause is printed and
 logged); 4 the run ended but its log is incomplete (the recorder stopped, e.g. the disk filled:
@@ -253,7 +255,11 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
             live = opts.live and out.isatty()
             gc.freeze()  # what setup made is never scanned again: full collections stay short
             with nullcontext() if lockstep else rt.switch_interval():
-                with _StatusLine(loop, out) if live else nullcontext(), rt.pinned(cpu):
+                with _StatusLine(loop, out) if live else nullcontext(), rt.pinned(cpu), \
+                        rt.fifo(0 if lockstep else cfg.loop.rt_priority) as scheduling:
+                    recorder.event(time.time_ns(), "info", "scheduling",
+                                   f"cycle on {'any CPU' if cpu is None else f'CPU {cpu}'}, "
+                                   f"{scheduling}")
                     reason = loop.run(stop)
             if emulator is not None and emulator.faults.counts and fault_spec.active:
                 injected = ", ".join(f"{k}={v}" for k, v in emulator.faults.counts.items() if v)

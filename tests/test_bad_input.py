@@ -73,6 +73,7 @@ def files(tmp_path):
     write("type.toml", b"[safety]\nT_max_C = \"hot\"\n")
     write("binary.toml", b"\xff\xfe[loop]\n")
     write("cpuneg.toml", b"[loop]\ncpu = -3\n")
+    write("priority.toml", b"[loop]\nrt_priority = 100\n")
     write("cpu.toml", b"[loop]\ncpu = 4096\n")
     write("header.csv", b"t_s,voltage_V\n")
     write("columns.csv", b"time,volts\n0,1\n")
@@ -95,7 +96,7 @@ def files(tmp_path):
 CONFIGS = {"malformed.toml": "malformed TOML", "unknown.toml": "unknown key loop.ratez",
            "range.toml": "safety.V_max_V must be <=", "type.toml": "safety.T_max_C",
            "binary.toml": "cannot read", "missing": "cannot read", "dir": "cannot read",
-           "cpuneg.toml": "loop.cpu must be -1"}
+           "cpuneg.toml": "loop.cpu must be -1", "priority.toml": "loop.rt_priority must be in"}
 
 
 @pytest.mark.parametrize("command", ["run", "emulate"])

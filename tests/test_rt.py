@@ -10,12 +10,24 @@ import threading
 import time
 
 import pytest
+from logs import read_topics
 
 from sma_hil import rt
 
 CPUS = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
 needs_two = pytest.mark.skipif(len(CPUS) < 2, reason="needs two CPUs this process may run on "
                                f"(has {len(CPUS)})")
+
+
+def _fifo_permitted() -> bool:
+    try:
+        with rt.fifo(1) as scheduling:
+            return scheduling.startswith("SCHED_FIFO")
+    except AttributeError:
+        return False
+
+
+FIFO = _fifo_permitted()
 
 
 def _allowed(pid: int, tid: int | None = None) -> set[int]:
@@ -72,8 +84,9 @@ def test_keep_off_moves_a_process_off_the_cpu():
 
 @needs_two
 def test_a_real_run_puts_its_cycle_and_its_log_writer_on_different_cpus(tmp_path):
-    """`sma-hil run` in real time: its main thread (the cycle) on loop.cpu alone, the
-    recorder's writer process on the other CPUs, read from /proc while it runs."""
+    """`sma-hil run` in real time: its main thread (the cycle) on loop.cpu alone and under
+    SCHED_FIFO where permitted, the recorder's writer process on the other CPUs under normal
+    scheduling, read from /proc while it runs; the log says what the cycle ran under."""
     from conftest import _command
 
     proc = subprocess.Popen([*_command(), "run", "--duration", "4", "-q",
@@ -95,6 +108,46 @@ def test_a_real_run_puts_its_cycle_and_its_log_writer_on_different_cpus(tmp_path
         assert writer is not None, "no recorder writer with the cycle pinned seen"
         assert _allowed(proc.pid) == {CPUS[-1]}
         assert _allowed(writer) == set(CPUS) - {CPUS[-1]}
+        policy = os.sched_getscheduler(proc.pid)
+        assert policy == (os.SCHED_FIFO if FIFO else os.SCHED_OTHER)
+        assert os.sched_getscheduler(writer) == os.SCHED_OTHER
     finally:
         _, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
+    (event,) = [e for e in read_topics(tmp_path / "run.mcap")["/events"]
+                if e["kind"] == "scheduling"]
+    assert event["message"].startswith(f"cycle on CPU {CPUS[-1]}, ")
+    assert ("SCHED_FIFO 50" in event["message"]) == FIFO
+
+
+@pytest.mark.skipif(not FIFO, reason="SCHED_FIFO is not permitted to this process")
+def test_fifo_runs_the_thread_under_sched_fifo_and_restores_it():
+    before = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+    with rt.fifo(20) as scheduling:
+        assert scheduling == "SCHED_FIFO 20"
+        assert os.sched_getscheduler(0) == os.SCHED_FIFO
+        assert os.sched_getparam(0).sched_priority == 20
+    assert (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority) == before
+    with rt.fifo(0) as scheduling:
+        assert scheduling == "normal scheduling"
+        assert os.sched_getscheduler(0) == before[0]
+
+
+@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() != 0,
+                    reason="needs root to drop to an unprivileged user")
+def test_fifo_falls_back_to_normal_scheduling_where_not_permitted():
+    """As an unprivileged user (nobody, RLIMIT_RTPRIO 0) the block runs, under normal
+    scheduling, and says why."""
+    code = ("import os, resource\n"
+            "from sma_hil import rt\n"      # imported first: root's files are not nobody's
+            "resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))\n"
+            "os.setgid(65534); os.setuid(65534)\n"
+            "with rt.fifo(50) as s:\n"
+            "    print(os.sched_getscheduler(0) == os.SCHED_OTHER)\n"
+            "    print(s)\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=30)
+    assert res.returncode == 0, res.stderr
+    other, line = res.stdout.splitlines()
+    assert other == "True"
+    assert line.startswith("normal scheduling: SCHED_FIFO 50 not permitted")

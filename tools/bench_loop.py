@@ -4,18 +4,19 @@ Real time at the configured rate (1 kHz) for --seconds (60 by default), the defa
 the coupled EKF, with the recorder writing its log, in two set-ups: the emulator in-process on
 a virtual bus (pumped in the loop's thread, as `sma-hil run` does), and the emulator in its own
 process over the SLCAN pseudo-terminal. Both run as `sma-hil run` does: the loop pinned to one
-CPU with the log writer off it, unless --no-pin (the emulator process is left to the scheduler:
-on two CPUs there is none to spare for it). For each: latency from frame received to command
-sent (p50, p99, p99.9, max), deadline misses, and the per-stage split (decode, estimator
-correction, control and safety, encode and send, then after the send the estimator's prediction
-and the recorder hand-off), medians and p99 in microseconds. Beside them, the machine's floor
-for the same length of time: cyclictest's 1 kHz wake-ups (tools/bench_floor.py), and the loop's
-misses as a multiple of its. Then lockstep: simulated seconds per wall second for the whole
-stack with logging (embedded rig: the median of three runs, beside the plant model step's cost
-measured just before as a reference of the machine's speed, which drifts; and the SLCAN
-process).
+CPU with the log writer off it (unless --no-pin; the emulator process is left to the scheduler:
+on two CPUs there is none to spare for it) and under SCHED_FIFO where permitted (unless
+--no-fifo). For each: latency from frame received to command sent (p50, p99, p99.9, max),
+deadline misses, and the per-stage split (decode, estimator correction, control and safety,
+encode and send, then after the send the estimator's prediction and the recorder hand-off),
+medians and p99 in microseconds. Beside them, the machine's floor for the same length of time:
+cyclictest's 1 kHz wake-ups (tools/bench_floor.py), and the loop's misses as a multiple of its.
+Then lockstep: simulated seconds per wall second for the whole stack with logging (embedded
+rig: the median of three runs, beside the plant model step's cost measured just before as a
+reference of the machine's speed, which drifts; and the SLCAN process).
 
-    python tools/bench_loop.py [--seconds S] [--lockstep-seconds S] [--no-pin] [--no-floor]
+    python tools/bench_loop.py [--seconds S] [--lockstep-seconds S] [--no-pin] [--no-fifo]
+                               [--no-floor]
 """
 
 from __future__ import annotations
@@ -86,12 +87,18 @@ def _loop(cfg: config.Config, bus, path: Path, lockstep: bool, cpu: int | None,
     return loop, rec
 
 
-def _run(loop: Loop, cpu: int | None) -> None:
-    """Run as ``sma-hil run`` does: setup frozen out of the gc, short switch interval, pinned."""
+#: SCHED_FIFO priority of the real-time runs (loop.rt_priority; --no-fifo: 0).
+PRIORITY = config.Config().loop.rt_priority
+
+
+def _run(loop: Loop, cpu: int | None) -> str:
+    """Run as ``sma-hil run`` does: setup frozen out of the gc, short switch interval, pinned,
+    SCHED_FIFO where permitted; returns what the cycle ran under."""
     gc.collect()
     gc.freeze()
-    with rt.switch_interval(), rt.pinned(cpu):
+    with rt.switch_interval(), rt.pinned(cpu), rt.fifo(PRIORITY) as scheduling:
         loop.run(threading.Event())
+    return scheduling
 
 
 def realtime_in_process(cfg: config.Config, tmp: Path, cpu: int | None,
@@ -106,12 +113,12 @@ def realtime_in_process(cfg: config.Config, tmp: Path, cpu: int | None,
     loop, rec = _loop(cfg, host, tmp / "rt.mcap", False, cpu, pump=emulator.pump)
     emulator.truth_sink = loop.record_truth
     try:
-        _run(loop, cpu)
+        scheduling = _run(loop, cpu)
     finally:
         rec.close()
         rig.shutdown()
         host.shutdown()
-    _report("in-process (virtual bus, pumped rig)", loop, floor_pct)
+    _report(f"in-process (virtual bus, pumped rig; {scheduling})", loop, floor_pct)
 
 
 def _slcan_emulator(*args: str) -> tuple[subprocess.Popen, str]:
@@ -126,13 +133,13 @@ def realtime_own_process(cfg: config.Config, tmp: Path, cpu: int | None,
     bus = buses.open_bus("slcan", device, 1_000_000)
     loop, rec = _loop(cfg, bus, tmp / "rt-slcan.mcap", False, cpu)
     try:
-        _run(loop, cpu)
+        scheduling = _run(loop, cpu)
     finally:
         rec.close()
         bus.shutdown()
         proc.send_signal(signal.SIGINT)
         proc.wait(10)
-    _report("own process (SLCAN pty)", loop, floor_pct)
+    _report(f"own process (SLCAN pty; {scheduling})", loop, floor_pct)
 
 
 def machine_floor(seconds: float) -> float | None:
@@ -187,8 +194,13 @@ def main() -> None:
     ap.add_argument("--lockstep-seconds", type=float, default=30.0)
     ap.add_argument("--no-pin", action="store_true",
                     help="leave the loop and the log writer to the scheduler (loop.pin_cpu off)")
+    ap.add_argument("--no-fifo", action="store_true",
+                    help="normal scheduling for the real-time runs (loop.rt_priority 0)")
     ap.add_argument("--no-floor", action="store_true", help="skip the cyclictest floor")
     args = ap.parse_args()
+    global PRIORITY
+    if args.no_fifo:
+        PRIORITY = 0
     base = config.Config()
     cpu = None if args.no_pin else rt.cycle_cpu(base.loop.cpu)
     with tempfile.TemporaryDirectory() as tmp:
