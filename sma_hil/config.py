@@ -157,7 +157,8 @@ class Loop:
     pin_cpu: bool = True
     #: That CPU; -1: the last CPU the process may run on.
     cpu: int = -1
-    #: Real time: the cycle's thread under SCHED_FIFO at this priority where permitted; 0: off.
+    #: Real time, pinned: the cycle's thread under SCHED_FIFO at this priority where
+    #: permitted; 0: off.
     rt_priority: int = 50
 
 

@@ -5,8 +5,9 @@ The embedded rig shares the loop's thread (:meth:`Emulator.pump`): it sends its 
 own absolute schedule (real time) or per answered command (lockstep), and no thread switch or
 GIL hand-off sits between a frame and the cycle that answers it. With ``loop.pin_cpu`` (the
 default) the loop's thread runs on one CPU (``loop.cpu``) and the recorder's writer process on
-the others (:func:`sma_hil.rt.pinned`, :func:`sma_hil.rt.keep_off`); in real time it runs under
-SCHED_FIFO at ``loop.rt_priority`` where permitted (:func:`sma_hil.rt.fifo`), and the log's
+the others (:func:`sma_hil.rt.pinned`, :func:`sma_hil.rt.keep_off`); so pinned, in real time it
+runs under SCHED_FIFO at ``loop.rt_priority`` where permitted (:func:`sma_hil.rt.fifo`: never
+without a CPU of its own, where a real-time thread could starve the writer), and the log's
 ``scheduling`` event says what it ran under.
 
 Exit codes: 0 the run completed; 3 the safety supervisor tripped (the cause is printed and
@@ -256,7 +257,8 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
             gc.freeze()  # what setup made is never scanned again: full collections stay short
             with nullcontext() if lockstep else rt.switch_interval():
                 with _StatusLine(loop, out) if live else nullcontext(), rt.pinned(cpu), \
-                        rt.fifo(0 if lockstep else cfg.loop.rt_priority) as scheduling:
+                        rt.fifo(0 if lockstep or cpu is None else cfg.loop.rt_priority) \
+                        as scheduling:
                     recorder.event(time.time_ns(), "info", "scheduling",
                                    f"cycle on {'any CPU' if cpu is None else f'CPU {cpu}'}, "
                                    f"{scheduling}")

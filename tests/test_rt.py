@@ -151,3 +151,16 @@ def test_fifo_falls_back_to_normal_scheduling_where_not_permitted():
     other, line = res.stdout.splitlines()
     assert other == "True"
     assert line.startswith("normal scheduling: SCHED_FIFO 50 not permitted")
+
+
+def test_unpinned_the_cycle_never_runs_under_sched_fifo(tmp_path):
+    """Without a CPU of its own a real-time thread could starve the log writer: pin_cpu off
+    means normal scheduling, whatever rt_priority says."""
+    from sma_hil import config, session
+
+    cfg = config.Config().replace(loop={"pin_cpu": False, "rt_priority": 50})
+    outcome = session.execute(cfg, session.RunOptions(duration_s=0.3, live=False,
+                                                      log=str(tmp_path / "run.mcap")))
+    assert outcome.exit_code == 0
+    (event,) = [e for e in read_topics(outcome.log_path)["/events"] if e["kind"] == "scheduling"]
+    assert event["message"] == "cycle on any CPU, normal scheduling"

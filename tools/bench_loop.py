@@ -92,11 +92,12 @@ PRIORITY = config.Config().loop.rt_priority
 
 
 def _run(loop: Loop, cpu: int | None) -> str:
-    """Run as ``sma-hil run`` does: setup frozen out of the gc, short switch interval, pinned,
-    SCHED_FIFO where permitted; returns what the cycle ran under."""
+    """Run as ``sma-hil run`` does: setup frozen out of the gc, short switch interval, pinned
+    and then SCHED_FIFO where permitted; returns what the cycle ran under."""
     gc.collect()
     gc.freeze()
-    with rt.switch_interval(), rt.pinned(cpu), rt.fifo(PRIORITY) as scheduling:
+    with rt.switch_interval(), rt.pinned(cpu), \
+            rt.fifo(0 if cpu is None else PRIORITY) as scheduling:
         loop.run(threading.Event())
     return scheduling
 
