@@ -158,6 +158,13 @@ def temp_rate(p: Params, temp_C: float, power_W_per_m: float) -> float:
     return (power_W_per_m - conv * (temp_C - p.T_inf_C)) / p.m_cp_J_per_m_C
 
 
+def heat_substep(p: Params, temp_C: float, power_W_per_m: float, h_s: float) -> float:
+    """Wire temperature after one integration substep of ``h_s`` seconds of the heat balance
+    (explicit Euler). It does not depend on the mechanics: the plant's :func:`substep` and the
+    safety supervisor's heat bound both take it."""
+    return temp_C + h_s * temp_rate(p, temp_C, power_W_per_m)
+
+
 def temp_rate_dT(p: Params, temp_C: float) -> float:
     """d(dT/dt)/dT in 1/s."""
     h0, h2 = p.h0_W_per_m2_C, p.h2_W_per_m2_C3
@@ -281,8 +288,7 @@ def xi_from_stress(p: Params, theta_rad: float, temp_C: float,
 def substep(p: Params, s: PlantState, power_W_per_m: float, h_s: float) -> PlantState:
     """Advance the plant by one integration substep of ``h_s`` seconds at constant power."""
     temp = s.temp_C
-    tdot = temp_rate(p, temp, power_W_per_m)
-    temp1 = temp + h_s * tdot
+    temp1 = heat_substep(p, temp, power_W_per_m, h_s)
     omega1 = s.omega_rad_s + h_s * arm_accel(p, s.theta_rad, s.omega_rad_s, s.sigma_Pa)
     theta1 = s.theta_rad + h_s * omega1
     direction, turn = s.direction, s.temp_turn_C

@@ -73,12 +73,12 @@ def cycle_cpu(requested: int = -1) -> int | None:
     if not hasattr(os, "sched_getaffinity"):
         return None
     allowed = os.sched_getaffinity(0)
-    if requested >= 0:
-        if requested not in allowed:
-            raise ValueError(f"CPU {requested} is not one this process may run on "
-                             f"({', '.join(map(str, sorted(allowed)))})")
-        return requested if len(allowed) > 1 else None
-    return max(allowed) if len(allowed) > 1 else None
+    if requested >= 0 and requested not in allowed:
+        raise ValueError(f"CPU {requested} is not one this process may run on "
+                         f"({', '.join(map(str, sorted(allowed)))})")
+    if len(allowed) < 2:
+        return None
+    return requested if requested >= 0 else max(allowed)
 
 
 @contextmanager

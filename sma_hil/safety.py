@@ -31,7 +31,7 @@ class HeatBound:
     The estimator's temperature is corrected through the measured angle, so a wrong angle can
     drag it down: a stuck encoder on a moving arm pulls the coupled EKF's estimate several
     degrees below the truth in half a second. This bound cannot be fooled that way. It
-    integrates like the plant model (its substeps, :func:`sma_hil.model.temp_rate`), so on the
+    integrates like the plant model (its substeps, :func:`sma_hil.model.heat_substep`), so on the
     emulated rig it is the true temperature to within the PWM duty's resolution; on a real rig
     a supply below nominal makes it read high (a safe error), a wire cooled better than the
     model makes it read low (no worse than without it).
@@ -48,7 +48,7 @@ class HeatBound:
         p, h, temp = self.p, self.h_s, self.temp_C
         power = model.joule_power(p, volts)
         for _ in range(self.substeps):
-            temp += h * model.temp_rate(p, temp, power)
+            temp = model.heat_substep(p, temp, power, h)
         self.temp_C = temp
 
 

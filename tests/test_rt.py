@@ -20,11 +20,8 @@ needs_two = pytest.mark.skipif(len(CPUS) < 2, reason="needs two CPUs this proces
 
 
 def _fifo_permitted() -> bool:
-    try:
-        with rt.fifo(1) as scheduling:
-            return scheduling.startswith("SCHED_FIFO")
-    except AttributeError:
-        return False
+    with rt.fifo(1) as scheduling:
+        return scheduling.startswith("SCHED_FIFO")
 
 
 FIFO = _fifo_permitted()

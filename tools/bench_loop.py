@@ -87,22 +87,18 @@ def _loop(cfg: config.Config, bus, path: Path, lockstep: bool, cpu: int | None,
     return loop, rec
 
 
-#: SCHED_FIFO priority of the real-time runs (loop.rt_priority; --no-fifo: 0).
-PRIORITY = config.Config().loop.rt_priority
-
-
-def _run(loop: Loop, cpu: int | None) -> str:
+def _run(loop: Loop, cpu: int | None, priority: int) -> str:
     """Run as ``sma-hil run`` does: setup frozen out of the gc, short switch interval, pinned
-    and then SCHED_FIFO where permitted; returns what the cycle ran under."""
+    and then SCHED_FIFO at ``priority`` where permitted; returns what the cycle ran under."""
     gc.collect()
     gc.freeze()
     with rt.switch_interval(), rt.pinned(cpu), \
-            rt.fifo(0 if cpu is None else PRIORITY) as scheduling:
+            rt.fifo(0 if cpu is None else priority) as scheduling:
         loop.run(threading.Event())
     return scheduling
 
 
-def realtime_in_process(cfg: config.Config, tmp: Path, cpu: int | None,
+def realtime_in_process(cfg: config.Config, tmp: Path, cpu: int | None, priority: int,
                         floor_pct: float | None) -> None:
     import can
 
@@ -114,7 +110,7 @@ def realtime_in_process(cfg: config.Config, tmp: Path, cpu: int | None,
     loop, rec = _loop(cfg, host, tmp / "rt.mcap", False, cpu, pump=emulator.pump)
     emulator.truth_sink = loop.record_truth
     try:
-        scheduling = _run(loop, cpu)
+        scheduling = _run(loop, cpu, priority)
     finally:
         rec.close()
         rig.shutdown()
@@ -128,13 +124,13 @@ def _slcan_emulator(*args: str) -> tuple[subprocess.Popen, str]:
     return proc, re.search(r"/dev/pts/\d+", proc.stdout.readline()).group(0)
 
 
-def realtime_own_process(cfg: config.Config, tmp: Path, cpu: int | None,
+def realtime_own_process(cfg: config.Config, tmp: Path, cpu: int | None, priority: int,
                          floor_pct: float | None) -> None:
     proc, device = _slcan_emulator()
     bus = buses.open_bus("slcan", device, 1_000_000)
     loop, rec = _loop(cfg, bus, tmp / "rt-slcan.mcap", False, cpu)
     try:
-        scheduling = _run(loop, cpu)
+        scheduling = _run(loop, cpu, priority)
     finally:
         rec.close()
         bus.shutdown()
@@ -199,10 +195,8 @@ def main() -> None:
                     help="normal scheduling for the real-time runs (loop.rt_priority 0)")
     ap.add_argument("--no-floor", action="store_true", help="skip the cyclictest floor")
     args = ap.parse_args()
-    global PRIORITY
-    if args.no_fifo:
-        PRIORITY = 0
     base = config.Config()
+    priority = 0 if args.no_fifo else base.loop.rt_priority
     cpu = None if args.no_pin else rt.cycle_cpu(base.loop.cpu)
     with tempfile.TemporaryDirectory() as tmp:
         cfg = base.replace(loop={"duration_s": args.seconds})
@@ -211,8 +205,8 @@ def main() -> None:
               f"{'unpinned' if cpu is None else f'on CPU {cpu}, log writer off it'}; "
               f"targets: p99 latency < {0.1e6 / cfg.loop.rate_Hz:.0f} us, misses < 0.1 %")
         floor_pct = None if args.no_floor else machine_floor(args.seconds)
-        realtime_in_process(cfg, Path(tmp), cpu, floor_pct)
-        realtime_own_process(cfg, Path(tmp), cpu, floor_pct)
+        realtime_in_process(cfg, Path(tmp), cpu, priority, floor_pct)
+        realtime_own_process(cfg, Path(tmp), cpu, priority, floor_pct)
         print(f"lockstep, {args.lockstep_seconds:g} s simulated (target >= 10x real time)")
         lockstep(base.replace(loop={"duration_s": args.lockstep_seconds}), Path(tmp))
 
