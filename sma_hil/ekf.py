@@ -33,7 +33,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from . import model
+from . import hysteresis, model
 from .config import Config
 from .model import Params, PlantState
 
@@ -201,9 +201,8 @@ def consistent_state(p: Params, memory: PlantState, theta_rad: float, omega_rad_
     xi = model.xi_from_stress(p, theta_rad, temp_C, sigma_Pa)[0]
     if not 0.0 <= xi <= 1.0:
         xi = 1.0 if xi > 1.0 else 0.0
-        sigma_Pa = model.solve_stress(p, theta_rad, temp_C, 0, xi, xi, xi, sigma_Pa)[0]
-    return PlantState(theta_rad, omega_rad_s, sigma_Pa, temp_C, xi, memory.xi_M, memory.xi_A,
-                      memory.direction, memory.temp_turn_C)
+        sigma_Pa = model.stress_of(p, theta_rad, temp_C, xi)
+    return PlantState(theta_rad, omega_rad_s, sigma_Pa, temp_C, xi, memory.memory)
 
 
 def coupled_transition(p: Params, dt_s: float, s: PlantState,
@@ -289,7 +288,10 @@ class CoupledEKF(Estimator):
                              (d_theta, 0.0, d_sigma * PA_PER_MPA, d_temp))
             theta, omega, sigma_MPa, temp = self._x
         s = consistent_state(self._p, self._s, theta, omega, sigma_MPa * PA_PER_MPA, temp)
-        self._s = s
+        p = self._p
+        mem = hysteresis.slide(p, s.memory, temp - s.sigma_Pa / p.C_A_Pa_per_C,
+                               temp - s.sigma_Pa / p.C_M_Pa_per_C)
+        self._s = s if mem is s.memory else s._replace(memory=mem)
         self._x = (theta, omega, s.sigma_Pa / PA_PER_MPA, temp)
         return True
 

@@ -1,4 +1,4 @@
-"""The SMA-actuated arm: the plant model of spec/model.md section 2, written once.
+"""The SMA-actuated arm: the plant model (docs/MODEL.md), written once.
 
 Pure functions over a :class:`Params` object (SI units, temperatures in degC) and a small
 immutable :class:`PlantState`. The emulator integrates it as truth; the coupled EKF uses the same
@@ -8,9 +8,10 @@ Integration of one substep of length h (semi-implicit Euler for the arm, explici
 heat equation, both first order and stable far beyond the default substep):
 
 1. T' from the heat balance, T1 = T + h T';
-2. omega1 = omega + h * accel(theta, omega, sigma), theta1 = theta + h * omega1;
-3. (sigma1, xi1) solve the algebraic constitutive law at (theta1, T1) with the Liang-Rogers
-   branch chosen by the sign of T' and the hysteresis memory (xi_M, xi_A), rescaled at reversals.
+2. omega1 = omega + h * accel(theta, omega, sigma), theta1 = theta + h omega1;
+3. the direction of the transformation from a trial state with xi frozen (a reversal pushes a
+   turning point onto the hysteresis memory, :mod:`sma_hil.hysteresis`), then (sigma1, xi1)
+   solve the algebraic constitutive law at (theta1, T1) on the memory's branch.
 
 Stress is algebraic: sigma = D (eps - eps_L xi) + Theta_T (T - T0), so it never drifts.
 """
@@ -24,13 +25,9 @@ from typing import NamedTuple
 
 import numpy as np
 
+from . import hysteresis
 from .config import AUTO, Config
 
-#: A reversal of the transformation direction is taken only once the temperature has moved
-#: this far (degC) back from its extreme on the current branch. Without it, a temperature that
-#: dithers (a controller holding a position) would rescale the memory at every wiggle and
-#: ratchet xi along; the spec's sign-of-dT/dt rule is the limit of a zero hysteresis.
-REVERSAL_HYSTERESIS_C = 0.05
 _STRESS_TOL_PA = 1e-6
 _MAX_ITER = 100
 
@@ -56,9 +53,7 @@ class Params:
     M_s_C: float
     M_f_C: float
     a_A_per_C: float
-    b_A_per_Pa: float
     a_M_per_C: float
-    b_M_per_Pa: float
     C_A_Pa_per_C: float
     C_M_Pa_per_C: float
     R_ohm_per_m: float
@@ -96,8 +91,7 @@ class Params:
             D_Pa=D, Theta_T_Pa_per_C=w.Theta_T_Pa_per_C, eps_L=w.eps_L,
             eps0=pl.sigma0_Pa / D + w.eps_L * pl.xi0,
             A_s_C=w.A_s_C, A_f_C=w.A_f_C, M_s_C=w.M_s_C, M_f_C=w.M_f_C,
-            a_A_per_C=a_A, b_A_per_Pa=-a_A / w.C_A_Pa_per_C,
-            a_M_per_C=a_M, b_M_per_Pa=-a_M / w.C_M_Pa_per_C,
+            a_A_per_C=a_A, a_M_per_C=a_M,
             C_A_Pa_per_C=w.C_A_Pa_per_C, C_M_Pa_per_C=w.C_M_Pa_per_C,
             R_ohm_per_m=w.R_ohm_per_m, m_cp_J_per_m_C=h.m_kg_per_m * h.c_p_J_per_kg_C,
             A_c_m2_per_m=h.A_c_m2_per_m, T_inf_C=h.T_inf_C,
@@ -109,30 +103,31 @@ class Params:
 
 
 class PlantState(NamedTuple):
-    """The plant's state. ``direction`` is the current transformation branch: +1 heating
-    (reverse), -1 cooling (forward), 0 before the temperature first moved;
-    ``temp_turn_C`` is the temperature's extreme on that branch (degC)."""
+    """The plant's state (SI, temperatures in degC) with its hysteresis memory."""
 
     theta_rad: float
     omega_rad_s: float
     sigma_Pa: float
     temp_C: float
     xi: float
-    xi_M: float
-    xi_A: float
-    direction: int
-    temp_turn_C: float
+    memory: hysteresis.Memory
 
 
 def initial_state(p: Params) -> PlantState:
     """The rig at rest in its initial state (spec section 3)."""
-    return PlantState(p.theta0_rad, p.omega0_rad_s, p.sigma0_Pa, p.temp0_C, p.xi0, p.xi0,
-                      p.xi0, 0, p.temp0_C)
+    return PlantState(p.theta0_rad, p.omega0_rad_s, p.sigma0_Pa, p.temp0_C, p.xi0,
+                      hysteresis.initial_memory())
 
 
 def strain(p: Params, theta_rad: float) -> float:
     """Wire strain from the arm angle (kinematics, eq. 2)."""
     return p.eps0 - (p.r_p_m / p.l0_m) * (theta_rad - p.theta0_rad)
+
+
+def stress_of(p: Params, theta_rad: float, temp_C: float, xi: float) -> float:
+    """Stress in Pa from the algebraic constitutive law at (theta, T, xi)."""
+    return (p.D_Pa * (strain(p, theta_rad) - p.eps_L * xi)
+            + p.Theta_T_Pa_per_C * (temp_C - p.temp0_C))
 
 
 def duty_to_volts(p: Params, duty: float) -> float:
@@ -185,91 +180,73 @@ def arm_accel_partials(p: Params, theta_rad: float) -> tuple[float, float, float
             -p.c_N_m_s_per_rad / p.I_e_kg_m2, p.r_p_m * p.A_w_m2 / p.I_e_kg_m2)
 
 
-def xi_of(p: Params, temp_C: float, sigma_Pa: float, direction: int, xi_prev: float,
-          xi_M: float, xi_A: float) -> tuple[float, float, float]:
-    """Martensite fraction on the current branch and its partials (xi, dxi/dsigma, dxi/dT).
+def xi_on_branch(p: Params, b: hysteresis.Branch, temp_C: float, sigma_Pa: float,
+                 xi_prev: float, xi_offset: float) -> tuple[float, float]:
+    """xi at (T, sigma) on branch ``b`` shifted by ``xi_offset``, and dxi/dtau (1/degC).
 
-    ``direction`` +1 heats (reverse transformation, never raises xi), -1 cools (forward,
-    never lowers xi), 0 keeps ``xi_prev``. The partials are zero where xi_prev is kept.
+    Guarded (heating never raises xi above ``xi_prev``, cooling never lowers it; this matters
+    only off the branch, after an overflow of the memory) and clamped to [0, 1]; the slope is 0
+    where either holds.
     """
-    if direction > 0:
-        arg = p.a_A_per_C * (temp_C - p.A_s_C) + p.b_A_per_Pa * sigma_Pa
-        if arg <= 0.0:
-            curve, d_arg = xi_M, 0.0
-        elif arg >= math.pi:
-            curve, d_arg = 0.0, 0.0
-        else:
-            curve = 0.5 * xi_M * (math.cos(arg) + 1.0)
-            d_arg = -0.5 * xi_M * math.sin(arg)
-        if curve < xi_prev:
-            return curve, d_arg * p.b_A_per_Pa, d_arg * p.a_A_per_C
-        return xi_prev, 0.0, 0.0
-    if direction < 0:
-        arg = p.a_M_per_C * (temp_C - p.M_f_C) + p.b_M_per_Pa * sigma_Pa
-        if arg <= 0.0:
-            curve, d_arg = 1.0, 0.0
-        elif arg >= math.pi:
-            curve, d_arg = xi_A, 0.0
-        else:
-            half = 0.5 * (1.0 - xi_A)
-            curve = half * math.cos(arg) + 0.5 * (1.0 + xi_A)
-            d_arg = -half * math.sin(arg)
-        if curve > xi_prev:
-            return curve, d_arg * p.b_M_per_Pa, d_arg * p.a_M_per_C
-        return xi_prev, 0.0, 0.0
-    return xi_prev, 0.0, 0.0
+    d = b.direction
+    if d == 0:
+        return xi_prev, 0.0
+    xi, slope = hysteresis.branch_value(p, b, hysteresis.tau(p, d, temp_C, sigma_Pa))
+    xi += xi_offset
+    if (xi > xi_prev) if d > 0 else (xi < xi_prev):
+        return xi_prev, 0.0
+    if xi < 0.0:
+        return 0.0, 0.0
+    if xi > 1.0:
+        return 1.0, 0.0
+    return xi, slope
 
 
-def rescale_memory(p: Params, temp_C: float, sigma_Pa: float, xi: float, direction: int,
-                   xi_M: float, xi_A: float) -> tuple[float, float]:
-    """Hysteresis memory after a reversal into ``direction`` at (T, sigma, xi).
+def solve_stress(p: Params, theta_rad: float, temp_C: float, xi_prev: float,
+                 mem: hysteresis.Memory, xi_offset: float = 0.0
+                 ) -> tuple[float, float, hysteresis.Memory]:
+    """Solve the implicit constitutive pair at (theta, T) on the memory's branch.
 
-    The new branch is rescaled to pass through the current point, so xi does not jump:
-    heating xi_M = 2 xi / (cos(arg) + 1) capped at 1, cooling
-    xi_A = (2 xi - 1 - cos(arg)) / (1 - cos(arg)) floored at 0.
-    """
-    if direction > 0:
-        arg = min(max(p.a_A_per_C * (temp_C - p.A_s_C) + p.b_A_per_Pa * sigma_Pa, 0.0), math.pi)
-        shape = 0.5 * (math.cos(arg) + 1.0)
-        return (min(1.0, xi / shape) if shape > 0.0 else xi), xi_A
-    arg = min(max(p.a_M_per_C * (temp_C - p.M_f_C) + p.b_M_per_Pa * sigma_Pa, 0.0), math.pi)
-    c = math.cos(arg)
-    return xi_M, (max(0.0, (2.0 * xi - 1.0 - c) / (1.0 - c)) if c < 1.0 else xi)
-
-
-def solve_stress(p: Params, theta_rad: float, temp_C: float, direction: int, xi_prev: float,
-                 xi_M: float, xi_A: float, sigma_guess_Pa: float) -> tuple[float, float]:
-    """Solve the implicit constitutive pair for (sigma in Pa, xi) at (theta, T).
-
-    g(sigma) = sigma - D (eps - eps_L xi(sigma)) - Theta_T (T - T0) is strictly increasing,
-    with its root in [base - D eps_L, base]; a Newton step safeguarded by bisection on that
-    bracket converges in a few iterations, also inside a transformation band where plain
-    fixed-point iteration diverges. Returns sigma and xi exactly consistent with each other.
+    Returns (sigma in Pa, xi, memory). g(sigma) = sigma - D (eps - eps_L xi(sigma)) -
+    Theta_T (T - T0) is strictly increasing on a branch, with its root in [base - D eps_L,
+    base]; a Newton step safeguarded by bisection on that bracket converges in a few
+    iterations, also inside a transformation band where plain fixed-point iteration diverges.
+    The first guess holds xi (exact wherever the branch is flat). When the root lies past the
+    branch's end, the loop has closed: the memory wipes out and the solve continues on the
+    enclosing branch.
     """
     base = p.D_Pa * strain(p, theta_rad) + p.Theta_T_Pa_per_C * (temp_C - p.temp0_C)
     stiff = p.D_Pa * p.eps_L
-    if direction == 0:
-        return base - stiff * xi_prev, xi_prev
-    lo, hi = base - stiff, base
-    s = min(max(sigma_guess_Pa, lo), hi)
-    xi = xi_prev
-    for _ in range(_MAX_ITER):
-        xi, dxi_ds, _ = xi_of(p, temp_C, s, direction, xi_prev, xi_M, xi_A)
-        g = s - base + stiff * xi
-        if g > 0.0:
-            hi = s
-        elif g < 0.0:
-            lo = s
-        else:
-            break
-        s_new = s - g / (1.0 + stiff * dxi_ds)
-        if not lo <= s_new <= hi:
-            s_new = 0.5 * (lo + hi)
-        if abs(s_new - s) < _STRESS_TOL_PA:
-            xi = xi_of(p, temp_C, s_new, direction, xi_prev, xi_M, xi_A)[0]
-            break
-        s = s_new
-    return base - stiff * xi, xi
+    while True:
+        b = mem.branch
+        d = b.direction
+        if d == 0:
+            return base - stiff * xi_prev, xi_prev, mem
+        inv_c = 1.0 / (p.C_A_Pa_per_C if d > 0 else p.C_M_Pa_per_C)
+        s = base - stiff * xi_prev
+        xi, slope = xi_on_branch(p, b, temp_C, s, xi_prev, xi_offset)
+        if xi != xi_prev:
+            lo, hi = base - stiff, base
+            for _ in range(_MAX_ITER):
+                g = s - base + stiff * xi
+                if g > 0.0:
+                    hi = s
+                elif g < 0.0:
+                    lo = s
+                else:
+                    break
+                s_new = s - g / (1.0 - stiff * slope * inv_c)
+                if abs(s_new - s) < _STRESS_TOL_PA:
+                    xi = (base - s_new) / stiff
+                    break
+                if not lo < s_new < hi:
+                    s_new = 0.5 * (lo + hi)
+                s = s_new
+                xi, slope = xi_on_branch(p, b, temp_C, s, xi_prev, xi_offset)
+        sigma = base - stiff * xi
+        if not hysteresis.passed_end(b, temp_C - sigma * inv_c):
+            return sigma, xi, mem
+        mem = hysteresis.wipe_out(p, mem)
 
 
 def xi_from_stress(p: Params, theta_rad: float, temp_C: float,
@@ -285,29 +262,55 @@ def xi_from_stress(p: Params, theta_rad: float, temp_C: float,
     return xi, -p.D_Pa * p.r_p_m / (p.l0_m * stiff), p.Theta_T_Pa_per_C / stiff, -1.0 / stiff
 
 
-def substep(p: Params, s: PlantState, power_W_per_m: float, h_s: float) -> PlantState:
-    """Advance the plant by one integration substep of ``h_s`` seconds at constant power."""
+def xi_offset_of(p: Params, s: PlantState) -> float:
+    """How far ``s.xi`` lies from its branch (0 on it): the estimator's correction of xi."""
+    b = s.memory.branch
+    if b.direction == 0:
+        return 0.0
+    return s.xi - hysteresis.branch_value(p, b, hysteresis.tau(p, b.direction, s.temp_C,
+                                                                s.sigma_Pa))[0]
+
+
+def substep(p: Params, s: PlantState, power_W_per_m: float, h_s: float,
+            relative: bool = False) -> PlantState:
+    """Advance the plant by one integration substep of ``h_s`` seconds at constant power.
+
+    The direction of the transformation is that of the effective temperature, decided from a
+    trial state with xi frozen (a return-mapping step): moving against the branch's direction
+    is a reversal, which pushes the current point onto the memory. With ``relative`` (the
+    estimator's form) xi keeps its offset from the branch (:func:`xi_offset_of`), so an
+    estimate corrected off the branch moves along beside it; the plant's own xi is on it.
+    """
     temp = s.temp_C
     temp1 = heat_substep(p, temp, power_W_per_m, h_s)
     omega1 = s.omega_rad_s + h_s * arm_accel(p, s.theta_rad, s.omega_rad_s, s.sigma_Pa)
     theta1 = s.theta_rad + h_s * omega1
-    direction, turn = s.direction, s.temp_turn_C
-    if direction >= 0 and temp1 < turn - REVERSAL_HYSTERESIS_C:
-        branch = -1
-    elif direction <= 0 and temp1 > turn + REVERSAL_HYSTERESIS_C:
-        branch = 1
-    else:
-        branch = direction
-    xi_M, xi_A = s.xi_M, s.xi_A
-    if branch != direction:
-        xi_M, xi_A = rescale_memory(p, temp, s.sigma_Pa, s.xi, branch, xi_M, xi_A)
-        turn = temp1
-    elif branch > 0:
-        turn = max(turn, temp1)
-    elif branch < 0:
-        turn = min(turn, temp1)
-    sigma1, xi1 = solve_stress(p, theta1, temp1, branch, s.xi, xi_M, xi_A, s.sigma_Pa)
-    return PlantState(theta1, omega1, sigma1, temp1, xi1, xi_M, xi_A, branch, turn)
+    offset = xi_offset_of(p, s) if relative else 0.0
+    sigma_trial = (p.D_Pa * (strain(p, theta1) - p.eps_L * s.xi)
+                   + p.Theta_T_Pa_per_C * (temp1 - p.temp0_C))
+    inv_ca, inv_cm = 1.0 / p.C_A_Pa_per_C, 1.0 / p.C_M_Pa_per_C
+    mem = hysteresis.advance(p, s.memory, s.xi - offset, temp - s.sigma_Pa * inv_ca,
+                             temp - s.sigma_Pa * inv_cm, temp1 - sigma_trial * inv_ca,
+                             temp1 - sigma_trial * inv_cm)
+    sigma1, xi1, mem = solve_stress(p, theta1, temp1, s.xi, mem, offset)
+    return PlantState(theta1, omega1, sigma1, temp1, xi1, mem)
+
+
+def wire_step(p: Params, mem: hysteresis.Memory, xi: float, temp_from_C: float,
+              sigma_from_Pa: float, temp_to_C: float,
+              sigma_to_Pa: float) -> tuple[float, hysteresis.Memory]:
+    """The wire alone, driven in temperature and stress (a dead-weight or tensile test, as
+    wires are characterised): its martensite fraction and memory after moving from
+    (``temp_from_C``, ``sigma_from_Pa``), where the fraction is ``xi``, to (``temp_to_C``,
+    ``sigma_to_Pa``), by the same memory rule as :func:`substep`."""
+    inv_ca, inv_cm = 1.0 / p.C_A_Pa_per_C, 1.0 / p.C_M_Pa_per_C
+    mem = hysteresis.advance(p, mem, xi, temp_from_C - sigma_from_Pa * inv_ca,
+                             temp_from_C - sigma_from_Pa * inv_cm, temp_to_C - sigma_to_Pa * inv_ca,
+                             temp_to_C - sigma_to_Pa * inv_cm)
+    while hysteresis.passed_end(mem.branch, hysteresis.tau(p, mem.branch.direction, temp_to_C,
+                                                           sigma_to_Pa)):
+        mem = hysteresis.wipe_out(p, mem)
+    return xi_on_branch(p, mem.branch, temp_to_C, sigma_to_Pa, xi, 0.0)[0], mem
 
 
 def substeps_for(p: Params, dt_s: float) -> int:
@@ -315,13 +318,15 @@ def substeps_for(p: Params, dt_s: float) -> int:
     return max(1, math.ceil(dt_s / p.max_substep_s - 1e-9))
 
 
-def step(p: Params, s: PlantState, volts: float, dt_s: float) -> PlantState:
-    """Advance the plant by one sample of ``dt_s`` seconds at effective voltage ``volts``."""
+def step(p: Params, s: PlantState, volts: float, dt_s: float,
+         relative: bool = False) -> PlantState:
+    """Advance the plant by one sample of ``dt_s`` seconds at effective voltage ``volts``
+    (``relative``: the estimator's form, see :func:`substep`)."""
     n = substeps_for(p, dt_s)
     h = dt_s / n
     power = joule_power(p, volts)
     for _ in range(n):
-        s = substep(p, s, power, h)
+        s = substep(p, s, power, h, relative)
     return s
 
 
@@ -330,28 +335,47 @@ Matrix4 = tuple[Row4, Row4, Row4, Row4]
 
 
 def _substep_jacobian(p: Params, s: PlantState, s1: PlantState, h_s: float) -> Matrix4:
-    """d[theta1, omega1, sigma1, T1] / d[theta, omega, sigma, T] of the substep s -> s1.
+    """d[theta1, omega1, sigma1, T1] / d[theta, omega, sigma, T] of the relative substep
+    s -> s1, with the memory held (its turning points are not differentiated).
 
-    xi is the function of (theta, sigma, T) that the constitutive law implies, and the
-    hysteresis memory is held constant (its rescaling at a reversal is not differentiated).
-    Rows are theta1, omega1, sigma1, T1 (omega1 and theta1 do not depend on T, T1 only on T).
+    xi is the function of (theta, sigma, T) the constitutive law implies, and it moves by the
+    branch's increment: xi1 = xi + b(tau1) - b(tau). Rows are theta1, omega1, sigma1, T1
+    (omega1 and theta1 do not depend on T, T1 only on T).
     """
     dT1_dT = 1.0 + h_s * temp_rate_dT(p, s.temp_C)
     a_th, a_w, a_s = arm_accel_partials(p, s.theta_rad)
     dw_dth, dw_dw, dw_ds = h_s * a_th, 1.0 + h_s * a_w, h_s * a_s
     th0, th1, th2 = 1.0 + h_s * dw_dth, h_s * dw_dw, h_s * dw_ds
     dk = p.D_Pa * (p.r_p_m / p.l0_m)
-    branch = s1.direction
-    xi1, dxi_ds, dxi_dT = xi_of(p, s1.temp_C, s1.sigma_Pa, branch, s.xi, s1.xi_M, s1.xi_A)
-    if branch != 0 and xi1 != s.xi:
-        stiff = p.D_Pa * p.eps_L
-        denom = 1.0 + stiff * dxi_ds
-        c_th = -dk / denom
-        row_s = (c_th * th0, c_th * th1, c_th * th2,
-                 (p.Theta_T_Pa_per_C - stiff * dxi_dT) / denom * dT1_dT)
+    stiff = p.D_Pa * p.eps_L
+    theta_T = p.Theta_T_Pa_per_C
+    b = s1.memory.branch
+    d = b.direction
+    mode = 0  # 0: xi held (the increment is 0), 1: moving along the branch, 2: clamped
+    slope0 = slope1 = 0.0
+    if d != 0:
+        offset = xi_offset_of(p, s)
+        raw, slope1 = hysteresis.branch_value(p, b, hysteresis.tau(p, d, s1.temp_C, s1.sigma_Pa))
+        raw += offset
+        if not ((raw > s.xi) if d > 0 else (raw < s.xi)):
+            if raw < 0.0 or raw > 1.0:
+                mode = 2
+            else:
+                mode = 1
+                slope0 = hysteresis.branch_value(
+                    p, b, hysteresis.tau(p, d, s.temp_C, s.sigma_Pa))[1]
+    if mode == 1:
+        inv_c = 1.0 / (p.C_A_Pa_per_C if d > 0 else p.C_M_Pa_per_C)
+        denom = 1.0 - stiff * slope1 * inv_c
+        # sigma1 denom = base1' - stiff slope1 dT1 - stiff (xi' - slope0 tau')
+        # with xi' = -(base' - sigma') / stiff at the start, tau' = T' - sigma' / C
+        c_T = theta_T * dT1_dT - stiff * slope1 * dT1_dT - theta_T + stiff * slope0
+        row_s = ((-dk * (th0 - 1.0)) / denom, (-dk * th1) / denom,
+                 (1.0 - dk * th2 - stiff * slope0 * inv_c) / denom, c_T / denom)
+    elif mode == 2:
+        row_s = (-dk * th0, -dk * th1, -dk * th2, theta_T * dT1_dT)
     else:
-        row_s = (-dk * (th0 - 1.0), -dk * th1, 1.0 - dk * th2,
-                 p.Theta_T_Pa_per_C * (dT1_dT - 1.0))
+        row_s = (-dk * (th0 - 1.0), -dk * th1, 1.0 - dk * th2, theta_T * (dT1_dT - 1.0))
     return ((th0, th1, th2, 0.0), (dw_dth, dw_dw, dw_ds, 0.0), row_s, (0.0, 0.0, 0.0, dT1_dT))
 
 
@@ -371,14 +395,15 @@ def _matmul4(a: Matrix4, b: Matrix4) -> Matrix4:
 
 def step_with_jacobian(p: Params, s: PlantState, volts: float,
                        dt_s: float) -> tuple[PlantState, Matrix4]:
-    """:func:`step` and the Jacobian of [theta, omega, sigma_Pa, temp_C] over the sample."""
+    """The estimator's step (:func:`step`, relative) and its Jacobian of
+    [theta, omega, sigma_Pa, temp_C] over the sample."""
     n = substeps_for(p, dt_s)
     h = dt_s / n
     power = joule_power(p, volts)
-    s1 = substep(p, s, power, h)
+    s1 = substep(p, s, power, h, True)
     jac = _substep_jacobian(p, s, s1, h)
     for _ in range(n - 1):
-        s, s1 = s1, substep(p, s1, power, h)
+        s, s1 = s1, substep(p, s1, power, h, True)
         jac = _matmul4(_substep_jacobian(p, s, s1, h), jac)
     return s1, jac
 

@@ -69,14 +69,9 @@ def test_paper_jacobian_matches_central_differences(x, theta_older, accel, volts
 
 
 def _held_state() -> model.PlantState:
-    """Cooling with xi strictly between its branches (xi_A < xi < xi_M) and above M_s.
-
-    A state reached by a reversal lies on the new branch itself (the rescaled branch passes
-    through it), which is a one-sided min/max kink; this one is not.
-    """
-    theta, temp, xi = -0.12, 66.0, 0.5
-    sigma, _ = model.solve_stress(P, theta, temp, 0, xi, 0.9, 0.2, 0.0)
-    return model.PlantState(theta, 0.1, sigma, temp, xi, 0.9, 0.2, -1, temp)
+    """Cooling above M_s after a partial heating: xi held on a flat branch of the memory."""
+    switching = profiles.voltage_profile("switching-step:high=9,low=0,t_high=6,t_low=6")
+    return _state_at(switching, 6.5)
 
 
 @pytest.mark.parametrize("case,volts", [("heating band", 9.0), ("cooling band", 0.0),
@@ -308,8 +303,8 @@ def test_make_estimator_kind_and_initial_state():
     assert coupled.x[[0, 1, 3]] == pytest.approx(plant[[0, 1, 3]] + [0.01, -0.2, 4.0])
     # the coupled filter's initial state obeys the constitutive law with xi in [0, 1]
     assert 0.0 <= s.xi <= 1.0
-    assert s.sigma_Pa == pytest.approx(model.solve_stress(P, s.theta_rad, s.temp_C, 0, s.xi,
-                                                          s.xi, s.xi, 0.0)[0], rel=1e-12)
+    assert s.sigma_Pa == pytest.approx(model.stress_of(P, s.theta_rad, s.temp_C, s.xi),
+                                       rel=1e-12)
     for est in (paper, coupled):
         assert math.isnan(est.innovation_rad) and math.isnan(est.nis) and est.rejected == 0
         snap = est.snapshot()
@@ -331,7 +326,7 @@ def test_x_and_P_are_copies():
                                                   (0.5, 100.0, 160.0)])
 def test_xi_from_stress_inverts_the_constitutive_law(theta, temp, sigma_MPa):
     xi, d_theta, d_temp, d_sigma = model.xi_from_stress(P, theta, temp, sigma_MPa * 1e6)
-    back, _ = model.solve_stress(P, theta, temp, 0, xi, xi, xi, 0.0)
+    back = model.stress_of(P, theta, temp, xi)
     assert back == pytest.approx(sigma_MPa * 1e6, rel=1e-12)
     for i, (h, d) in enumerate(((1e-4, d_theta), (1e-2, d_temp), (1e3, d_sigma))):
         args = [theta, temp, sigma_MPa * 1e6]
@@ -359,11 +354,11 @@ def test_consistent_state_clamps_xi_onto_the_law():
     for delta_MPa, bound in ((-5.0, 1.0), (-5000.0, 1.0), (5000.0, 0.0)):
         c = ekf.consistent_state(P, s, s.theta_rad, 0.0, s.sigma_Pa + delta_MPa * 1e6, 20.0)
         assert c.xi == bound
-        assert c.sigma_Pa == pytest.approx(model.solve_stress(P, c.theta_rad, c.temp_C, 0, bound,
-                                                              bound, bound, 0.0)[0], rel=1e-12)
+        assert c.sigma_Pa == pytest.approx(model.stress_of(P, c.theta_rad, c.temp_C, bound),
+                                           rel=1e-12)
     inside = ekf.consistent_state(P, s, s.theta_rad, 0.0, s.sigma_Pa + 5e6, 20.0)
     assert 0.0 < inside.xi < 1.0 and inside.sigma_Pa == s.sigma_Pa + 5e6
-    assert (inside.xi_M, inside.xi_A, inside.direction) == (s.xi_M, s.xi_A, s.direction)
+    assert inside.memory == s.memory
 
 
 def test_coupled_projection_onto_a_bound_keeps_P_positive_definite_and_shrinks_it():

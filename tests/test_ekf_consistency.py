@@ -51,7 +51,7 @@ def test_monte_carlo_nees_and_nis_are_consistent():
     s0 = model.initial_state(P)
     for k in range(int(round(MC_START_S / DT))):
         s0 = model.step(P, s0, switching(k * DT), DT)
-    assert 0.85 < s0.xi < 0.95 and s0.direction == 1
+    assert 0.85 < s0.xi < 0.95 and s0.memory.direction == 1
     rng = np.random.default_rng(20040517)
     n = int(round(MC_DURATION_S / DT)) + 1
     nees = np.empty((MC_RUNS, n))

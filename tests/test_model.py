@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from sma_hil import config, model, profiles
+from sma_hil import config, hysteresis, model, profiles
 
 CFG = config.Config()
 P = model.Params.from_config(CFG)
@@ -99,7 +99,8 @@ def _partial_cycle() -> np.ndarray:
 
 def test_hysteresis_monotone_branches():
     """Substep by substep: on the heating branch xi never rises, on the cooling branch it never
-    falls; a branch turns only once the temperature is REVERSAL_HYSTERESIS_C past its extreme."""
+    falls; the direction turns only where the effective temperature reverses, and each turn
+    pushes the point it turned at (or the stack wipes out in the same substep)."""
     h = CFG.plant.max_substep_s
     s = model.initial_state(P)
     branches = set()
@@ -107,48 +108,21 @@ def test_hysteresis_monotone_branches():
         t = k * h
         power = model.joule_power(P, 7.0 if t < 13.0 or 18.0 <= t < 30.0 else 0.0)
         s1 = model.substep(P, s, power, h)
-        if s1.direction > 0:
+        d = s1.memory.direction
+        if d > 0:
             assert s1.xi <= s.xi + 1e-12, f"heating raised xi at {t:.4f} s"
-        elif s1.direction < 0:
+        elif d < 0:
             assert s1.xi >= s.xi - 1e-12, f"cooling lowered xi at {t:.4f} s"
-        if s1.direction != s.direction and s.direction != 0:
-            assert abs(s1.temp_C - s.temp_turn_C) >= model.REVERSAL_HYSTERESIS_C
-        branches.add(s1.direction)
+        if d != s.memory.direction and s.memory.direction != 0:
+            tau0 = s.temp_C - s.sigma_Pa / CFG.wire.C_A_Pa_per_C
+            tau1 = s1.temp_C - s1.sigma_Pa / CFG.wire.C_A_Pa_per_C
+            assert (tau1 - tau0) * d >= 0, f"turned against tau at {t:.4f} s"
+            top = s1.memory.turns[-1:] or [None]
+            assert top[0] is None or top[0].tau_A_C == pytest.approx(tau0, abs=1e-9) or \
+                len(s1.memory.turns) < len(s.memory.turns)
+        branches.add(d)
         s = s1
     assert {1, -1} <= branches
-
-
-def _equilibrium_volts(temp_C: float) -> float:
-    """The voltage whose heat balance holds the wire at ``temp_C`` (spec eqs. 6-7)."""
-    h = CFG.heat
-    loss = (h.h0_W_per_m2_C + h.h2_W_per_m2_C3 * temp_C**2) * h.A_c_m2_per_m * (temp_C - h.T_inf_C)
-    return math.sqrt(loss * CFG.wire.R_ohm_per_m) * CFG.wire.l0_m
-
-
-def _xi_drift_under_dither() -> float:
-    s = model.initial_state(P)
-    for _ in range(int(13 / DT)):
-        s = model.step(P, s, 7.0, DT)
-    hold = _equilibrium_volts(s.temp_C)
-    for _ in range(int(5 / DT)):  # settle at the holding voltage
-        s = model.step(P, s, hold, DT)
-    assert 0.2 < s.xi < 0.9
-    xi0, temps = s.xi, []
-    for k in range(int(5 / DT)):
-        s = model.step(P, s, hold + (0.05 if (k // 10) % 2 else -0.05), DT)
-        temps.append(s.temp_C)
-    assert np.count_nonzero(np.diff(np.sign(np.diff(temps))) != 0) > 200, "no dither"
-    return abs(s.xi - xi0)
-
-
-def test_dithering_temperature_does_not_ratchet_xi(monkeypatch):
-    """A controller holding a position makes the temperature dither about a fixed value: the
-    transformation must not creep along with every wiggle. With no reversal hysteresis (the
-    spec's bare sign-of-dT/dt rule) each wiggle rescales the memory and xi ratchets."""
-    held = _xi_drift_under_dither()
-    assert held < 5e-4
-    monkeypatch.setattr(model, "REVERSAL_HYSTERESIS_C", 0.0)
-    assert _xi_drift_under_dither() > 5 * held
 
 
 def test_hysteresis_no_jump_at_reversals():
@@ -212,9 +186,10 @@ def test_stress_and_xi_consistent_with_constitutive_law():
 def test_solve_stress_inside_band_has_zero_residual():
     # A point in the middle of the reverse transformation, where fixed-point iteration diverges.
     theta, temp = -0.3, 85.0
-    sigma, xi = model.solve_stress(P, theta, temp, 1, 1.0, 1.0, 1.0, 0.0)
+    heating = hysteresis.start(P, hysteresis.initial_memory(), 1)
+    sigma, xi, _ = model.solve_stress(P, theta, temp, 1.0, heating)
     assert 0.0 < xi < 1.0
-    arg = P.a_A_per_C * (temp - P.A_s_C) + P.b_A_per_Pa * sigma
+    arg = math.pi * (temp - sigma / CFG.wire.C_A_Pa_per_C - P.A_s_C) / (P.A_f_C - P.A_s_C)
     assert xi == pytest.approx(0.5 * (math.cos(arg) + 1.0), abs=1e-12)
     residual = sigma - (P.D_Pa * (model.strain(P, theta) - P.eps_L * xi)
                         + P.Theta_T_Pa_per_C * (temp - P.temp0_C))
@@ -250,10 +225,12 @@ def _xi_from_sigma(p: model.Params, theta: float, sigma: float, temp: float) -> 
 
 
 def _map(s: model.PlantState, x: np.ndarray, volts: float) -> np.ndarray:
+    """The estimator's step from x, xi taken from the constitutive law (off the branch once
+    perturbed) and moving by the branch's increment."""
     theta, omega, sigma, temp = x
     start = s._replace(theta_rad=theta, omega_rad_s=omega, sigma_Pa=sigma, temp_C=temp,
                        xi=_xi_from_sigma(P, theta, sigma, temp))
-    n = model.step(P, start, volts, DT)
+    n = model.step(P, start, volts, DT, relative=True)
     return np.array([n.theta_rad, n.omega_rad_s, n.sigma_Pa, n.temp_C])
 
 
@@ -264,27 +241,24 @@ def _state_at(volts, t_s: float) -> model.PlantState:
     return s
 
 
-def _held(direction: int) -> model.PlantState:
-    """A state with xi strictly between its branch curves (no transformation this step)."""
-    theta, temp, xi = -0.12, 66.0, 0.5  # about 130 MPa, between M_s and A_s
-    sigma, _ = model.solve_stress(P, theta, temp, 0, xi, 0.9, 0.2, 0.0)
-    return model.PlantState(theta, 0.1, sigma, temp, xi, 0.9, 0.2, direction, temp)
+def _partial(t: float) -> float:
+    return 7.0 if t < 13.0 or 18.0 <= t < 30.0 else 0.0
 
 
-@pytest.mark.parametrize("case,volts", [
-    ("heating band", 7.0), ("cooling band", 0.0), ("held heating", 7.0), ("held cooling", 0.0),
+@pytest.mark.parametrize("case,t_s,direction,moving", [
+    ("heating band", 12.0, 1, True), ("cooling band", 17.5, -1, True),
+    ("held heating", 18.5, 1, False), ("held cooling", 13.5, -1, False),
 ])
-def test_step_jacobian_matches_central_differences(case, volts):
-    profile = profiles.voltage_profile("switching-step:high=7,low=0,t_high=13,t_low=13")
-    s = {"heating band": lambda: _state_at(profile, 12.0),
-         "cooling band": lambda: _state_at(profile, 17.5),
-         "held heating": lambda: _held(1),
-         "held cooling": lambda: _held(-1)}[case]()
-    if case.endswith("band"):
-        assert 0.02 < s.xi < 0.98
-    x = np.array([s.theta_rad, s.omega_rad_s, s.sigma_Pa, s.temp_C])
+def test_step_jacobian_matches_central_differences(case, t_s, direction, moving):
+    """The heating and cooling bands of a partial cycle, and the flat branches inside its
+    minor loop (reheating below the austenite band, cooling above the martensite one)."""
+    s = _state_at(_partial, t_s)
+    volts = _partial(t_s)
+    assert 0.02 < s.xi < 0.98
     new, jac = model.step_with_jacobian(P, s, volts, DT)
-    assert new == model.step(P, s, volts, DT)
+    assert new == model.step(P, s, volts, DT, relative=True)
+    assert new.memory.direction == direction and (new.xi != s.xi) == moving, case
+    x = np.array([s.theta_rad, s.omega_rad_s, s.sigma_Pa, s.temp_C])
     steps = np.array([1e-6, 1e-4, 1e3, 1e-3])
     fd = np.column_stack([(_map(s, x + e, volts) - _map(s, x - e, volts)) / (2 * e[j])
                           for j, e in enumerate(np.diag(steps))])
@@ -293,6 +267,22 @@ def test_step_jacobian_matches_central_differences(case, volts):
     fd_s = fd * scale[:, None] / scale[None, :]
     rel = np.linalg.norm(jac_s - fd_s, axis=0) / np.linalg.norm(fd_s, axis=0)
     assert np.all(rel < 1e-5), rel
+
+
+def test_the_relative_step_keeps_an_estimate_beside_its_branch():
+    """An estimate corrected off the branch (xi 0.02 above it) moves along beside it: the
+    offset stays; the plant's own step would have snapped it back onto the branch."""
+    s = _state_at(_partial, 12.0)
+    assert abs(model.xi_offset_of(P, s)) < 1e-9
+    sigma, xi, mem = model.solve_stress(P, s.theta_rad, s.temp_C, 1.0, s.memory, 0.02)
+    assert mem == s.memory and xi > s.xi
+    off = s._replace(xi=xi, sigma_Pa=sigma)
+    assert model.xi_offset_of(P, off) == pytest.approx(0.02, abs=1e-9)
+    rel = model.step(P, off, 7.0, DT, relative=True)
+    assert rel.xi < off.xi
+    assert model.xi_offset_of(P, rel) == pytest.approx(0.02, abs=1e-9)
+    snapped = model.step(P, off, 7.0, DT)
+    assert abs(model.xi_offset_of(P, snapped)) < 1e-9
 
 
 def test_pwm_duty_volts_round_trip():
