@@ -97,19 +97,22 @@ class Pwm:
 
 @dataclass(frozen=True)
 class Estimator:
-    """The online state estimator (spec sections 4 and 5), in the filter's units: rad, rad/s,
-    MPa, degC.
+    """The online state estimator (docs/MODEL.md, "The filters"), in the filters' units: rad,
+    rad/s, MPa, degC.
 
-    ``kind`` is ``coupled`` (full-model EKF) or ``paper`` (the 2004 paper's EKF). The
-    measurement noise ``sigma_v_rad`` defaults to the encoder's quantisation noise
-    (one count / sqrt(12)). ``gate_chi2`` is the NIS threshold (1 degree of freedom) above
-    which a sample is rejected: 25 (5 sigma), since quantisation alone gives innovations of up
-    to about one count (NIS 12) while a glitch of two counts is at 48. The paper's filter uses
-    P0 = ``paper_p0`` I and, per sample, Q = ``paper_q`` I. The coupled filter uses the
-    diagonal P0 ``p0_*`` and process noise spectral densities ``q_*`` (per second; Q per
-    sample is q dt, so the tuning holds at any loop rate); its temperature density is large
-    enough to follow a convection coefficient 20% off. ``x0_error_*`` offsets the filter's
-    initial state from the plant's.
+    ``kind`` is ``coupled`` (full-model EKF) or ``paper`` (the 2004 paper's EKF). Measurement:
+    ``sigma_v_rad`` is white angle noise, by default the encoder's quantisation noise
+    (one count / sqrt(12)); the paper's filter takes it as its R. The coupled filter adds the
+    quantisation error as what it is, an error constant while the arm rests and renewed as the
+    arm travels (over ``bias_length_counts`` counts), and keeps the white part for the count
+    steps. ``gate_chi2`` is the NIS threshold (1 degree of freedom) above which a sample is
+    rejected: 25 (5 sigma). The paper's filter uses P0 = ``paper_p0`` I and, per sample,
+    Q = ``paper_q`` I. The coupled filter's coordinates are the angle, its rate, the wire's
+    temperature and xi's offset from its hysteresis branch (the model's error in the
+    transformation): diagonal P0 ``p0_*`` and process noise spectral densities ``q_*`` (per
+    second; Q per sample is q dt, so the tuning holds at any loop rate), except ``q_xi``, the
+    offset's variance per unit of xi transformed. ``x0_error_*`` offsets the filter's initial
+    state from the plant's.
     """
 
     kind: str = "coupled"
@@ -117,17 +120,19 @@ class Estimator:
     gate_chi2: float = 25.0
     paper_p0: float = 1.0
     paper_q: float = 1e-6
+    bias_length_counts: float = 1.0
     p0_theta_rad2: float = 1e-2
     p0_omega_rad2_s2: float = 1.0
-    p0_sigma_MPa2: float = 25.0
     p0_temp_C2: float = 100.0
+    p0_xi: float = 1e-8
+    p0_h0_W2_per_m4_C2: float = 16.0
     q_theta_rad2_per_s: float = 1e-9
     q_omega_rad2_per_s3: float = 0.1
-    q_sigma_MPa2_per_s: float = 0.1
-    q_temp_C2_per_s: float = 10.0
+    q_temp_C2_per_s: float = 0.5
+    q_xi: float = 1e-2
+    q_h0_W2_per_m4_C2_s: float = 1e-2
     x0_error_theta_rad: float = 0.0
     x0_error_omega_rad_s: float = 0.0
-    x0_error_sigma_MPa: float = 0.0
     x0_error_temp_C: float = 0.0
 
 
@@ -241,9 +246,10 @@ _POSITIVE = {
     "arm": ("r_p_m", "I_e_kg_m2"),
     "encoder": ("counts_per_rev",),
     "pwm": ("V_supply_V",),
-    "estimator": ("sigma_v_rad", "gate_chi2", "paper_p0", "paper_q", "p0_theta_rad2",
-                  "p0_omega_rad2_s2", "p0_sigma_MPa2", "p0_temp_C2", "q_theta_rad2_per_s",
-                  "q_omega_rad2_per_s3", "q_sigma_MPa2_per_s", "q_temp_C2_per_s"),
+    "estimator": ("sigma_v_rad", "gate_chi2", "paper_p0", "paper_q", "bias_length_counts",
+                  "p0_theta_rad2", "p0_omega_rad2_s2", "p0_temp_C2", "p0_xi",
+                  "p0_h0_W2_per_m4_C2", "q_theta_rad2_per_s", "q_omega_rad2_per_s3",
+                  "q_temp_C2_per_s", "q_xi", "q_h0_W2_per_m4_C2_s"),
     "safety": ("V_max_V", "encoder_timeout_s", "innovation_fail_count"),
     "loop": ("rate_Hz", "duration_s"),
     "emulator": ("watchdog_s", "status_rate_Hz"),

@@ -1,27 +1,27 @@
 """State estimators for the SMA arm: one small interface, two interchangeable filters.
 
-Both filters estimate x = (theta_rad, omega_rad_s, sigma_MPa, temp_C) from the effective wire
-voltage and the measured arm angle z = theta + v (H = [1, 0, 0, 0], R = sigma_v^2):
+Both filters estimate the arm's angle, its rate, the wire's stress and temperature from the
+effective wire voltage and the measured arm angle (docs/MODEL.md, "The filters"):
 
-- :class:`PaperEKF` (``paper``): the 2004 paper's filter exactly as spec/model.md section 4, the
-  baseline. Its velocity and stress come from differences of its last two estimates; its
-  temperature runs the heat equation open loop (the gain on temperature is exactly zero).
-- :class:`CoupledEKF` (``coupled``): the filter on the full plant model of section 5. It predicts
-  with :func:`sma_hil.model.step_with_jacobian` (the emulator's own model and its exact
-  Jacobian) and carries the hysteresis memory in a :class:`~sma_hil.model.PlantState`.
+- :class:`PaperEKF` (``paper``): the 2004 paper's filter exactly as the paper has it, the
+  baseline: state x = (theta_rad, omega_rad_s, sigma_MPa, temp_C), z = theta + v with
+  R = sigma_v^2 + (one count)^2 / 12 (quantisation taken as white noise, as the paper does).
+  Its velocity and stress come from differences of its last two estimates; its temperature
+  runs the heat equation open loop (the gain on temperature is exactly zero).
+- :class:`CoupledEKF` (``coupled``): the filter on the full plant model, with the hysteresis
+  memory carried, in its own coordinates (see the class).
 
 Per sample the caller runs ``predict(volts)`` with the voltage applied over the last sample,
 then ``update(theta_rad)`` with the new angle, or ``update(None)`` when there is none (a
 predict-only step). A sample whose normalised innovation squared exceeds the gate (or that is
-not finite) leaves x and P unchanged and counts in ``rejected``. The covariance update is the
-cancellation-free form for H = e0 (the measured row scaled by R/S, the rest the Schur
-complement), computed on one triangle, so P stays exactly symmetric and positive definite.
-Where a correction would take the coupled filter's xi beyond 0 or 1, its x and P are projected
-onto the bound.
+not finite) leaves the estimate unchanged and counts in ``rejected``. Covariance updates are
+the cancellation-free form for a measurement that is a sum of states, computed on one
+triangle, so P stays exactly symmetric.
 
-The hot path is plain float arithmetic on tuples, several times faster than numpy for a 4x4
-filter; :attr:`Estimator.x` and :attr:`Estimator.P` build numpy arrays only when read.
-:func:`simulate_truth` and :func:`run_estimator` serve offline studies, tests and tools.
+The hot path is plain float arithmetic on tuples, several times faster than numpy at this size;
+:attr:`Estimator.x` and :attr:`Estimator.P` build numpy arrays only when read (in the logged
+coordinates, theta_rad, omega_rad_s, sigma_MPa, temp_C). :func:`simulate_truth` and
+:func:`run_estimator` serve offline studies, tests and tools.
 """
 
 from __future__ import annotations
@@ -37,23 +37,23 @@ from . import hysteresis, model
 from .config import Config
 from .model import Params, PlantState
 
-#: Pa per MPa: the filter carries stress in MPa so its four states have comparable figures.
+#: Pa per MPa: the filters carry stress in MPa so the states have comparable figures.
 PA_PER_MPA = 1e6
-#: Variance left in xi when the coupled filter projects its estimate onto xi = 0 or 1.
-XI_BOUND_VAR = 1e-12
+#: The coupled filter linearises the transformation over tau +- this many standard deviations
+#: of its temperature (the divided-difference filter's sqrt(3)).
+_SPREAD = math.sqrt(3.0)
 
 State = tuple[float, float, float, float]
 Matrix4 = tuple[State, State, State, State]
 #: The upper triangle of a symmetric 4x4 matrix, row by row: (00 01 02 03 11 12 13 22 23 33).
 Triangle = tuple[float, float, float, float, float, float, float, float, float, float]
+State6 = tuple[float, float, float, float, float, float]
+#: The upper triangle of a symmetric 6x6 matrix, row by row (00 01 02 03 04 05 11 ... 45 55).
+Triangle6 = tuple[float, ...]
 
 SNAPSHOT_FIELDS = ("theta_rad", "omega_rad_s", "sigma_MPa", "temp_C", "var_theta_rad2",
                    "var_omega_rad2_s2", "var_sigma_MPa2", "var_temp_C2", "innovation_rad",
                    "nis")
-
-
-def _diagonal(d: State) -> Triangle:
-    return (d[0], 0.0, 0.0, 0.0, d[1], 0.0, 0.0, d[2], 0.0, d[3])
 
 
 class Estimator(ABC):
@@ -66,65 +66,49 @@ class Estimator(ABC):
 
     name: str
 
-    def __init__(self, dt_s: float, x0: State, p0_diag: State, sigma_v_rad: float,
-                 gate_chi2: float) -> None:
+    def __init__(self, dt_s: float, gate_chi2: float) -> None:
         if not dt_s > 0:
             raise ValueError(f"dt_s must be > 0 (got {dt_s})")
         self.dt_s = float(dt_s)
-        self._x: State = tuple(float(v) for v in x0)  # type: ignore[assignment]
-        self._P: Triangle = _diagonal(p0_diag)
-        self._R = float(sigma_v_rad) ** 2
         self._gate = float(gate_chi2)
         self.innovation_rad = math.nan
         self.nis = math.nan
         self.rejected = 0
 
     @property
+    @abstractmethod
     def x(self) -> np.ndarray:
         """The state estimate (theta_rad, omega_rad_s, sigma_MPa, temp_C), a new array."""
-        return np.array(self._x)
 
     @property
+    @abstractmethod
     def P(self) -> np.ndarray:
         """The 4x4 error covariance in the units of :attr:`x`, a new array."""
-        a, b, c, d, e, f, g, h, i, j = self._P
-        return np.array([[a, b, c, d], [b, e, f, g], [c, f, h, i], [d, g, i, j]])
 
     @abstractmethod
     def predict(self, volts: float) -> None:
         """Advance one sample of ``dt_s`` with the effective voltage ``volts`` applied over it."""
 
+    @abstractmethod
     def update(self, theta_rad: float | None) -> bool:
         """Correct with a measured angle (rad); None is a predict-only step.
 
         Returns True if the sample was used, False if it was missing, not finite or gated out
-        (its NIS above the gate); a gated sample leaves x and P unchanged.
+        (its NIS above the gate); a gated sample leaves the estimate unchanged.
         """
-        if theta_rad is None:
-            self.innovation_rad = math.nan
-            self.nis = math.nan
-            return False
-        x0, x1, x2, x3 = self._x
-        p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = self._P
-        y = theta_rad - x0
-        s = p00 + self._R
-        nis = y * y / s
-        self.innovation_rad = y
-        self.nis = nis
-        if not nis <= self._gate:
-            self.rejected += 1
-            return False
-        k1, k2, k3 = p01 / s, p02 / s, p03 / s
-        self._x = (x0 + p00 / s * y, x1 + k1 * y, x2 + k2 * y, x3 + k3 * y)
-        r = self._R / s
-        self._P = (p00 * r, p01 * r, p02 * r, p03 * r, p11 - k1 * p01, p12 - k1 * p02,
-                   p13 - k1 * p03, p22 - k2 * p02, p23 - k2 * p03, p33 - k3 * p03)
-        return True
 
+    @abstractmethod
     def snapshot(self) -> tuple[float, ...]:
         """Plain floats for the log, in the order of :data:`SNAPSHOT_FIELDS`."""
-        P = self._P
-        return (*self._x, P[0], P[4], P[7], P[9], self.innovation_rad, self.nis)
+
+    @abstractmethod
+    def coordinates(self) -> tuple[np.ndarray, np.ndarray]:
+        """The estimate in the filter's own four coordinates and their covariance (what its
+        NEES is computed over)."""
+
+    @abstractmethod
+    def truth_coordinates(self, truth: PlantState) -> np.ndarray:
+        """A true plant state in the coordinates of :meth:`coordinates`."""
 
 
 def paper_transition(p: Params, dt_s: float, x: State, theta_older_rad: float,
@@ -150,7 +134,7 @@ def paper_transition(p: Params, dt_s: float, x: State, theta_older_rad: float,
 
 
 class PaperEKF(Estimator):
-    """The paper's EKF (spec section 4): P0 = p0 I, Q = q I per sample, R = sigma_v^2.
+    """The paper's EKF: P0 = p0 I, Q = q I per sample, R = sigma_v^2, H = [1, 0, 0, 0].
 
     It remembers the estimate before the last (angle and velocity) for its velocity and
     acceleration differences. The paper leaves that estimate undefined at the first step; there
@@ -162,10 +146,55 @@ class PaperEKF(Estimator):
 
     def __init__(self, p: Params, dt_s: float, x0: State, p0: float, q: float,
                  sigma_v_rad: float, gate_chi2: float) -> None:
-        super().__init__(dt_s, x0, (p0, p0, p0, p0), sigma_v_rad, gate_chi2)
+        super().__init__(dt_s, gate_chi2)
         self._p = p
+        self._x: State = tuple(float(v) for v in x0)  # type: ignore[assignment]
+        self._P: Triangle = (p0, 0.0, 0.0, 0.0, p0, 0.0, 0.0, p0, 0.0, p0)
+        self._R = float(sigma_v_rad) ** 2
         self._q = float(q)
         self._older: tuple[float, float] | None = None
+
+    @property
+    def x(self) -> np.ndarray:
+        return np.array(self._x)
+
+    @property
+    def P(self) -> np.ndarray:
+        a, b, c, d, e, f, g, h, i, j = self._P
+        return np.array([[a, b, c, d], [b, e, f, g], [c, f, h, i], [d, g, i, j]])
+
+    def coordinates(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.x, self.P
+
+    def truth_coordinates(self, truth: PlantState) -> np.ndarray:
+        return np.array([truth.theta_rad, truth.omega_rad_s, truth.sigma_Pa / PA_PER_MPA,
+                         truth.temp_C])
+
+    def snapshot(self) -> tuple[float, ...]:
+        P = self._P
+        return (*self._x, P[0], P[4], P[7], P[9], self.innovation_rad, self.nis)
+
+    def update(self, theta_rad: float | None) -> bool:
+        if theta_rad is None:
+            self.innovation_rad = math.nan
+            self.nis = math.nan
+            return False
+        x0, x1, x2, x3 = self._x
+        p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = self._P
+        y = theta_rad - x0
+        s = p00 + self._R
+        nis = y * y / s
+        self.innovation_rad = y
+        self.nis = nis
+        if not nis <= self._gate:
+            self.rejected += 1
+            return False
+        k1, k2, k3 = p01 / s, p02 / s, p03 / s
+        self._x = (x0 + p00 / s * y, x1 + k1 * y, x2 + k2 * y, x3 + k3 * y)
+        r = self._R / s
+        self._P = (p00 * r, p01 * r, p02 * r, p03 * r, p11 - k1 * p01, p12 - k1 * p02,
+                   p13 - k1 * p03, p22 - k2 * p02, p23 - k2 * p03, p33 - k3 * p03)
+        return True
 
     def predict(self, volts: float) -> None:
         dt = self.dt_s
@@ -205,50 +234,154 @@ def consistent_state(p: Params, memory: PlantState, theta_rad: float, omega_rad_
     return PlantState(theta_rad, omega_rad_s, sigma_Pa, temp_C, xi, memory.memory)
 
 
-def coupled_transition(p: Params, dt_s: float, s: PlantState,
-                       volts: float) -> tuple[PlantState, Matrix4]:
-    """One sample of the plant model and its Jacobian in the filter's units (stress in MPa)."""
-    s1, J = model.step_with_jacobian(p, s, volts, dt_s)
-    (f00, f01, f02, f03), (f10, f11, f12, f13), (f20, f21, f22, f23), (f30, f31, f32, f33) = J
-    m, u = PA_PER_MPA, 1.0 / PA_PER_MPA
-    return s1, ((f00, f01, f02 * m, f03), (f10, f11, f12 * m, f13),
-                (f20 * u, f21 * u, f22, f23 * u), (f30, f31, f32 * m, f33))
-
-
 class CoupledEKF(Estimator):
-    """The EKF on the full plant model (spec section 5), with the hysteresis memory carried.
+    """The EKF on the full plant model (docs/MODEL.md), in its own coordinates.
 
-    P0 is diagonal; Q per sample is diag(q) dt from the spectral densities q. After every
-    accepted update the carried plant state is rebuilt from the corrected x by
-    :func:`consistent_state` (xi from sigma, memory kept); if xi clamps, the stress estimate
-    moves onto the constitutive law and P is left as the update made it.
+    Its state is y = (theta_rad, omega_rad_s, temp_C, xi_offset, h0_error, bias_rad): the
+    angle, its rate, the wire's temperature, the offset of the martensite fraction from the
+    branch of the carried hysteresis memory (the model's error in xi; 0 when the model is
+    exact), the error of the convection coefficient h0 (W/(m^2 degC), the least-known figure
+    of a real rig, a slow random walk) and the encoder's quantisation error. The stress is not
+    a coordinate: it follows from the angle, the temperature and xi through the constitutive
+    law, as in the plant, so a disturbance of the temperature moves the transformation along
+    its branch instead of off it.
+
+    The measurement is z = theta + bias + v. The quantisation error is correlated: constant
+    while the arm rests (so repeated readings of one count do not make the filter sure of the
+    angle to better than a count), renewed as the arm travels (a first-order Gauss-Markov
+    process over the travel, correlation length ``bias_length_rad``); v is white noise of
+    ``sigma_v_rad``, which also covers the steps of the count. Process noise: white spectral
+    densities on (theta, omega, T, h0_error); the model's error in xi grows with the
+    transformation, by a variance ``q_xi`` per unit of xi the prediction transforms (none while
+    the wire rests on a flat branch, where xi is certain). The transformation's slope is
+    linearised over the temperature's spread (:func:`sma_hil.model.stress_tangent`).
+
+    After each accepted update the carried plant state is rebuilt from y: the stress and xi
+    solved on the memory's branch, the memory slid to the corrected effective temperature
+    (:func:`sma_hil.hysteresis.slide`; a correction is not a reversal).
+    :attr:`x` and :attr:`P` are in the logged coordinates (theta, omega, sigma_MPa, temp_C),
+    P through the stress's tangent.
     """
 
     name = "coupled"
 
-    def __init__(self, p: Params, dt_s: float, state: PlantState, p0_diag: State,
-                 q_per_s: State, sigma_v_rad: float, gate_chi2: float) -> None:
-        s = consistent_state(p, state, state.theta_rad, state.omega_rad_s, state.sigma_Pa,
-                             state.temp_C)
-        super().__init__(dt_s, (s.theta_rad, s.omega_rad_s, s.sigma_Pa / PA_PER_MPA,
-                                s.temp_C), p0_diag, sigma_v_rad, gate_chi2)
+    def __init__(self, p: Params, dt_s: float, state: PlantState, p0: State6,
+                 q_per_s: State, q_xi: float, sigma_v_rad: float, bias_length_rad: float,
+                 gate_chi2: float) -> None:
+        super().__init__(dt_s, gate_chi2)
         self._p = p
-        self._s = s
-        self._q = tuple(float(q) * self.dt_s for q in q_per_s)
+        self._s = self._rebuild(state, state.theta_rad, state.temp_C, 0.0)
+        self._y: State6 = (self._s.theta_rad, state.omega_rad_s, self._s.temp_C, 0.0, 0.0,
+                           0.0)
+        a, b, c, d, e, f = (float(v) for v in p0)
+        z = 0.0
+        self._P: Triangle6 = (a, z, z, z, z, z, b, z, z, z, z, c, z, z, z, d, z, z, e, z, f)
+        q_th, q_om, q_T, q_h = (float(q) * self.dt_s for q in q_per_s)
+        self._q = (q_th, q_om, q_T, q_h)
+        self._q_xi = float(q_xi)
+        self._R = float(sigma_v_rad) ** 2
+        self._bias_var = f
+        self._bias_per_rad = 1.0 / float(bias_length_rad)
+        #: d(T1)/d(h0_error) per kelvin above ambient over one sample, degC m^2 degC / W
+        self._dT_dh = -self.dt_s * p.A_c_m2_per_m / p.m_cp_J_per_m_C
 
     @property
     def plant_state(self) -> PlantState:
         """The carried plant state (SI, with xi and the hysteresis memory)."""
         return self._s
 
+    @property
+    def xi_offset(self) -> float:
+        """The estimated offset of xi from the memory's branch."""
+        return self._y[3]
+
+    @property
+    def h0_error(self) -> float:
+        """The estimated error of the configured convection coefficient h0, W/(m^2 degC)."""
+        return self._y[4]
+
+    def _rebuild(self, s: PlantState, theta_rad: float, temp_C: float,
+                 off: float) -> PlantState:
+        """The plant state at (theta, T) with xi on the memory's branch shifted by ``off``,
+        the memory slid to it."""
+        p = self._p
+        mem = s.memory
+        for _ in range(hysteresis.MAX_TURNS + 2):
+            sigma, xi, mem = model.solve_stress(p, theta_rad, temp_C, s.xi, mem, off)
+            slid = hysteresis.slide(p, mem, temp_C - sigma / p.C_A_Pa_per_C,
+                                    temp_C - sigma / p.C_M_Pa_per_C)
+            if slid is mem:
+                break
+            mem = slid
+        return PlantState(theta_rad, s.omega_rad_s, sigma, temp_C, xi, mem)
+
+    def _stress_row(self) -> tuple[float, float, float]:
+        """d(sigma_MPa)/d(theta, T, xi_offset) at the estimate."""
+        d_th, d_T, d_off = model.stress_tangent(self._p, self._s, self._y[3],
+                                                _SPREAD * math.sqrt(self._P[11]))
+        return d_th / PA_PER_MPA, d_T / PA_PER_MPA, d_off / PA_PER_MPA
+
+    def _full(self) -> np.ndarray:
+        a = self._P
+        index = ((0, 1, 2, 3, 4, 5), (1, 6, 7, 8, 9, 10), (2, 7, 11, 12, 13, 14),
+                 (3, 8, 12, 15, 16, 17), (4, 9, 13, 16, 18, 19), (5, 10, 14, 17, 19, 20))
+        return np.array([[a[k] for k in row] for row in index])
+
+    @property
+    def x(self) -> np.ndarray:
+        s = self._s
+        return np.array([s.theta_rad, s.omega_rad_s, s.sigma_Pa / PA_PER_MPA, s.temp_C])
+
+    @property
+    def P(self) -> np.ndarray:
+        c_th, c_T, c_off = self._stress_row()
+        J = np.zeros((4, 6))
+        J[0, 0] = J[1, 1] = J[3, 2] = 1.0
+        J[2, 0], J[2, 2], J[2, 3] = c_th, c_T, c_off
+        return J @ self._full() @ J.T
+
+    def coordinates(self) -> tuple[np.ndarray, np.ndarray]:
+        """The estimate in the filter's own coordinates (theta, omega, T, xi_offset) and their
+        covariance (h0's error and the quantisation error marginalised)."""
+        return np.array(self._y[:4]), self._full()[:4, :4]
+
+    def truth_coordinates(self, truth: PlantState) -> np.ndarray:
+        """A true plant state in :meth:`coordinates`: xi_offset is the true xi's offset from
+        this filter's branch at the true effective temperature."""
+        b = self._s.memory.branch
+        on = hysteresis.branch_value(self._p, b, hysteresis.tau(self._p, b.direction,
+                                                                truth.temp_C, truth.sigma_Pa))[0]
+        return np.array([truth.theta_rad, truth.omega_rad_s, truth.temp_C, truth.xi - on])
+
+    def snapshot(self) -> tuple[float, ...]:
+        s, P = self._s, self._P
+        c0, c2, c3 = self._stress_row()
+        var_sigma = (c0 * (c0 * P[0] + 2.0 * (c2 * P[2] + c3 * P[3]))
+                     + c2 * (c2 * P[11] + 2.0 * c3 * P[12]) + c3 * c3 * P[15])
+        return (s.theta_rad, s.omega_rad_s, s.sigma_Pa / PA_PER_MPA, s.temp_C, P[0], P[6],
+                var_sigma, P[11], self.innovation_rad, self.nis)
+
     def predict(self, volts: float) -> None:
-        s, F = coupled_transition(self._p, self.dt_s, self._s, volts)
+        p = self._p
+        theta, omega, temp, off, dh, bias = self._y
+        xi = self._s.xi
+        rise = temp - p.T_inf_C
+        s, F = model.step_with_jacobian(p, self._s, volts, self.dt_s, off,
+                                        _SPREAD * math.sqrt(self._P[11]),
+                                        -dh * p.A_c_m2_per_m * rise)
         self._s = s
-        self._x = (s.theta_rad, s.omega_rad_s, s.sigma_Pa / PA_PER_MPA, s.temp_C)
+        phi = math.exp(-abs(omega + s.omega_rad_s) * 0.5 * self.dt_s * self._bias_per_rad)
+        self._y = (s.theta_rad, s.omega_rad_s, s.temp_C, off, dh, phi * bias)
+        (p00, p01, p02, p03, p04, p05, p11, p12, p13, p14, p15, p22, p23, p24, p25, p33, p34,
+         p35, p44, p45, p55) = self._P
+        # the heat correction first: T += g dh (a shear of the T row and column)
+        g = self._dT_dh * rise
+        p02, p12, p23, p25 = p02 + g * p04, p12 + g * p14, p23 + g * p34, p25 + g * p45
+        p22, p24 = p22 + g * (2.0 * p24 + g * p44), p24 + g * p44
         (f00, f01, f02, f03), (f10, f11, f12, f13), (f20, f21, f22, f23), \
             (f30, f31, f32, f33) = F
-        p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = self._P
-        # M = F P, then the upper triangle of M F^T
+        f22 += self._dT_dh * dh
+        # M = F P on the dynamic block (theta, omega, T, xi_offset), then M F^T
         m00 = f00 * p00 + f01 * p01 + f02 * p02 + f03 * p03
         m01 = f00 * p01 + f01 * p11 + f02 * p12 + f03 * p13
         m02 = f00 * p02 + f01 * p12 + f02 * p22 + f03 * p23
@@ -265,67 +398,75 @@ class CoupledEKF(Estimator):
         m31 = f30 * p01 + f31 * p11 + f32 * p12 + f33 * p13
         m32 = f30 * p02 + f31 * p12 + f32 * p22 + f33 * p23
         m33 = f30 * p03 + f31 * p13 + f32 * p23 + f33 * p33
-        q0, q1, q2, q3 = self._q
-        self._P = (m00 * f00 + m01 * f01 + m02 * f02 + m03 * f03 + q0,
+        q_th, q_om, q_T, q_h = self._q
+        self._P = (m00 * f00 + m01 * f01 + m02 * f02 + m03 * f03 + q_th,
                    m00 * f10 + m01 * f11 + m02 * f12 + m03 * f13,
                    m00 * f20 + m01 * f21 + m02 * f22 + m03 * f23,
                    m00 * f30 + m01 * f31 + m02 * f32 + m03 * f33,
-                   m10 * f10 + m11 * f11 + m12 * f12 + m13 * f13 + q1,
+                   f00 * p04 + f01 * p14 + f02 * p24 + f03 * p34,
+                   phi * (f00 * p05 + f01 * p15 + f02 * p25 + f03 * p35),
+                   m10 * f10 + m11 * f11 + m12 * f12 + m13 * f13 + q_om,
                    m10 * f20 + m11 * f21 + m12 * f22 + m13 * f23,
                    m10 * f30 + m11 * f31 + m12 * f32 + m13 * f33,
-                   m20 * f20 + m21 * f21 + m22 * f22 + m23 * f23 + q2,
+                   f10 * p04 + f11 * p14 + f12 * p24 + f13 * p34,
+                   phi * (f10 * p05 + f11 * p15 + f12 * p25 + f13 * p35),
+                   m20 * f20 + m21 * f21 + m22 * f22 + m23 * f23 + q_T,
                    m20 * f30 + m21 * f31 + m22 * f32 + m23 * f33,
-                   m30 * f30 + m31 * f31 + m32 * f32 + m33 * f33 + q3)
+                   f20 * p04 + f21 * p14 + f22 * p24 + f23 * p34,
+                   phi * (f20 * p05 + f21 * p15 + f22 * p25 + f23 * p35),
+                   m30 * f30 + m31 * f31 + m32 * f32 + m33 * f33 + self._q_xi * abs(s.xi - xi),
+                   f30 * p04 + f31 * p14 + f32 * p24 + f33 * p34,
+                   phi * (f30 * p05 + f31 * p15 + f32 * p25 + f33 * p35),
+                   p44 + q_h, phi * p45,
+                   phi * phi * p55 + (1.0 - phi * phi) * self._bias_var)
 
     def update(self, theta_rad: float | None) -> bool:
-        if not Estimator.update(self, theta_rad):
+        if theta_rad is None:
+            self.innovation_rad = math.nan
+            self.nis = math.nan
             return False
-        theta, omega, sigma_MPa, temp = self._x
-        xi, d_theta, d_temp, d_sigma = model.xi_from_stress(self._p, theta, temp,
-                                                            sigma_MPa * PA_PER_MPA)
-        if not 0.0 <= xi <= 1.0:
-            self._hold_bound(1.0 if xi > 1.0 else 0.0, xi,
-                             (d_theta, 0.0, d_sigma * PA_PER_MPA, d_temp))
-            theta, omega, sigma_MPa, temp = self._x
-        s = consistent_state(self._p, self._s, theta, omega, sigma_MPa * PA_PER_MPA, temp)
-        p = self._p
-        mem = hysteresis.slide(p, s.memory, temp - s.sigma_Pa / p.C_A_Pa_per_C,
-                               temp - s.sigma_Pa / p.C_M_Pa_per_C)
-        self._s = s if mem is s.memory else s._replace(memory=mem)
-        self._x = (theta, omega, s.sigma_Pa / PA_PER_MPA, temp)
+        y0, y1, y2, y3, y4, y5 = self._y
+        (p00, p01, p02, p03, p04, p05, p11, p12, p13, p14, p15, p22, p23, p24, p25, p33, p34,
+         p35, p44, p45, p55) = self._P
+        inn = theta_rad - y0 - y5
+        v0, v1, v2 = p00 + p05, p01 + p15, p02 + p25
+        v3, v4, v5 = p03 + p35, p04 + p45, p05 + p55
+        s = v0 + v5 + self._R
+        nis = inn * inn / s
+        self.innovation_rad = inn
+        self.nis = nis
+        if not nis <= self._gate:
+            self.rejected += 1
+            return False
+        g = inn / s
+        self._y = (y0 + v0 * g, y1 + v1 * g, y2 + v2 * g, y3 + v3 * g, y4 + v4 * g,
+                   y5 + v5 * g)
+        r = 1.0 / s
+        w0, w1, w2, w3, w4, w5 = v0 * r, v1 * r, v2 * r, v3 * r, v4 * r, v5 * r
+        self._P = (p00 - v0 * w0, p01 - v0 * w1, p02 - v0 * w2, p03 - v0 * w3, p04 - v0 * w4,
+                   p05 - v0 * w5, p11 - v1 * w1, p12 - v1 * w2, p13 - v1 * w3, p14 - v1 * w4,
+                   p15 - v1 * w5, p22 - v2 * w2, p23 - v2 * w3, p24 - v2 * w4, p25 - v2 * w5,
+                   p33 - v3 * w3, p34 - v3 * w4, p35 - v3 * w5, p44 - v4 * w4, p45 - v4 * w5,
+                   p55 - v5 * w5)
+        theta, omega, temp, off = self._y[:4]
+        self._s = self._rebuild(self._s._replace(omega_rad_s=omega), theta, temp, off)
         return True
-
-    def _hold_bound(self, bound: float, xi: float, c: State) -> None:
-        """Project x and P onto xi = ``bound`` (the corrected xi lies beyond it).
-
-        A pseudo-measurement of xi (row ``c``: its partials over x) with the tiny variance
-        :data:`XI_BOUND_VAR`: the estimate moves along its correlations, not just in stress,
-        and P loses the variance the bound rules out while staying positive definite.
-        """
-        c0, _, c2, c3 = c
-        p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = self._P
-        v0 = p00 * c0 + p02 * c2 + p03 * c3
-        v1 = p01 * c0 + p12 * c2 + p13 * c3
-        v2 = p02 * c0 + p22 * c2 + p23 * c3
-        v3 = p03 * c0 + p23 * c2 + p33 * c3
-        denom = c0 * v0 + c2 * v2 + c3 * v3 + XI_BOUND_VAR
-        g = (bound - xi) / denom
-        x0, x1, x2, x3 = self._x
-        self._x = (x0 + v0 * g, x1 + v1 * g, x2 + v2 * g, x3 + v3 * g)
-        self._P = (p00 - v0 * v0 / denom, p01 - v0 * v1 / denom, p02 - v0 * v2 / denom,
-                   p03 - v0 * v3 / denom, p11 - v1 * v1 / denom, p12 - v1 * v2 / denom,
-                   p13 - v1 * v3 / denom, p22 - v2 * v2 / denom, p23 - v2 * v3 / denom,
-                   p33 - v3 * v3 / denom)
 
 
 def filter_initial_state(cfg: Config) -> PlantState:
-    """The filter's initial plant state: the plant's, offset by ``cfg.estimator.x0_error_*``."""
+    """The filter's initial plant state: the plant's, offset by ``cfg.estimator.x0_error_*``
+    (the stress follows from the offset angle and temperature)."""
     p, e = Params.from_config(cfg), cfg.estimator
     s = model.initial_state(p)
-    return s._replace(theta_rad=s.theta_rad + e.x0_error_theta_rad,
-                      omega_rad_s=s.omega_rad_s + e.x0_error_omega_rad_s,
-                      sigma_Pa=s.sigma_Pa + e.x0_error_sigma_MPa * PA_PER_MPA,
-                      temp_C=s.temp_C + e.x0_error_temp_C)
+    theta = s.theta_rad + e.x0_error_theta_rad
+    temp = s.temp_C + e.x0_error_temp_C
+    return s._replace(theta_rad=theta, omega_rad_s=s.omega_rad_s + e.x0_error_omega_rad_s,
+                      sigma_Pa=model.stress_of(p, theta, temp, s.xi), temp_C=temp)
+
+
+def count_rad(cfg: Config) -> float:
+    """One encoder count in rad."""
+    return 2.0 * math.pi / cfg.encoder.counts_per_rev
 
 
 def make_estimator(cfg: Config, dt_s: float, kind: str | None = None) -> Estimator:
@@ -337,14 +478,17 @@ def make_estimator(cfg: Config, dt_s: float, kind: str | None = None) -> Estimat
     kind = e.kind if kind is None else kind
     p = Params.from_config(cfg)
     s = filter_initial_state(cfg)
+    quantisation_var = count_rad(cfg) ** 2 / 12.0
     if kind == "paper":
         return PaperEKF(p, dt_s, (s.theta_rad, s.omega_rad_s, s.sigma_Pa / PA_PER_MPA,
-                                  s.temp_C), e.paper_p0, e.paper_q, e.sigma_v_rad, e.gate_chi2)
+                                  s.temp_C), e.paper_p0, e.paper_q,
+                        math.sqrt(e.sigma_v_rad ** 2 + quantisation_var), e.gate_chi2)
     if kind == "coupled":
-        return CoupledEKF(p, dt_s, s, (e.p0_theta_rad2, e.p0_omega_rad2_s2, e.p0_sigma_MPa2,
-                                       e.p0_temp_C2),
-                          (e.q_theta_rad2_per_s, e.q_omega_rad2_per_s3, e.q_sigma_MPa2_per_s,
-                           e.q_temp_C2_per_s), e.sigma_v_rad, e.gate_chi2)
+        return CoupledEKF(p, dt_s, s, (e.p0_theta_rad2, e.p0_omega_rad2_s2, e.p0_temp_C2,
+                                       e.p0_xi, e.p0_h0_W2_per_m4_C2, quantisation_var),
+                          (e.q_theta_rad2_per_s, e.q_omega_rad2_per_s3, e.q_temp_C2_per_s,
+                           e.q_h0_W2_per_m4_C2_s), e.q_xi, e.sigma_v_rad,
+                          e.bias_length_counts * count_rad(cfg), e.gate_chi2)
     raise ValueError(f"unknown estimator kind {kind!r} (known: paper, coupled)")
 
 

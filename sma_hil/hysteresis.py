@@ -66,12 +66,10 @@ class Memory(NamedTuple):
     dropped: int
 
 
-HELD = Branch(0, 0.0, 0.0, math.nan)
-
-
-def initial_memory() -> Memory:
-    """No turning point and no direction yet (the rig at rest in its initial state)."""
-    return Memory(0, (), HELD, 0)
+def initial_memory(xi: float) -> Memory:
+    """No turning point and no direction yet: the rig at rest in its initial state, its
+    martensite fraction ``xi`` held until the effective temperature first moves."""
+    return Memory(0, (), Branch(0, xi, 0.0, math.nan), 0)
 
 
 def curve_A(p: Params, tau_A_C: float) -> tuple[float, float]:
@@ -112,9 +110,7 @@ def branch_value(p: Params, b: Branch, tau_C: float) -> tuple[float, float]:
 
 
 def branch_for(p: Params, direction: int, turns: tuple[Turn, ...]) -> Branch:
-    """The branch from the top turning point to its target, for ``direction``."""
-    if direction == 0:
-        return HELD
+    """The branch from the top turning point to its target, for ``direction`` (+1 or -1)."""
     if not turns:
         return Branch(direction, 0.0, 1.0, math.inf if direction > 0 else -math.inf)
     r = turns[-1]

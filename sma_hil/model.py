@@ -116,7 +116,7 @@ class PlantState(NamedTuple):
 def initial_state(p: Params) -> PlantState:
     """The rig at rest in its initial state (spec section 3)."""
     return PlantState(p.theta0_rad, p.omega0_rad_s, p.sigma0_Pa, p.temp0_C, p.xi0,
-                      hysteresis.initial_memory())
+                      hysteresis.initial_memory(p.xi0))
 
 
 def strain(p: Params, theta_rad: float) -> float:
@@ -181,20 +181,23 @@ def arm_accel_partials(p: Params, theta_rad: float) -> tuple[float, float, float
 
 
 def xi_on_branch(p: Params, b: hysteresis.Branch, temp_C: float, sigma_Pa: float,
-                 xi_prev: float, xi_offset: float) -> tuple[float, float]:
-    """xi at (T, sigma) on branch ``b`` shifted by ``xi_offset``, and dxi/dtau (1/degC).
+                 xi_prev: float, xi_offset: float | None) -> tuple[float, float]:
+    """xi at (T, sigma) on branch ``b`` and dxi/dtau (1/degC), clamped to [0, 1] (slope 0
+    there).
 
-    Guarded (heating never raises xi above ``xi_prev``, cooling never lowers it; this matters
-    only off the branch, after an overflow of the memory) and clamped to [0, 1]; the slope is 0
-    where either holds.
+    ``xi_offset`` None is the plant: xi on the branch, guarded (heating never raises xi above
+    ``xi_prev``, cooling never lowers it; this matters only off the branch, after an overflow
+    of the memory). A number is the estimator's form: the branch shifted by it, unguarded.
     """
     d = b.direction
-    if d == 0:
+    if d == 0 and xi_offset is None:
         return xi_prev, 0.0
     xi, slope = hysteresis.branch_value(p, b, hysteresis.tau(p, d, temp_C, sigma_Pa))
-    xi += xi_offset
-    if (xi > xi_prev) if d > 0 else (xi < xi_prev):
-        return xi_prev, 0.0
+    if xi_offset is None:
+        if (xi > xi_prev) if d > 0 else (xi < xi_prev):
+            return xi_prev, 0.0
+    else:
+        xi += xi_offset
     if xi < 0.0:
         return 0.0, 0.0
     if xi > 1.0:
@@ -203,9 +206,10 @@ def xi_on_branch(p: Params, b: hysteresis.Branch, temp_C: float, sigma_Pa: float
 
 
 def solve_stress(p: Params, theta_rad: float, temp_C: float, xi_prev: float,
-                 mem: hysteresis.Memory, xi_offset: float = 0.0
+                 mem: hysteresis.Memory, xi_offset: float | None = None
                  ) -> tuple[float, float, hysteresis.Memory]:
-    """Solve the implicit constitutive pair at (theta, T) on the memory's branch.
+    """Solve the implicit constitutive pair at (theta, T) on the memory's branch (shifted by
+    ``xi_offset``: :func:`xi_on_branch`).
 
     Returns (sigma in Pa, xi, memory). g(sigma) = sigma - D (eps - eps_L xi(sigma)) -
     Theta_T (T - T0) is strictly increasing on a branch, with its root in [base - D eps_L,
@@ -221,7 +225,8 @@ def solve_stress(p: Params, theta_rad: float, temp_C: float, xi_prev: float,
         b = mem.branch
         d = b.direction
         if d == 0:
-            return base - stiff * xi_prev, xi_prev, mem
+            xi = xi_prev if xi_offset is None else min(max(b.offset + xi_offset, 0.0), 1.0)
+            return base - stiff * xi, xi, mem
         inv_c = 1.0 / (p.C_A_Pa_per_C if d > 0 else p.C_M_Pa_per_C)
         s = base - stiff * xi_prev
         xi, slope = xi_on_branch(p, b, temp_C, s, xi_prev, xi_offset)
@@ -262,37 +267,27 @@ def xi_from_stress(p: Params, theta_rad: float, temp_C: float,
     return xi, -p.D_Pa * p.r_p_m / (p.l0_m * stiff), p.Theta_T_Pa_per_C / stiff, -1.0 / stiff
 
 
-def xi_offset_of(p: Params, s: PlantState) -> float:
-    """How far ``s.xi`` lies from its branch (0 on it): the estimator's correction of xi."""
-    b = s.memory.branch
-    if b.direction == 0:
-        return 0.0
-    return s.xi - hysteresis.branch_value(p, b, hysteresis.tau(p, b.direction, s.temp_C,
-                                                                s.sigma_Pa))[0]
-
-
 def substep(p: Params, s: PlantState, power_W_per_m: float, h_s: float,
-            relative: bool = False) -> PlantState:
+            xi_offset: float | None = None) -> PlantState:
     """Advance the plant by one integration substep of ``h_s`` seconds at constant power.
 
     The direction of the transformation is that of the effective temperature, decided from a
     trial state with xi frozen (a return-mapping step): moving against the branch's direction
-    is a reversal, which pushes the current point onto the memory. With ``relative`` (the
-    estimator's form) xi keeps its offset from the branch (:func:`xi_offset_of`), so an
-    estimate corrected off the branch moves along beside it; the plant's own xi is on it.
+    is a reversal, which pushes the current point onto the memory. ``xi_offset`` (the
+    estimator's form) shifts the branch by the estimate's correction of xi.
     """
     temp = s.temp_C
     temp1 = heat_substep(p, temp, power_W_per_m, h_s)
     omega1 = s.omega_rad_s + h_s * arm_accel(p, s.theta_rad, s.omega_rad_s, s.sigma_Pa)
     theta1 = s.theta_rad + h_s * omega1
-    offset = xi_offset_of(p, s) if relative else 0.0
     sigma_trial = (p.D_Pa * (strain(p, theta1) - p.eps_L * s.xi)
                    + p.Theta_T_Pa_per_C * (temp1 - p.temp0_C))
     inv_ca, inv_cm = 1.0 / p.C_A_Pa_per_C, 1.0 / p.C_M_Pa_per_C
-    mem = hysteresis.advance(p, s.memory, s.xi - offset, temp - s.sigma_Pa * inv_ca,
+    on_branch = s.xi if xi_offset is None else s.xi - xi_offset
+    mem = hysteresis.advance(p, s.memory, on_branch, temp - s.sigma_Pa * inv_ca,
                              temp - s.sigma_Pa * inv_cm, temp1 - sigma_trial * inv_ca,
                              temp1 - sigma_trial * inv_cm)
-    sigma1, xi1, mem = solve_stress(p, theta1, temp1, s.xi, mem, offset)
+    sigma1, xi1, mem = solve_stress(p, theta1, temp1, s.xi, mem, xi_offset)
     return PlantState(theta1, omega1, sigma1, temp1, xi1, mem)
 
 
@@ -319,64 +314,50 @@ def substeps_for(p: Params, dt_s: float) -> int:
 
 
 def step(p: Params, s: PlantState, volts: float, dt_s: float,
-         relative: bool = False) -> PlantState:
+         xi_offset: float | None = None, heat_W_per_m: float = 0.0) -> PlantState:
     """Advance the plant by one sample of ``dt_s`` seconds at effective voltage ``volts``
-    (``relative``: the estimator's form, see :func:`substep`)."""
+    (``xi_offset``: the estimator's form, see :func:`substep`; ``heat_W_per_m``: heat added
+    to the Joule power, an estimator's correction of the heat balance)."""
     n = substeps_for(p, dt_s)
     h = dt_s / n
-    power = joule_power(p, volts)
+    power = joule_power(p, volts) + heat_W_per_m
     for _ in range(n):
-        s = substep(p, s, power, h, relative)
+        s = substep(p, s, power, h, xi_offset)
     return s
+
+
+def stress_tangent(p: Params, s: PlantState, xi_offset: float,
+                   spread_C: float = 0.0) -> tuple[float, float, float]:
+    """Partials of the stress (Pa) over (theta, T, xi_offset) at ``s`` in the estimator's form,
+    its memory held: d(sigma)/d(theta) in Pa/rad, d(sigma)/dT in Pa/degC (through Theta_T and,
+    on a transforming branch, the transformation it drives), d(sigma)/d(xi_offset) in Pa (0
+    where xi is clamped at 0 or 1).
+
+    With ``spread_C`` > 0 the branch's slope is its central divided difference over
+    tau +- ``spread_C`` (the divided-difference filter's linearisation over the estimate's
+    spread): an estimate just outside a band, whose temperature may well lie inside it, sees
+    the band's slope instead of the flat zero at its point.
+    """
+    b = s.memory.branch
+    d = b.direction
+    stiff = p.D_Pa * p.eps_L
+    dk = p.D_Pa * p.r_p_m / p.l0_m
+    t = hysteresis.tau(p, d, s.temp_C, s.sigma_Pa)
+    raw, slope = hysteresis.branch_value(p, b, t)
+    raw += xi_offset
+    if spread_C > 0.0:
+        up = min(max(hysteresis.branch_value(p, b, t + spread_C)[0] + xi_offset, 0.0), 1.0)
+        down = min(max(hysteresis.branch_value(p, b, t - spread_C)[0] + xi_offset, 0.0), 1.0)
+        slope = (up - down) / (2.0 * spread_C)
+    elif not 0.0 <= raw <= 1.0:
+        slope = 0.0
+    d_off = -stiff if 0.0 <= raw <= 1.0 else 0.0
+    den = 1.0 - stiff * slope / (p.C_M_Pa_per_C if d < 0 else p.C_A_Pa_per_C)
+    return -dk / den, (p.Theta_T_Pa_per_C - stiff * slope) / den, d_off / den
 
 
 Row4 = tuple[float, float, float, float]
 Matrix4 = tuple[Row4, Row4, Row4, Row4]
-
-
-def _substep_jacobian(p: Params, s: PlantState, s1: PlantState, h_s: float) -> Matrix4:
-    """d[theta1, omega1, sigma1, T1] / d[theta, omega, sigma, T] of the relative substep
-    s -> s1, with the memory held (its turning points are not differentiated).
-
-    xi is the function of (theta, sigma, T) the constitutive law implies, and it moves by the
-    branch's increment: xi1 = xi + b(tau1) - b(tau). Rows are theta1, omega1, sigma1, T1
-    (omega1 and theta1 do not depend on T, T1 only on T).
-    """
-    dT1_dT = 1.0 + h_s * temp_rate_dT(p, s.temp_C)
-    a_th, a_w, a_s = arm_accel_partials(p, s.theta_rad)
-    dw_dth, dw_dw, dw_ds = h_s * a_th, 1.0 + h_s * a_w, h_s * a_s
-    th0, th1, th2 = 1.0 + h_s * dw_dth, h_s * dw_dw, h_s * dw_ds
-    dk = p.D_Pa * (p.r_p_m / p.l0_m)
-    stiff = p.D_Pa * p.eps_L
-    theta_T = p.Theta_T_Pa_per_C
-    b = s1.memory.branch
-    d = b.direction
-    mode = 0  # 0: xi held (the increment is 0), 1: moving along the branch, 2: clamped
-    slope0 = slope1 = 0.0
-    if d != 0:
-        offset = xi_offset_of(p, s)
-        raw, slope1 = hysteresis.branch_value(p, b, hysteresis.tau(p, d, s1.temp_C, s1.sigma_Pa))
-        raw += offset
-        if not ((raw > s.xi) if d > 0 else (raw < s.xi)):
-            if raw < 0.0 or raw > 1.0:
-                mode = 2
-            else:
-                mode = 1
-                slope0 = hysteresis.branch_value(
-                    p, b, hysteresis.tau(p, d, s.temp_C, s.sigma_Pa))[1]
-    if mode == 1:
-        inv_c = 1.0 / (p.C_A_Pa_per_C if d > 0 else p.C_M_Pa_per_C)
-        denom = 1.0 - stiff * slope1 * inv_c
-        # sigma1 denom = base1' - stiff slope1 dT1 - stiff (xi' - slope0 tau')
-        # with xi' = -(base' - sigma') / stiff at the start, tau' = T' - sigma' / C
-        c_T = theta_T * dT1_dT - stiff * slope1 * dT1_dT - theta_T + stiff * slope0
-        row_s = ((-dk * (th0 - 1.0)) / denom, (-dk * th1) / denom,
-                 (1.0 - dk * th2 - stiff * slope0 * inv_c) / denom, c_T / denom)
-    elif mode == 2:
-        row_s = (-dk * th0, -dk * th1, -dk * th2, theta_T * dT1_dT)
-    else:
-        row_s = (-dk * (th0 - 1.0), -dk * th1, 1.0 - dk * th2, theta_T * (dT1_dT - 1.0))
-    return ((th0, th1, th2, 0.0), (dw_dth, dw_dw, dw_ds, 0.0), row_s, (0.0, 0.0, 0.0, dT1_dT))
 
 
 def _matmul4(a: Matrix4, b: Matrix4) -> Matrix4:
@@ -393,19 +374,34 @@ def _matmul4(a: Matrix4, b: Matrix4) -> Matrix4:
     return row(*a[0]), row(*a[1]), row(*a[2]), row(*a[3])
 
 
-def step_with_jacobian(p: Params, s: PlantState, volts: float,
-                       dt_s: float) -> tuple[PlantState, Matrix4]:
-    """The estimator's step (:func:`step`, relative) and its Jacobian of
-    [theta, omega, sigma_Pa, temp_C] over the sample."""
+def _substep_jacobian(p: Params, s: PlantState, h_s: float, xi_offset: float,
+                      spread_C: float) -> Matrix4:
+    """d[theta1, omega1, T1, off1] / d[theta, omega, T, off] of one substep from ``s`` in the
+    estimator's form (off, the offset of xi from its branch, is constant over it), the memory
+    held; the stress enters through :func:`stress_tangent` at ``s``."""
+    ds_th, ds_T, ds_off = stress_tangent(p, s, xi_offset, spread_C)
+    a_th, a_w, a_s = arm_accel_partials(p, s.theta_rad)
+    w0, w1, w2, w3 = (h_s * (a_th + a_s * ds_th), 1.0 + h_s * a_w, h_s * a_s * ds_T,
+                      h_s * a_s * ds_off)
+    return ((1.0 + h_s * w0, h_s * w1, h_s * w2, h_s * w3), (w0, w1, w2, w3),
+            (0.0, 0.0, 1.0 + h_s * temp_rate_dT(p, s.temp_C), 0.0), (0.0, 0.0, 0.0, 1.0))
+
+
+def step_with_jacobian(p: Params, s: PlantState, volts: float, dt_s: float,
+                       xi_offset: float, spread_C: float = 0.0,
+                       heat_W_per_m: float = 0.0) -> tuple[PlantState, Matrix4]:
+    """The estimator's :func:`step` (xi shifted by ``xi_offset``, ``heat_W_per_m`` added) and
+    its Jacobian over the estimator's coordinates (theta, omega, T, xi_offset), from which the
+    stress follows (``spread_C``: see :func:`stress_tangent`), the added heat held."""
     n = substeps_for(p, dt_s)
     h = dt_s / n
-    power = joule_power(p, volts)
-    s1 = substep(p, s, power, h, True)
-    jac = _substep_jacobian(p, s, s1, h)
+    power = joule_power(p, volts) + heat_W_per_m
+    jac = _substep_jacobian(p, s, h, xi_offset, spread_C)
+    s = substep(p, s, power, h, xi_offset)
     for _ in range(n - 1):
-        s, s1 = s1, substep(p, s1, power, h, True)
-        jac = _matmul4(_substep_jacobian(p, s, s1, h), jac)
-    return s1, jac
+        jac = _matmul4(_substep_jacobian(p, s, h, xi_offset, spread_C), jac)
+        s = substep(p, s, power, h, xi_offset)
+    return s, jac
 
 
 SIM_COLUMNS = ("t_s", "voltage_V", "theta_rad", "omega_rad_s", "sigma_MPa", "temp_C", "xi",

@@ -1,0 +1,143 @@
+"""One offline run: the plant as truth, an estimator and a controller, without a bus.
+
+The fast path of studies: the emulator's plant (:func:`sma_hil.model.step`) with its encoder's
+quantisation, the estimator the configuration names, the profile or the PID on the estimate,
+the safety clamp to [0, V_max] and the supervisor's innovation and temperature checks, sample by
+sample exactly as the loop orders them (correct with the new angle, command, predict). The
+truth may have other parameters than the estimator (a mis-set convection coefficient, a warmer
+room) and the estimator may start off the truth. Each run draws the encoder's sub-count zero
+offset from its seed (a real encoder's counts do not line up with the arm's rest angle).
+
+:func:`run` returns per-state errors and the filter's consistency figures (:class:`Result`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from . import ekf, model
+from .config import Config
+from .control import make_controller
+from .safety import Supervisor
+
+STATES = ("theta_rad", "omega_rad_s", "sigma_MPa", "temp_C")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """What one run is: its input (a voltage ``profile``, or ``controller`` "pid" with a
+    ``reference``), the estimator's configuration ``cfg``, the truth's (``truth_cfg``, default
+    ``cfg``), the duration and the seed. The estimator's initial error is
+    ``cfg.estimator.x0_error_*``."""
+
+    cfg: Config
+    duration_s: float
+    profile: str = ""
+    controller: str = "none"
+    reference: str = ""
+    truth_cfg: Config | None = None
+    estimator: str | None = None
+    seed: int = 0
+
+
+@dataclass
+class Result:
+    """What came out of one run: per-sample arrays (time, truth and estimate in the logged
+    coordinates with the estimate's variances and the NEES terms e^2 / var of each, the NEES
+    over the estimator's own four coordinates, NIS, whether the sample was accepted) and the
+    run's counts."""
+
+    t_s: np.ndarray
+    truth: np.ndarray
+    estimate: np.ndarray
+    variance: np.ndarray
+    nees: np.ndarray
+    nees_terms: np.ndarray
+    nis: np.ndarray
+    accepted: np.ndarray
+    volts: np.ndarray
+    reference: np.ndarray
+    trip: str | None
+    longest_rejected_run: int
+    catch_ups: int
+
+    def rms(self, start: int = 0) -> np.ndarray:
+        """RMS error per state (rad, rad/s, MPa, degC) from sample ``start``."""
+        err = self.estimate[start:] - self.truth[start:]
+        return np.sqrt(np.mean(err * err, axis=0))
+
+    def figures(self) -> dict[str, Any]:
+        """The run's summary figures, plain floats and ints (a row of a study's table)."""
+        rms = self.rms()
+        out: dict[str, Any] = {f"rms_{name}": float(v) for name, v in zip(STATES, rms,
+                                                                          strict=True)}
+        out["nees_mean"] = float(np.mean(self.nees))
+        for name, v in zip(STATES, np.mean(self.nees_terms, axis=0), strict=True):
+            out[f"nees_{name}"] = float(v)
+        nis = self.nis[self.accepted]
+        out["nis_mean"] = float(np.mean(nis)) if nis.size else math.nan
+        out["rejected"] = int(np.count_nonzero(~self.accepted))
+        out["longest_rejected_run"] = self.longest_rejected_run
+        out["catch_ups"] = self.catch_ups
+        out["trip"] = self.trip or ""
+        track = self.reference - self.truth[:, 0]
+        out["rms_tracking_rad"] = (float(np.sqrt(np.nanmean(track * track)))
+                                   if np.any(np.isfinite(track)) else math.nan)
+        return out
+
+
+def run(sc: Scenario) -> Result:
+    """Simulate the scenario; the estimator runs on the quantised angle at every sample."""
+    cfg = sc.cfg
+    truth_cfg = sc.truth_cfg or cfg
+    dt = 1.0 / cfg.loop.rate_Hz
+    n = int(round(sc.duration_s / dt)) + 1
+    p_truth = model.Params.from_config(truth_cfg)
+    est = ekf.make_estimator(cfg, dt, sc.estimator)
+    ctl = make_controller(cfg, dt, profile=sc.profile or None, controller=sc.controller,
+                          reference=sc.reference or None)
+    ctl.reset()
+    safety = Supervisor(cfg.safety)
+    rng = np.random.default_rng(sc.seed)
+    count = 2.0 * math.pi / truth_cfg.encoder.counts_per_rev
+    zero = float(rng.uniform(-0.5, 0.5)) * count
+    s = model.initial_state(p_truth)
+    truth = np.empty((n, 4))
+    estimate = np.empty((n, 4))
+    variance = np.empty((n, 4))
+    nees = np.empty(n)
+    nis = np.empty(n)
+    accepted = np.empty(n, dtype=bool)
+    volts_out = np.empty(n)
+    ref = np.empty(n)
+    longest = run_length = 0
+    catch_ups0 = getattr(est, "catch_ups", 0)
+    for k in range(n):
+        t = k * dt
+        z = round((s.theta_rad + zero) / count) * count - zero
+        ok = est.update(z)
+        run_length = 0 if ok else run_length + 1
+        longest = max(longest, run_length)
+        snap = est.snapshot()
+        safety.check_estimate(snap[3], ok, True)
+        volts = safety.clamp(ctl.output(t, snap[0], snap[1]))
+        truth[k] = (s.theta_rad, s.omega_rad_s, s.sigma_Pa / ekf.PA_PER_MPA, s.temp_C)
+        estimate[k] = snap[:4]
+        variance[k] = snap[4:8]
+        y, cov = est.coordinates()
+        e = y - est.truth_coordinates(s)
+        nees[k] = e @ np.linalg.solve(cov, e)
+        nis[k] = est.nis
+        accepted[k] = ok
+        volts_out[k] = volts
+        ref[k] = ctl.reference(t)
+        s = model.step(p_truth, s, volts, dt)
+        est.predict(volts)
+    err = estimate - truth
+    return Result(np.arange(n) * dt, truth, estimate, variance, nees, err * err / variance, nis,
+                  accepted, volts_out, ref, safety.tripped, longest,
+                  getattr(est, "catch_ups", 0) - catch_ups0)
