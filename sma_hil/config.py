@@ -127,9 +127,9 @@ class Estimator:
     p0_xi: float = 1e-8
     p0_h0_W2_per_m4_C2: float = 16.0
     q_theta_rad2_per_s: float = 1e-9
-    q_omega_rad2_per_s3: float = 0.1
-    q_temp_C2_per_s: float = 0.5
-    q_xi: float = 1e-2
+    q_omega_rad2_per_s3: float = 0.01
+    q_temp_C2_per_s: float = 0.2
+    q_xi: float = 1e-3
     q_h0_W2_per_m4_C2_s: float = 1e-2
     x0_error_theta_rad: float = 0.0
     x0_error_omega_rad_s: float = 0.0

@@ -270,6 +270,7 @@ class CoupledEKF(Estimator):
                  gate_chi2: float) -> None:
         super().__init__(dt_s, gate_chi2)
         self._p = p
+        self._tangent: tuple[float, float, float] | None = None
         self._s = self._rebuild(state, state.theta_rad, state.temp_C, 0.0)
         self._y: State6 = (self._s.theta_rad, state.omega_rad_s, self._s.temp_C, 0.0, 0.0,
                            0.0)
@@ -315,10 +316,17 @@ class CoupledEKF(Estimator):
             mem = slid
         return PlantState(theta_rad, s.omega_rad_s, sigma, temp_C, xi, mem)
 
+    def _stress_tangent(self) -> tuple[float, float, float]:
+        """d(sigma)/d(theta, T, xi_offset) in Pa at the estimate (computed once per state)."""
+        tangent = self._tangent
+        if tangent is None:
+            tangent = self._tangent = model.stress_tangent(
+                self._p, self._s, self._y[3], _SPREAD * math.sqrt(self._P[11]))
+        return tangent
+
     def _stress_row(self) -> tuple[float, float, float]:
         """d(sigma_MPa)/d(theta, T, xi_offset) at the estimate."""
-        d_th, d_T, d_off = model.stress_tangent(self._p, self._s, self._y[3],
-                                                _SPREAD * math.sqrt(self._P[11]))
+        d_th, d_T, d_off = self._stress_tangent()
         return d_th / PA_PER_MPA, d_T / PA_PER_MPA, d_off / PA_PER_MPA
 
     def _full(self) -> np.ndarray:
@@ -367,9 +375,9 @@ class CoupledEKF(Estimator):
         xi = self._s.xi
         rise = temp - p.T_inf_C
         s, F = model.step_with_jacobian(p, self._s, volts, self.dt_s, off,
-                                        _SPREAD * math.sqrt(self._P[11]),
-                                        -dh * p.A_c_m2_per_m * rise)
+                                        self._stress_tangent(), -dh * p.A_c_m2_per_m * rise)
         self._s = s
+        self._tangent = None
         phi = math.exp(-abs(omega + s.omega_rad_s) * 0.5 * self.dt_s * self._bias_per_rad)
         self._y = (s.theta_rad, s.omega_rad_s, s.temp_C, off, dh, phi * bias)
         (p00, p01, p02, p03, p04, p05, p11, p12, p13, p14, p15, p22, p23, p24, p25, p33, p34,
@@ -450,6 +458,7 @@ class CoupledEKF(Estimator):
                    p55 - v5 * w5)
         theta, omega, temp, off = self._y[:4]
         self._s = self._rebuild(self._s._replace(omega_rad_s=omega), theta, temp, off)
+        self._tangent = None
         return True
 
 

@@ -374,12 +374,12 @@ def _matmul4(a: Matrix4, b: Matrix4) -> Matrix4:
     return row(*a[0]), row(*a[1]), row(*a[2]), row(*a[3])
 
 
-def _substep_jacobian(p: Params, s: PlantState, h_s: float, xi_offset: float,
-                      spread_C: float) -> Matrix4:
+def _substep_jacobian(p: Params, s: PlantState, h_s: float,
+                      tangent: tuple[float, float, float]) -> Matrix4:
     """d[theta1, omega1, T1, off1] / d[theta, omega, T, off] of one substep from ``s`` in the
     estimator's form (off, the offset of xi from its branch, is constant over it), the memory
-    held; the stress enters through :func:`stress_tangent` at ``s``."""
-    ds_th, ds_T, ds_off = stress_tangent(p, s, xi_offset, spread_C)
+    held; the stress enters through its ``tangent`` (:func:`stress_tangent`)."""
+    ds_th, ds_T, ds_off = tangent
     a_th, a_w, a_s = arm_accel_partials(p, s.theta_rad)
     w0, w1, w2, w3 = (h_s * (a_th + a_s * ds_th), 1.0 + h_s * a_w, h_s * a_s * ds_T,
                       h_s * a_s * ds_off)
@@ -388,18 +388,19 @@ def _substep_jacobian(p: Params, s: PlantState, h_s: float, xi_offset: float,
 
 
 def step_with_jacobian(p: Params, s: PlantState, volts: float, dt_s: float,
-                       xi_offset: float, spread_C: float = 0.0,
+                       xi_offset: float, tangent: tuple[float, float, float],
                        heat_W_per_m: float = 0.0) -> tuple[PlantState, Matrix4]:
     """The estimator's :func:`step` (xi shifted by ``xi_offset``, ``heat_W_per_m`` added) and
     its Jacobian over the estimator's coordinates (theta, omega, T, xi_offset), from which the
-    stress follows (``spread_C``: see :func:`stress_tangent`), the added heat held."""
+    stress follows through its ``tangent`` at ``s`` (:func:`stress_tangent`, held over the
+    sample), the added heat held."""
     n = substeps_for(p, dt_s)
     h = dt_s / n
     power = joule_power(p, volts) + heat_W_per_m
-    jac = _substep_jacobian(p, s, h, xi_offset, spread_C)
+    jac = _substep_jacobian(p, s, h, tangent)
     s = substep(p, s, power, h, xi_offset)
     for _ in range(n - 1):
-        jac = _matmul4(_substep_jacobian(p, s, h, xi_offset, spread_C), jac)
+        jac = _matmul4(_substep_jacobian(p, s, h, tangent), jac)
         s = substep(p, s, power, h, xi_offset)
     return s, jac
 
