@@ -106,7 +106,10 @@ class Estimator:
     quantisation error as what it is, an error constant while the arm rests and renewed as the
     arm travels (over ``bias_length_counts`` counts), and keeps the white part for the count
     steps. ``gate_chi2`` is the NIS threshold (1 degree of freedom) above which a sample is
-    rejected: 25 (5 sigma). The paper's filter uses P0 = ``paper_p0`` I and, per sample,
+    rejected: 25 (5 sigma). The coupled filter, when ``catch_up_after`` consecutive samples fail
+    the gate on one side and the first of them was near it (within 4 times the gate), is behind
+    rather than glitched: it widens its covariance and takes the sample (0: never). The paper's
+    filter uses P0 = ``paper_p0`` I and, per sample,
     Q = ``paper_q`` I. The coupled filter's coordinates are the angle, its rate, the wire's
     temperature and xi's offset from its hysteresis branch (the model's error in the
     transformation): diagonal P0 ``p0_*`` and process noise spectral densities ``q_*`` (per
@@ -118,6 +121,7 @@ class Estimator:
     kind: str = "coupled"
     sigma_v_rad: float = 2.27e-4
     gate_chi2: float = 25.0
+    catch_up_after: int = 3
     paper_p0: float = 1.0
     paper_q: float = 1e-6
     bias_length_counts: float = 1.0
@@ -173,7 +177,7 @@ class Controller:
 
     kp_V_per_rad: float = 20.0
     ki_V_per_rad_s: float = 20.0
-    kd_V_s_per_rad: float = 1.0
+    kd_V_s_per_rad: float = 3.0
     feedforward_V: float = 0.0
 
 
@@ -260,6 +264,7 @@ _NON_NEGATIVE = {
     "heat": ("h2_W_per_m2_C3",),
     "arm": ("c_N_m_s_per_rad", "k_s_N_m_per_rad"),
     "controller": ("kp_V_per_rad", "ki_V_per_rad_s", "kd_V_s_per_rad", "feedforward_V"),
+    "estimator": ("catch_up_after",),
     "emulator": ("seed",),
     "bus": ("bitrate",),
 }

@@ -5,7 +5,8 @@ effective wire voltage and the measured arm angle (docs/MODEL.md, "The filters")
 
 - :class:`PaperEKF` (``paper``): the 2004 paper's filter exactly as the paper has it, the
   baseline: state x = (theta_rad, omega_rad_s, sigma_MPa, temp_C), z = theta + v with
-  R = sigma_v^2 + (one count)^2 / 12 (quantisation taken as white noise, as the paper does).
+  R = sigma_v^2 (by default the quantisation's variance, taken as white noise as the paper
+  does).
   Its velocity and stress come from differences of its last two estimates; its temperature
   runs the heat equation open loop (the gain on temperature is exactly zero).
 - :class:`CoupledEKF` (``coupled``): the filter on the full plant model, with the hysteresis
@@ -39,6 +40,9 @@ from .model import Params, PlantState
 
 #: Pa per MPa: the filters carry stress in MPa so the states have comparable figures.
 PA_PER_MPA = 1e6
+#: A run of gated samples is a filter behind (not a glitch) only if its first NIS was within
+#: this many times the gate.
+CATCH_UP_FIRST = 4.0
 #: The coupled filter linearises the transformation over tau +- this many standard deviations
 #: of its temperature (the divided-difference filter's sqrt(3)).
 _SPREAD = math.sqrt(3.0)
@@ -61,7 +65,8 @@ class Estimator(ABC):
 
     Attributes: ``name`` (``paper`` or ``coupled``), ``dt_s``, ``innovation_rad`` and ``nis``
     of the last update (nan before any, after a predict-only step and for a missing angle),
-    ``rejected`` (samples gated out so far).
+    ``rejected`` (samples gated out so far), ``catch_ups`` (times a filter found behind
+    widened its covariance and took the sample instead of gating it).
     """
 
     name: str
@@ -74,6 +79,7 @@ class Estimator(ABC):
         self.innovation_rad = math.nan
         self.nis = math.nan
         self.rejected = 0
+        self.catch_ups = 0
 
     @property
     @abstractmethod
@@ -219,21 +225,6 @@ class PaperEKF(Estimator):
                    c * c * p33 + q)
 
 
-def consistent_state(p: Params, memory: PlantState, theta_rad: float, omega_rad_s: float,
-                     sigma_Pa: float, temp_C: float) -> PlantState:
-    """A plant state at (theta, omega, sigma, T) with the hysteresis memory of ``memory``.
-
-    xi follows from sigma through the constitutive law (:func:`~sma_hil.model.xi_from_stress`),
-    clamped to [0, 1]; where it clamps, sigma is moved onto the law at the clamped xi, so the
-    state is always one the plant can be in.
-    """
-    xi = model.xi_from_stress(p, theta_rad, temp_C, sigma_Pa)[0]
-    if not 0.0 <= xi <= 1.0:
-        xi = 1.0 if xi > 1.0 else 0.0
-        sigma_Pa = model.stress_of(p, theta_rad, temp_C, xi)
-    return PlantState(theta_rad, omega_rad_s, sigma_Pa, temp_C, xi, memory.memory)
-
-
 class CoupledEKF(Estimator):
     """The EKF on the full plant model (docs/MODEL.md), in its own coordinates.
 
@@ -267,9 +258,11 @@ class CoupledEKF(Estimator):
 
     def __init__(self, p: Params, dt_s: float, state: PlantState, p0: State6,
                  q_per_s: State, q_xi: float, sigma_v_rad: float, bias_length_rad: float,
-                 gate_chi2: float) -> None:
+                 gate_chi2: float, catch_up_after: int) -> None:
         super().__init__(dt_s, gate_chi2)
         self._p = p
+        self._catch_up_after = int(catch_up_after)
+        self._run, self._run_side, self._run_first = 0, False, 0.0
         self._tangent: tuple[float, float, float] | None = None
         self._s = self._rebuild(state, state.theta_rad, state.temp_C, 0.0)
         self._y: State6 = (self._s.theta_rad, state.omega_rad_s, self._s.temp_C, 0.0, 0.0,
@@ -300,6 +293,21 @@ class CoupledEKF(Estimator):
     def h0_error(self) -> float:
         """The estimated error of the configured convection coefficient h0, W/(m^2 degC)."""
         return self._y[4]
+
+    def _behind(self, inn: float, nis: float) -> bool:
+        """Count a gated sample into the current run of rejections; True when the run shows a
+        filter that is behind rather than a glitch: ``catch_up_after`` consecutive rejections
+        on one side, the first of them within :data:`CATCH_UP_FIRST` times the gate (a filter
+        drifts out of its gate; a glitch or a jump of the reading lands far outside it)."""
+        if not math.isfinite(nis):
+            self._run = 0
+            return False
+        side = inn > 0.0
+        if self._run == 0 or side != self._run_side:
+            self._run, self._run_side, self._run_first = 0, side, nis
+        self._run += 1
+        return (0 < self._catch_up_after <= self._run
+                and self._run_first <= CATCH_UP_FIRST * self._gate)
 
     def _rebuild(self, s: PlantState, theta_rad: float, temp_C: float,
                  off: float) -> PlantState:
@@ -352,6 +360,11 @@ class CoupledEKF(Estimator):
         """The estimate in the filter's own coordinates (theta, omega, T, xi_offset) and their
         covariance (h0's error and the quantisation error marginalised)."""
         return np.array(self._y[:4]), self._full()[:4, :4]
+
+    def full_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """All six coordinates (theta, omega, T, xi_offset, h0_error, bias) and their
+        covariance."""
+        return np.array(self._y), self._full()
 
     def truth_coordinates(self, truth: PlantState) -> np.ndarray:
         """A true plant state in :meth:`coordinates`: xi_offset is the true xi's offset from
@@ -444,8 +457,15 @@ class CoupledEKF(Estimator):
         self.innovation_rad = inn
         self.nis = nis
         if not nis <= self._gate:
-            self.rejected += 1
-            return False
+            if not self._behind(inn, nis):
+                self.rejected += 1
+                return False
+            # behind, not glitched: widen P until the innovation is one sigma, then correct
+            scale = (inn * inn - self._R) / (s - self._R)
+            self._P = tuple(v * scale for v in self._P)
+            self.catch_ups += 1
+            return self.update(theta_rad)
+        self._run = 0
         g = inn / s
         self._y = (y0 + v0 * g, y1 + v1 * g, y2 + v2 * g, y3 + v3 * g, y4 + v4 * g,
                    y5 + v5 * g)
@@ -490,14 +510,14 @@ def make_estimator(cfg: Config, dt_s: float, kind: str | None = None) -> Estimat
     quantisation_var = count_rad(cfg) ** 2 / 12.0
     if kind == "paper":
         return PaperEKF(p, dt_s, (s.theta_rad, s.omega_rad_s, s.sigma_Pa / PA_PER_MPA,
-                                  s.temp_C), e.paper_p0, e.paper_q,
-                        math.sqrt(e.sigma_v_rad ** 2 + quantisation_var), e.gate_chi2)
+                                  s.temp_C), e.paper_p0, e.paper_q, e.sigma_v_rad, e.gate_chi2)
     if kind == "coupled":
         return CoupledEKF(p, dt_s, s, (e.p0_theta_rad2, e.p0_omega_rad2_s2, e.p0_temp_C2,
                                        e.p0_xi, e.p0_h0_W2_per_m4_C2, quantisation_var),
                           (e.q_theta_rad2_per_s, e.q_omega_rad2_per_s3, e.q_temp_C2_per_s,
                            e.q_h0_W2_per_m4_C2_s), e.q_xi, e.sigma_v_rad,
-                          e.bias_length_counts * count_rad(cfg), e.gate_chi2)
+                          e.bias_length_counts * count_rad(cfg), e.gate_chi2,
+                          e.catch_up_after)
     raise ValueError(f"unknown estimator kind {kind!r} (known: paper, coupled)")
 
 
@@ -521,34 +541,34 @@ class Truth(NamedTuple):
 
 def simulate_truth(cfg: Config, voltage: Callable[[float], float], duration_s: float,
                    dt_s: float, *, quantise: bool = True, sigma_v_rad: float = 0.0,
-                   q_per_s: State | None = None, rng: np.random.Generator | None = None,
+                   disturbance: tuple[float, float] | None = None,
+                   rng: np.random.Generator | None = None,
                    start: PlantState | None = None) -> Truth:
     """Truth for studies and tests: :func:`sma_hil.model.step` from ``start`` (default the
     plant's initial state), the angle measured like the encoder (``quantise``) plus Gaussian
-    noise of ``sigma_v_rad``. With ``q_per_s`` (the coupled filter's spectral densities, filter
-    units) white process noise of covariance diag(q) dt is added after every step, and the
-    state made consistent again by :func:`consistent_state`: the coupled filter's own noise
-    model. ``rng`` is needed for either noise.
+    noise of ``sigma_v_rad``. ``disturbance`` (q_T in degC^2/s, q_omega in rad^2/s^3) drives
+    the plant with white heat and torque disturbances of those spectral densities: the heat as
+    a random power over each sample (so the transformation follows it by the memory rule), the
+    torque as a random change of the rate. ``rng`` is needed for either noise.
     """
     p = Params.from_config(cfg)
     n = int(round(duration_s / dt_s)) + 1
     s = model.initial_state(p) if start is None else start
     t = np.arange(n) * dt_s
     volts = [voltage(tk) for tk in t.tolist()]
-    noise = None
-    if q_per_s is not None:
+    heat = omega_kick = [0.0] * n
+    if disturbance is not None:
         if rng is None:
-            raise ValueError("simulate_truth: process noise needs rng")
-        scale = np.sqrt(np.asarray(q_per_s) * dt_s) * (1.0, 1.0, PA_PER_MPA, 1.0)
-        noise = (rng.standard_normal((n, 4)) * scale).tolist()
+            raise ValueError("simulate_truth: disturbances need rng")
+        q_T, q_omega = disturbance
+        heat = (rng.standard_normal(n) * math.sqrt(q_T / dt_s) * p.m_cp_J_per_m_C).tolist()
+        omega_kick = (rng.standard_normal(n) * math.sqrt(q_omega * dt_s)).tolist()
     rows = []
     for k in range(n):
         rows.append((s.theta_rad, s.omega_rad_s, s.sigma_Pa / PA_PER_MPA, s.temp_C, s.xi))
-        s = model.step(p, s, volts[k], dt_s)
-        if noise is not None:
-            w = noise[k]
-            s = consistent_state(p, s, s.theta_rad + w[0], s.omega_rad_s + w[1],
-                                 s.sigma_Pa + w[2], s.temp_C + w[3])
+        s = model.step(p, s, volts[k], dt_s, heat_W_per_m=heat[k])
+        if omega_kick[k]:
+            s = s._replace(omega_rad_s=s.omega_rad_s + omega_kick[k])
     table = np.array(rows)
     x = table[:, :4]
     z = x[:, 0].copy()

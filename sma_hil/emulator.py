@@ -256,7 +256,7 @@ class Emulator:
         if f.sagging(t_s) and (f.counts["sag"] == 0 or not f.sagging(t_prev)):
             f.counts["sag"] += 1
         self.last_counts = counts
-        counts += f.spike_counts()
+        counts += f.spike_counts() + f.slip(t_s)
         self._tx_counters["ENCODER"] = (self._tx_counters["ENCODER"] + 1) & 0xF
         running = self.state == self.STATE["running"] and self.enable
         payload = self._enc.encode({

@@ -14,6 +14,8 @@ Signal faults act on the rig itself:
 
 - ``spike=R`` (with ``spike_counts=N``, default 50): the encoder reads N counts off for one sample;
 - ``stuck_at_s=T`` (with ``stuck_for_s=D``, default 1): the encoder reading freezes for D seconds;
+- ``slip_at_s=T`` (with ``slip_counts=N``, default 50): the encoder slips by N counts at T seconds
+  (a loose coupling) and reads that far off from then on;
 - ``sag_at_s=T`` (with ``sag_for_s=D``, default 1, ``sag_V=V``, default 8): the supply sags to V;
 - ``cmd_drop=R``: a received PWM_CMD is lost before the firmware sees it;
 - ``stop_after=N``: the rig stops dead after N samples (no frame of any kind after that).
@@ -51,6 +53,8 @@ class FaultSpec:
     spike_counts: int = 50
     stuck_at_s: float = -1.0
     stuck_for_s: float = 1.0
+    slip_at_s: float = -1.0
+    slip_counts: int = 50
     sag_at_s: float = -1.0
     sag_for_s: float = 1.0
     sag_V: float = 8.0
@@ -102,7 +106,8 @@ class FrameFaults:
         self.spec = spec
         self.rng = random.Random(spec.seed)
         self.counts = dict.fromkeys(("drop", "delay", "duplicate", "reorder", "corrupt",
-                                     "replay", "spike", "stuck", "sag", "cmd_drop"), 0)
+                                     "replay", "spike", "stuck", "slip", "sag", "cmd_drop"),
+                                    0)
         self._delayed: list[tuple[int, bytes]] = []
         self._held: bytes | None = None
         self._history: list[bytes] = []
@@ -151,6 +156,14 @@ class FrameFaults:
             self.counts["spike"] += 1
             return self.spec.spike_counts
         return 0
+
+    def slip(self, t_s: float) -> int:
+        """The encoder's slip in counts at rig time t_s (0 before the slip); counted once."""
+        s = self.spec
+        if s.slip_at_s < 0 or t_s < s.slip_at_s:
+            return 0
+        self.counts["slip"] = 1
+        return s.slip_counts
 
     def drop_command(self) -> bool:
         """True when a received PWM_CMD is to be lost."""

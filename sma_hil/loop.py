@@ -58,6 +58,7 @@ class CycleStats:
     rejected: dict[str, int] = field(default_factory=dict)
     missing_samples: int = 0
     gated: int = 0
+    catch_ups: int = 0
     truth: int = 0
 
 
@@ -257,6 +258,12 @@ class Loop:
             self._event("warning", "sample_gated",
                         f"sample {seq}: innovation {est.innovation_rad:.3g} rad, NIS "
                         f"{est.nis:.3g} above the gate", seq)
+        elif est.catch_ups != st.catch_ups:
+            st.catch_ups = est.catch_ups
+            self._event("warning", "estimator_catch_up",
+                        f"sample {seq}: the estimator was behind (innovation "
+                        f"{est.innovation_rad:.3g} rad after a run of gated samples); its "
+                        "covariance widened and the sample taken", seq)
         if tripped:
             self._event("error", "trip", f"{safety.tripped}: {safety.detail}", seq)
         status = self.status

@@ -32,7 +32,7 @@ class Scenario:
     """What one run is: its input (a voltage ``profile``, or ``controller`` "pid" with a
     ``reference``), the estimator's configuration ``cfg``, the truth's (``truth_cfg``, default
     ``cfg``), the duration and the seed. The estimator's initial error is
-    ``cfg.estimator.x0_error_*``."""
+    ``cfg.estimator.x0_error_*`` (plus, ``disturbed``, a draw from its P0)."""
 
     cfg: Config
     duration_s: float
@@ -42,6 +42,9 @@ class Scenario:
     truth_cfg: Config | None = None
     estimator: str | None = None
     seed: int = 0
+    #: Drive the truth with the heat and torque disturbances the coupled filter's process noise
+    #: describes (q_T, q_omega of ``cfg.estimator``), and draw its initial error from P0.
+    disturbed: bool = False
 
 
 @dataclass
@@ -76,6 +79,7 @@ class Result:
         out: dict[str, Any] = {f"rms_{name}": float(v) for name, v in zip(STATES, rms,
                                                                           strict=True)}
         out["nees_mean"] = float(np.mean(self.nees))
+        out["nees_median"] = float(np.median(self.nees))
         for name, v in zip(STATES, np.mean(self.nees_terms, axis=0), strict=True):
             out[f"nees_{name}"] = float(v)
         nis = self.nis[self.accepted]
@@ -97,14 +101,24 @@ def run(sc: Scenario) -> Result:
     dt = 1.0 / cfg.loop.rate_Hz
     n = int(round(sc.duration_s / dt)) + 1
     p_truth = model.Params.from_config(truth_cfg)
+    rng = np.random.default_rng(sc.seed)
+    count = 2.0 * math.pi / truth_cfg.encoder.counts_per_rev
+    zero = float(rng.uniform(-0.5, 0.5)) * count
+    e = cfg.estimator
+    heat = kick = np.zeros(n)
+    if sc.disturbed:
+        x0 = rng.standard_normal(3) * np.sqrt([e.p0_theta_rad2, e.p0_omega_rad2_s2, e.p0_temp_C2])
+        cfg = cfg.replace(estimator={"x0_error_theta_rad": e.x0_error_theta_rad + x0[0],
+                                     "x0_error_omega_rad_s": e.x0_error_omega_rad_s + x0[1],
+                                     "x0_error_temp_C": e.x0_error_temp_C + x0[2]})
+        heat = rng.standard_normal(n) * math.sqrt(e.q_temp_C2_per_s / dt) * p_truth.m_cp_J_per_m_C
+        kick = rng.standard_normal(n) * math.sqrt(e.q_omega_rad2_per_s3 * dt)
+    heat_l, kick_l = heat.tolist(), kick.tolist()
     est = ekf.make_estimator(cfg, dt, sc.estimator)
     ctl = make_controller(cfg, dt, profile=sc.profile or None, controller=sc.controller,
                           reference=sc.reference or None)
     ctl.reset()
     safety = Supervisor(cfg.safety)
-    rng = np.random.default_rng(sc.seed)
-    count = 2.0 * math.pi / truth_cfg.encoder.counts_per_rev
-    zero = float(rng.uniform(-0.5, 0.5)) * count
     s = model.initial_state(p_truth)
     truth = np.empty((n, 4))
     estimate = np.empty((n, 4))
@@ -115,7 +129,6 @@ def run(sc: Scenario) -> Result:
     volts_out = np.empty(n)
     ref = np.empty(n)
     longest = run_length = 0
-    catch_ups0 = getattr(est, "catch_ups", 0)
     for k in range(n):
         t = k * dt
         z = round((s.theta_rad + zero) / count) * count - zero
@@ -135,9 +148,10 @@ def run(sc: Scenario) -> Result:
         accepted[k] = ok
         volts_out[k] = volts
         ref[k] = ctl.reference(t)
-        s = model.step(p_truth, s, volts, dt)
+        s = model.step(p_truth, s, volts, dt, heat_W_per_m=heat_l[k])
+        if kick_l[k]:
+            s = s._replace(omega_rad_s=s.omega_rad_s + kick_l[k])
         est.predict(volts)
     err = estimate - truth
     return Result(np.arange(n) * dt, truth, estimate, variance, nees, err * err / variance, nis,
-                  accepted, volts_out, ref, safety.tripped, longest,
-                  getattr(est, "catch_ups", 0) - catch_ups0)
+                  accepted, volts_out, ref, safety.tripped, longest, est.catch_ups)

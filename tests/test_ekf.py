@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -68,89 +69,97 @@ def test_paper_jacobian_matches_central_differences(x, theta_older, accel, volts
     assert np.all(A[3, :3] == 0) and np.all(A[:3, 3] == 0)
 
 
-def _held_state() -> model.PlantState:
-    """Cooling above M_s after a partial heating: xi held on a flat branch of the memory."""
-    switching = profiles.voltage_profile("switching-step:high=9,low=0,t_high=6,t_low=6")
-    return _state_at(switching, 6.5)
-
-
-@pytest.mark.parametrize("case,volts", [("heating band", 9.0), ("cooling band", 0.0),
-                                        ("held", 0.0)])
-def test_coupled_jacobian_matches_central_differences(case, volts):
-    switching = profiles.voltage_profile("switching-step")
-    s = {"heating band": lambda: _state_at(switching, 6.0),
-         "cooling band": lambda: _state_at(switching, 23.5),
-         "held": _held_state}[case]()
-    new = model.step(P, s, volts, DT)
-    assert 0.02 < s.xi < 0.98
-    assert (new.xi == s.xi) == (case == "held"), "the state is not in the intended regime"
-
-    def f(v: np.ndarray) -> np.ndarray:
-        start = ekf.consistent_state(P, s, v[0], v[1], v[2] * 1e6, v[3])
-        return _x_of(ekf.coupled_transition(P, DT, start, volts)[0])
-
-    x = _x_of(s)
-    fd = np.column_stack([(f(x + e) - f(x - e)) / (2 * e[j])
-                          for j, e in enumerate(np.diag(FD_STEPS))])
-    new_s, F = ekf.coupled_transition(P, DT, s, volts)
-    assert new_s == new
-    errors = _column_errors(np.array(F), fd)
-    assert np.all(errors < 1e-5), errors
-
-
 # --- the filters' covariance arithmetic against independent matrix algebra -------------------
 
-def _joseph(Pm: np.ndarray, R: float) -> tuple[np.ndarray, np.ndarray]:
-    H = np.array([[1.0, 0.0, 0.0, 0.0]])
-    K = Pm @ H.T / (H @ Pm @ H.T + R)
-    IKH = np.eye(4) - K @ H
-    return IKH @ Pm @ IKH.T + R * K @ K.T, K[:, 0]
+def _predicted(est: ekf.CoupledEKF, y: np.ndarray, volts: float) -> np.ndarray:
+    """The coupled filter's mean prediction from its coordinates y (a copy of the filter set
+    to y, the memory kept)."""
+    e = copy.deepcopy(est)
+    e._y = tuple(float(v) for v in y)
+    e._s = e._rebuild(e._s._replace(omega_rad_s=float(y[1])), y[0], y[2], y[3])
+    e._tangent = None
+    e.predict(volts)
+    return e.full_state()[0]
 
 
-def _jacobian_of_next_predict(est: ekf.Estimator, volts: float) -> np.ndarray:
-    """The F the next predict linearises with: A depends on x(k-1) only, F on the plant state."""
-    if isinstance(est, ekf.PaperEKF):
-        return np.array(ekf.paper_transition(P, est.dt_s, tuple(est.x), 0.0, 0.0, volts)[1])
-    assert isinstance(est, ekf.CoupledEKF)
-    return np.array(ekf.coupled_transition(P, est.dt_s, est.plant_state, volts)[1])
-
-
-@pytest.mark.parametrize("kind", ["paper", "coupled"])
-def test_predict_and_update_match_the_textbook_equations(kind):
-    """P- = F P F^T + Q and the Joseph-form update, x+ = x- + K (z - theta-), from numpy."""
+def test_paper_predict_and_update_match_the_textbook_equations():
+    """P- = A P A^T + Q and the Joseph-form update, x+ = x- + K (z - theta-), from numpy."""
     e = CFG.estimator
-    est = ekf.make_estimator(CFG, DT, kind)
-    q = (np.full(4, e.paper_q) if kind == "paper" else
-         np.array([e.q_theta_rad2_per_s, e.q_omega_rad2_per_s3, e.q_sigma_MPa2_per_s,
-                   e.q_temp_C2_per_s]) * DT)
-    R = e.sigma_v_rad ** 2
+    est = ekf.make_estimator(CFG, DT, "paper")
+    q, R = np.full(4, e.paper_q), e.sigma_v_rad ** 2
     H = np.array([[1.0, 0.0, 0.0, 0.0]])
     profile = profiles.voltage_profile("switching-step")
     rng = np.random.default_rng(3)
     s = model.initial_state(P)
-    checked_x = 0
     for k in range(1, 8001):
         volts = profile((k - 1) * DT)
         s = model.step(P, s, volts, DT)
-        F, P_post = _jacobian_of_next_predict(est, volts), est.P
+        A = np.array(ekf.paper_transition(P, DT, tuple(est.x), 0.0, 0.0, volts)[1])
+        P_post = est.P
         est.predict(volts)
         prior_x, prior_P = est.x, est.P
-        assert np.allclose(prior_P, F @ P_post @ F.T + np.diag(q), rtol=1e-9,
+        assert np.allclose(prior_P, A @ P_post @ A.T + np.diag(q), rtol=1e-9,
                            atol=1e-12 * np.abs(prior_P).max())
         z = s.theta_rad + rng.normal(0.0, e.sigma_v_rad)
         assert est.update(z)
         K = prior_P @ H.T / (prior_P[0, 0] + R)
         IKH = np.eye(4) - K @ H
-        joseph = IKH @ prior_P @ IKH.T + R * K @ K.T
         y = z - prior_x[0]
         assert est.innovation_rad == pytest.approx(y, rel=1e-12, abs=1e-18)
         assert est.nis == pytest.approx(y * y / (prior_P[0, 0] + R), rel=1e-12)
-        if kind == "coupled" and not 0.0 < est.plant_state.xi < 1.0:
-            continue  # projected onto a bound of xi: checked separately
-        checked_x += 1
         assert np.allclose(est.x, prior_x + K[:, 0] * y, rtol=1e-12, atol=1e-12)
+        joseph = IKH @ prior_P @ IKH.T + R * K @ K.T
         assert np.allclose(est.P, joseph, rtol=1e-8, atol=1e-12 * np.abs(joseph).max())
-    assert checked_x > 1000
+
+
+@pytest.mark.parametrize("t_s,volts", [(3.0, 9.0), (6.0, 9.0), (23.5, 0.0), (12.0, 6.0)])
+def test_coupled_predict_and_update_match_the_textbook_equations(t_s, volts):
+    """In all six coordinates: P- = F P F^T + Q with F the finite-difference Jacobian of the
+    filter's own mean prediction (below a band, in the heating and cooling bands, on a flat
+    branch), Q from the configuration; then the Joseph-form update for z = theta + bias."""
+    e = CFG.estimator
+    cfg = CFG.replace(estimator={"p0_temp_C2": 1e-6, "q_temp_C2_per_s": 1e-6})
+    est = ekf.make_estimator(cfg, DT)
+    switching = profiles.voltage_profile("switching-step")
+    s = model.initial_state(P)
+    for k in range(int(round(t_s / DT))):
+        est.update(ekf.quantise_angle(s.theta_rad, CFG.encoder.counts_per_rev))
+        volts_k = switching(k * DT)
+        s = model.step(P, s, volts_k, DT)
+        est.predict(volts_k)
+    y0, P0 = est.full_state()
+    xi0 = est.plant_state.xi
+    steps = np.array([1e-8, 1e-5, 1e-5, 1e-7, 1e-4, 1e-8])
+    F = np.column_stack([(_predicted(est, y0 + h, volts) - _predicted(est, y0 - h, volts))
+                         / (2 * h[j]) for j, h in enumerate(np.diag(steps))])
+    est.predict(volts)
+    y1, P1 = est.full_state()
+    # the quantisation error's decay is scheduled by the rate estimate, not linearised in it
+    phi = math.exp(-abs(y0[1] + y1[1]) * 0.5 * DT / COUNT_RAD)
+    assert y1[5] == pytest.approx(phi * y0[5], rel=1e-12)
+    F[5] = 0.0
+    F[5, 5] = phi
+    Q = np.diag([e.q_theta_rad2_per_s * DT, e.q_omega_rad2_per_s3 * DT, 1e-6 * DT,
+                 e.q_xi * abs(est.plant_state.xi - xi0), e.q_h0_W2_per_m4_C2_s * DT,
+                 (1 - phi * phi) * COUNT_RAD ** 2 / 12])
+    expected = F @ P0 @ F.T + Q
+    scale = np.sqrt(np.outer(np.diag(expected), np.diag(expected)))
+    assert np.all(np.abs(P1 - expected) / scale < 1e-3), np.abs(P1 - expected) / scale
+    z = ekf.quantise_angle(model.step(P, s, volts, DT).theta_rad, CFG.encoder.counts_per_rev)
+    H = np.array([[1.0, 0.0, 0.0, 0.0, 0.0, 1.0]])
+    R = e.sigma_v_rad ** 2
+    assert est.update(z)
+    S = (H @ P1 @ H.T)[0, 0] + R
+    K = P1 @ H.T / S
+    inn = z - y1[0] - y1[5]
+    assert est.innovation_rad == pytest.approx(inn, rel=1e-9, abs=1e-15)
+    assert est.nis == pytest.approx(inn * inn / S, rel=1e-9)
+    IKH = np.eye(6) - K @ H
+    y2, P2 = est.full_state()
+    assert np.allclose(y2, y1 + K[:, 0] * inn, rtol=1e-9, atol=1e-12)
+    joseph = IKH @ P1 @ IKH.T + R * K @ K.T
+    assert np.allclose(P2, joseph, rtol=1e-7, atol=1e-12 * np.abs(joseph).max())
+    assert np.array_equal(P2, P2.T) and np.all(np.linalg.eigvalsh(P2) > 0)
 
 
 # --- what the filters' structure implies ------------------------------------------------------
@@ -227,11 +236,14 @@ def test_a_spike_of_50_counts_is_gated_out(kind):
     for f in (est, twin):
         f.predict(4.0)
     x_before, P_before, rejected = est.x, est.P, est.rejected
+    # the measurement the filter predicts: the angle, plus the coupled filter's quantisation
+    # error estimate
+    expected = x_before[0] + (est.full_state()[0][5] if kind == "coupled" else 0.0)
     spike = ekf.quantise_angle(s.theta_rad, CFG.encoder.counts_per_rev) + 50 * COUNT_RAD
     assert est.update(spike) is False
-    assert est.rejected == rejected + 1
+    assert est.rejected == rejected + 1 and est.catch_ups == 0
     assert est.nis > CFG.estimator.gate_chi2
-    assert est.innovation_rad == pytest.approx(spike - x_before[0])
+    assert est.innovation_rad == pytest.approx(spike - expected)
     assert np.array_equal(est.x, x_before) and np.array_equal(est.P, P_before)
     twin.update(None)
     for _ in range(200):  # afterwards it runs exactly as if the sample had been missing
@@ -290,12 +302,13 @@ def test_default_filter_tracks_the_default_run_without_gating(default_run):
 
 def test_make_estimator_kind_and_initial_state():
     cfg = CFG.replace(estimator={"kind": "paper", "x0_error_theta_rad": 0.01,
-                                 "x0_error_omega_rad_s": -0.2, "x0_error_sigma_MPa": 3.0,
-                                 "x0_error_temp_C": 4.0})
+                                 "x0_error_omega_rad_s": -0.2, "x0_error_temp_C": 4.0})
     plant = _x_of(model.initial_state(P))
     paper = ekf.make_estimator(cfg, DT)
     assert paper.name == "paper" and paper.dt_s == DT
-    assert np.allclose(paper.x, plant + [0.01, -0.2, 3.0, 4.0], rtol=1e-12)
+    # the stress follows from the offset angle and temperature by the constitutive law
+    sigma = model.stress_of(P, plant[0] + 0.01, plant[3] + 4.0, 1.0) * 1e-6
+    assert np.allclose(paper.x, plant + [0.01, -0.2, sigma - plant[2], 4.0], rtol=1e-12)
     assert np.array_equal(paper.P, np.eye(4) * cfg.estimator.paper_p0)
     coupled = ekf.make_estimator(cfg, DT, "coupled")
     assert isinstance(coupled, ekf.CoupledEKF)
@@ -349,43 +362,24 @@ def test_arm_accel_partials_match_central_differences():
         assert d[i] == pytest.approx(fd, rel=1e-7)
 
 
-def test_consistent_state_clamps_xi_onto_the_law():
-    s = model.initial_state(P)
-    for delta_MPa, bound in ((-5.0, 1.0), (-5000.0, 1.0), (5000.0, 0.0)):
-        c = ekf.consistent_state(P, s, s.theta_rad, 0.0, s.sigma_Pa + delta_MPa * 1e6, 20.0)
-        assert c.xi == bound
-        assert c.sigma_Pa == pytest.approx(model.stress_of(P, c.theta_rad, c.temp_C, bound),
-                                           rel=1e-12)
-    inside = ekf.consistent_state(P, s, s.theta_rad, 0.0, s.sigma_Pa + 5e6, 20.0)
-    assert 0.0 < inside.xi < 1.0 and inside.sigma_Pa == s.sigma_Pa + 5e6
-    assert inside.memory == s.memory
-
-
-def test_coupled_projection_onto_a_bound_keeps_P_positive_definite_and_shrinks_it():
-    """Cold, fully martensitic wire read 0.25 count low: the stress cannot fall below the
-    bound xi = 1, so the corrections are projected back onto it. The estimate then has no
-    variance left across the bound, and the low reading is explained by a cooler wire (a
-    correction of the stress alone, clamped back, would heat it without limit)."""
+def test_a_cold_wire_read_low_is_a_cooler_wire_within_the_bound():
+    """A cold, fully martensitic wire read 0.25 count low for 3 s: xi cannot rise above 1, so
+    the filter explains the reading by a cooler wire (its thermal stress) and by the encoder's
+    quantisation error, and no state leaves what the plant can be in."""
     est = ekf.make_estimator(CFG, DT)
     s = model.initial_state(P)
-    projected = 0
     for _ in range(3000):
         s = model.step(P, s, 0.0, DT)
         est.predict(0.0)
-        prior = est.P
         est.update(s.theta_rad - 0.25 * COUNT_RAD)
-        x, Pk = est.x, est.P
-        xi, d_theta, d_temp, d_sigma = model.xi_from_stress(P, x[0], x[3], x[2] * 1e6)
-        assert 0.0 <= xi <= 1.0 + 1e-9
-        c = np.array([d_theta, 0.0, d_sigma * 1e6, d_temp])
-        if est.plant_state.xi == 1.0:
-            projected += 1
-            assert c @ Pk @ c < 10 * ekf.XI_BOUND_VAR
-        assert np.all(np.linalg.eigvalsh(Pk) > 0)
-        assert np.all(np.diag(Pk) <= np.diag(prior) * (1 + 1e-12))
-    assert projected > 1000
+        assert 1.0 - 1e-9 <= est.plant_state.xi <= 1.0
+        assert np.all(np.linalg.eigvalsh(est.full_state()[1]) > 0)
+    y, _ = est.full_state()
+    # the reading's offset is shared between the angle (a cooler wire) and the quantisation
+    # error; together they make it up
+    assert y[0] + y[5] == pytest.approx(s.theta_rad - 0.25 * COUNT_RAD, abs=0.02 * COUNT_RAD)
+    assert y[5] < 0.0 and y[0] < s.theta_rad
     stiffness = -model.arm_accel_partials(P, s.theta_rad)[0] * P.I_e_kg_m2  # spring, gravity
     wire = P.r_p_m * P.A_w_m2 * P.D_Pa * P.r_p_m / P.l0_m  # N m/rad of the wire at fixed xi
     lift = P.r_p_m * P.A_w_m2 * P.Theta_T_Pa_per_C / (stiffness + wire)  # rad per degC
-    expected_temp = s.temp_C - 0.25 * COUNT_RAD / lift
-    assert est.x[3] == pytest.approx(expected_temp, abs=0.5)
+    assert y[2] - s.temp_C == pytest.approx((y[0] - s.theta_rad) / lift, rel=0.05)

@@ -1,17 +1,19 @@
 """The estimators over many runs and long runs: Monte Carlo consistency, recovery from a wrong
-initial temperature, and a covariance that stays symmetric positive definite."""
+initial temperature, and a covariance that stays symmetric positive definite (the full
+scenario matrix: tools/estimation_matrix.py)."""
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy.stats import chi2
 
-from sma_hil import config, ekf, model, profiles
+from sma_hil import config, ekf, model, profiles, scenario
 
 CFG = config.Config()
+STUDIES = Path(__file__).resolve().parents[1] / "studies"
 P = model.Params.from_config(CFG)
 DT = 0.001
 
@@ -33,49 +35,43 @@ def test_wrong_initial_temperature_coupled_recovers_paper_does_not():
     assert rms["coupled"] < rms["paper"] / 3, rms
 
 
-#: The Monte Carlo scenario: the default switching-step run from 5.0 s (xi = 0.91, heating at
-#: 9 V) for 1.8 s, through the heating transformation to xi = 0.11. Process noise small enough
-#: that it does not reverse the transformation within a sample (the branch kinks are one-sided).
-MC_START_S, MC_DURATION_S, MC_RUNS = 5.0, 1.8, 50
-MC_Q = (1e-9, 1e-3, 0.1, 1e-4)  # rad^2/s, rad^2/s^3, MPa^2/s, degC^2/s
-MC_P0 = (1e-8, 1e-4, 1e-2, 1e-4)  # rad^2, rad^2/s^2, MPa^2, degC^2
+def _runs(inputs: dict[str, dict], seeds: int, disturbed: bool) -> dict[str, list]:
+    out: dict[str, list] = {}
+    for name, spec in inputs.items():
+        out[name] = [scenario.run(scenario.Scenario(cfg=CFG, seed=seed, disturbed=disturbed,
+                                                    **spec)) for seed in range(seeds)]
+    return out
 
 
-def test_monte_carlo_nees_and_nis_are_consistent():
-    """Truth simulated with the filter's own noise model (white process noise of diag(q) dt
-    after every sample, Gaussian measurement noise sigma_v, initial error drawn from P0): the
-    run-averaged NEES (4 states) and NIS (1 measurement) lie inside the two-sided 95%
-    chi-square bounds, on average over the run and at >= 90% of its samples."""
-    sigma_v = CFG.estimator.sigma_v_rad
-    switching = profiles.voltage_profile("switching-step")
-    s0 = model.initial_state(P)
-    for k in range(int(round(MC_START_S / DT))):
-        s0 = model.step(P, s0, switching(k * DT), DT)
-    assert 0.85 < s0.xi < 0.95 and s0.memory.direction == 1
-    rng = np.random.default_rng(20040517)
-    n = int(round(MC_DURATION_S / DT)) + 1
-    nees = np.empty((MC_RUNS, n))
-    nis = np.empty((MC_RUNS, n))
-    for r in range(MC_RUNS):
-        truth = ekf.simulate_truth(CFG, lambda t: 9.0, MC_DURATION_S, DT, quantise=False,
-                                   sigma_v_rad=sigma_v, q_per_s=MC_Q, rng=rng, start=s0)
-        x0 = truth.x[0] + rng.standard_normal(4) * np.sqrt(MC_P0)
-        start = s0._replace(theta_rad=x0[0], omega_rad_s=x0[1], sigma_Pa=x0[2] * 1e6,
-                            temp_C=x0[3])
-        est = ekf.CoupledEKF(P, DT, start, MC_P0, MC_Q, sigma_v, gate_chi2=math.inf)
-        for k in range(n):
-            if k:
-                est.predict(float(truth.volts[k - 1]))
-            assert est.update(float(truth.z_rad[k]))
-            nis[r, k] = est.nis
-            e = est.x - truth.x[k]
-            nees[r, k] = e @ np.linalg.solve(est.P, e)
-    assert truth.xi[-1] < 0.2, "the scenario crosses the transformation"
-    for values, dim in ((nees, 4), (nis, 1)):
-        lo, hi = chi2.ppf([0.025, 0.975], dim * MC_RUNS) / MC_RUNS
-        mean = values.mean(axis=0)
-        assert lo < mean.mean() < hi, (dim, mean.mean(), lo, hi)
-        assert np.mean((mean > lo) & (mean < hi)) >= 0.9, (dim, np.mean((mean > lo) & (mean < hi)))
+def test_the_shipped_filter_is_not_overconfident_on_the_emulated_rig():
+    """The emulator's plant as truth (deterministic, encoder-quantised, a random sub-count zero
+    per run), the shipped defaults, exact parameters: for every logged state the squared error
+    averaged over runs and time stays within its estimated variance (NEES term <= 1), and so
+    does the innovation of every accepted sample (NIS <= 1). The filter's process noise is an
+    allowance for a real rig's model errors, so on an exact model it is conservative
+    (docs/MODEL.md, "Consistency")."""
+    runs = _runs({"switching-step": {"profile": "switching-step", "duration_s": 15.0},
+                  "pid 0.3 rad": {"controller": "pid", "reference": "step:theta=0.3",
+                                  "duration_s": 15.0},
+                  "partial stroke": {"profile": f"csv:path={STUDIES / 'partial_stroke.csv'}",
+                                     "duration_s": 15.0}}, 4, disturbed=False)
+    for name, results in runs.items():
+        terms = np.mean([r.nees_terms.mean(axis=0) for r in results], axis=0)
+        nis = np.mean(np.concatenate([r.nis[r.accepted] for r in results]))
+        assert np.all(terms < 1.0), (name, terms)
+        assert nis < 1.0, (name, nis)
+        assert all(r.accepted.all() for r in results), name
+
+
+def test_the_shipped_filter_follows_the_disturbances_of_its_error_budget():
+    """The truth driven by the heat and torque disturbances the filter's process noise
+    describes, its initial error drawn from P0: each logged state's NEES term, averaged over
+    20 runs and the run, is of order one (between 0.5 and 2; the hysteresis rectifies heat
+    noise, which a Gaussian filter cannot represent exactly: docs/MODEL.md)."""
+    runs = _runs({"switching-step": {"profile": "switching-step", "duration_s": 15.0}}, 20,
+                 disturbed=True)
+    terms = np.mean([r.nees_terms.mean(axis=0) for r in runs["switching-step"]], axis=0)
+    assert np.all((terms > 0.5) & (terms < 2.0)), terms
 
 
 def test_covariance_stays_symmetric_positive_definite_over_a_million_steps():
@@ -103,7 +99,7 @@ def test_covariance_stays_symmetric_positive_definite_over_a_million_steps():
             zk = zs[k]
             est.update(None if zk != zk else zk)
             if k % 1000 == 0 or k == n - 1:
-                Pk = est.P
+                Pk = est.coordinates()[1]
                 assert np.all(np.isfinite(Pk)) and np.array_equal(Pk, Pk.T)
                 np.linalg.cholesky(Pk)
                 smallest = min(smallest, np.linalg.eigvalsh(Pk)[0])

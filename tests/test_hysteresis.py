@@ -41,7 +41,7 @@ class Wire:
     """The wire alone, driven through temperatures (and stresses) in small steps."""
 
     def __init__(self, sigma_Pa: float = SIGMA) -> None:
-        self.mem = hysteresis.initial_memory()
+        self.mem = hysteresis.initial_memory(1.0)
         self.xi = 1.0
         self.temp_C = 20.0
         self.sigma_Pa = sigma_Pa

@@ -125,7 +125,7 @@ def test_lockstep_runs_are_bit_for_bit_reproducible(tmp_path):
     ("over_temperature", CFG.replace(safety={"T_max_C": 45.0}),
      {"profile": "constant:volts=9"}),
     ("encoder_timeout", CFG, {"faults": "stop_after=800"}),
-    ("estimator_divergence", CFG, {"faults": "spike=1,spike_counts=50"}),
+    ("estimator_divergence", CFG, {"faults": "slip_at_s=1,slip_counts=50"}),
     ("rig_fault", CFG, {"faults": "sag_at_s=0.5,sag_for_s=5,sag_V=8"}),
 ])
 @pytest.mark.parametrize("lockstep", [True, False])

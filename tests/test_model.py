@@ -186,7 +186,7 @@ def test_stress_and_xi_consistent_with_constitutive_law():
 def test_solve_stress_inside_band_has_zero_residual():
     # A point in the middle of the reverse transformation, where fixed-point iteration diverges.
     theta, temp = -0.3, 85.0
-    heating = hysteresis.start(P, hysteresis.initial_memory(), 1)
+    heating = hysteresis.start(P, hysteresis.initial_memory(1.0), 1)
     sigma, xi, _ = model.solve_stress(P, theta, temp, 1.0, heating)
     assert 0.0 < xi < 1.0
     arg = math.pi * (temp - sigma / CFG.wire.C_A_Pa_per_C - P.A_s_C) / (P.A_f_C - P.A_s_C)
@@ -219,21 +219,6 @@ def test_energy_balance_of_the_arm():
     assert _arm_energy(fine, s) - energy0 + damping == pytest.approx(work, rel=2e-3)
 
 
-def _xi_from_sigma(p: model.Params, theta: float, sigma: float, temp: float) -> float:
-    return (p.D_Pa * model.strain(p, theta) + p.Theta_T_Pa_per_C * (temp - p.temp0_C)
-            - sigma) / (p.D_Pa * p.eps_L)
-
-
-def _map(s: model.PlantState, x: np.ndarray, volts: float) -> np.ndarray:
-    """The estimator's step from x, xi taken from the constitutive law (off the branch once
-    perturbed) and moving by the branch's increment."""
-    theta, omega, sigma, temp = x
-    start = s._replace(theta_rad=theta, omega_rad_s=omega, sigma_Pa=sigma, temp_C=temp,
-                       xi=_xi_from_sigma(P, theta, sigma, temp))
-    n = model.step(P, start, volts, DT, relative=True)
-    return np.array([n.theta_rad, n.omega_rad_s, n.sigma_Pa, n.temp_C])
-
-
 def _state_at(volts, t_s: float) -> model.PlantState:
     s = model.initial_state(P)
     for k in range(int(round(t_s / DT))):
@@ -245,44 +230,80 @@ def _partial(t: float) -> float:
     return 7.0 if t < 13.0 or 18.0 <= t < 30.0 else 0.0
 
 
-@pytest.mark.parametrize("case,t_s,direction,moving", [
-    ("heating band", 12.0, 1, True), ("cooling band", 17.5, -1, True),
-    ("held heating", 18.5, 1, False), ("held cooling", 13.5, -1, False),
+def _estimate(s: model.PlantState, y: np.ndarray) -> model.PlantState:
+    """The plant state at the estimator's coordinates y = (theta, omega, T, xi_offset): the
+    stress solved on the memory's branch shifted by the offset."""
+    theta, omega, temp, off = y
+    sigma, xi, mem = model.solve_stress(P, theta, temp, s.xi, s.memory, off)
+    return model.PlantState(theta, omega, sigma, temp, xi, mem)
+
+
+def _y_after(s: model.PlantState, y: np.ndarray, volts: float) -> np.ndarray:
+    n = model.step(P, _estimate(s, y), volts, DT, xi_offset=y[3])
+    return np.array([n.theta_rad, n.omega_rad_s, n.temp_C, y[3]])
+
+
+@pytest.mark.parametrize("case,t_s,direction,moving,off", [
+    ("heating band", 12.0, 1, True, 0.0), ("cooling band", 17.5, -1, True, 0.0),
+    ("heating band, off the branch", 12.0, 1, True, -0.03),
+    ("held heating", 18.5, 1, False, 0.0), ("held cooling", 13.5, -1, False, 0.0),
 ])
-def test_step_jacobian_matches_central_differences(case, t_s, direction, moving):
-    """The heating and cooling bands of a partial cycle, and the flat branches inside its
+def test_step_jacobian_matches_central_differences(case, t_s, direction, moving, off):
+    """The estimator's step over its coordinates (theta, omega, T, xi_offset) in the heating
+    and cooling bands of a partial cycle, off the branch, and on the flat branches inside its
     minor loop (reheating below the austenite band, cooling above the martensite one)."""
-    s = _state_at(_partial, t_s)
+    s0 = _state_at(_partial, t_s)
     volts = _partial(t_s)
+    y = np.array([s0.theta_rad, s0.omega_rad_s, s0.temp_C, off])
+    s = _estimate(s0, y)
     assert 0.02 < s.xi < 0.98
-    new, jac = model.step_with_jacobian(P, s, volts, DT)
-    assert new == model.step(P, s, volts, DT, relative=True)
+    tangent = model.stress_tangent(P, s, off)
+    new, jac = model.step_with_jacobian(P, s, volts, DT, off, tangent)
+    assert new == model.step(P, s, volts, DT, xi_offset=off)
     assert new.memory.direction == direction and (new.xi != s.xi) == moving, case
-    x = np.array([s.theta_rad, s.omega_rad_s, s.sigma_Pa, s.temp_C])
-    steps = np.array([1e-6, 1e-4, 1e3, 1e-3])
-    fd = np.column_stack([(_map(s, x + e, volts) - _map(s, x - e, volts)) / (2 * e[j])
+    steps = np.array([1e-7, 1e-4, 1e-4, 1e-6])
+    fd = np.column_stack([(_y_after(s, y + e, volts) - _y_after(s, y - e, volts)) / (2 * e[j])
                           for j, e in enumerate(np.diag(steps))])
-    scale = np.array([1.0, 1.0, 1e-6, 1.0])  # compare in rad, rad/s, MPa, degC
-    jac_s = np.array(jac) * scale[:, None] / scale[None, :]
-    fd_s = fd * scale[:, None] / scale[None, :]
-    rel = np.linalg.norm(jac_s - fd_s, axis=0) / np.linalg.norm(fd_s, axis=0)
-    assert np.all(rel < 1e-5), rel
+    rel = np.linalg.norm(np.array(jac) - fd, axis=0) / np.linalg.norm(fd, axis=0)
+    assert np.all(rel < 1e-4), rel
 
 
-def test_the_relative_step_keeps_an_estimate_beside_its_branch():
-    """An estimate corrected off the branch (xi 0.02 above it) moves along beside it: the
-    offset stays; the plant's own step would have snapped it back onto the branch."""
+def test_stress_tangent_matches_central_differences():
+    """d(sigma)/d(theta, T, xi_offset) on a transforming branch, on a flat one and where xi is
+    clamped at 0 (where the offset has no effect)."""
+    for t_s, off in ((12.0, 0.0), (13.5, 0.0), (12.0, 0.01), (40.0, -0.2)):
+        s0 = _state_at(_partial if t_s < 40 else (lambda t: 9.0), t_s)
+        y = np.array([s0.theta_rad, 0.0, s0.temp_C, off])
+        s = _estimate(s0, y)
+        tangent = model.stress_tangent(P, s, off)
+        fd = []
+        for j, h in ((0, 1e-7), (2, 1e-4), (3, 1e-6)):
+            e = np.zeros(4)
+            e[j] = h
+            fd.append((_estimate(s, y + e).sigma_Pa - _estimate(s, y - e).sigma_Pa) / (2 * h))
+        assert tangent == pytest.approx(fd, rel=1e-5, abs=1.0), (t_s, off)
+        if t_s == 40.0:
+            assert s.xi == 0.0 and tangent[2] == 0.0
+
+
+def test_an_offset_estimate_moves_beside_its_branch():
+    """An estimate corrected off the branch (xi 0.02 above it) moves along beside it with the
+    offset; the plant's own step (no offset) would snap it back onto the branch."""
     s = _state_at(_partial, 12.0)
-    assert abs(model.xi_offset_of(P, s)) < 1e-9
     sigma, xi, mem = model.solve_stress(P, s.theta_rad, s.temp_C, 1.0, s.memory, 0.02)
     assert mem == s.memory and xi > s.xi
     off = s._replace(xi=xi, sigma_Pa=sigma)
-    assert model.xi_offset_of(P, off) == pytest.approx(0.02, abs=1e-9)
-    rel = model.step(P, off, 7.0, DT, relative=True)
-    assert rel.xi < off.xi
-    assert model.xi_offset_of(P, rel) == pytest.approx(0.02, abs=1e-9)
-    snapped = model.step(P, off, 7.0, DT)
-    assert abs(model.xi_offset_of(P, snapped)) < 1e-9
+
+    def offset_of(state: model.PlantState) -> float:
+        b = state.memory.branch
+        return state.xi - hysteresis.branch_value(P, b, hysteresis.tau(
+            P, b.direction, state.temp_C, state.sigma_Pa))[0]
+
+    assert offset_of(off) == pytest.approx(0.02, abs=1e-9)
+    moved = model.step(P, off, 7.0, DT, xi_offset=0.02)
+    assert moved.xi < off.xi
+    assert offset_of(moved) == pytest.approx(0.02, abs=1e-9)
+    assert abs(offset_of(model.step(P, off, 7.0, DT))) < 1e-9
 
 
 def test_pwm_duty_volts_round_trip():

@@ -17,6 +17,7 @@ import time
 from contextlib import contextmanager
 
 import can
+import numpy as np
 import pytest
 from can.interfaces.virtual import VirtualBus
 from harness import CFG, assert_safe, check_reception, event_seq, events_of, injected, run
@@ -132,9 +133,15 @@ def test_supply_sag_above_the_threshold_is_ridden_through(tmp_path, clean):
     temp = {m["seq"]: m["temp_C"] for m in topics["/plant/truth"]}
     assert all(temp[k] == clean_temp[k] for k in range(1000)), "the sag came early"
     assert temp[2000] < clean_temp[2000] - 1.0, "the sag did not reach the wire"
+    # the filter follows: over the sag and after it, its temperature error is under a third of
+    # the sag's own effect on the wire (what an estimate blind to the sag would be off by)
+    est = {m["seq"]: m["temp_C"] for m in topics["/ekf/state"]}
+    window = range(1000, 3000)
+    effect = np.sqrt(np.mean([(temp[k] - clean_temp[k]) ** 2 for k in window]))
+    error = np.sqrt(np.mean([(est[k] - temp[k]) ** 2 for k in window]))
+    assert error < effect / 3, (error, effect)
     summary = review.summary(outcome.log_path)
-    assert summary["rms_error"]["temp_C"] < 1.5 * clean["rms_error"]["temp_C"]
-    assert summary["rms_error"]["theta_rad"] < 1.5 * clean["rms_error"]["theta_rad"]
+    assert summary["rms_error"]["theta_rad"] < 0.5 * 2 * math.pi / HOT.encoder.counts_per_rev
     assert_safe(topics)
 
 
@@ -166,10 +173,12 @@ def test_encoder_spikes_of_50_counts_are_gated_one_by_one(tmp_path, clean):
 
 
 def test_a_stuck_encoder_on_a_moving_arm_trips_when_it_resumes(tmp_path):
-    """The encoder freezes for 0.5 s while the arm rises at about 0.4 rad/s. A frozen reading
-    passes the innovation test sample by sample (the filter takes it for an arm that stopped);
-    when the reading resumes 0.25 rad away, every sample fails the test and the run trips
-    estimator_divergence after innovation_fail_count of them, at 0 V.
+    """The encoder freezes for 0.5 s while the arm rises at about 0.4 rad/s. Within
+    milliseconds the frozen reading falls out of the gate; it drifted out gradually, so the
+    filter takes it for being behind, widens its covariance and follows the reading (an arm
+    that stopped): both are in the log. When the reading resumes 0.25 rad away, a jump, every
+    sample fails the test and the run trips estimator_divergence after
+    innovation_fail_count of them, at 0 V.
 
     Known limitation (docs/RELIABILITY.md): while the encoder is stuck the coupled EKF pulls its
     temperature estimate below the truth; T_max is checked against the heat balance too, see
@@ -184,7 +193,12 @@ def test_a_stuck_encoder_on_a_moving_arm_trips_when_it_resumes(tmp_path):
     fails = HOT.safety.innovation_fail_count
     gated = [int(re.match(r"sample (\d+):", e["message"]).group(1))
              for e in events_of(topics, "sample_gated")]
-    assert gated == list(range(2000, 2000 + fails))
+    caught = [int(re.match(r"sample (\d+):", e["message"]).group(1))
+              for e in events_of(topics, "estimator_catch_up")]
+    assert gated[-fails:] == list(range(2000, 2000 + fails))
+    stuck_gated = gated[:-fails]
+    assert stuck_gated and all(1500 < k < 1520 for k in stuck_gated + caught), gated
+    assert caught and caught[0] == stuck_gated[-1] + 1, "the stuck reading was not followed"
     assert event_seq(outcome.log_path, "trip") == [2000 + fails - 1]
     assert max(counts) == 2000 + fails - 1
     est = {m["seq"]: m["temp_C"] for m in topics["/ekf/state"]}
