@@ -22,7 +22,10 @@ The summary's figures (:func:`summarize`):
   and ``rejected``: events of kind ``frame_rejected`` (the loop logs one per rejected frame);
 - ``rms_error``: root mean square of estimate minus truth over the samples present on both
   /ekf/state and /plant/truth (paired by ``seq``; non-finite values skipped);
-- ``nis``: mean NIS and the fraction inside the two-sided 95 % chi-square interval, 1 dof;
+- ``nis``: over the samples the estimator used (NIS at or below its gate; a gated sample is
+  a rejected glitch, not evidence of the filter's consistency): the mean NIS and the fraction
+  inside ``band``, the two-sided 95 % chi-square interval of 1 dof (a consistent filter has a
+  mean of 1 and 95 % inside), and ``accepted``, the count;
 - ``events``: count per kind.
 
 A figure that the log cannot give (no truth, no estimator, no loop) is null; the keys are
@@ -35,6 +38,7 @@ import json
 import math
 import os
 import struct
+import tomllib
 from collections import Counter
 from dataclasses import dataclass, field
 from operator import itemgetter
@@ -56,6 +60,7 @@ STATES = ("theta_rad", "omega_rad_s", "sigma_MPa", "temp_C")
 # two-sided 95 % interval of chi-square with 1 dof: the squares of the normal's 51.25 % and
 # 98.75 % quantiles (no scipy import on the command line's path)
 NIS_BAND_95 = (NormalDist().inv_cdf(0.5125) ** 2, NormalDist().inv_cdf(0.9875) ** 2)
+DEFAULT_GATE = 25.0
 _NUMERIC_TOPICS = ("/rig/encoder", "/rig/command", "/ekf/state", "/plant/truth", "/loop/timing")
 _INT_FIELDS = frozenset({"seq", "counts", "rig_time_us", "cycle"})
 
@@ -330,6 +335,17 @@ def paired(log: Log) -> tuple[Series, Series, np.ndarray, np.ndarray] | None:
     return (ekf, truth, i, j) if len(i) else None
 
 
+def _gate(log: Log) -> float:
+    """The estimator's innovation gate in the run's configuration (the default where the log
+    does not say): samples above it were gated out, not used."""
+    try:
+        gate = tomllib.loads(log.metadata.get("config", "")).get("estimator", {}).get(
+            "gate_chi2", DEFAULT_GATE)
+        return float(gate)
+    except (tomllib.TOMLDecodeError, TypeError, ValueError):
+        return DEFAULT_GATE
+
+
 def summarize(log: Log) -> dict[str, Any]:
     """The review summary of DESIGN.md as a JSON-ready dict (see the module docstring)."""
     timing = log.series["/loop/timing"]
@@ -348,11 +364,13 @@ def summarize(log: Log) -> dict[str, Any]:
             err = _finite(ekf[name][i] - truth[name][j])
             rms[name] = float(np.sqrt(np.mean(err * err))) if len(err) else None
     nis_values = _finite(log.series["/ekf/state"]["nis"])
-    nis: dict[str, float | None] = {"mean": None, "within_95": None}
+    nis_values = nis_values[nis_values <= _gate(log)]
+    lo, hi = NIS_BAND_95
+    nis: dict[str, Any] = {"mean": None, "within_95": None, "accepted": len(nis_values),
+                           "band": [lo, hi]}
     if len(nis_values):
-        lo, hi = NIS_BAND_95
-        nis = {"mean": float(nis_values.mean()),
-               "within_95": float(np.mean((nis_values >= lo) & (nis_values <= hi)))}
+        nis["mean"] = float(nis_values.mean())
+        nis["within_95"] = float(np.mean((nis_values >= lo) & (nis_values <= hi)))
     cycles = len(timing) if len(timing) else len(log.series["/rig/command"])
     recorded = log.frames_recorded
     return {
@@ -410,9 +428,11 @@ def render(log: Log, figures: dict[str, Any]) -> Any:
         for name in STATES:
             table.add_row(f"RMS error {name.split('_')[0]}", _fmt(rms[name], units[name]))
     nis = figures["nis"]
-    table.add_row("NIS mean / inside 95 % band",
+    lo, hi = nis["band"]
+    table.add_row(f"NIS of used samples: mean / inside [{lo:.3g}, {hi:.3g}]",
                   f"{_fmt(nis['mean'], spec='.3f')} / "
-                  + ("-" if nis["within_95"] is None else f"{100 * nis['within_95']:.1f} %"))
+                  + ("-" if nis["within_95"] is None else f"{100 * nis['within_95']:.1f} %")
+                  + " (consistent: 1 / 95 %)")
     events = figures["events"]
     table.add_row("events", ", ".join(f"{k} {n}" for k, n in events.items()) or "none")
     return table

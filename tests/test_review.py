@@ -28,6 +28,7 @@ def _record_run(path, rng, cycles=4000, chunk_size=262144):
     var = rng.uniform(0.01, 2.0, size=(cycles, 4))
     nis = rng.chisquare(1, cycles) * rng.uniform(0.5, 2.0, cycles)
     nis[:3] = np.nan                                   # before the first update
+    nis[10::97] = rng.uniform(30.0, 3000.0, len(nis[10::97]))    # gated glitches
     est[5, 2] = np.nan                                 # a diverged stress estimate
     # truth exists for a subset of samples, handed over in another order
     truth_seq = rng.permutation(np.arange(100, cycles + 300))[: cycles - 200]
@@ -81,8 +82,12 @@ def test_summary_equals_an_independent_computation(tmp_path):
                 if k in truth_by_seq and math.isfinite(h["est"][k, i])]
         assert s["rms_error"][name] == pytest.approx(math.sqrt(sum(e * e for e in errs)
                                                                / len(errs)), rel=1e-12)
+    # NIS over the samples the estimator used: the gated ones (above the run's gate) are not
     nis = h["nis"][3:]
+    nis = nis[nis <= config.Config().estimator.gate_chi2]
+    assert len(nis) < len(h["nis"]) - 3 - 30 and s["nis"]["accepted"] == len(nis)
     lo, hi = chi2.interval(0.95, 1)
+    assert s["nis"]["band"] == pytest.approx([lo, hi], rel=1e-9)
     assert s["nis"]["mean"] == pytest.approx(nis.mean(), rel=1e-12)
     assert s["nis"]["within_95"] == pytest.approx(np.mean((nis > lo) & (nis < hi)), rel=1e-12)
 
