@@ -1,7 +1,7 @@
 """Typed, validated configuration: every model, estimator, safety, bus and log figure.
 
 The configuration is a set of groups (TOML tables), each a frozen dataclass whose field names
-carry their unit. Defaults are those of ``spec/model.md`` section 3. :func:`load` reads TOML,
+carry their unit. The model's defaults are docs/MODEL.md's parameters. :func:`load` reads TOML,
 rejects unknown keys, wrong types and physically impossible values with a
 :class:`ConfigError` whose message is one line naming the key; :func:`dumps` writes the complete
 configuration back as TOML, and ``loads(dumps(c)) == c`` for every valid ``c``.
@@ -347,8 +347,23 @@ def _coerce(where: str, value: Any, hint: Any) -> Any:
     raise ConfigError(f"config: {where} must be {expected} (got {type(value).__name__} {value!r})")
 
 
-def from_dict(raw: dict[str, Any]) -> Config:
-    """Build and validate a Config from nested dicts (TOML tables); missing keys take defaults."""
+#: Keys of earlier versions that no longer exist, and why: a file that gives one is refused
+#: with the reason; a log's configuration (replay) drops them.
+RETIRED = {
+    ("estimator", "p0_sigma_MPa2"): "the coupled filter's stress is no longer a state of its "
+                                    "own (docs/MODEL.md); its xi offset is: p0_xi",
+    ("estimator", "q_sigma_MPa2_per_s"): "the coupled filter's stress is no longer a state of "
+                                         "its own (docs/MODEL.md); its xi offset is: q_xi",
+    ("estimator", "x0_error_sigma_MPa"): "the stress follows from the initial angle and "
+                                         "temperature",
+}
+
+
+def from_dict(raw: dict[str, Any], *, drop_retired: bool = False) -> Config:
+    """Build and validate a Config from nested dicts (TOML tables); missing keys take defaults.
+
+    A key of :data:`RETIRED` is refused with its reason, or with ``drop_retired`` (the
+    configuration a log of an earlier version carries) left out."""
     groups: dict[str, Any] = {}
     group_types = {f.name: f.default_factory for f in fields(Config)}
     for name in raw:
@@ -363,6 +378,11 @@ def from_dict(raw: dict[str, Any]) -> Config:
         known = {f.name for f in fields(factory)}
         kwargs = {}
         for key, value in values.items():
+            if (name, key) in RETIRED:
+                if drop_retired:
+                    continue
+                raise ConfigError(f"config: {name}.{key} was retired in sma-hil 0.2: "
+                                  f"{RETIRED[name, key]}")
             if key not in known:
                 raise ConfigError(f"config: unknown key {name}.{key}")
             kwargs[key] = _coerce(f"{name}.{key}", value, hints[key])
@@ -372,13 +392,13 @@ def from_dict(raw: dict[str, Any]) -> Config:
     return cfg
 
 
-def loads(text: str) -> Config:
-    """Parse and validate TOML text."""
+def loads(text: str, *, drop_retired: bool = False) -> Config:
+    """Parse and validate TOML text (``drop_retired``: see :func:`from_dict`)."""
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"config: malformed TOML: {exc}") from None
-    return from_dict(raw)
+    return from_dict(raw, drop_retired=drop_retired)
 
 
 def load(path: str | Path | None) -> Config:

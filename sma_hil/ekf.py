@@ -43,6 +43,8 @@ PA_PER_MPA = 1e6
 #: A run of gated samples is a filter behind (not a glitch) only if its first NIS was within
 #: this many times the gate.
 CATCH_UP_FIRST = 4.0
+#: A filter behind widens its covariance by at most this factor a sample.
+CATCH_UP_MAX_SCALE = 100.0
 #: The coupled filter linearises the transformation over tau +- this many standard deviations
 #: of its temperature (the divided-difference filter's sqrt(3)).
 _SPREAD = math.sqrt(3.0)
@@ -247,7 +249,9 @@ class CoupledEKF(Estimator):
     the wire rests on a flat branch, where xi is certain). The transformation's slope is
     linearised over the temperature's spread (:func:`sma_hil.model.stress_tangent`).
 
-    After each accepted update the carried plant state is rebuilt from y: the stress and xi
+    A correction that would give h0 a negative value stops at zero, and one that is not finite
+    is rejected. After each accepted update the carried plant state is rebuilt from y: the
+    stress and xi
     solved on the memory's branch, the memory slid to the corrected effective temperature
     (:func:`sma_hil.hysteresis.slide`; a correction is not a reversal).
     :attr:`x` and :attr:`P` are in the logged coordinates (theta, omega, sigma_MPa, temp_C),
@@ -460,23 +464,30 @@ class CoupledEKF(Estimator):
             if not self._behind(inn, nis):
                 self.rejected += 1
                 return False
-            # behind, not glitched: widen P until the innovation is one sigma, then correct
-            scale = (inn * inn - self._R) / (s - self._R)
-            self._P = tuple(v * scale for v in self._P)
+            # behind, not glitched: widen P (at most CATCH_UP_MAX_SCALE) until the innovation
+            # is one sigma, then correct with the sample
+            k = min((inn * inn - self._R) / (s - self._R), CATCH_UP_MAX_SCALE)
+            (p00, p01, p02, p03, p04, p05, p11, p12, p13, p14, p15, p22, p23, p24, p25, p33,
+             p34, p35, p44, p45, p55) = [v * k for v in self._P]
+            v0, v1, v2, v3, v4, v5 = v0 * k, v1 * k, v2 * k, v3 * k, v4 * k, v5 * k
+            s = v0 + v5 + self._R
             self.catch_ups += 1
-            return self.update(theta_rad)
-        self._run = 0
         g = inn / s
-        self._y = (y0 + v0 * g, y1 + v1 * g, y2 + v2 * g, y3 + v3 * g, y4 + v4 * g,
-                   y5 + v5 * g)
+        y = (y0 + v0 * g, y1 + v1 * g, y2 + v2 * g, y3 + v3 * g,
+             max(y4 + v4 * g, -self._p.h0_W_per_m2_C), y5 + v5 * g)
         r = 1.0 / s
         w0, w1, w2, w3, w4, w5 = v0 * r, v1 * r, v2 * r, v3 * r, v4 * r, v5 * r
-        self._P = (p00 - v0 * w0, p01 - v0 * w1, p02 - v0 * w2, p03 - v0 * w3, p04 - v0 * w4,
-                   p05 - v0 * w5, p11 - v1 * w1, p12 - v1 * w2, p13 - v1 * w3, p14 - v1 * w4,
-                   p15 - v1 * w5, p22 - v2 * w2, p23 - v2 * w3, p24 - v2 * w4, p25 - v2 * w5,
-                   p33 - v3 * w3, p34 - v3 * w4, p35 - v3 * w5, p44 - v4 * w4, p45 - v4 * w5,
-                   p55 - v5 * w5)
-        theta, omega, temp, off = self._y[:4]
+        P = (p00 - v0 * w0, p01 - v0 * w1, p02 - v0 * w2, p03 - v0 * w3, p04 - v0 * w4,
+             p05 - v0 * w5, p11 - v1 * w1, p12 - v1 * w2, p13 - v1 * w3, p14 - v1 * w4,
+             p15 - v1 * w5, p22 - v2 * w2, p23 - v2 * w3, p24 - v2 * w4, p25 - v2 * w5,
+             p33 - v3 * w3, p34 - v3 * w4, p35 - v3 * w5, p44 - v4 * w4, p45 - v4 * w5,
+             p55 - v5 * w5)
+        if not math.isfinite(sum(y) + sum(P)):
+            self.rejected += 1
+            return False
+        self._run = 0
+        self._y, self._P = y, P
+        theta, omega, temp, off = y[:4]
         self._s = self._rebuild(self._s._replace(omega_rad_s=omega), theta, temp, off)
         self._tangent = None
         return True

@@ -1,6 +1,6 @@
 """Input profiles: wire voltage over time, and angle references for closed-loop runs.
 
-A profile is named ``NAME[:key=value,...]`` (DESIGN.md, Command line). :func:`voltage_profile`
+A profile is named ``NAME[:key=value,...]`` (README, Profiles). :func:`voltage_profile`
 and :func:`reference_profile` parse a name into a callable of time in seconds; bad names, keys
 or values raise :class:`ProfileError` with one line.
 

@@ -1,7 +1,7 @@
 """The MCAP recorder: every signal of a run, written off the control cycle by its own process.
 
 One file per run, JSON messages with a ``jsonschema`` schema per channel (the topics and fields
-of DESIGN.md's log contract, :data:`TOPICS`), a metadata record ``sma_hil`` (version, full
+of the log contract in docs/LOG.md, :data:`TOPICS`), a metadata record ``sma_hil`` (version, full
 configuration TOML, bus, whether CAN frames are recorded) and attachments (the DBC).
 
 The hand-off methods (:meth:`Recorder.encoder`, :meth:`~Recorder.command`, ...) run on the

@@ -47,7 +47,7 @@ def _config_of(log: Log) -> config.Config:
     if not text:
         raise InputError(f"replay: {log.path}: the log carries no configuration")
     try:
-        return config.loads(text)
+        return config.loads(text, drop_retired=True)
     except config.ConfigError as exc:
         raise InputError(f"replay: {log.path}: its configuration does not load: {exc}") from None
 

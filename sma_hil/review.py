@@ -1,7 +1,7 @@
 """``sma-hil review``: read a run's MCAP log and summarise it.
 
     sma-hil review FILE.mcap            the summary as a table
-    sma-hil review FILE.mcap --json     the same figures as one JSON object (DESIGN.md)
+    sma-hil review FILE.mcap --json     the same figures as one JSON object (docs/LOG.md)
     sma-hil review FILE.mcap --plot FILE.png   and a multi-panel figure (:mod:`sma_hil.plot`)
 
 :func:`read_log` reads every message into numpy columns, validating the CRC of every chunk and
@@ -347,7 +347,7 @@ def _gate(log: Log) -> float:
 
 
 def summarize(log: Log) -> dict[str, Any]:
-    """The review summary of DESIGN.md as a JSON-ready dict (see the module docstring)."""
+    """The review summary (docs/LOG.md) as a JSON-ready dict (see the module docstring)."""
     timing = log.series["/loop/timing"]
     lat = _finite(timing["latency_us"]) if len(timing) else np.empty(0)
     latency: dict[str, float | None] = dict.fromkeys(("p50", "p99", "p999", "max"))

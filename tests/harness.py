@@ -132,7 +132,7 @@ def timed(path: str | Path, topic: str) -> list[tuple[int, dict]]:
 
 def event_seq(path: str | Path, kind: str, cfg: config.Config = CFG) -> list[int]:
     """The samples the ``kind`` events of a lockstep run belong to: lockstep log times are
-    sample 0's plus k * dt (DESIGN.md), so k = (t - t0) * rate."""
+    sample 0's plus k * dt (docs/LOG.md), so k = (t - t0) * rate."""
     t0 = timed(path, "/rig/encoder")[0][0]
     return [round((t - t0) * cfg.loop.rate_Hz / 1e9) for t, e in timed(path, "/events")
             if e["kind"] == kind]

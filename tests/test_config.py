@@ -92,3 +92,11 @@ def test_cli_missing_config_file(cli, tmp_path):
     out = cli("config", "--config", str(tmp_path / "nope.toml"))
     assert out.returncode == 2
     assert "nope.toml" in out.stderr and len(out.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("key", ["p0_sigma_MPa2", "q_sigma_MPa2_per_s", "x0_error_sigma_MPa"])
+def test_a_retired_key_is_refused_with_its_reason_and_dropped_from_an_old_log(key):
+    text = f"[estimator]\n{key} = 1.0\n"
+    with pytest.raises(config.ConfigError, match=f"estimator.{key} was retired"):
+        config.loads(text)
+    assert config.loads(text, drop_retired=True) == config.Config()

@@ -1,5 +1,5 @@
 """The estimators against finite differences, independent matrix algebra and their own contracts
-(spec/model.md sections 4 and 5)."""
+(docs/MODEL.md, the filters)."""
 
 from __future__ import annotations
 

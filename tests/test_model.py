@@ -1,4 +1,4 @@
-"""The plant model against invariants and independent calculations (spec/model.md section 2)."""
+"""The plant model against invariants and independent calculations (docs/MODEL.md)."""
 
 from __future__ import annotations
 

@@ -54,7 +54,7 @@ def _hand_over(rec: Recorder, run: dict[str, list[tuple]]) -> None:
 
 
 def _expected_json(topic: str, args: tuple) -> dict:
-    """The message an independent reading of DESIGN.md's table expects for one hand-off."""
+    """The message an independent reading of docs/LOG.md's table expects for one hand-off."""
     t, *v = args
     names = list(TOPICS[topic][1])
     if topic == "/ekf/state":

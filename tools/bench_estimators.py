@@ -2,7 +2,7 @@
 
 Each filter and its filterpy peer run the same model functions (the peers call the same
 transition functions, :func:`sma_hil.ekf.paper_transition` and
-:func:`sma_hil.ekf.coupled_transition`, and the coupled peer rebuilds its plant state the same
+:func:`sma_hil.model.step_with_jacobian`, and the coupled peer rebuilds its plant state the same
 way) on the same default run (switching-step, 1 kHz, encoder-quantised angle), in alternating
 batches so both see the same machine load. Prints the median microseconds per step, the ratio
 measured side by side, a per-step p99 of our filters against the 50 us budget (5% of a 1 ms
@@ -64,33 +64,57 @@ class PaperPeer(ExtendedKalmanFilter):
 
 
 class CoupledPeer(ExtendedKalmanFilter):
-    """The coupled filter written on filterpy: same model step, Jacobian and state rebuild."""
+    """The coupled filter written on filterpy: the same model step, tangent, heat correction,
+    quantisation error and state rebuild, in its six coordinates; filterpy's matrix algebra."""
+
+    H = np.array([[1.0, 0.0, 0.0, 0.0, 0.0, 1.0]])
 
     def __init__(self, cfg: config.Config, dt_s: float) -> None:
-        super().__init__(dim_x=4, dim_z=1)
+        super().__init__(dim_x=6, dim_z=1)
         e = cfg.estimator
         ours = ekf.make_estimator(cfg, dt_s, "coupled")
         assert isinstance(ours, ekf.CoupledEKF)
-        self.p = model.Params.from_config(cfg)
+        self._p = model.Params.from_config(cfg)
         self.dt = dt_s
         self.s = ours.plant_state
-        self.x = ours.x.reshape(4, 1)
-        self.P = ours.P
-        self.Q = np.diag([e.q_theta_rad2_per_s, e.q_omega_rad2_per_s3, e.q_sigma_MPa2_per_s,
-                          e.q_temp_C2_per_s]) * dt_s
+        x, self.P = ours.full_state()
+        self.x = x.reshape(6, 1)
+        self.q = (e.q_theta_rad2_per_s * dt_s, e.q_omega_rad2_per_s3 * dt_s,
+                  e.q_temp_C2_per_s * dt_s, e.q_h0_W2_per_m4_C2_s * dt_s)
+        self.q_xi = e.q_xi
+        self.bias_var = ekf.count_rad(cfg) ** 2 / 12
+        self.bias_length = e.bias_length_counts * ekf.count_rad(cfg)
         self.R = np.array([[e.sigma_v_rad ** 2]])
 
     def predict_x(self, u: float = 0.0) -> None:
-        self.s, F = ekf.coupled_transition(self.p, self.dt, self.s, u)
-        self.F = np.array(F)
+        p, dt = self._p, self.dt
+        theta, omega, temp, off, dh, bias = self.x[:, 0].tolist()
+        rise = temp - p.T_inf_C
+        tangent = model.stress_tangent(p, self.s, off, ekf._SPREAD * np.sqrt(self.P[2, 2]))
+        xi = self.s.xi
+        self.s, F4 = model.step_with_jacobian(p, self.s, u, dt, off, tangent,
+                                              -dh * p.A_c_m2_per_m * rise)
         s = self.s
-        self.x = np.array([[s.theta_rad], [s.omega_rad_s], [s.sigma_Pa * 1e-6], [s.temp_C]])
+        phi = np.exp(-abs(omega + s.omega_rad_s) * 0.5 * dt / self.bias_length)
+        dT_dh = -dt * p.A_c_m2_per_m / p.m_cp_J_per_m_C
+        F = np.eye(6)
+        F[:4, :4] = F4
+        F[2, 2] += dT_dh * dh
+        F[5, 5] = phi
+        shear = np.eye(6)
+        shear[2, 4] = dT_dh * rise
+        self.F = F @ shear
+        self.Q = np.diag([self.q[0], self.q[1], self.q[2], self.q_xi * abs(s.xi - xi),
+                          self.q[3], (1 - phi * phi) * self.bias_var])
+        self.x = np.array([[s.theta_rad], [s.omega_rad_s], [s.temp_C], [off], [dh],
+                           [phi * bias]])
 
     def step(self, volts: float, z: float) -> None:
         self.predict(u=volts)
-        self.update(z, _h_jacobian, _hx)
-        theta, omega, sigma_MPa, temp = self.x[:, 0].tolist()
-        self.s = ekf.consistent_state(self.p, self.s, theta, omega, sigma_MPa * 1e6, temp)
+        self.update(z, lambda x: self.H, lambda x: self.H @ x)
+        theta, omega, temp, off = self.x[:4, 0].tolist()
+        self.s = ekf.CoupledEKF._rebuild(self, self.s._replace(omega_rad_s=omega), theta,  # type: ignore[arg-type]
+                                         temp, off)
 
 
 def _time_ours(est: ekf.Estimator, volts: list[float], z: list[float]) -> float:
@@ -156,9 +180,9 @@ def main() -> None:
     s = model.initial_state(p)
     t0 = time.perf_counter()
     for v in volts_all[:args.samples]:
-        s, _ = model.step_with_jacobian(p, s, v, dt)
+        s, _ = model.step_with_jacobian(p, s, v, dt, 0.0, model.stress_tangent(p, s, 0.0, 1.0))
     swj = (time.perf_counter() - t0) / args.samples * 1e6
-    print(f"  of which model.step_with_jacobian: {swj:.2f} us/step "
+    print(f"  of which model.stress_tangent + step_with_jacobian: {swj:.2f} us/step "
           f"({model.substeps_for(p, dt)} substeps), shared by the coupled filter and its peer")
     for kind in ("paper", "coupled"):
         est = ekf.make_estimator(cfg, dt, kind)
