@@ -17,6 +17,7 @@ on USB serial adapters tcdrain has been measured at milliseconds).
 
 from __future__ import annotations
 
+import errno
 import os
 import select
 import termios
@@ -27,6 +28,7 @@ import can
 import serial
 from can.interfaces.slcan import slcanBus
 
+from . import config
 from .errors import InputError
 
 
@@ -127,7 +129,8 @@ def describe(bus: can.BusABC) -> str:
 
 def open_bus(interface: str | None, channel: str | None, bitrate: int | None,
              **kwargs) -> can.BusABC:
-    """Open a python-can bus; missing pieces come from python-can's configuration.
+    """Open a python-can bus (pieces not given come from python-can's configuration: with no
+    interface at all, the bus it names).
 
     Raises InputError (one line) for an unknown interface, a missing channel, a port that does
     not exist or cannot be opened.
@@ -162,12 +165,31 @@ def open_bus(interface: str | None, channel: str | None, bitrate: int | None,
         raise
     except (can.CanError, OSError, ValueError, TypeError, ImportError) as exc:
         text = " ".join(str(exc).split()) or type(exc).__name__
+        if name == "socketcan" and getattr(exc, "errno", None) == errno.EAFNOSUPPORT:
+            text = ("this kernel has no CAN support (AF_CAN is not available: CONFIG_CAN is "
+                    "off, or the can module is not loaded)")
         raise InputError(f"bus: cannot open {name} channel {chan!r}: {text}") from None
 
 
-def configured_interface() -> str | None:
-    """The interface python-can's configuration names (environment, ~/.canrc), if any."""
-    try:
-        return can.util.load_config().get("interface")
-    except (can.CanInterfaceNotImplementedError, ValueError):
-        return None
+def selection(bus: config.Bus) -> str:
+    """Which bus a configuration asks for: ``embedded`` (none named: the emulated rig on an
+    in-process virtual bus), ``named`` (the interface given) or ``python-can`` (python-can's
+    own configuration, only when asked). A real rig is never reached by default: a
+    ``~/.canrc`` naming the lab's adapter is used only with ``bus.python_can_config``."""
+    if bus.python_can_config:
+        if bus.interface or bus.channel:
+            raise InputError("bus: --can-config takes the bus from python-can's configuration; "
+                             "drop -i/-c")
+        return "python-can"
+    if bus.interface:
+        return "named"
+    if bus.channel:
+        raise InputError(f"bus: channel {bus.channel!r} without an interface: name it with -i")
+    return "embedded"
+
+
+def open_selected(bus: config.Bus) -> can.BusABC:
+    """Open the bus :func:`selection` names (not the embedded one)."""
+    if selection(bus) == "python-can":
+        return open_bus(None, None, None)
+    return open_bus(bus.interface, bus.channel or None, bus.bitrate or None)

@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import argparse
 import csv
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import NoReturn
 
-from . import __version__, config, model, profiles
+from . import __version__, config, outputs
 from .errors import InputError
 
 
@@ -45,23 +46,27 @@ def _cmd_config(args: argparse.Namespace) -> int:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
+    from . import model, profiles
+
     cfg = _load_config(args)
     spec = args.profile or cfg.loop.profile
     voltage = profiles.voltage_profile(spec)
     duration = args.duration if args.duration is not None else cfg.loop.duration_s
     dt = args.dt if args.dt is not None else 1.0 / cfg.loop.rate_Hz
-    rows = model.simulate(model.Params.from_config(cfg), voltage, duration, dt)
     out = args.out
     if out == "-":
-        _write_csv(sys.stdout, rows)
+        _write_csv(sys.stdout, model.simulate(model.Params.from_config(cfg), voltage, duration,
+                                              dt))
         return 0
-    path = Path(out)
-    if path.suffix.lower() == ".mcap":
-        _write_mcap(path, cfg, rows, spec)
-    elif path.suffix.lower() != ".csv":
+    path = outputs.check(out, "--out", force=args.force)
+    if path.suffix.lower() not in (".csv", ".mcap"):
         raise InputError(f"simulate: --out must end in .csv or .mcap (got {out})")
-    else:
-        _write_csv_file(path, rows)
+    rows = model.simulate(model.Params.from_config(cfg), voltage, duration, dt)
+    with outputs.atomic(path) as tmp:
+        if path.suffix.lower() == ".mcap":
+            _write_mcap(tmp, cfg, rows, spec)
+        else:
+            _write_csv_file(tmp, rows)
     print(f"wrote {len(rows)} samples ({duration:g} s at dt {dt:g} s, {spec}) to {out}",
           file=sys.stderr)
     return 0
@@ -78,6 +83,7 @@ def _write_csv_file(path: Path, rows) -> None:
 def _write_mcap(path: Path, cfg: config.Config, rows, spec: str) -> None:
     """The simulation as an sma-hil log: /plant/truth and /rig/command per sample, log time
     t_s on a synthetic clock, seq the sample index."""
+    from . import model
     from .recorder import Recorder
 
     p = model.Params.from_config(cfg)
@@ -97,7 +103,7 @@ def _write_mcap(path: Path, cfg: config.Config, rows, spec: str) -> None:
 def _cmd_replay(args: argparse.Namespace) -> int:
     from . import replay
 
-    return replay.main(args.file, args.estimator, args.out)
+    return replay.main(args.file, args.estimator, args.out, force=args.force)
 
 
 def _cmd_review(args: argparse.Namespace) -> int:
@@ -105,6 +111,8 @@ def _cmd_review(args: argparse.Namespace) -> int:
 
     from . import review
 
+    if args.plot:
+        outputs.check(args.plot, "--plot", force=args.force, inputs=(args.file,))
     log = review.read_log(args.file)
     if log.recovery is not None:
         print(f"sma-hil review: warning: {args.file}: {log.recovery.describe()}",
@@ -118,17 +126,18 @@ def _cmd_review(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(figures, indent=2))
     else:
-        from rich.console import Console
-
-        Console().print(review.render(log, figures))
+        outputs.console().print(review.render(log, figures))
     return 0
 
 
-def _add_bus_options(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("bus (python-can conventions; default: python-can's configuration)")
+def _add_bus_options(p: argparse.ArgumentParser, default: str) -> None:
+    g = p.add_argument_group(f"bus (python-can conventions; default: {default})")
     g.add_argument("-i", "--interface", help="python-can interface (socketcan, slcan, ...)")
     g.add_argument("-c", "--channel", help="channel (can0, vcan0, /dev/ttyACM0, /dev/pts/N, ...)")
     g.add_argument("-b", "--bitrate", type=int, help="bitrate in bit/s")
+    g.add_argument("--can-config", action="store_true",
+                   help="take the bus from python-can's own configuration (CAN_INTERFACE, "
+                        "CAN_CHANNEL, ~/.canrc), which is otherwise never used")
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -139,9 +148,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
         interface=args.interface, channel=args.channel, bitrate=args.bitrate,
         profile=args.profile, controller=args.controller, reference=args.reference,
         duration_s=args.duration, rate_Hz=args.rate, estimator=args.estimator,
-        lockstep=args.lockstep, log=args.log, faults=args.faults, live=not args.quiet)
+        lockstep=args.lockstep, log=args.log, faults=args.faults, live=not args.quiet,
+        force=args.force, can_config=args.can_config)
     outcome = session.execute(cfg, opts)
-    session.print_summary(outcome, sys.stdout)
+    try:
+        session.print_summary(outcome, sys.stdout)
+        sys.stdout.flush()
+    except BrokenPipeError:          # `| head`: the run's outcome stands
+        _stdout_gone()
     return outcome.exit_code
 
 
@@ -152,10 +166,12 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
     return emulate.serve_forever(cfg, interface=args.interface, channel=args.channel,
                                  bitrate=args.bitrate, slcan_pty=args.slcan_pty,
                                  lockstep=args.lockstep, faults_spec=args.faults,
-                                 rate_Hz=args.rate)
+                                 rate_Hz=args.rate, can_config=args.can_config)
 
 
 def _write_csv(fh, rows) -> None:
+    from . import model
+
     writer = csv.writer(fh, lineterminator="\n")
     writer.writerow(model.SIM_COLUMNS)
     writer.writerows([f"{v:.10g}" for v in row] for row in rows.tolist())
@@ -179,10 +195,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dt", type=_positive_float, metavar="S", help="sample time in seconds")
     p.add_argument("--out", default="-", metavar="FILE",
                    help="FILE.csv or FILE.mcap (default: CSV on stdout)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing --out file")
     p.set_defaults(func=_cmd_simulate)
 
     p = sub.add_parser("run", help="the real-time loop (default: the embedded emulated rig)")
-    _add_bus_options(p)
+    _add_bus_options(p, "the embedded emulated rig; a real bus only when named")
     p.add_argument("--config", metavar="F", help="TOML configuration file")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--profile", metavar="P", help="open-loop voltage profile")
@@ -195,11 +212,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="deterministic, faster than real time (the rig advances per command)")
     p.add_argument("--log", metavar="FILE.mcap", help="log file (default: runs/<time>.mcap)")
     p.add_argument("--faults", metavar="SPEC", help="faults for the embedded emulated rig")
+    p.add_argument("--force", action="store_true", help="overwrite an existing --log file")
     p.add_argument("-q", "--quiet", action="store_true", help="no live status line")
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("emulate", help="the emulated rig on a bus, until stopped")
-    _add_bus_options(p)
+    _add_bus_options(p, "none: name one, or --slcan-pty")
     p.add_argument("--slcan-pty", action="store_true",
                    help="serve SLCAN on a new pseudo-terminal and print its path")
     p.add_argument("--config", metavar="F", help="TOML configuration file")
@@ -212,6 +230,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file", metavar="FILE.mcap", help="the log")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--plot", metavar="FILE.png", help="also draw the review figure")
+    p.add_argument("--force", action="store_true", help="overwrite an existing --plot file")
     p.set_defaults(func=_cmd_review)
 
     p = sub.add_parser("replay", help="re-run an estimator offline over a run's log")
@@ -219,17 +238,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--estimator", choices=("paper", "coupled"),
                    help="the estimator to replay (default: the run's)")
     p.add_argument("--out", metavar="FILE.mcap", help="write a log with the replayed estimates")
+    p.add_argument("--force", action="store_true",
+                   help="overwrite an existing --out file (never the input)")
     p.set_defaults(func=_cmd_replay)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the console script; returns the exit code."""
-    args = build_parser().parse_args(argv)
+    """Entry point of the console script; returns the exit code.
+
+    SIGINT and SIGTERM end a command with one line and 128 + the signal (a run's loop handles
+    them itself and stops at 0 V); an output file is then not left half-written. A reader
+    that closes our stdout early (``| head``) is not an error of the command.
+    """
+    command = "?"
     try:
-        return args.func(args)
+        with outputs.raise_on_signals():
+            args = build_parser().parse_args(argv)
+            command = args.command
+            return args.func(args)
     except InputError as exc:
-        print(f"sma-hil {args.command}: {exc}", file=sys.stderr)
+        print(f"sma-hil {command}: {exc}", file=sys.stderr)
         return 2
+    except outputs.Interrupted as exc:
+        print(f"sma-hil {command}: interrupted by {exc}", file=sys.stderr)
+        return 128 + exc.signum
     except BrokenPipeError:
+        _stdout_gone()
         return 0
+
+
+def _stdout_gone() -> None:
+    """The reader of stdout went away: nothing more can be printed there, and Python's own
+    flush at exit would fail again; stdout goes to /dev/null."""
+    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())

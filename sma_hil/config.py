@@ -193,11 +193,14 @@ class Emulator:
 
 @dataclass(frozen=True)
 class Bus:
-    """The CAN bus. An empty interface means the embedded emulated rig on a virtual bus."""
+    """The CAN bus. An empty interface means the embedded emulated rig on a virtual bus: a real
+    bus must be named here or on the command line. ``python_can_config`` takes it from
+    python-can's own configuration (CAN_INTERFACE, CAN_CHANNEL, ~/.canrc) instead."""
 
     interface: str = ""
     channel: str = ""
     bitrate: int = 1_000_000
+    python_can_config: bool = False
 
 
 @dataclass(frozen=True)

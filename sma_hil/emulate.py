@@ -22,7 +22,7 @@ from .slcan import SlcanPtyBus
 def serve_forever(cfg: Config, *, interface: str | None = None, channel: str | None = None,
                   bitrate: int | None = None, slcan_pty: bool = False, lockstep: bool = False,
                   faults_spec: str | None = None, rate_Hz: float | None = None,
-                  stop: threading.Event | None = None) -> int:
+                  can_config: bool = False, stop: threading.Event | None = None) -> int:
     """Serve the emulated rig until stopped; returns the exit code."""
     if rate_Hz is not None:
         cfg = cfg.replace(loop={"rate_Hz": rate_Hz})
@@ -31,16 +31,21 @@ def serve_forever(cfg: Config, *, interface: str | None = None, channel: str | N
     spec = faults.parse(faults_spec if faults_spec is not None else cfg.emulator.faults,
                         cfg.emulator.seed)
     if slcan_pty:
-        if interface or channel:
-            raise InputError("emulate: --slcan-pty opens its own device; drop -i/-c")
+        if interface or channel or can_config:
+            raise InputError("emulate: --slcan-pty opens its own device; drop -i/-c/--can-config")
         bus = SlcanPtyBus()
         print(f"slcan-pty {bus.device}", flush=True)
         print(f"sma-hil emulate: SLCAN on {bus.device}; connect with "
               f"`sma-hil run -i slcan -c {bus.device}`", file=sys.stderr, flush=True)
     else:
-        bus = buses.open_bus(interface or cfg.bus.interface or None,
-                             channel or cfg.bus.channel or None,
-                             bitrate or cfg.bus.bitrate or None)
+        chosen = cfg.bus
+        if interface or channel or can_config:
+            chosen = cfg.replace(bus={"interface": interface or "", "channel": channel or "",
+                                      "python_can_config": can_config}).bus
+        if buses.selection(chosen) == "embedded":
+            raise InputError("emulate: name the bus the rig is on (-i/-c), or --slcan-pty, or "
+                             "--can-config for python-can's own configuration")
+        bus = buses.open_selected(chosen)
         print(f"sma-hil emulate: on {buses.describe(bus)}", file=sys.stderr, flush=True)
 
     def on_event(level: str, kind: str, message: str) -> None:

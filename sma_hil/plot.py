@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from . import config, model
+from . import config, model, outputs
 from .errors import InputError
 from .review import NIS_BAND_95, STATES, Log, Series, paired
 
@@ -300,7 +300,8 @@ def plot(log: Log, figures: dict[str, Any], out: str | Path) -> Path:
         title += f"\n{text[0].upper()}{text[1:]}"
     fig.suptitle(title, fontsize=12, color="#b00000" if log.recovery else "black")
     try:
-        fig.savefig(out)
+        with outputs.atomic(Path(out)) as tmp:
+            fig.savefig(tmp)
     except OSError as exc:
         raise InputError(f"cannot write {out}: {exc.strerror}") from None
     return out

@@ -22,7 +22,7 @@ from typing import TextIO
 
 import numpy as np
 
-from . import config, ekf
+from . import config, ekf, outputs
 from .errors import InputError
 from .recorder import Recorder
 from .review import STATES, Log, read_log
@@ -139,8 +139,13 @@ def _out_path(out_path: str | Path) -> Path:
 
 
 def write(result: ReplayResult, log: Log, out_path: str | Path) -> None:
-    """A log with the replayed estimates and the run's encoder, command and truth."""
-    path = _out_path(out_path)
+    """A log with the replayed estimates and the run's encoder, command and truth (written
+    whole or not at all: :func:`sma_hil.outputs.atomic`)."""
+    with outputs.atomic(_out_path(out_path)) as path:
+        _write(result, log, path, out_path)
+
+
+def _write(result: ReplayResult, log: Log, path: Path, out_path: str | Path) -> None:
     cfg = _config_of(log)
     rec = Recorder(path, config_toml=config.dumps(cfg.replace(estimator={"kind": result.kind})),
                    bus=f"replay of {log.path.name}: {log.metadata.get('bus', '')}",
@@ -172,15 +177,15 @@ def write(result: ReplayResult, log: Log, out_path: str | Path) -> None:
         raise InputError(f"replay: cannot write {out_path}: {stats.error}")
 
 
-def main(path: str, kind: str | None, out: str | None, stream: TextIO | None = None) -> int:
+def main(path: str, kind: str | None, out: str | None, stream: TextIO | None = None,
+         force: bool = False) -> int:
     """``sma-hil replay``: replay, print the comparison (on ``stream``, default stdout),
-    optionally write ``out``."""
+    optionally write ``out`` (an existing file only with ``force``, the input never)."""
     stream = stream or sys.stdout
-    from rich.console import Console
     from rich.table import Table
 
-    if out:
-        _out_path(out)              # a bad name is bad input: before any work or output
+    if out:                         # bad output is bad input: before any work or output
+        outputs.check(_out_path(out), "--out", force=force, inputs=(path,))
     log = read_log(path)
     if log.recovery is not None:
         print(f"sma-hil replay: warning: {log.recovery.describe()}", file=sys.stderr)
@@ -198,7 +203,7 @@ def main(path: str, kind: str | None, out: str | None, stream: TextIO | None = N
         cells = [(d or {}).get(name) for d in (result.max_diff_online, result.rms_replay,
                                                result.rms_online)]
         table.add_row(name, *("-" if c is None else f"{c:.4g}" for c in cells))
-    Console(file=stream, highlight=False).print(table)
+    outputs.console(stream, highlight=False).print(table)
     if out:
         write(result, log, out)
         print(f"wrote {out}", file=stream)

@@ -68,12 +68,18 @@ class Supervisor:
         self.tripped: str | None = None
         self.detail = ""
         self.consecutive_failures = 0
+        self.clamped = 0
 
     def clamp(self, volts: float) -> float:
-        """The voltage that may be sent: in [0, V_max], 0 when tripped or not finite."""
+        """The voltage that may be sent: in [0, V_max], 0 when tripped or not finite; a
+        request above V_max counts in ``clamped``."""
         if self.tripped is not None or not volts > 0.0:
             return 0.0
-        return volts if volts < self.V_max_V else self.V_max_V
+        if volts < self.V_max_V:
+            return volts
+        if volts > self.V_max_V:
+            self.clamped += 1
+        return self.V_max_V
 
     def trip(self, cause: str, detail: str) -> bool:
         """Latch a trip; True if this call tripped (the first cause wins)."""

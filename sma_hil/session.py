@@ -34,8 +34,8 @@ from typing import TextIO
 
 import can
 
-from . import __version__, buses, config, ekf, faults, protocol, rt
-from .control import make_controller
+from . import __version__, buses, config, ekf, faults, outputs, protocol, rt
+from .control import Controller, OpenLoop, make_controller
 from .emulator import Emulator
 from .errors import InputError
 from .loop import CycleStats, Loop
@@ -62,6 +62,8 @@ class RunOptions:
     log: str | None = None
     faults: str | None = None
     live: bool = True
+    force: bool = False
+    can_config: bool = False
 
 
 @dataclass
@@ -100,9 +102,26 @@ def effective_config(cfg: config.Config, opts: RunOptions) -> config.Config:
         groups["emulator"] = {"faults": opts.faults}
     bus = {k: v for k, v in (("interface", opts.interface), ("channel", opts.channel),
                              ("bitrate", opts.bitrate)) if v}
+    if opts.can_config:
+        bus["python_can_config"] = True
     if bus:
         groups["bus"] = bus
     return cfg.replace(**groups)
+
+
+def _describe_input(cfg: config.Config, controller: Controller,
+                    dt: float) -> tuple[str, str]:
+    """What drives the wire, in words, and a warning if an open-loop profile asks for more
+    than V_max (the supervisor clamps every such command; the log counts them)."""
+    if isinstance(controller, OpenLoop):
+        n = int(round(cfg.loop.duration_s / dt)) + 1
+        peak = max(controller.profile(k * dt) for k in range(n))
+        above = ""
+        if peak > cfg.safety.V_max_V:
+            above = (f"the profile reaches {peak:g} V, above V_max {cfg.safety.V_max_V:g} V: "
+                     "every command above it is clamped to it")
+        return f"profile {cfg.loop.profile}", above
+    return f"{controller.name} on reference {cfg.loop.reference}", ""
 
 
 def default_log_path(directory: str) -> Path:
@@ -123,10 +142,6 @@ def _shutdown(bus: can.BusABC) -> None:
         bus.shutdown()
     except (can.CanError, OSError):
         pass
-
-
-def _embedded(cfg: config.Config) -> bool:
-    return not (cfg.bus.interface or cfg.bus.channel) and buses.configured_interface() is None
 
 
 class _Signals:
@@ -188,17 +203,28 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
     dt = 1.0 / cfg.loop.rate_Hz
     codec = protocol.load()
     fault_spec = faults.parse(cfg.emulator.faults, cfg.emulator.seed)
-    embedded = _embedded(cfg)
+    embedded = buses.selection(cfg.bus) == "embedded"
     if fault_spec.active and not embedded:
         raise InputError("--faults applies to the embedded emulated rig; on a bus, give it to "
                          "`sma-hil emulate`")
+    if opts.reference is not None and cfg.loop.controller != "pid":
+        raise InputError("--reference is the angle reference of --controller pid; without it "
+                         f"the run would play the voltage profile {cfg.loop.profile!r}")
+    if opts.profile is not None and cfg.loop.controller == "pid":
+        raise InputError("--profile is an open-loop input, but the configuration's controller "
+                         "is pid: give --controller none with it, or drop it")
     controller = make_controller(cfg, dt)
     estimator = ekf.make_estimator(cfg, dt)
+    input_text, above = _describe_input(cfg, controller, dt)
     try:
         cpu = rt.cycle_cpu(cfg.loop.cpu) if cfg.loop.pin_cpu else None
     except ValueError as exc:
         raise InputError(f"run: loop.cpu: {exc}") from None
-    log_path = Path(opts.log) if opts.log else default_log_path(cfg.log.dir)
+    if opts.log:
+        log_path = outputs.check(opts.log, "--log", force=opts.force,
+                                 creatable_dir=cfg.log.dir)
+    else:
+        log_path = default_log_path(cfg.log.dir)
     if log_path.suffix.lower() != ".mcap":
         raise InputError(f"run: --log must end in .mcap (got {log_path})")
     rig_bus: can.BusABC | None = None
@@ -208,8 +234,7 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
         host_bus = can.Bus(interface="virtual", channel=channel)
         bus_text = f"embedded emulated rig on virtual channel {channel}"
     else:
-        host_bus = buses.open_bus(cfg.bus.interface or None, cfg.bus.channel or None,
-                                  cfg.bus.bitrate or None)
+        host_bus = buses.open_selected(cfg.bus)
         bus_text = buses.describe(host_bus)
     try:  # after the bus: a run that cannot open its bus leaves no empty log directory
         log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -253,6 +278,12 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
             if fault_spec.active:
                 recorder.event(time.time_ns(), "info", "faults",
                                f"injecting {cfg.emulator.faults} (seed {fault_spec.seed})")
+            print(f"sma-hil run: {bus_text}; {input_text}; V_max {cfg.safety.V_max_V:g} V; "
+                  f"{cfg.loop.duration_s:g} s{' in lockstep' if lockstep else ''}; log "
+                  f"{log_path}", file=out, flush=True)
+            if above:
+                print(f"sma-hil run: warning: {above}", file=out, flush=True)
+                recorder.event(time.time_ns(), "warning", "input_above_V_max", above)
             live = opts.live and out.isatty()
             gc.freeze()  # what setup made is never scanned again: full collections stay short
             with nullcontext() if lockstep else rt.switch_interval():
@@ -263,6 +294,10 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
                                    f"cycle on {'any CPU' if cpu is None else f'CPU {cpu}'}, "
                                    f"{scheduling}")
                     reason = loop.run(stop)
+            if loop.safety.clamped:
+                recorder.event(loop.log_time_ns(loop.last_seq), "warning", "commands_clamped",
+                               f"{loop.safety.clamped} commands above V_max "
+                               f"{cfg.safety.V_max_V:g} V were clamped to it")
             if emulator is not None and emulator.faults.counts and fault_spec.active:
                 injected = ", ".join(f"{k}={v}" for k, v in emulator.faults.counts.items() if v)
                 recorder.event(time.time_ns(), "info", "faults_injected", injected or "none")
@@ -288,11 +323,9 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
 def print_summary(outcome: RunOutcome, out: TextIO) -> None:
     """The end-of-run summary: how it ended, then the log's review (the same figures as
     ``sma-hil review``, estimate-against-truth RMS included when the rig is emulated)."""
-    from rich.console import Console
-
     from . import review
 
-    console = Console(file=out, highlight=False)
+    console = outputs.console(out, highlight=False)
     s = outcome.stats
     console.print(f"[bold]sma-hil run {outcome.reason}[/bold] after {s.cycles} cycles "
                   f"(exit code {outcome.exit_code}); bus: {outcome.bus}")

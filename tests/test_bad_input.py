@@ -10,6 +10,8 @@ script, without a process start each); a sample runs the installed console scrip
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 from mcap.writer import Writer
 
@@ -186,11 +188,15 @@ def test_replay_out_paths(capsys, tmp_path):
     capsys.readouterr()
     assert_one_line(*sma_hil(capsys, "replay", str(log), "--out", "replayed.txt"),
                     "--out must end in .mcap")
+    # a directory that does not exist is refused before any work
+    assert_one_line(*sma_hil(capsys, "replay", str(log), "--out", "/proc/no/such/x.mcap"),
+                    "the directory /proc/no/such does not exist")
     # a path that cannot be written fails when the replay writes it, after its comparison
-    code = entry.main(["replay", str(log), "--out", "/proc/no/such/x.mcap"])
+    code = entry.main(["replay", str(log), "--out", "/proc/x.mcap"])
     out, err = capsys.readouterr()
     assert "RMS replay vs truth" in out
-    assert_one_line(code, err, "cannot write /proc/no/such/x.mcap")
+    assert_one_line(code, err, "cannot write")
+    assert not list(Path("/proc").glob(".x.partial*"))
 
 
 def test_review_plot_to_a_path_that_cannot_be_written(capsys, tmp_path):
@@ -198,6 +204,8 @@ def test_review_plot_to_a_path_that_cannot_be_written(capsys, tmp_path):
     assert entry.main(["simulate", "--duration", "0.05", "--out", str(log)]) == 0
     capsys.readouterr()
     assert_one_line(*sma_hil(capsys, "review", str(log), "--plot", "/proc/no/x.png"),
+                    "the directory /proc/no does not exist")
+    assert_one_line(*sma_hil(capsys, "review", str(log), "--plot", "/proc/x.png"),
                     "cannot write")
 
 
