@@ -47,7 +47,9 @@ from statistics import NormalDist
 from typing import Any
 
 import numpy as np
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
+from mcap.reader import SeekingReader
 from mcap.records import Attachment, Channel, Chunk, Message, Metadata
 from mcap.stream_reader import StreamReader, breakup_chunk
 
@@ -90,7 +92,8 @@ class Event:
 
 @dataclass(frozen=True)
 class Recovery:
-    """What was read from a truncated file."""
+    """What was read from a truncated or damaged file: for a damaged one (its index intact)
+    ``lost_chunks`` chunks that did not read and ``lost_messages`` messages in them."""
 
     messages: int
     chunks: int
@@ -99,12 +102,20 @@ class Recovery:
     bytes_read: int
     file_size: int
     reason: str
+    damaged: bool = False
+    lost_chunks: int = 0
+    lost_messages: int | None = None
 
     @property
     def span_s(self) -> float:
         return (self.end_ns - self.start_ns) / 1e9 if self.messages else 0.0
 
     def describe(self) -> str:
+        if self.damaged:
+            lost = "" if self.lost_messages is None else f"{self.lost_messages} messages in "
+            return (f"damaged file ({self.reason}): {lost}{self.lost_chunks} of "
+                    f"{self.chunks + self.lost_chunks} chunks lost; read the others: "
+                    f"{self.messages} messages, {self.span_s:.3f} s of log time")
         return (f"truncated file ({self.reason}): recovered {self.messages} messages from "
                 f"{self.chunks} complete chunks, {self.span_s:.3f} s of log time "
                 f"({self.bytes_read} of {self.file_size} bytes)")
@@ -252,6 +263,48 @@ def _why(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
+def _read_by_index(path: Path, size: int, failure: Exception) -> tuple[_Reader, Recovery]:
+    """Read a finished file chunk by chunk through its summary's index, past the chunks that
+    do not read (a flipped bit, a zeroed block: their CRC or compression fails); the
+    statistics say how many messages they held. A file whose index does not read either is
+    corrupt (one line)."""
+    acc = _Reader(path)
+    lost = 0
+    try:
+        with path.open("rb") as fh:
+            reader = SeekingReader(fh, validate_crcs=True, record_size_limit=size)
+            summary = reader.get_summary()
+            if summary is None or not summary.chunk_indexes:
+                raise ValueError("no chunk index")
+            acc.channels.update(summary.channels)
+            for record in reader.iter_metadata():
+                acc.record(record, None)
+            acc.attachments.extend(a.name for a in summary.attachment_indexes)
+            for index in summary.chunk_indexes:
+                try:
+                    fh.seek(index.chunk_start_offset + 1 + 8)
+                    chunk = Chunk.read(ReadDataStream(fh))
+                    # the index is written apart from the chunk: a chunk that no longer
+                    # matches it (zeroed, its CRC field too) is damaged
+                    if (chunk.compression, len(chunk.data), chunk.uncompressed_size) != (
+                            index.compression, index.compressed_size, index.uncompressed_size):
+                        raise ValueError("the chunk does not match its index")
+                    inner = list(breakup_chunk(chunk, validate_crc=True))
+                except Exception:  # this chunk is damaged; the next may not be
+                    lost += 1
+                    continue
+                acc.record(chunk, inner)
+            total = summary.statistics.message_count if summary.statistics else None
+    except InputError:
+        raise
+    except Exception as exc:
+        raise InputError(f"{path}: corrupt MCAP file ({_why(failure)}; its index does not read "
+                         f"either: {_why(exc)})") from None
+    return acc, Recovery(acc.messages, acc.chunks, acc.start_ns or 0, acc.end_ns or 0, size,
+                         size, _why(failure), True, lost,
+                         None if total is None else total - acc.messages)
+
+
 def read_log(path: str | Path) -> Log:
     """Read an sma-hil MCAP log; see the module docstring for what is an error."""
     path = Path(path)
@@ -289,10 +342,11 @@ def read_log(path: str | Path) -> Log:
                 break
             acc.record(record, inner)
             offset = fh.tell()
-    if failure is not None and complete:
-        raise InputError(f"{path}: corrupt MCAP file ({_why(failure)})")
     recovery = None
-    if failure is not None:
+    if failure is not None and complete:
+        # a damaged chunk in a finished file: its index says where every other chunk is
+        acc, recovery = _read_by_index(path, size, failure)
+    elif failure is not None:
         reason = "no footer: the writer never finished" if offset == size else _why(failure)
         recovery = Recovery(acc.messages, acc.chunks, acc.start_ns or 0, acc.end_ns or 0,
                             offset, size, reason)

@@ -163,6 +163,7 @@ def _bad_files(tmp_path):
     end, _ = _chunk_ends(good)[1]
     corrupt = bytearray(data)
     corrupt[end - 200] ^= 0x55               # inside the second chunk's compressed data
+    corrupt[-300:-40] = bytes(260)           # and the index that would find the others
     text = tmp_path / "notes.mcap"
     text.write_text("not a log\n")
     empty = tmp_path / "empty.mcap"
@@ -179,7 +180,7 @@ def _bad_files(tmp_path):
             "directory": (tmp_path, "cannot read"),
             "empty": (empty, "empty file"),
             "text": (text, "not an MCAP file"),
-            "corrupt": (tmp_path / "corrupt.mcap", "corrupt MCAP file"),
+            "corrupt": (tmp_path / "corrupt.mcap", "corrupt MCAP file"),   # index gone too
             "head": (tmp_path / "head.mcap", "nothing to review"),
             "foreign": (tmp_path / "ros.mcap", "not an sma-hil log"),
             "missing topic": (tmp_path / "partial.mcap", "missing topics /rig/encoder"),
@@ -238,3 +239,35 @@ def test_simulate_mcap_holds_the_model_run(cli, tmp_path):
     assert set(s["rms_error"].values()) == {None} and s["nis"]["mean"] is None
     assert s["latency_us"]["p50"] is None and s["frames"]["rx"] is None
     assert s["events"] == {"start": 1, "stop": 1}
+
+
+@pytest.mark.parametrize("damage", ["flipped bits", "5 kB zeroed"])
+def test_a_damaged_chunk_costs_only_its_messages(cli, tmp_path, damage):
+    """A finished log with a damaged chunk in the middle: review and replay read every other
+    chunk through the file's index, say how many messages were lost, and exit 0."""
+    path = tmp_path / "run.mcap"
+    _record_run(path, np.random.default_rng(4), cycles=3000, chunk_size=16384)
+    whole = review.read_log(path)
+    ends = _chunk_ends(path)
+    assert len(ends) > 6
+    data = bytearray(path.read_bytes())
+    end, _ = ends[len(ends) // 2]
+    if damage == "flipped bits":
+        for k in range(40, 400, 37):
+            data[end - k] ^= 0x5A
+    else:
+        data[end - 5000:end] = bytes(5000)
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+    log = review.read_log(damaged)
+    assert log.recovery is not None and log.recovery.damaged
+    lost = whole.messages - log.messages
+    assert 0 < lost < whole.messages / 5
+    assert log.recovery.lost_messages == lost and log.recovery.lost_chunks >= 1
+    assert log.metadata == whole.metadata and log.attachments == whole.attachments
+    res = cli("review", str(damaged), "--json")
+    assert res.returncode == 0, res.stderr
+    (warning,) = res.stderr.strip().splitlines()
+    assert f"{lost} messages in" in warning and "chunks lost" in warning
+    assert json.loads(res.stdout)["cycles"] < json.loads(cli("review", str(path),
+                                                             "--json").stdout)["cycles"]

@@ -40,7 +40,8 @@ DT = 0.001
 
 
 SERIES = ("encoder", "paper")
-SERIES_TEXT = {"encoder": "encoder counts", "paper": "the paper's conditions (no quantisation)"}
+SERIES_TEXT = {"encoder": "with encoder counts",
+               "paper": "in the paper's conditions (no quantisation)"}
 
 
 @dataclass
@@ -325,14 +326,16 @@ def main() -> int:
     print("figures 5-6 ...", file=sys.stderr)
     body = ["The paper: every state is estimated with bounded error; the errors spike where the "
             "arm starts or stops."]
+    shares: list[float] = []
     for series in SERIES:
         c = run_case("figs 5-6 switching step", SWITCHING, series, cfg, volts(SWITCHING), 30.0,
                      rng)
         cases.append(c)
         near = {kind: _peaks_near_motion(c, kind, 1) for kind in KINDS}
+        shares.append(near["paper"])
         r = {kind: c.rms(kind) for kind in KINDS}
         body.append(
-            f"Reproduced ({SERIES_TEXT[series]}): velocity RMS paper {r['paper'][1]:.3g}, "
+            f"Reproduced {SERIES_TEXT[series]}: velocity RMS paper {r['paper'][1]:.3g}, "
             f"coupled {r['coupled'][1]:.3g} rad/s; stress RMS paper {r['paper'][2]:.3g}, "
             f"coupled {r['coupled'][2]:.3g} MPa; of the largest 1 % velocity errors, "
             f"{100 * near['paper']:.0f} % (paper) and {100 * near['coupled']:.0f} % (coupled) "
@@ -342,13 +345,18 @@ def main() -> int:
                            out / "fig05_switching_states.png")
             _errors_figure([c], ["switching step"], "Figure 6: estimation errors, switching "
                            "step", out / "fig06_switching_errors.png")
-    body.append("Why: the paper's filter takes velocity and stress from differences of its "
-                "last angle estimates, so measurement noise enters them divided by dt and dt^2 "
-                "all the time, and the model's accelerations (starts and stops) add to it; "
-                "with whole counts (0.79 rad/s for one count in 1 ms) the noise dominates and "
-                "the spikes at starts and stops are a smaller share of the large errors than "
-                "without. The coupled filter predicts with the arm's dynamics, so its errors "
-                "concentrate where the model is least certain: the starts and stops.")
+    share = dict(zip(SERIES, shares, strict=True))
+    body.append("Why: the paper's filter takes velocity and stress from differences of its last "
+                "angle estimates, so measurement noise enters them divided by dt and dt^2. "
+                + ("With whole counts the reading does not move while the arm rests, so its "
+                   "large errors gather where the arm moves, most of all where it starts or "
+                   "stops (the paper's picture); Gaussian noise of the same variance is there "
+                   "all the time and spreads them over the run. "
+                   if share["encoder"] > share["paper"] else
+                   "The share of its large errors at starts and stops does not grow with whole "
+                   "counts here. ")
+                + "The coupled filter predicts with the arm's dynamics; its large errors are "
+                "where its model is least certain.")
     sections.append(("Figures 5-6: switching step", body))
 
     print("figures 7-8 ...", file=sys.stderr)
@@ -358,7 +366,7 @@ def main() -> int:
         c = run_case("figs 7-8 sinusoid", SINUSOID, series, cfg, volts(SINUSOID), 40.0, rng)
         cases.append(c)
         r = {kind: c.rms(kind) for kind in KINDS}
-        body.append(f"Reproduced ({SERIES_TEXT[series]}): stress RMS paper "
+        body.append(f"Reproduced {SERIES_TEXT[series]}: stress RMS paper "
                     f"{r['paper'][2]:.3g}, coupled {r['coupled'][2]:.3g} MPa; temperature RMS "
                     f"paper {r['paper'][3]:.3g}, coupled {r['coupled'][3]:.3g} degC.")
         if series == "encoder":
@@ -373,23 +381,35 @@ def main() -> int:
 
     print("figure 9 ...", file=sys.stderr)
     body = ["The paper: a larger sample time gives a larger error."]
+    directions: dict[str, dict[str, str]] = {}
     for series in SERIES:
         sweep = [run_case("fig 9 sample time", f"dt {dt:g} s", series, cfg,
                           volts("constant:volts=7"), 20.0, rng, dt_s=dt)
                  for dt in (0.001, 0.005, 0.01)]
         cases += sweep
         line, moves = _sweep(sweep, 1)
-        body.append(f"Reproduced ({SERIES_TEXT[series]}), velocity RMS (rad/s) at dt 1, 5, "
+        body.append(f"Reproduced {SERIES_TEXT[series]}, velocity RMS (rad/s) at dt 1, 5, "
                     f"10 ms: {line}.")
+        directions[series] = moves
         _errors_figure(sweep, [c.variant for c in sweep], f"Figure 9: sample time, constant "
                        f"7 V, {SERIES_TEXT[series]}", out / f"fig09_sample_time_{series}.png",
                        states=(0, 1))
-    body.append("Why: two effects pull against each other. The filter's model is discretised "
-                "at dt, so its error grows with dt (the paper's trend); and any velocity taken "
-                "as a difference of measured angles carries their noise divided by dt, which "
-                "falls as dt grows. The paper's filter is such a difference; whole counts are "
-                "large, correlated noise, so for it the second effect can win where Gaussian "
-                "noise of the same variance, which its filtering averages, leaves the first.")
+    paper_falls = all(directions[x]["paper"] == "falls" for x in SERIES)
+    coupled_rises = all(directions[x]["coupled"] == "rises" for x in SERIES)
+    body.append("Why: two effects pull against each other. A filter's model is discretised at "
+                "dt, so its error grows with dt (the paper's trend); and a velocity taken as a "
+                "difference of measured angles carries their noise divided by dt, which falls "
+                "as dt grows. "
+                + ("The paper's filter is such a difference, and the second effect wins for it "
+                   "in both series: the trend is not the quantisation's doing. "
+                   if paper_falls else
+                   "For the paper's filter, a difference of angles, the two effects balance "
+                   "differently in the two series. ")
+                + ("The coupled filter, whose velocity comes from its model, shows the paper's "
+                   "trend in both."
+                   if coupled_rises else
+                   "The coupled filter's velocity comes from its model; its trend is in the "
+                   "table."))
     sections.append(("Figure 9: sample time", body))
 
     print("figure 10 ...", file=sys.stderr)
@@ -405,7 +425,7 @@ def main() -> int:
                          np.random.default_rng(seed10))
         cases += [exact, wrong]
         steps = {kind: _steps_to_converge(exact, wrong, kind, count_rad) for kind in KINDS}
-        body.append(f"Reproduced ({SERIES_TEXT[series]}): the angle is within one count and "
+        body.append(f"Reproduced {SERIES_TEXT[series]}: the angle is within one count and "
                     "the velocity within 0.05 rad/s of the right-start estimate after "
                     + ", ".join(f"{steps[k]} steps ({k})" for k in KINDS) + ".")
         if series == "encoder":
@@ -428,7 +448,7 @@ def main() -> int:
                                   series, c, volts(SWITCHING), 30.0, rng, extra_noise_rad=extra))
         cases += sweep
         line, _ = _sweep(sweep, 0)
-        body.append(f"Reproduced ({SERIES_TEXT[series]}), angle RMS (rad): {line}.")
+        body.append(f"Reproduced {SERIES_TEXT[series]}, angle RMS (rad): {line}.")
         _errors_figure(sweep, [c.variant for c in sweep], "Figure 11: measurement noise (R = "
                        f"sigma_v^2), switching step, {SERIES_TEXT[series]}",
                        out / f"fig11_measurement_noise_{series}.png", states=(0,))
@@ -462,7 +482,7 @@ def main() -> int:
                                       disturbance=disturbance))
             cases += sweep
             line, _ = _sweep(sweep, 0)
-            body.append(f"Reproduced, {truth_name} ({SERIES_TEXT[series]}), angle RMS (rad) at "
+            body.append(f"Reproduced, {truth_name}, {SERIES_TEXT[series]}: angle RMS (rad) at "
                         f"Q x 0.01, 1, 100: {line}.")
             if series == "encoder" and disturbance is above:
                 _errors_figure(sweep, [c.variant for c in sweep],
