@@ -240,7 +240,7 @@ class Loop:
             if miss:
                 st.deadline_misses += 1
         rec.encoder(now_ns, seq, counts, theta, rig_us)
-        rec.command(now_ns, seq, self.duty, volts)
+        rec.command(now_ns, seq, self.duty, volts, self.controller.reference(t_s))
         rec.frame(now_ns, self._cmd.frame_id, data_tx, "tx")
         rec.ekf(now_ns, seq, snap)
         period_us = (t_rx - self._last_rx) * 1e6 if st.cycles > 1 else math.nan

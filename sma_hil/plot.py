@@ -112,6 +112,12 @@ def _state_panel(ax: Any, log: Log, name: str, p: model.Params | None) -> None:
                         label="±2σ")
         ax.plot(t, est, color=_EST, lw=1.0, label="estimate")
         drew = True
+    cmd = log.series["/rig/command"]
+    if name == "theta_rad" and len(cmd) and np.isfinite(cmd["reference_rad"]).any():
+        sl = _stride(len(cmd))
+        ax.plot(_seconds(log, cmd)[sl], cmd["reference_rad"][sl], color="#222222", lw=0.9,
+                ls="--", label="reference", drawstyle="steps-post")
+        drew = True
     if name == "temp_C" and p is not None and drew:
         for level, label in ((p.A_s_C, "A_s"), (p.M_s_C, "M_s")):
             ax.axhline(level, color="#999999", lw=0.6, ls=":")
@@ -134,6 +140,20 @@ def _voltage_panel(ax: Any, log: Log) -> None:
             drawstyle="steps-post")
     ax.set_ylabel("command\n[V]", fontsize=9)
     ax.set_xlabel("time [s]")
+    enc = log.series["/rig/encoder"]
+    has = np.isfinite(cmd["reference_rad"])
+    if has.any() and len(enc):
+        angle = dict(zip(enc["seq"].tolist(), enc["theta_rad"].tolist(), strict=True))
+        t = _seconds(log, cmd)[has]
+        err = np.array([r - angle.get(q, np.nan) for q, r in
+                        zip(cmd["seq"][has].tolist(), cmd["reference_rad"][has].tolist(),
+                            strict=True)])
+        twin = ax.twinx()
+        sl = _stride(len(t))
+        twin.plot(t[sl], err[sl], color="#2ca02c", lw=0.9, label="tracking error")
+        twin.axhline(0.0, color="#2ca02c", lw=0.4, ls=":")
+        twin.set_ylabel("reference − angle\n[rad]", fontsize=9, color="#2ca02c")
+        twin.tick_params(labelsize=8, colors="#2ca02c")
 
 
 def _error_panels(axes: list[Any], log: Log) -> None:

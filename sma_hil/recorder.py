@@ -48,6 +48,7 @@ from __future__ import annotations
 import atexit
 import fcntl
 import json
+import math
 import os
 import pickle
 import re
@@ -100,6 +101,7 @@ TOPICS: dict[str, tuple[str, dict[str, dict[str, Any]]]] = {
         "seq": _SEQ,
         "duty": _num("PWM duty in [0, 1]"),
         "voltage_V": _num("commanded effective voltage, V"),
+        "reference_rad": _num("the controller's angle reference, rad (null in open loop)"),
     }),
     "/ekf/state": ("sma_hil.EkfState", {
         "seq": _SEQ,
@@ -158,7 +160,7 @@ def schema_of(topic: str) -> dict[str, Any]:
 # substrings in a formatted message can only come from a non-finite number or a None.
 _TEMPLATES = (
     '{"seq":%d,"counts":%d,"theta_rad":%s,"rig_time_us":%d}',
-    '{"seq":%d,"duty":%s,"voltage_V":%s}',
+    '{"seq":%d,"duty":%s,"voltage_V":%s,"reference_rad":%s}',
     '{"seq":%d,"theta_rad":%s,"omega_rad_s":%s,"sigma_MPa":%s,"temp_C":%s,'
     '"var":[%s,%s,%s,%s],"innovation_rad":%s,"nis":%s}',
     '{"seq":%d,"theta_rad":%s,"omega_rad_s":%s,"sigma_MPa":%s,"temp_C":%s,"xi":%s,"strain":%s}',
@@ -199,7 +201,7 @@ def _encode_encoder(it: tuple) -> bytes:
 
 
 def _encode_command(it: tuple) -> bytes:
-    return _json(_TEMPLATES[_CMD] % _check_numbers(it[2:5]))
+    return _json(_TEMPLATES[_CMD] % _check_numbers(it[2:6]))
 
 
 def _encode_ekf(it: tuple) -> bytes:
@@ -362,10 +364,12 @@ class Recorder:
         if len(buf) >= self._send_at:
             self._send()
 
-    def command(self, log_time_ns: int, seq: int, duty: float, voltage_V: float) -> None:
-        """The command sent for sample ``seq``: PWM duty in [0, 1] and its voltage in V."""
+    def command(self, log_time_ns: int, seq: int, duty: float, voltage_V: float,
+                reference_rad: float = math.nan) -> None:
+        """The command sent for sample ``seq``: PWM duty in [0, 1], its voltage in V and the
+        controller's angle reference in rad (nan, logged as null: open loop)."""
         buf = self._buf
-        buf.append((_CMD, log_time_ns, seq, duty, voltage_V))
+        buf.append((_CMD, log_time_ns, seq, duty, voltage_V, reference_rad))
         if len(buf) >= self._send_at:
             self._send()
 

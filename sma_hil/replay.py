@@ -158,9 +158,10 @@ def _write(result: ReplayResult, log: Log, path: Path, out_path: str | Path) -> 
                                   enc["rig_time_us"].tolist(), strict=True):
             rec.encoder(t, s, c, th, r)
         cmd = log.series["/rig/command"]
-        for t, s, d, v in zip(cmd.log_time_ns.tolist(), cmd["seq"].tolist(),
-                              cmd["duty"].tolist(), cmd["voltage_V"].tolist(), strict=True):
-            rec.command(t, s, d, v)
+        for t, s, d, v, r in zip(cmd.log_time_ns.tolist(), cmd["seq"].tolist(),
+                                 cmd["duty"].tolist(), cmd["voltage_V"].tolist(),
+                                 cmd["reference_rad"].tolist(), strict=True):
+            rec.command(t, s, d, v, r)
         truth = log.series["/plant/truth"]
         names = ("theta_rad", "omega_rad_s", "sigma_MPa", "temp_C", "xi", "strain")
         for i, (t, s) in enumerate(zip(truth.log_time_ns.tolist(), truth["seq"].tolist(),

@@ -26,6 +26,10 @@ The summary's figures (:func:`summarize`):
   a rejected glitch, not evidence of the filter's consistency): the mean NIS and the fraction
   inside ``band``, the two-sided 95 % chi-square interval of 1 dof (a consistent filter has a
   mean of 1 and 95 % inside), and ``accepted``, the count;
+- ``tracking``: the closed loop's reference minus the measured angle (RMS and largest, rad;
+  null in open loop);
+- ``trip``: the safety trip's cause, log time from the start (s) and detail (null without);
+- ``version``, ``bus``: of the run (its metadata);
 - ``events``: count per kind.
 
 A figure that the log cannot give (no truth, no estimator, no loop) is null; the keys are
@@ -65,6 +69,8 @@ NIS_BAND_95 = (NormalDist().inv_cdf(0.5125) ** 2, NormalDist().inv_cdf(0.9875) *
 DEFAULT_GATE = 25.0
 _NUMERIC_TOPICS = ("/rig/encoder", "/rig/command", "/ekf/state", "/plant/truth", "/loop/timing")
 _INT_FIELDS = frozenset({"seq", "counts", "rig_time_us", "cycle"})
+#: Fields added after 0.1: a log without them reads them as null.
+OPTIONAL_FIELDS = frozenset({"reference_rad"})
 
 
 @dataclass
@@ -152,7 +158,12 @@ class _Columns:
     var: list[np.ndarray] = field(default_factory=list)
 
     def add(self, times: list[int], rows: list[dict]) -> None:
-        block = np.array(list(map(itemgetter(*self.names), rows)), dtype=float)
+        optional = OPTIONAL_FIELDS.intersection(self.names)
+        if optional:      # a log of an earlier version has no such field: nan (null)
+            block = np.array([[r.get(n) if n in optional else r[n] for n in self.names]
+                              for r in rows], dtype=float)
+        else:
+            block = np.array(list(map(itemgetter(*self.names), rows)), dtype=float)
         self.blocks.append(block.reshape(len(rows), len(self.names)))
         self.times.append(np.array(times, dtype=np.int64))
         if self.has_var:
@@ -427,7 +438,16 @@ def summarize(log: Log) -> dict[str, Any]:
         nis["within_95"] = float(np.mean((nis_values >= lo) & (nis_values <= hi)))
     cycles = len(timing) if len(timing) else len(log.series["/rig/command"])
     recorded = log.frames_recorded
+    trip = None
+    for e in log.events:
+        if e.kind == "trip":
+            cause, _, detail = e.message.partition(": ")
+            trip = {"cause": cause, "time_s": (e.log_time_ns - log.start_ns) / 1e9,
+                    "detail": detail}
+            break
     return {
+        "version": log.metadata.get("version"),
+        "bus": log.metadata.get("bus"),
         "duration_s": (log.end_ns - log.start_ns) / 1e9,
         "cycles": cycles,
         "deadline_misses": int(timing["deadline_miss"].sum()) if len(timing) else None,
@@ -437,8 +457,30 @@ def summarize(log: Log) -> dict[str, Any]:
                    "rejected": kinds.get(REJECTED_KIND, 0)},
         "rms_error": rms,
         "nis": nis,
+        "tracking": tracking(log),
+        "trip": trip,
         "events": dict(sorted(kinds.items())),
     }
+
+
+def tracking(log: Log) -> dict[str, float] | None:
+    """The closed loop's tracking error, reference minus the measured angle, over the cycles
+    with a reference (None in open loop): RMS and largest magnitude, rad."""
+    cmd, enc = log.series["/rig/command"], log.series["/rig/encoder"]
+    if not len(cmd) or not len(enc):
+        return None
+    ref = cmd["reference_rad"]
+    has = np.isfinite(ref)
+    if not has.any():
+        return None
+    angle = dict(zip(enc["seq"].tolist(), enc["theta_rad"].tolist(), strict=True))
+    err = np.array([r - angle[q] for q, r in zip(cmd["seq"][has].tolist(), ref[has].tolist(),
+                                                  strict=True) if q in angle])
+    err = err[np.isfinite(err)]
+    if not len(err):
+        return None
+    return {"rms_rad": float(np.sqrt(np.mean(err * err))),
+            "max_abs_rad": float(np.max(np.abs(err)))}
 
 
 def summary(path: str | Path) -> dict[str, Any]:
@@ -487,6 +529,13 @@ def render(log: Log, figures: dict[str, Any]) -> Any:
                   f"{_fmt(nis['mean'], spec='.3f')} / "
                   + ("-" if nis["within_95"] is None else f"{100 * nis['within_95']:.1f} %")
                   + " (consistent: 1 / 95 %)")
+    track = figures["tracking"]
+    if track is not None:
+        table.add_row("tracking error RMS / max", f"{track['rms_rad']:.4g} / "
+                                                  f"{track['max_abs_rad']:.4g} rad")
+    trip = figures["trip"]
+    table.add_row("trip", "none" if trip is None else
+                  f"{trip['cause']} at {trip['time_s']:.3f} s: {trip['detail']}")
     events = figures["events"]
     table.add_row("events", ", ".join(f"{k} {n}" for k, n in events.items()) or "none")
     return table

@@ -33,7 +33,8 @@ def _random_run(rng: np.random.Generator, cycles: int) -> dict[str, list[tuple]]
         t = 1_700_000_000_000_000_000 + k * 1_000_000 + int(rng.integers(0, 1000))
         f = rng.normal(size=16).tolist()
         out["/rig/encoder"].append((t, k, int(rng.integers(-4000, 4000)), f[0], k * 1000))
-        out["/rig/command"].append((t, k, abs(f[1]) % 1.0, 12.0 * (abs(f[1]) % 1.0)))
+        out["/rig/command"].append((t, k, abs(f[1]) % 1.0, 12.0 * (abs(f[1]) % 1.0),
+                                    f[2] if k % 2 else math.nan))
         out["/ekf/state"].append((t, k, tuple(f[2:12])))
         out["/plant/truth"].append((t, k, *f[12:16], 0.5, 0.01 * f[0]))
         out["/loop/timing"].append((t, k, 50.0 + abs(f[3]) * 10, 1000.0 + f[4], f[5] > 2.0))
@@ -64,6 +65,7 @@ def _expected_json(topic: str, args: tuple) -> dict:
     if topic == "/can/frames":
         fid, data, direction = v
         return {"id": fid, "dlc": len(data), "data_hex": data.hex(), "dir": direction}
+    v = [None if isinstance(x, float) and not math.isfinite(x) else x for x in v]
     return dict(zip(names, v, strict=True))
 
 
@@ -131,7 +133,8 @@ def test_non_finite_numbers_are_null_and_valid(tmp_path):
         rec.timing(1, 0, nan, inf, np.bool_(True))
     got = _read_all(path)
     assert got["/rig/encoder"][0][1]["theta_rad"] is None
-    assert got["/rig/command"][0][1] == {"seq": 0, "duty": None, "voltage_V": None}
+    assert got["/rig/command"][0][1] == {"seq": 0, "duty": None, "voltage_V": None,
+                                         "reference_rad": None}
     ekf = got["/ekf/state"][0][1]
     assert ekf["var"] == [None, 2.0, None, None] and ekf["temp_C"] == 1.0
     assert [ekf[k] for k in ("theta_rad", "omega_rad_s", "sigma_MPa")] == [None] * 3
@@ -197,7 +200,8 @@ def test_invalid_messages_are_counted_not_written(tmp_path):
     stats = rec.stats
     assert stats.invalid == 8
     got = _read_all(path)
-    assert [m for _, m in got["/rig/command"]] == [{"seq": 1, "duty": 0.5, "voltage_V": 6.0}]
+    assert [m for _, m in got["/rig/command"]] == [{"seq": 1, "duty": 0.5, "voltage_V": 6.0,
+                                                    "reference_rad": None}]
     assert got["/ekf/state"] == [] and got["/plant/truth"] == [] and got["/can/frames"] == []
     (event,) = [m for _, m in got["/events"]]
     assert event["kind"] == "invalid_message" and event["level"] == "error"

@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from logs import read_topics
 from mcap.data_stream import ReadDataStream
 from mcap.reader import make_reader
 from mcap.records import Chunk, Message
@@ -271,3 +272,45 @@ def test_a_damaged_chunk_costs_only_its_messages(cli, tmp_path, damage):
     assert f"{lost} messages in" in warning and "chunks lost" in warning
     assert json.loads(res.stdout)["cycles"] < json.loads(cli("review", str(path),
                                                              "--json").stdout)["cycles"]
+
+
+def test_review_names_the_trip_the_bus_and_the_version(cli, tmp_path):
+    log = tmp_path / "slip.mcap"
+    res = cli("run", "--lockstep", "--duration", "2", "--faults", "slip_at_s=0.5",
+              "--log", str(log), "-q")
+    assert res.returncode == 3, res.stderr
+    s = json.loads(cli("review", str(log), "--json").stdout)
+    meta = review.read_log(log).metadata
+    assert s["version"] == meta["version"] and s["bus"] == meta["bus"]
+    trip = s["trip"]
+    assert trip["cause"] == "estimator_divergence" and "50 consecutive" in trip["detail"]
+    fails = 50
+    assert trip["time_s"] == pytest.approx(0.5 + (fails - 1) * 1e-3, abs=2e-3)
+    table = cli("review", str(log)).stdout
+    assert f"estimator_divergence at {trip['time_s']:.3f} s" in " ".join(table.split())
+
+
+def test_a_pid_run_logs_its_reference_and_review_its_tracking_error(cli, tmp_path):
+    log = tmp_path / "pid.mcap"
+    res = cli("run", "--lockstep", "--duration", "3", "--controller", "pid", "--reference",
+              "step:theta=0.1,t=1", "--log", str(log), "-q")
+    assert res.returncode == 0, res.stderr
+    topics = read_topics(log)
+    enc = {m["seq"]: m["theta_rad"] for m in topics["/rig/encoder"]}
+    theta0 = config.Config().plant.theta0_rad
+    errors = []
+    *cycles, stop = topics["/rig/command"]
+    assert stop["voltage_V"] == 0.0 and stop["reference_rad"] is None   # the final 0 V
+    for m in cycles:
+        expected = 0.1 if m["seq"] * 1e-3 >= 1.0 else theta0
+        assert m["reference_rad"] == pytest.approx(expected, abs=1e-12), m
+        errors.append(m["reference_rad"] - enc[m["seq"]])
+    s = json.loads(cli("review", str(log), "--json").stdout)
+    assert s["tracking"]["rms_rad"] == pytest.approx(np.sqrt(np.mean(np.square(errors))),
+                                                     rel=1e-9)
+    assert s["tracking"]["max_abs_rad"] == pytest.approx(np.max(np.abs(errors)), rel=1e-9)
+    # open loop: no reference, no tracking figure
+    sim = tmp_path / "open.mcap"
+    assert cli("run", "--lockstep", "--duration", "0.3", "--log", str(sim), "-q").returncode == 0
+    assert all(m["reference_rad"] is None for m in read_topics(sim)["/rig/command"])
+    assert json.loads(cli("review", str(sim), "--json").stdout)["tracking"] is None
