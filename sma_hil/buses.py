@@ -123,8 +123,11 @@ def virtual_channel() -> str:
 
 
 def describe(bus: can.BusABC) -> str:
-    """A one-line description of a bus for logs and the status line."""
-    return f"{type(bus).__name__}: {bus.channel_info}"
+    """A one-line description of a bus for logs and the status line: its python-can interface
+    and channel (``slcan /dev/pts/3``, ``socketcan vcan0``)."""
+    name = getattr(bus, "sma_hil_interface", None) or type(bus).__name__
+    channel = getattr(bus, "sma_hil_channel", None) or bus.channel_info
+    return f"{name} {channel}"
 
 
 def open_bus(interface: str | None, channel: str | None, bitrate: int | None,
@@ -159,8 +162,11 @@ def open_bus(interface: str | None, channel: str | None, bitrate: int | None,
                 raise InputError("bus: slcan needs a channel (-c /dev/ttyACM0 or a pty path)")
             if _is_pty(str(chan)):
                 kwargs.setdefault("sleep_after_open", 0.0)
-            return BufferedSlcanBus(channel=chan, bitrate=resolved.get("bitrate"), **kwargs)
-        return can.Bus(**{**resolved, **kwargs})
+            bus = BufferedSlcanBus(channel=chan, bitrate=resolved.get("bitrate"), **kwargs)
+        else:
+            bus = can.Bus(**{**resolved, **kwargs})
+        bus.sma_hil_interface, bus.sma_hil_channel = name, chan
+        return bus
     except InputError:
         raise
     except (can.CanError, OSError, ValueError, TypeError, ImportError) as exc:

@@ -150,7 +150,8 @@ def test_the_rig_process_killed_mid_run_trips_within_the_timeout(tmp_path, locks
 
 
 def wait_for_cycles(log, n: int, proc: subprocess.Popen, timeout_s: float = 30.0) -> None:
-    """Wait until the run's log holds ``n`` cycles on disk (its writer flushes every second)."""
+    """Wait until the run's log holds ``n`` cycles on disk (its writer flushes every second);
+    if it does not, the failure shows how the run ended and what it printed."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and proc.poll() is None:
         try:
@@ -160,7 +161,11 @@ def wait_for_cycles(log, n: int, proc: subprocess.Popen, timeout_s: float = 30.0
         except Exception:  # the head is not on disk yet
             pass
         time.sleep(0.25)
-    raise AssertionError(f"the run did not reach {n} cycles")
+    if proc.poll() is None:
+        proc.kill()
+    out, err = proc.communicate(timeout=30)
+    raise AssertionError(f"the run did not reach {n} cycles (exit code {proc.returncode}):\n"
+                         f"{out}\n{err}")
 
 
 def rig_state(device: str) -> tuple[dict, list[dict], list[float]]:
@@ -224,8 +229,13 @@ def test_the_runtime_stopped_by_a_signal_leaves_the_rig_idle(tmp_path, sig, code
     RIG_CONTROL stop, exits 128 + the signal and closes a valid log; a fresh client finds the
     rig IDLE, no fault flag, the PWM stage off."""
     log = tmp_path / "run.mcap"
-    with emulate_process() as (rig, device):
-        run = host_process(device, log, "--profile", "constant:volts=8", "--duration", "600",
+    # the subject is the signal, not the timing: a 2-core CI machine under load may stall a
+    # process for tens of ms, which the default 50 ms timeouts would rightly trip on
+    patient = tmp_path / "patient.toml"
+    patient.write_text("[emulator]\nwatchdog_s = 0.5\n[safety]\nencoder_timeout_s = 0.5\n")
+    with emulate_process("--config", str(patient)) as (rig, device):
+        run = host_process(device, log, "--config", str(patient), "--profile",
+                           "constant:volts=8", "--duration", "600",
                            *(["--lockstep"] if lockstep else []))
         wait_for_cycles(log, 2000, run)
         run.send_signal(sig)
@@ -253,13 +263,13 @@ def test_a_log_that_cannot_be_written_is_exit_2_before_anything_is_sent(tmp_path
     line and exit code 2, and the rig on the other end of the pty never hears a frame."""
     (tmp_path / "taken.mcap").mkdir()
     (tmp_path / "full.mcap").symlink_to("/dev/full")
-    logs = {"/proc/forbidden/x.mcap": "cannot create the log directory",
+    logs = {"/proc/forbidden/x.mcap": "the directory /proc/forbidden does not exist",
             "/proc/self/x.mcap": "cannot write",
-            str(tmp_path / "taken.mcap"): "cannot write",
+            str(tmp_path / "taken.mcap"): "is a directory",
             str(tmp_path / "full.mcap"): "No space left on device"}
     with emulate_process() as (rig, device):
         for log, words in logs.items():
-            res = host(device, log, "--duration", "5")
+            res = host(device, log, "--duration", "5", "--force")
             assert res.returncode == 2, (log, res.stdout, res.stderr)
             (line,) = res.stderr.strip().splitlines()
             assert words in line and res.stdout == "", (log, line)
@@ -289,7 +299,9 @@ def test_the_disk_filling_mid_run_is_reported_and_the_run_ends_at_zero_volts(tmp
     # the rig applied all 5001 cycles' commands and the final 0 V, then took the stop
     assert "5002 commands applied, watchdog trips 0" in rig.err_text
     assert re.search(r"rig_stop: sample stream stopped at sample 500[01]\n", rig.err_text)
-    assert res.stderr == ""
+    # stderr: only the run's opening line, what it drives
+    assert re.fullmatch(r"sma-hil run: slcan /dev/pts/\d+; profile switching-step; V_max 10 V; "
+                        r"5 s in lockstep; log \S+\n", res.stderr), res.stderr
     text = " ".join(res.stdout.split())
     assert "sma-hil run completed after 5001 cycles" in text
     assert re.search(r"the log is incomplete: the recorder stopped \(OSError: \[Errno 27\] File "
