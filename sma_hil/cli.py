@@ -113,7 +113,7 @@ def _cmd_review(args: argparse.Namespace) -> int:
 
     if args.plot:
         outputs.check(args.plot, "--plot", force=args.force, inputs=(args.file,))
-    log = review.read_log(args.file)
+    log = review.read_log(args.file, progress=sys.stderr.isatty())
     if log.recovery is not None:
         print(f"sma-hil review: warning: {args.file}: {log.recovery.describe()}",
               file=sys.stderr)
@@ -177,6 +177,26 @@ def _write_csv(fh, rows) -> None:
     writer.writerows([f"{v:.10g}" for v in row] for row in rows.tolist())
 
 
+PROFILES_HELP = """\
+voltage profiles (--profile), effective volts:
+  constant:volts=V
+  switching-step[:high=9,low=6,t_high=10,t_low=20]   high V until t_high s, low until t_low, 0 V
+  sinusoid[:amplitude=10,omega=0.5,offset=0]         |offset + amplitude sin(omega t)|
+  csv:path=FILE                                      columns t_s, voltage_V
+"""
+REFERENCES_HELP = """\
+angle references (--reference, with --controller pid), rad:
+  step:theta=R[,t=S]   constant:theta=R   sinusoid:amplitude=R,omega=W[,offset=R]
+  csv:path=FILE        columns t_s, theta_rad
+"""
+FAULTS_HELP = """\
+faults (--faults key=value,...; rates per sample, seeded):
+  drop=R delay=R[,delay_periods=N] duplicate=R reorder=R corrupt=R replay=R[,replay_age=N]
+  spike=R[,spike_counts=N] stuck_at_s=T[,stuck_for_s=D] slip_at_s=T[,slip_counts=N]
+  sag_at_s=T[,sag_for_s=D,sag_V=V] cmd_drop=R stop_after=N seed=S
+"""
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser (also used by tests and the README's usage)."""
     parser = _Parser(prog="sma-hil", description=__doc__.splitlines()[0])
@@ -188,7 +208,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--defaults", action="store_true", help="print the complete defaults")
     p.set_defaults(func=_cmd_config)
 
-    p = sub.add_parser("simulate", help="the plant model alone, offline, no bus")
+    p = sub.add_parser("simulate", help="the plant model alone, offline, no bus",
+                       epilog=PROFILES_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", metavar="F", help="TOML configuration file")
     p.add_argument("--profile", metavar="P", help="voltage profile (default: loop.profile)")
     p.add_argument("--duration", type=_positive_float, metavar="S", help="seconds")
@@ -198,7 +219,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="overwrite an existing --out file")
     p.set_defaults(func=_cmd_simulate)
 
-    p = sub.add_parser("run", help="the real-time loop (default: the embedded emulated rig)")
+    p = sub.add_parser("run", help="the real-time loop (default: the embedded emulated rig)",
+                       epilog=PROFILES_HELP + REFERENCES_HELP + FAULTS_HELP,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     _add_bus_options(p, "the embedded emulated rig; a real bus only when named")
     p.add_argument("--config", metavar="F", help="TOML configuration file")
     src = p.add_mutually_exclusive_group()
@@ -211,18 +234,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lockstep", action="store_true",
                    help="deterministic, faster than real time (the rig advances per command)")
     p.add_argument("--log", metavar="FILE.mcap", help="log file (default: runs/<time>.mcap)")
-    p.add_argument("--faults", metavar="SPEC", help="faults for the embedded emulated rig")
+    p.add_argument("--faults", metavar="SPEC",
+                   help="faults for the embedded emulated rig (below)")
     p.add_argument("--force", action="store_true", help="overwrite an existing --log file")
     p.add_argument("-q", "--quiet", action="store_true", help="no live status line")
     p.set_defaults(func=_cmd_run)
 
-    p = sub.add_parser("emulate", help="the emulated rig on a bus, until stopped")
+    p = sub.add_parser("emulate", help="the emulated rig on a bus, until stopped",
+                       epilog=FAULTS_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     _add_bus_options(p, "none: name one, or --slcan-pty")
     p.add_argument("--slcan-pty", action="store_true",
                    help="serve SLCAN on a new pseudo-terminal and print its path")
     p.add_argument("--config", metavar="F", help="TOML configuration file")
     p.add_argument("--lockstep", action="store_true", help="always run in lockstep")
-    p.add_argument("--faults", metavar="SPEC", help="faults to inject (see sma_hil.faults)")
+    p.add_argument("--faults", metavar="SPEC", help="faults to inject (below)")
     p.add_argument("--rate", type=_positive_float, metavar="HZ", help="sample rate, 100-2000 Hz")
     p.set_defaults(func=_cmd_emulate)
 

@@ -16,8 +16,9 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import sys
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
@@ -105,3 +106,21 @@ def console(file: TextIO | None = None, **options: Any) -> Console:
             raise BrokenPipeError
 
     return _Console(file=file, **options)
+
+
+@contextlib.contextmanager
+def progress(total: float, description: str,
+             show: bool | None = None) -> Iterator[Callable[[float], None]]:
+    """A transient rich progress bar on stderr, shown only on a terminal (or as ``show``
+    says); yields the function to report how much of ``total`` is done."""
+    if show is None:
+        show = sys.stderr.isatty()
+    if not show:
+        yield lambda done: None
+        return
+    from rich.console import Console
+    from rich.progress import Progress
+
+    with Progress(console=Console(stderr=True), transient=True) as bar:
+        task = bar.add_task(description, total=total)
+        yield lambda done: bar.update(task, completed=done)

@@ -67,22 +67,20 @@ def replay(log: Log, kind: str | None = None, progress: bool = False) -> ReplayR
     out = np.empty((len(seqs), 10))
     last, volts = -1, 0.0
     t0 = time.perf_counter()
-    bar = _Progress(len(seqs)) if progress else None
-    for i, (seq, theta) in enumerate(zip(seqs, thetas, strict=True)):
-        steps = seq - max(last, 0)
-        for _ in range(steps - 1):
-            est.predict(volts)
-            est.update(None)
-        if steps > 0:
-            est.predict(volts)
-        est.update(theta)
-        out[i] = est.snapshot()
-        volts = volts_of.get(seq, 0.0)
-        last = seq
-        if bar is not None and i % 2000 == 0:
-            bar.update(i)
-    if bar is not None:
-        bar.close()
+    with outputs.progress(len(seqs), "replaying", show=progress) as report:
+        for i, (seq, theta) in enumerate(zip(seqs, thetas, strict=True)):
+            steps = seq - max(last, 0)
+            for _ in range(steps - 1):
+                est.predict(volts)
+                est.update(None)
+            if steps > 0:
+                est.predict(volts)
+            est.update(theta)
+            out[i] = est.snapshot()
+            volts = volts_of.get(seq, 0.0)
+            last = seq
+            if i % 2000 == 0:
+                report(i)
     elapsed = time.perf_counter() - t0
     seq_arr = np.asarray(seqs, dtype=np.int64)
     online = log.series["/ekf/state"]
@@ -112,23 +110,6 @@ def replay(log: Log, kind: str | None = None, progress: bool = False) -> ReplayR
                               for name in STATES}
     return ReplayResult(est.name, seq_arr, enc.log_time_ns, out, max_diff, rms_replay,
                         rms_online, len(seqs) / elapsed if elapsed > 0 else math.inf)
-
-
-class _Progress:
-    """A rich progress bar on stderr for long replays (only on a terminal)."""
-
-    def __init__(self, total: int) -> None:
-        from rich.progress import Progress
-
-        self._p = Progress(transient=True, console=None)
-        self._p.start()
-        self._task = self._p.add_task("replaying", total=total)
-
-    def update(self, done: int) -> None:
-        self._p.update(self._task, completed=done)
-
-    def close(self) -> None:
-        self._p.stop()
 
 
 def _out_path(out_path: str | Path) -> Path:
@@ -187,11 +168,10 @@ def main(path: str, kind: str | None, out: str | None, stream: TextIO | None = N
 
     if out:                         # bad output is bad input: before any work or output
         outputs.check(_out_path(out), "--out", force=force, inputs=(path,))
-    log = read_log(path)
+    log = read_log(path, progress=sys.stderr.isatty())
     if log.recovery is not None:
         print(f"sma-hil replay: warning: {log.recovery.describe()}", file=sys.stderr)
-    result = replay(log, kind, progress=sys.stderr.isatty() and len(log.series["/rig/encoder"])
-                    > 20000)
+    result = replay(log, kind, progress=sys.stderr.isatty())
     online_kind = _config_of(log).estimator.kind
     table = Table(title=f"sma-hil replay: {Path(path).name}, {result.kind} estimator "
                         f"(online: {online_kind}), {len(result.seq)} cycles at "

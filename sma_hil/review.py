@@ -57,6 +57,7 @@ from mcap.reader import SeekingReader
 from mcap.records import Attachment, Channel, Chunk, Message, Metadata
 from mcap.stream_reader import StreamReader, breakup_chunk
 
+from . import outputs
 from .errors import InputError
 from .recorder import METADATA_NAME, TOPICS
 
@@ -316,8 +317,9 @@ def _read_by_index(path: Path, size: int, failure: Exception) -> tuple[_Reader, 
                          None if total is None else total - acc.messages)
 
 
-def read_log(path: str | Path) -> Log:
-    """Read an sma-hil MCAP log; see the module docstring for what is an error."""
+def read_log(path: str | Path, progress: bool = False) -> Log:
+    """Read an sma-hil MCAP log; see the module docstring for what is an error.
+    ``progress``: a progress bar on stderr while reading (a terminal's)."""
     path = Path(path)
     try:
         fh = path.open("rb")
@@ -341,18 +343,21 @@ def read_log(path: str | Path) -> Log:
         offset = 0
         records = StreamReader(fh, validate_crcs=True, emit_chunks=True,
                                record_size_limit=size).records
-        while True:
-            try:
-                record = next(records)
-                inner = breakup_chunk(record, validate_crc=True) \
-                    if isinstance(record, Chunk) else None
-            except StopIteration:
-                break
-            except Exception as exc:  # any failure to parse: the file ends or is damaged
-                failure = exc
-                break
-            acc.record(record, inner)
-            offset = fh.tell()
+        with outputs.progress(size, f"reading {path.name}", show=progress) as report:
+            while True:
+                try:
+                    record = next(records)
+                    inner = breakup_chunk(record, validate_crc=True) \
+                        if isinstance(record, Chunk) else None
+                except StopIteration:
+                    break
+                except Exception as exc:  # any failure to parse: the file ends or is damaged
+                    failure = exc
+                    break
+                acc.record(record, inner)
+                offset = fh.tell()
+                if inner is not None:
+                    report(offset)
     recovery = None
     if failure is not None and complete:
         # a damaged chunk in a finished file: its index says where every other chunk is

@@ -179,7 +179,8 @@ class _StatusLine:
     def _run(self) -> None:
         while not self._stop.wait(self.every_s):
             s = self.loop.status
-            self.out.write(f"\r t {s.t_s:7.2f} s  theta {s.theta_rad:+.4f} rad  "
+            self.out.write(f"\r t {s.t_s:7.2f} / {self.loop.duration_s:g} s  "
+                           f"theta {s.theta_rad:+.4f} rad  "
                            f"V {s.volts:5.2f}  T_est {s.temp_C:6.1f} C  "
                            f"misses {s.misses}  cycles {s.cycles} ")
             self.out.flush()

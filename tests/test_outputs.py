@@ -138,3 +138,38 @@ def test_a_reader_that_closes_stdout_early_does_not_fail_the_run(tmp_path):
     assert res.returncode == 0, res.stderr
     assert "Traceback" not in res.stderr and "BrokenPipe" not in res.stderr
     assert len(res.stdout.splitlines()) == 1
+
+
+def _stderr_on_a_terminal(*args: str) -> tuple[int, bytes]:
+    """Run the command with its stderr on a pseudo-terminal; its exit code and what the
+    terminal got."""
+    import pty
+    import select
+
+    master, slave = pty.openpty()
+    proc = subprocess.Popen([*_command(), *args], stdout=subprocess.DEVNULL, stderr=slave)
+    os.close(slave)
+    data = b""
+    while True:
+        ready, _, _ = select.select([master], [], [], 30)
+        if not ready:
+            break
+        try:
+            chunk = os.read(master, 4096)
+        except OSError:          # the terminal's other end closed
+            break
+        if not chunk:
+            break
+        data += chunk
+    os.close(master)
+    return proc.wait(timeout=60), data
+
+
+def test_long_work_shows_progress_on_a_terminal_and_nothing_elsewhere(long_log, tmp_path):
+    code, seen = _stderr_on_a_terminal("review", str(long_log))
+    assert code == 0 and f"reading {long_log.name}".encode() in seen
+    code, seen = _stderr_on_a_terminal("replay", str(long_log))
+    assert code == 0 and b"replaying" in seen
+    res = subprocess.run([*_command(), "review", str(long_log)], capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 0 and res.stderr == ""          # not a terminal: no bar

@@ -100,3 +100,20 @@ def test_a_profile_above_V_max_is_clamped_with_a_warning_and_counted(cli):
     assert "warning" not in res.stderr and not kinds & {"commands_clamped",
                                                         "input_above_V_max"}
     assert json.loads(cli("review", "fine.mcap", "--json").stdout)["cycles"] > 0
+
+
+def test_help_shows_every_profile_reference_and_fault(cli):
+    """--help gives the syntax itself (not a pointer to a module), and it stays in step with
+    what the code accepts."""
+    import dataclasses
+
+    from sma_hil import faults
+
+    text = cli("run", "--help").stdout
+    for key in (f.name for f in dataclasses.fields(faults.FaultSpec)):
+        assert f"{key}=" in text, key
+    for name in ("constant:volts=", "switching-step", "sinusoid", "csv:path=", "step:theta=",
+                 "constant:theta=", "sinusoid:amplitude="):
+        assert name in text, name
+    assert "seed=" in cli("emulate", "--help").stdout
+    assert "switching-step" in cli("simulate", "--help").stdout

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 from scipy.stats import chi2
 
-from sma_hil import config, scenario
+from sma_hil import config, outputs, scenario
 
 KEY = ("kind", "input", "truth", "temp_error_C", "estimator", "seed")
 FIGURES = ("rms_theta_rad", "rms_omega_rad_s", "rms_sigma_MPa", "rms_temp_C", "nees_mean",
@@ -207,14 +207,16 @@ def main() -> int:
         if new_file:
             writer.writeheader()
         futures = [pool.submit(run_cell, study, c) for c in todo]
-        for i, fut in enumerate(as_completed(futures), 1):
-            row = fut.result()
-            writer.writerow({k: row[k] for k in (*KEY, *FIGURES)})
-            fh.flush()
-            done.append({k: str(row[k]) for k in (*KEY, *FIGURES)})
-            if i % 50 == 0 or i == len(futures):
-                print(f"  {i}/{len(futures)} in {time.perf_counter() - started:.0f} s",
-                      flush=True)
+        with outputs.progress(len(futures), "cells") as progress:
+            for i, fut in enumerate(as_completed(futures), 1):
+                row = fut.result()
+                writer.writerow({k: row[k] for k in (*KEY, *FIGURES)})
+                fh.flush()
+                done.append({k: str(row[k]) for k in (*KEY, *FIGURES)})
+                progress(i)
+                if not sys.stderr.isatty() and (i % 50 == 0 or i == len(futures)):
+                    print(f"  {i}/{len(futures)} in {time.perf_counter() - started:.0f} s",
+                          flush=True)
     elapsed = time.perf_counter() - started
     summary = args.out / "summary.md"
     summary.write_text(summarise(study, done, elapsed), encoding="utf-8")

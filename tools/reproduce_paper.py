@@ -26,7 +26,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from sma_hil import config, ekf, model, profiles  # noqa: E402
+from sma_hil import config, ekf, model, outputs, profiles  # noqa: E402
 
 KINDS = ("paper", "coupled")
 STATES = ("theta_rad", "omega_rad_s", "sigma_MPa", "temp_C")
@@ -287,18 +287,9 @@ def _results(sections: list[tuple[str, list[str]]], cases: list[Case], seed: int
     return "\n".join(lines + ["## All figures", "", *_table(cases), ""])
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", required=True, help="output directory (created)")
-    ap.add_argument("--seed", type=int, default=2004)
-    args = ap.parse_args()
-    out = Path(args.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        print(f"reproduce_paper: cannot create {out}: {exc.strerror}", file=sys.stderr)
-        return 2
-    rng = np.random.default_rng(args.seed)
+def _experiments(out: Path, rng: np.random.Generator,
+                 step: Callable[[str], None]) -> tuple[list[tuple[str, list[str]]], list[Case]]:
+    """Every experiment, its figures written to ``out``; the results' sections and cases."""
     cfg = config.Config()
     p = model.Params.from_config(cfg)
     count_rad = 2 * math.pi / cfg.encoder.counts_per_rev
@@ -309,7 +300,8 @@ def main() -> int:
     def volts(spec: str) -> Callable[[float], float]:
         return profiles.voltage_profile(spec)
 
-    print("figure 4 ...", file=sys.stderr)
+
+    step("figure 4")
     fig4 = run_case("fig 4 open loop", "7 V for 40 s, then 0 V", "encoder", cfg,
                     volts("switching-step:high=7,low=7,t_high=40,t_low=40"), 70.0, rng)
     cases.append(fig4)
@@ -323,7 +315,7 @@ def main() -> int:
         f"{theta[int(40 / DT)]:.3f} rad at 40 s and is back at {theta[-1]:.3f} rad at 70 s "
         "(the arm's figures, not legible in the paper, were chosen so; docs/MODEL.md)."]))
 
-    print("figures 5-6 ...", file=sys.stderr)
+    step("figures 5-6")
     body = ["The paper: every state is estimated with bounded error; the errors spike where the "
             "arm starts or stops."]
     shares: list[float] = []
@@ -359,7 +351,7 @@ def main() -> int:
                 "where its model is least certain.")
     sections.append(("Figures 5-6: switching step", body))
 
-    print("figures 7-8 ...", file=sys.stderr)
+    step("figures 7-8")
     body = ["The paper: the states are tracked through a sinusoidal input, and the estimated "
             "stress-strain loop follows the model's hysteresis."]
     for series in SERIES:
@@ -379,7 +371,7 @@ def main() -> int:
                 "cloud around the loop whose width is the angle noise over dt^2.")
     sections.append(("Figures 7-8: sinusoidal input and the stress-strain loop", body))
 
-    print("figure 9 ...", file=sys.stderr)
+    step("figure 9")
     body = ["The paper: a larger sample time gives a larger error."]
     directions: dict[str, dict[str, str]] = {}
     for series in SERIES:
@@ -412,7 +404,7 @@ def main() -> int:
                    "table."))
     sections.append(("Figure 9: sample time", body))
 
-    print("figure 10 ...", file=sys.stderr)
+    step("figure 10")
     body = ["The paper: from a wrong initial state the filter converges within five steps at "
             "dt = 1 ms (angle and velocity)."]
     error = {"x0_error_theta_rad": 0.05, "x0_error_omega_rad_s": 0.5, "x0_error_temp_C": 5.0}
@@ -437,7 +429,7 @@ def main() -> int:
                 "discuss here, converges as the wire transforms.")
     sections.append(("Figure 10: wrong initial state", body))
 
-    print("figure 11 ...", file=sys.stderr)
+    step("figure 11")
     body = ["The paper: larger measurement noise, larger error."]
     for series in SERIES:
         sweep = []
@@ -457,7 +449,7 @@ def main() -> int:
                 "model carries the angle between samples.")
     sections.append(("Figure 11: measurement noise", body))
 
-    print("figure 12 ...", file=sys.stderr)
+    step("figure 12")
     body = ["The paper: larger process noise, more trust in the encoder, smaller error. It "
             "does not say how its truth was made."]
     sigma_v = 1e-3
@@ -499,7 +491,7 @@ def main() -> int:
                 "weights its angle toward the measurement.")
     sections.append(("Figure 12: process noise", body))
 
-    print("beyond the paper ...", file=sys.stderr)
+    step("beyond the paper")
     body = ["Two experiments the paper did not run (the full matrix: docs/estimation-matrix.md)."]
     for variant, c_cfg, truth_cfg in (
             ("T +15 degC", cfg.replace(estimator={"x0_error_temp_C": 15.0}), None),
@@ -515,6 +507,31 @@ def main() -> int:
                 "the model and the start are; the coupled filter corrects its temperature from "
                 "the angle, strongly while the wire transforms, and learns h0.")
     sections.append(("Beyond the paper: a wrong initial temperature, a mis-set h0", body))
+    return sections, cases
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True, help="output directory (created)")
+    ap.add_argument("--seed", type=int, default=2004)
+    args = ap.parse_args()
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"reproduce_paper: cannot create {out}: {exc.strerror}", file=sys.stderr)
+        return 2
+    rng = np.random.default_rng(args.seed)
+    done = [0]
+    with outputs.progress(8, "experiments") as report:
+
+        def step(name: str) -> None:
+            report(done[0])
+            done[0] += 1
+            if not sys.stderr.isatty():
+                print(f"{name} ...", file=sys.stderr)
+
+        sections, cases = _experiments(out, rng, step)
     (out / "results.md").write_text(_results(sections, cases, args.seed), encoding="utf-8")
     print(f"wrote {len(list(out.glob('fig*.png')))} figures and results.md to {out}",
           file=sys.stderr)

@@ -46,7 +46,7 @@ from pathlib import Path
 import numpy as np
 from mcap.reader import make_reader
 
-from sma_hil import config, protocol, review, session
+from sma_hil import config, outputs, protocol, review, session
 
 FRAME_FAULTS = ("drop", "delay", "duplicate", "reorder", "corrupt", "replay")
 #: chi-square, 1 dof, 99.9 % point
@@ -257,26 +257,41 @@ def main() -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     print(f"soak: {args.minutes:g} simulated minutes in lockstep, segments up to "
           f"{args.segment_minutes:g} min, seed {args.seed}; logs in {out_dir}")
-    remaining_s, index, verdicts = args.minutes * 60.0, 0, []
+    remaining_s, verdicts = args.minutes * 60.0, []
     t_wall = time.perf_counter()
     try:
-        while remaining_s > 0.5:
-            seg = draw(rng, index, min(args.segment_minutes * 60.0, remaining_s))
-            t = time.perf_counter()
-            outcome = session.execute(cfg, session.RunOptions(
-                lockstep=True, duration_s=seg.duration_s, profile=seg.profile, faults=seg.faults,
-                log=str(out_dir / f"segment-{index:02d}.mcap"), live=False))
-            run_s = time.perf_counter() - t
-            verdict = check(seg, outcome, cfg, codec)
-            report(verdict)
-            print(f"  wall:     run {run_s:.0f} s ({verdict.rig_s / run_s:.1f}x real time), "
-                  f"checks {time.perf_counter() - t - run_s:.0f} s")
-            verdicts.append(verdict)
-            remaining_s -= max(verdict.rig_s, 1.0)
-            index += 1
+        with outputs.progress(remaining_s, "soak (simulated seconds)") as progress:
+            _segments(args, rng, cfg, codec, out_dir, remaining_s, verdicts, progress)
     finally:
         if not args.keep:
             shutil.rmtree(out_dir, ignore_errors=True)
+    return _totals(verdicts, t_wall)
+
+
+def _segments(args: argparse.Namespace, rng: random.Random, cfg: config.Config,
+              codec: protocol.Codec, out_dir: Path, remaining_s: float, verdicts: list,
+              progress) -> None:
+    """Run segments until the simulated time is used up, reporting each as it ends."""
+    index, total_s = 0, remaining_s
+    while remaining_s > 0.5:
+        seg = draw(rng, index, min(args.segment_minutes * 60.0, remaining_s))
+        t = time.perf_counter()
+        outcome = session.execute(cfg, session.RunOptions(
+            lockstep=True, duration_s=seg.duration_s, profile=seg.profile, faults=seg.faults,
+            log=str(out_dir / f"segment-{index:02d}.mcap"), live=False))
+        run_s = time.perf_counter() - t
+        verdict = check(seg, outcome, cfg, codec)
+        report(verdict)
+        print(f"  wall:     run {run_s:.0f} s ({verdict.rig_s / run_s:.1f}x real time), "
+              f"checks {time.perf_counter() - t - run_s:.0f} s")
+        verdicts.append(verdict)
+        remaining_s -= max(verdict.rig_s, 1.0)
+        progress(total_s - remaining_s)
+        index += 1
+
+
+def _totals(verdicts: list, t_wall: float) -> int:
+    """Print the soak's totals; the exit code."""
     total = Counter()
     for v in verdicts:
         total.update(v.injected)
