@@ -219,3 +219,20 @@ def test_through_the_console_script(cli, files, args):
     assert res.returncode == 2 and res.stdout == ""
     assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
 
+
+
+def _kernel_has_can() -> bool:
+    import socket
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+    except OSError:
+        return False
+    return True
+
+
+@pytest.mark.skipif(_kernel_has_can(), reason="this kernel has CAN: nothing to say")
+@pytest.mark.parametrize("command", ["run", "emulate"])
+def test_socketcan_without_kernel_can_says_so(capsys, cli, command):
+    assert_one_line(*sma_hil(capsys, command, "-i", "socketcan", "-c", "vcan0",
+                             cli=cli if command == "emulate" else None),
+                    "this kernel has no CAN support")
