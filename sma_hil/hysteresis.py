@@ -72,24 +72,25 @@ def initial_memory(xi: float) -> Memory:
     return Memory(0, (), Branch(0, xi, 0.0, math.nan), 0)
 
 
-def curve_A(p: Params, tau_A_C: float) -> tuple[float, float]:
-    """F(tau_A) and dF/dtau_A (1/degC): the heating major curve."""
-    arg = p.a_A_per_C * (tau_A_C - p.A_s_C)
+def _half_cosine(a_per_C: float, start_C: float, tau_C: float) -> tuple[float, float]:
+    """(cos(a (tau - start)) + 1) / 2 held at 1 before start and 0 past start + pi / a, and
+    its slope (1/degC)."""
+    arg = a_per_C * (tau_C - start_C)
     if arg <= 0.0:
         return 1.0, 0.0
     if arg >= math.pi:
         return 0.0, 0.0
-    return 0.5 * (math.cos(arg) + 1.0), -0.5 * p.a_A_per_C * math.sin(arg)
+    return 0.5 * (math.cos(arg) + 1.0), -0.5 * a_per_C * math.sin(arg)
+
+
+def curve_A(p: Params, tau_A_C: float) -> tuple[float, float]:
+    """F(tau_A) and dF/dtau_A (1/degC): the heating major curve."""
+    return _half_cosine(p.a_A_per_C, p.A_s_C, tau_A_C)
 
 
 def curve_M(p: Params, tau_M_C: float) -> tuple[float, float]:
     """G(tau_M) and dG/dtau_M (1/degC): the cooling major curve."""
-    arg = p.a_M_per_C * (tau_M_C - p.M_f_C)
-    if arg <= 0.0:
-        return 1.0, 0.0
-    if arg >= math.pi:
-        return 0.0, 0.0
-    return 0.5 * (math.cos(arg) + 1.0), -0.5 * p.a_M_per_C * math.sin(arg)
+    return _half_cosine(p.a_M_per_C, p.M_f_C, tau_M_C)
 
 
 def tau(p: Params, direction: int, temp_C: float, sigma_Pa: float) -> float:

@@ -17,24 +17,23 @@ W = CFG.wire
 SIGMA = 120e6
 
 
+def _major(tau: float, start: float, end: float) -> float:
+    """A Liang-Rogers major curve: 1 below ``start``, 0 above ``end``, a half cosine between."""
+    if tau <= start:
+        return 1.0
+    if tau >= end:
+        return 0.0
+    return 0.5 * (math.cos(math.pi * (tau - start) / (end - start)) + 1.0)
+
+
 def major_F(temp_C: float, sigma_Pa: float) -> float:
     """The heating major curve, from the configuration's figures (Liang and Rogers)."""
-    tau = temp_C - sigma_Pa / W.C_A_Pa_per_C
-    if tau <= W.A_s_C:
-        return 1.0
-    if tau >= W.A_f_C:
-        return 0.0
-    return 0.5 * (math.cos(math.pi * (tau - W.A_s_C) / (W.A_f_C - W.A_s_C)) + 1.0)
+    return _major(temp_C - sigma_Pa / W.C_A_Pa_per_C, W.A_s_C, W.A_f_C)
 
 
 def major_G(temp_C: float, sigma_Pa: float) -> float:
     """The cooling major curve."""
-    tau = temp_C - sigma_Pa / W.C_M_Pa_per_C
-    if tau <= W.M_f_C:
-        return 1.0
-    if tau >= W.M_s_C:
-        return 0.0
-    return 0.5 * (math.cos(math.pi * (tau - W.M_f_C) / (W.M_s_C - W.M_f_C)) + 1.0)
+    return _major(temp_C - sigma_Pa / W.C_M_Pa_per_C, W.M_f_C, W.M_s_C)
 
 
 class Wire:
