@@ -40,6 +40,7 @@ class SlcanPtyBus(can.BusABC):
         os.close(slave)
         os.set_blocking(self._master, False)
         self._buffer = bytearray()
+        self._unsent = bytearray()
         self._pending: list[can.Message] = []
         self.is_open = False
         self.dropped_tx = 0
@@ -60,25 +61,33 @@ class SlcanPtyBus(can.BusABC):
         else:
             head = f"t{msg.arbitration_id:03X}{msg.dlc:d}"
         line = (head + bytes(msg.data).hex().upper()).encode() + _OK
+        if not self._write_line(line):
+            self.dropped_tx += 1
+
+    def _write_line(self, line: bytes) -> bool:
+        """Put one whole line on the device, or none of it (False: dropped). A line the full
+        device took only part of is finished before any other: a host never reads a piece of
+        one line run into the next (that read as a bad hex payload)."""
         try:
+            if self._unsent:
+                del self._unsent[:os.write(self._master, self._unsent)]
+                if self._unsent:
+                    return False
             written = os.write(self._master, line)
         except BlockingIOError:
-            self.dropped_tx += 1
-            return
+            return False
         except OSError as exc:
             if exc.errno != errno.EIO:
                 raise
             self.is_open = False
-            self.dropped_tx += 1
-            return
-        if written != len(line):
-            self.dropped_tx += 1
+            self._unsent.clear()
+            return False
+        if written < len(line):
+            self._unsent.extend(line[written:])
+        return True
 
     def _reply(self, data: bytes) -> None:
-        try:
-            os.write(self._master, data)
-        except OSError:
-            pass
+        self._write_line(data)
 
     def _command(self, line: bytes) -> None:
         """Handle one host line (without its terminator)."""

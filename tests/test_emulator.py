@@ -255,3 +255,41 @@ def test_pty_closed_without_host_drops_frames_and_does_not_block():
         assert os.path.exists(bus.device)
     finally:
         bus.shutdown()
+
+
+def test_full_pty_drops_whole_lines_never_pieces():
+    """A host that stops reading fills the device: frames are then dropped whole, and every line
+    the host reads afterwards is one complete frame (a piece of one line run into the next reads
+    as a bad payload in python-can's slcan client)."""
+    import re
+
+    from sma_hil.slcan import SlcanPtyBus
+
+    bus = SlcanPtyBus()
+    host = os.open(bus.device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    try:
+        os.write(host, b"O\r")
+        bus.recv(0.1)
+        assert bus.is_open
+        for i in range(20000):
+            payload = (i * 2654435761 % 2**64).to_bytes(8, "big")
+            bus.send(can.Message(arbitration_id=0x11, data=payload, is_extended_id=False))
+        assert bus.dropped_tx > 0
+        received = bytearray()
+        for _ in range(3):
+            while True:
+                try:
+                    chunk = os.read(host, 65536)
+                except BlockingIOError:
+                    break
+                received += chunk
+            bus.send(can.Message(arbitration_id=0x11, data=bytes(8), is_extended_id=False))
+        lines = bytes(received).split(b"\r")
+        assert lines[-1] == b""
+        frames = [line for line in lines[:-1] if line]
+        assert len(frames) + bus.dropped_tx >= 20000
+        bad = [line for line in frames if not re.fullmatch(rb"t0118[0-9A-F]{16}", line)]
+        assert not bad, bad[:3]
+    finally:
+        os.close(host)
+        bus.shutdown()
