@@ -121,7 +121,7 @@ class Estimator(ABC):
 
 def paper_transition(p: Params, dt_s: float, x: State, theta_older_rad: float,
                      accel_rad_s2: float, volts: float) -> tuple[State, Matrix4]:
-    """The paper's discretised model f and its Jacobian A (spec section 4), filter units.
+    """The paper's discretised model f and its Jacobian A (docs/MODEL.md), filter units.
 
     ``x`` is the estimate x(k-1); ``theta_older_rad`` is x1(k-2) and ``accel_rad_s2`` the
     acceleration (x2(k-1) - x2(k-2)) / dt. The paper takes both as known inputs of the step, so
@@ -246,14 +246,16 @@ class CoupledEKF(Estimator):
     ``sigma_v_rad``, which also covers the steps of the count. Process noise: white spectral
     densities on (theta, omega, T, h0_error); the model's error in xi grows with the
     transformation, by a variance ``q_xi`` per unit of xi the prediction transforms (none while
-    the wire rests on a flat branch, where xi is certain). The transformation's slope is
-    linearised over the temperature's spread (:func:`sma_hil.model.stress_tangent`).
+    the wire rests on a flat branch, where xi is certain). The offset, and its variance,
+    contract as the branch approaches a major curve's end
+    (:func:`sma_hil.model.offset_contraction`): every branch meets it there, so an error of xi
+    does not outlive the transformation it belongs to. The transformation's slope is linearised over the temperature's spread
+    (:func:`sma_hil.model.stress_tangent`).
 
     A correction that would give h0 a negative value stops at zero, and one that is not finite
     is rejected. After each accepted update the carried plant state is rebuilt from y: the
-    stress and xi
-    solved on the memory's branch, the memory slid to the corrected effective temperature
-    (:func:`sma_hil.hysteresis.slide`; a correction is not a reversal).
+    stress and xi solved on the memory's branch, the memory slid to the corrected effective
+    temperature (:func:`sma_hil.hysteresis.slide`; a correction is not a reversal).
     :attr:`x` and :attr:`P` are in the logged coordinates (theta, omega, sigma_MPa, temp_C),
     P through the stress's tangent.
     """
@@ -279,6 +281,9 @@ class CoupledEKF(Estimator):
         self._q_xi = float(q_xi)
         self._R = float(sigma_v_rad) ** 2
         self._bias_var = f
+        #: the offset's variance never contracts below its initial one (xi as well known as
+        #: at rest at the start; a variance of zero would make P singular)
+        self._off_floor = d
         self._bias_per_rad = 1.0 / float(bias_length_rad)
         #: d(T1)/d(h0_error) per kelvin above ambient over one sample, degC m^2 degC / W
         self._dT_dh = -self.dt_s * p.A_c_m2_per_m / p.m_cp_J_per_m_C
@@ -393,10 +398,16 @@ class CoupledEKF(Estimator):
         rise = temp - p.T_inf_C
         s, F = model.step_with_jacobian(p, self._s, volts, self.dt_s, off,
                                         self._stress_tangent(), -dh * p.A_c_m2_per_m * rise)
+        # the offset contracts toward the branch's target (scheduled, like phi below)
+        c = model.offset_contraction(p, self._s, s) if off else 1.0
+        if c != 1.0:
+            sigma, xi1, mem = model.solve_stress(p, s.theta_rad, s.temp_C, s.xi, s.memory,
+                                                 c * off)
+            s = PlantState(s.theta_rad, s.omega_rad_s, sigma, s.temp_C, xi1, mem)
         self._s = s
         self._tangent = None
         phi = math.exp(-abs(omega + s.omega_rad_s) * 0.5 * self.dt_s * self._bias_per_rad)
-        self._y = (s.theta_rad, s.omega_rad_s, s.temp_C, off, dh, phi * bias)
+        self._y = (s.theta_rad, s.omega_rad_s, s.temp_C, c * off, dh, phi * bias)
         (p00, p01, p02, p03, p04, p05, p11, p12, p13, p14, p15, p22, p23, p24, p25, p33, p34,
          p35, p44, p45, p55) = self._P
         # the heat correction first: T += g dh (a shear of the T row and column)
@@ -406,6 +417,7 @@ class CoupledEKF(Estimator):
         (f00, f01, f02, f03), (f10, f11, f12, f13), (f20, f21, f22, f23), \
             (f30, f31, f32, f33) = F
         f22 += self._dT_dh * dh
+        f33 *= c
         # M = F P on the dynamic block (theta, omega, T, xi_offset), then M F^T
         m00 = f00 * p00 + f01 * p01 + f02 * p02 + f03 * p03
         m01 = f00 * p01 + f01 * p11 + f02 * p12 + f03 * p13
@@ -424,6 +436,9 @@ class CoupledEKF(Estimator):
         m32 = f30 * p02 + f31 * p12 + f32 * p22 + f33 * p23
         m33 = f30 * p03 + f31 * p13 + f32 * p23 + f33 * p33
         q_th, q_om, q_T, q_h = self._q
+        v33 = m30 * f30 + m31 * f31 + m32 * f32 + m33 * f33 + self._q_xi * abs(s.xi - xi)
+        if c != 1.0 and v33 < self._off_floor:
+            v33 = self._off_floor
         self._P = (m00 * f00 + m01 * f01 + m02 * f02 + m03 * f03 + q_th,
                    m00 * f10 + m01 * f11 + m02 * f12 + m03 * f13,
                    m00 * f20 + m01 * f21 + m02 * f22 + m03 * f23,
@@ -439,7 +454,7 @@ class CoupledEKF(Estimator):
                    m20 * f30 + m21 * f31 + m22 * f32 + m23 * f33,
                    f20 * p04 + f21 * p14 + f22 * p24 + f23 * p34,
                    phi * (f20 * p05 + f21 * p15 + f22 * p25 + f23 * p35),
-                   m30 * f30 + m31 * f31 + m32 * f32 + m33 * f33 + self._q_xi * abs(s.xi - xi),
+                   v33,
                    f30 * p04 + f31 * p14 + f32 * p24 + f33 * p34,
                    phi * (f30 * p05 + f31 * p15 + f32 * p25 + f33 * p35),
                    p44 + q_h, phi * p45,

@@ -356,6 +356,30 @@ def stress_tangent(p: Params, s: PlantState, xi_offset: float,
     return -dk / den, (p.Theta_T_Pa_per_C - stiff * slope) / den, d_off / den
 
 
+def offset_contraction(p: Params, before: PlantState, after: PlantState) -> float:
+    """The factor by which a move from ``before`` to ``after`` contracts an offset of xi from
+    a branch that ends on a major curve's end (the major curves themselves, and the branches
+    from the outermost turning point): 1 elsewhere, on a flat stretch, before the first move
+    and when the move changed the branch.
+
+    Toward a major end two kinds of error of xi shrink, each by its own law: one from a
+    turning point whose xi is off scales with the branch's distance to the end, (b1 - e) /
+    (b0 - e); one from a temperature that is off scales with the branch's slope, s1 / s0. The
+    factor is the larger of the two (the error shrinks no faster than either kind would),
+    capped at 1; both, and so the offset, reach 0 at the end, where every branch meets."""
+    mem = before.memory
+    b = mem.branch
+    d = b.direction
+    if d == 0 or len(mem.turns) > 1 or after.memory.branch != b:
+        return 1.0
+    b0, s0 = hysteresis.branch_value(p, b, hysteresis.tau(p, d, before.temp_C, before.sigma_Pa))
+    b1, s1 = hysteresis.branch_value(p, b, hysteresis.tau(p, d, after.temp_C, after.sigma_Pa))
+    if b1 == b0:
+        return 1.0
+    e = 0.0 if d > 0 else 1.0
+    return min(max((b1 - e) / (b0 - e), s1 / s0 if s0 else 0.0, 0.0), 1.0)
+
+
 Row4 = tuple[float, float, float, float]
 Matrix4 = tuple[Row4, Row4, Row4, Row4]
 

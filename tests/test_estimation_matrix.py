@@ -48,3 +48,25 @@ def test_the_coupled_filter_meets_its_temperature_claims_on_every_input(name):
         # stress and angle: the coupled filter's model beats the paper's differences
         assert coupled.rms()[2] < results["paper"].rms()[2] / 10, (name, truth, error)
         assert coupled.rms()[0] < results["paper"].rms()[0], (name, truth, error)
+
+
+@pytest.mark.parametrize("seed,error", [(19, 0.0), (4, -10.0)])
+def test_a_wire_that_settles_at_the_end_of_its_transformation(seed, error):
+    """Constant 7 V in a room 3 degC warmer than configured: the wire settles where its
+    transformation ends (xi creeps to 0 over the last tens of seconds, a count at a time).
+    With these seeds' encoder zeros an estimate that finished transforming a little early once
+    kept an offset of xi it could no longer shed and ran its temperature away by 20 degC
+    (docs/MODEL.md). The claim holds here too, and the estimate ends within a degree of the
+    truth."""
+    spec, duration = _spec("constant-7V")
+    base = config.Config()
+    cfg = base.replace(estimator={"x0_error_temp_C": error})
+    truth_cfg = base.replace(**STUDY["truths"]["T_inf +3"])
+    results = {kind: scenario.run(scenario.Scenario(cfg=cfg, duration_s=duration,
+                                                    truth_cfg=truth_cfg, estimator=kind,
+                                                    seed=seed, **spec))
+               for kind in ("paper", "coupled")}
+    coupled = results["coupled"]
+    assert coupled.truth[-1, 3] > coupled.truth[int(20.0 / 0.001), 3] + 1.0, "still heating"
+    assert coupled.rms()[3] <= results["paper"].rms()[3] / 3
+    assert abs(coupled.estimate[-1, 3] - coupled.truth[-1, 3]) < 1.0

@@ -306,6 +306,76 @@ def test_an_offset_estimate_moves_beside_its_branch():
     assert abs(offset_of(model.step(P, off, 7.0, DT))) < 1e-9
 
 
+def _turned(direction: int, tau_turn_C: float, xi_turn: float) -> hysteresis.Memory:
+    """The memory after the major curve of ``-direction`` reversed at ``tau_turn_C`` (both
+    effective temperatures; no stress), its turning point given ``xi_turn``."""
+    first = hysteresis.start(P, hysteresis.initial_memory(1.0 if direction < 0 else 0.0),
+                             -direction)
+    return hysteresis.reverse(P, first, tau_turn_C, tau_turn_C, xi_turn)
+
+
+def _at(tau_C: float, mem: hysteresis.Memory) -> model.PlantState:
+    """A state whose effective temperatures are ``tau_C`` (no stress) with memory ``mem``."""
+    return model.PlantState(0.0, 0.0, 0.0, tau_C, 0.5, mem)
+
+
+def test_an_offset_from_a_temperature_error_follows_the_slope_to_the_end():
+    """The truth 0.1 degC behind the filter on the heating major curve: the true offset of xi
+    is F(tau - 0.1) - F(tau). Carried through the second half of the band with
+    :func:`model.offset_contraction`, the filter's offset follows it to first order and is 0
+    at A_f, where the truth has transformed too; in the first half, where that error grows,
+    nothing contracts."""
+    mem = hysteresis.start(P, hysteresis.initial_memory(1.0), 1)
+    mid = 0.5 * (P.A_s_C + P.A_f_C)
+
+    def true_offset(tau_C: float) -> float:
+        return hysteresis.curve_A(P, tau_C - 0.1)[0] - hysteresis.curve_A(P, tau_C)[0]
+
+    assert model.offset_contraction(P, _at(P.A_s_C + 1.0, mem), _at(P.A_s_C + 2.0, mem)) == 1.0
+    taus = np.linspace(mid, P.A_f_C, 41)
+    off = true_offset(mid)
+    for t0, t1 in zip(taus[:-1], taus[1:], strict=True):
+        off *= model.offset_contraction(P, _at(t0, mem), _at(t1, mem))
+        assert off == pytest.approx(true_offset(t1), abs=0.03 * true_offset(mid))
+    assert off == 0.0
+
+
+@pytest.mark.parametrize("direction,tau_turn_C,taus", [
+    (-1, 73.0, np.linspace(52.0, 42.0, 21)), (+1, 47.0, np.linspace(68.0, 78.0, 21)),
+])
+def test_an_offset_from_a_turning_point_shrinks_no_faster_than_its_error(direction, tau_turn_C,
+                                                                          taus):
+    """A filter whose turning point's xi is 0.03 off sits on the wrong branch toward the major
+    end; the true offset is the difference of the two branches. The contracted offset never
+    falls below it, and both reach 0 at the end, where the branches meet."""
+    curve = hysteresis.curve_A if direction < 0 else hysteresis.curve_M
+    xi_true = curve(P, tau_turn_C)[0]
+    true_b = _turned(direction, tau_turn_C, xi_true).branch
+    mem = _turned(direction, tau_turn_C, xi_true + 0.03 * direction)
+
+    def true_offset(tau_C: float) -> float:
+        return (hysteresis.branch_value(P, true_b, tau_C)[0]
+                - hysteresis.branch_value(P, mem.branch, tau_C)[0])
+
+    off = true_offset(taus[0])
+    assert abs(off) > 0.02
+    for t0, t1 in zip(taus[:-1], taus[1:], strict=True):
+        off *= model.offset_contraction(P, _at(t0, mem), _at(t1, mem))
+        assert abs(off) >= abs(true_offset(t1)) - 1e-12 and off * true_offset(taus[0]) >= 0
+    assert off == 0.0 and true_offset(taus[-1]) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_an_offset_on_a_branch_toward_a_turning_point_is_kept():
+    """Inside a minor loop (a branch whose target is a turning point) and across a change of
+    branch, the offset is carried unchanged."""
+    outer = _turned(-1, 75.0, hysteresis.curve_A(P, 75.0)[0])
+    inner = hysteresis.reverse(P, outer, 50.0, 50.0, hysteresis.branch_value(
+        P, outer.branch, 50.0)[0])
+    assert len(inner.turns) == 2 and inner.branch.direction > 0
+    assert model.offset_contraction(P, _at(70.0, inner), _at(71.0, inner)) == 1.0
+    assert model.offset_contraction(P, _at(70.0, outer), _at(71.0, inner)) == 1.0
+
+
 def test_pwm_duty_volts_round_trip():
     for volts in (0.0, 0.5, 7.0, 11.99, 12.0):
         assert model.duty_to_volts(P, model.volts_to_duty(P, volts)) == pytest.approx(volts)

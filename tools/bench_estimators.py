@@ -91,22 +91,29 @@ class CoupledPeer(ExtendedKalmanFilter):
         theta, omega, temp, off, dh, bias = self.x[:, 0].tolist()
         rise = temp - p.T_inf_C
         tangent = model.stress_tangent(p, self.s, off, ekf._SPREAD * np.sqrt(self.P[2, 2]))
-        xi = self.s.xi
-        self.s, F4 = model.step_with_jacobian(p, self.s, u, dt, off, tangent,
-                                              -dh * p.A_c_m2_per_m * rise)
-        s = self.s
+        before = self.s
+        xi = before.xi
+        s, F4 = model.step_with_jacobian(p, before, u, dt, off, tangent,
+                                         -dh * p.A_c_m2_per_m * rise)
+        c = model.offset_contraction(p, before, s) if off else 1.0
+        if c != 1.0:
+            sigma, xi1, mem = model.solve_stress(p, s.theta_rad, s.temp_C, s.xi, s.memory,
+                                                 c * off)
+            s = s._replace(sigma_Pa=sigma, xi=xi1, memory=mem)
+        self.s = s
         phi = np.exp(-abs(omega + s.omega_rad_s) * 0.5 * dt / self.bias_length)
         dT_dh = -dt * p.A_c_m2_per_m / p.m_cp_J_per_m_C
         F = np.eye(6)
         F[:4, :4] = F4
         F[2, 2] += dT_dh * dh
+        F[3, 3] *= c
         F[5, 5] = phi
         shear = np.eye(6)
         shear[2, 4] = dT_dh * rise
         self.F = F @ shear
         self.Q = np.diag([self.q[0], self.q[1], self.q[2], self.q_xi * abs(s.xi - xi),
                           self.q[3], (1 - phi * phi) * self.bias_var])
-        self.x = np.array([[s.theta_rad], [s.omega_rad_s], [s.temp_C], [off], [dh],
+        self.x = np.array([[s.theta_rad], [s.omega_rad_s], [s.temp_C], [c * off], [dh],
                            [phi * bias]])
 
     def step(self, volts: float, z: float) -> None:

@@ -206,10 +206,16 @@ def main() -> int:
         writer = csv.DictWriter(fh, fieldnames=[*KEY, *FIGURES])
         if new_file:
             writer.writeheader()
-        futures = [pool.submit(run_cell, study, c) for c in todo]
+        futures = {pool.submit(run_cell, study, c): c for c in todo}
         with outputs.progress(len(futures), "cells") as progress:
             for i, fut in enumerate(as_completed(futures), 1):
-                row = fut.result()
+                try:
+                    row = fut.result()
+                except Exception as exc:
+                    pool.shutdown(cancel_futures=True)
+                    print(f"estimation_matrix: cell {futures[fut]} failed: {exc!r}",
+                          file=sys.stderr)
+                    return 1
                 writer.writerow({k: row[k] for k in (*KEY, *FIGURES)})
                 fh.flush()
                 done.append({k: str(row[k]) for k in (*KEY, *FIGURES)})
