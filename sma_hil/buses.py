@@ -23,6 +23,7 @@ import select
 import termios
 import time
 import uuid
+from collections.abc import Iterable
 
 import can
 import serial
@@ -173,7 +174,8 @@ def open_bus(interface: str | None, channel: str | None, bitrate: int | None,
         text = " ".join(str(exc).split()) or type(exc).__name__
         if name == "socketcan" and getattr(exc, "errno", None) == errno.EAFNOSUPPORT:
             text = ("this kernel has no CAN support (AF_CAN is not available: CONFIG_CAN is "
-                    "off, or the can module is not loaded)")
+                    "off, or the can module is not loaded); tools/vcan-vm runs a command on a "
+                    "VM's kernel that has it")
         raise InputError(f"bus: cannot open {name} channel {chan!r}: {text}") from None
 
 
@@ -194,8 +196,20 @@ def selection(bus: config.Bus) -> str:
     return "embedded"
 
 
-def open_selected(bus: config.Bus) -> can.BusABC:
-    """Open the bus :func:`selection` names (not the embedded one)."""
+def accept_only(bus: can.BusABC, frame_ids: Iterable[int]) -> None:
+    """Let only standard frames with ``frame_ids`` through: python-can's filters, which
+    SocketCAN applies in the kernel (frames of other nodes on a shared bus never reach the
+    process) and other interfaces in python-can's recv."""
+    bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in frame_ids])
+
+
+def open_selected(bus: config.Bus, receive_ids: Iterable[int] | None = None) -> can.BusABC:
+    """Open the bus :func:`selection` names (not the embedded one), receiving only
+    ``receive_ids`` when given."""
     if selection(bus) == "python-can":
-        return open_bus(None, None, None)
-    return open_bus(bus.interface, bus.channel or None, bus.bitrate or None)
+        opened = open_bus(None, None, None)
+    else:
+        opened = open_bus(bus.interface, bus.channel or None, bus.bitrate or None)
+    if receive_ids is not None:
+        accept_only(opened, receive_ids)
+    return opened

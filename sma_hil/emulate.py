@@ -12,7 +12,7 @@ import signal
 import sys
 import threading
 
-from . import buses, faults
+from . import buses, faults, protocol
 from .config import Config
 from .emulator import Emulator
 from .errors import InputError
@@ -45,7 +45,7 @@ def serve_forever(cfg: Config, *, interface: str | None = None, channel: str | N
         if buses.selection(chosen) == "embedded":
             raise InputError("emulate: name the bus the rig is on (-i/-c), or --slcan-pty, or "
                              "--can-config for python-can's own configuration")
-        bus = buses.open_selected(chosen)
+        bus = buses.open_selected(chosen, protocol.load().sent_by("HOST"))
         print(f"sma-hil emulate: on {buses.describe(bus)}", file=sys.stderr, flush=True)
 
     def on_event(level: str, kind: str, message: str) -> None:

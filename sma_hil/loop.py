@@ -352,10 +352,22 @@ class Loop:
                 return
 
     def handle(self, msg: can.Message, t_rx: float) -> None:
-        """Validate one received frame and act on it."""
+        """Validate one received frame and act on it; ``t_rx`` is when recv returned it
+        (perf_counter, s).
+
+        In real time the frame's own timestamp (the kernel's receive time on SocketCAN, the
+        read time on slcan, the send time on the virtual bus), when it lies within the last
+        second, is its log time and moves ``t_rx`` back to it: the latency then counts the
+        time the frame waited in the socket."""
         data = bytes(msg.data)
         self.stats.frames_rx += 1
-        self.rec.frame(self.log_time_ns(self.last_seq), msg.arbitration_id, data, "rx")
+        stamp = self.log_time_ns(self.last_seq)
+        if not self.lockstep:
+            age_ns = stamp - int(msg.timestamp * 1e9)
+            if 0 <= age_ns < 1_000_000_000:
+                stamp -= age_ns
+                t_rx -= age_ns * 1e-9
+        self.rec.frame(stamp, msg.arbitration_id, data, "rx")
         decoded = self.codec.decode(msg.arbitration_id, data)
         if decoded.check != protocol.CHECK_OK:
             self._reject(decoded.check, msg.arbitration_id, data)

@@ -306,6 +306,12 @@ class Codec:
         """The codec of standard id ``frame_id``, None when the DBC has no such message."""
         return self._by_id.get(frame_id)
 
+    def sent_by(self, *nodes: str) -> tuple[int, ...]:
+        """The frame ids of the messages any of ``nodes`` sends (the DBC's BO_ senders): what a
+        receiver's acceptance filter lets through."""
+        wanted = set(nodes)
+        return tuple(m.frame_id for m in self.db.messages if wanted & set(m.senders))
+
     def decode(self, frame_id: int, data: bytes, is_extended_id: bool = False) -> Decoded:
         """Check and decode any frame; an id the DBC lacks (or any extended id) is unknown."""
         m = None if is_extended_id else self._by_id.get(frame_id)

@@ -235,7 +235,7 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
         host_bus = can.Bus(interface="virtual", channel=channel)
         bus_text = f"embedded emulated rig on virtual channel {channel}"
     else:
-        host_bus = buses.open_selected(cfg.bus)
+        host_bus = buses.open_selected(cfg.bus, codec.sent_by("RIG", "RIG_EMULATOR"))
         bus_text = buses.describe(host_bus)
     try:  # after the bus: a run that cannot open its bus leaves no empty log directory
         log_path.parent.mkdir(parents=True, exist_ok=True)

@@ -235,4 +235,4 @@ def _kernel_has_can() -> bool:
 def test_socketcan_without_kernel_can_says_so(capsys, cli, command):
     assert_one_line(*sma_hil(capsys, command, "-i", "socketcan", "-c", "vcan0",
                              cli=cli if command == "emulate" else None),
-                    "this kernel has no CAN support")
+                    "this kernel has no CAN support", "tools/vcan-vm")

@@ -30,15 +30,6 @@ PERIOD_US = DT * 1e6
 CODEC = protocol.load()
 
 
-def _vcan_available() -> str | None:
-    try:
-        bus = can.Bus(interface="socketcan", channel="vcan0")
-    except Exception as exc:  # the kernel has no CAN, or no vcan0
-        return f"no SocketCAN vcan0 here ({type(exc).__name__}: {exc}); tools/vcan-up.sh sets it up"
-    bus.shutdown()
-    return None
-
-
 @contextmanager
 def in_process_rig(cfg=CFG, kind="virtual", **kwargs):
     """An Emulator thread on a fresh bus, and the host's bus on the same channel."""
@@ -74,20 +65,17 @@ def slcan_process_rig(*args: str):
 
 
 @contextmanager
-def rig(kind: str):
+def rig(kind: str, cfg: config.Config = CFG):
     if kind == "slcan-pty":
         with slcan_process_rig() as (_, client):
             yield client
     else:
-        if kind == "vcan":
-            reason = _vcan_available()
-            if reason:
-                pytest.skip(reason)
-        with in_process_rig(kind="virtual" if kind == "virtual" else "socketcan") as (_, client):
+        with in_process_rig(cfg, kind="virtual" if kind == "virtual" else "socketcan") as (_, client):
             yield client
 
 
-BUSES = ["virtual", "slcan-pty", "vcan"]
+VCAN = pytest.param("vcan", marks=pytest.mark.vcan)
+BUSES = ["virtual", "slcan-pty", VCAN]
 DUTIES = [0.0] * 5 + [model.volts_to_duty(P, 9.0)] * 600 + [0.0] * 200
 
 
@@ -143,10 +131,15 @@ def test_lockstep_arm_moves_as_the_model_says():
         assert abs(truth_b[k]["xi"] - states[k].xi) <= 0.000051
 
 
-@pytest.mark.parametrize("kind", ["virtual", "vcan"])
+@pytest.mark.parametrize("kind", ["virtual", VCAN])
 def test_watchdog_drives_zero_volts_and_recovers(kind):
-    watchdog = CFG.emulator.watchdog_s
-    with rig(kind) as client:
+    """Real time: at the shipped 1 kHz in-process, at 200 Hz on kernel SocketCAN (which may be
+    a VM's emulated CPU)."""
+    cfg = CFG if kind == "virtual" else CFG.replace(loop={"rate_Hz": 200.0})
+    DT = 1.0 / cfg.loop.rate_Hz
+    PERIOD_US = DT * 1e6
+    watchdog = cfg.emulator.watchdog_s
+    with rig(kind, cfg) as client:
         client.control("start", lockstep=False)
         duty = model.volts_to_duty(P, 6.0)
         t_end = time.monotonic() + 0.3

@@ -1,25 +1,25 @@
 #!/usr/bin/env bash
-# Bring up the SocketCAN virtual interface vcan0 (for the vcan tests and `-i socketcan -c vcan0`).
-# Needs root and a kernel with CAN support (the vcan module); says clearly when it cannot.
+# Bring up SocketCAN virtual interfaces (default vcan0 and vcan1: the vcan tests use both; a run
+# uses `-i socketcan -c vcan0`). Needs root and a kernel with CAN support (the vcan module);
+# says clearly when it cannot. Where the kernel has no CAN: tools/vcan-vm.
 set -euo pipefail
-IFACE=${1:-vcan0}
+if [ "$#" -eq 0 ]; then set -- vcan0 vcan1; fi
 
 if [ "$(id -u)" -ne 0 ]; then
-  echo "vcan-up: needs root (try: sudo $0 $IFACE)" >&2
+  echo "vcan-up: needs root (try: sudo $0 $*)" >&2
   exit 1
 fi
-if ip link show "$IFACE" >/dev/null 2>&1; then
-  ip link set up "$IFACE"
-  echo "vcan-up: $IFACE is up"
-  exit 0
-fi
-if ! modprobe vcan 2>/dev/null; then
-  echo "vcan-up: this kernel has no vcan module (no SocketCAN here); the vcan tests will skip" >&2
-  exit 1
-fi
-if ! ip link add dev "$IFACE" type vcan 2>/dev/null; then
-  echo "vcan-up: could not create $IFACE (the kernel refused: no CAN support?)" >&2
-  exit 1
-fi
-ip link set up "$IFACE"
-echo "vcan-up: $IFACE is up"
+for iface in "$@"; do
+  if ! ip link show "$iface" >/dev/null 2>&1; then
+    if ! modprobe vcan 2>/dev/null && ! grep -qw vcan /proc/modules; then
+      echo "vcan-up: this kernel has no vcan module (no SocketCAN here): use tools/vcan-vm" >&2
+      exit 1
+    fi
+    if ! ip link add dev "$iface" type vcan 2>/dev/null; then
+      echo "vcan-up: could not create $iface (the kernel refused: no CAN support?)" >&2
+      exit 1
+    fi
+  fi
+  ip link set up "$iface"
+  echo "vcan-up: $iface is up"
+done
