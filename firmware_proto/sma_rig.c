@@ -642,10 +642,12 @@ int sma_rig_rig_status_pack(
     dst_p[2] |= pack_left_shift_u8(src_p->fault_supply_low, 0u, 0x01u);
     dst_p[2] |= pack_left_shift_u8(src_p->control_counter, 4u, 0xf0u);
     dst_p[3] |= pack_left_shift_u16(src_p->supply_v, 0u, 0xffu);
-    dst_p[4] |= pack_right_shift_u16(src_p->supply_v, 8u, 0xffu);
-    dst_p[5] |= pack_left_shift_u32(src_p->rejected_frames, 0u, 0xffu);
-    dst_p[6] |= pack_right_shift_u32(src_p->rejected_frames, 8u, 0xffu);
-    dst_p[7] |= pack_right_shift_u32(src_p->rejected_frames, 16u, 0xffu);
+    dst_p[4] |= pack_right_shift_u16(src_p->supply_v, 8u, 0x0fu);
+    dst_p[4] |= pack_left_shift_u16(src_p->sample_period_us, 4u, 0xf0u);
+    dst_p[5] |= pack_right_shift_u16(src_p->sample_period_us, 4u, 0xffu);
+    dst_p[6] |= pack_right_shift_u16(src_p->sample_period_us, 12u, 0x03u);
+    dst_p[6] |= pack_left_shift_u16(src_p->rejected_frames, 2u, 0xfcu);
+    dst_p[7] |= pack_right_shift_u16(src_p->rejected_frames, 6u, 0xffu);
 
     return (8);
 }
@@ -667,10 +669,12 @@ int sma_rig_rig_status_unpack(
     dst_p->fault_supply_low = unpack_right_shift_u8(src_p[2], 0u, 0x01u);
     dst_p->control_counter = unpack_right_shift_u8(src_p[2], 4u, 0xf0u);
     dst_p->supply_v = unpack_right_shift_u16(src_p[3], 0u, 0xffu);
-    dst_p->supply_v |= unpack_left_shift_u16(src_p[4], 8u, 0xffu);
-    dst_p->rejected_frames = unpack_right_shift_u32(src_p[5], 0u, 0xffu);
-    dst_p->rejected_frames |= unpack_left_shift_u32(src_p[6], 8u, 0xffu);
-    dst_p->rejected_frames |= unpack_left_shift_u32(src_p[7], 16u, 0xffu);
+    dst_p->supply_v |= unpack_left_shift_u16(src_p[4], 8u, 0x0fu);
+    dst_p->sample_period_us = unpack_right_shift_u16(src_p[4], 4u, 0xf0u);
+    dst_p->sample_period_us |= unpack_left_shift_u16(src_p[5], 4u, 0xffu);
+    dst_p->sample_period_us |= unpack_left_shift_u16(src_p[6], 12u, 0x03u);
+    dst_p->rejected_frames = unpack_right_shift_u16(src_p[6], 2u, 0xfcu);
+    dst_p->rejected_frames |= unpack_left_shift_u16(src_p[7], 6u, 0xffu);
 
     return (0);
 }
@@ -838,34 +842,52 @@ double sma_rig_rig_status_supply_v_decode(uint16_t value)
 
 bool sma_rig_rig_status_supply_v_is_in_range(uint16_t value)
 {
-    (void)value;
-
-    return (true);
+    return (value <= 4095u);
 }
 
 bool sma_rig_rig_status_supply_v_is_in_phys_range(double value)
 {
-    return ((value >= 0.0) && (value <= 655.35));
+    return ((value >= 0.0) && (value <= 40.95));
 }
 
-uint32_t sma_rig_rig_status_rejected_frames_encode(double value)
+uint16_t sma_rig_rig_status_sample_period_us_encode(double value)
 {
-    return (uint32_t)(cantools_unsigned_from_double(round(value)));
+    return (uint16_t)(cantools_unsigned_from_double(round(value)));
 }
 
-double sma_rig_rig_status_rejected_frames_decode(uint32_t value)
+double sma_rig_rig_status_sample_period_us_decode(uint16_t value)
 {
     return ((double)value);
 }
 
-bool sma_rig_rig_status_rejected_frames_is_in_range(uint32_t value)
+bool sma_rig_rig_status_sample_period_us_is_in_range(uint16_t value)
 {
-    return (value <= 16777215u);
+    return (value <= 16383u);
+}
+
+bool sma_rig_rig_status_sample_period_us_is_in_phys_range(double value)
+{
+    return ((value >= 0.0) && (value <= 16383.0));
+}
+
+uint16_t sma_rig_rig_status_rejected_frames_encode(double value)
+{
+    return (uint16_t)(cantools_unsigned_from_double(round(value)));
+}
+
+double sma_rig_rig_status_rejected_frames_decode(uint16_t value)
+{
+    return ((double)value);
+}
+
+bool sma_rig_rig_status_rejected_frames_is_in_range(uint16_t value)
+{
+    return (value <= 16383u);
 }
 
 bool sma_rig_rig_status_rejected_frames_is_in_phys_range(double value)
 {
-    return ((value >= 0.0) && (value <= 16777215.0));
+    return ((value >= 0.0) && (value <= 16383.0));
 }
 
 int sma_rig_emu_truth_a_pack(

@@ -122,6 +122,7 @@ extern "C" {
 #define SMA_RIG_RIG_STATUS_FAULT_SUPPLY_LOW_NAME "fault_supply_low"
 #define SMA_RIG_RIG_STATUS_CONTROL_COUNTER_NAME "control_counter"
 #define SMA_RIG_RIG_STATUS_SUPPLY_V_NAME "supply_V"
+#define SMA_RIG_RIG_STATUS_SAMPLE_PERIOD_US_NAME "sample_period_us"
 #define SMA_RIG_RIG_STATUS_REJECTED_FRAMES_NAME "rejected_frames"
 #define SMA_RIG_EMU_TRUTH_A_CRC_NAME "crc"
 #define SMA_RIG_EMU_TRUTH_A_SEQ8_NAME "seq8"
@@ -376,22 +377,31 @@ struct sma_rig_rig_status_t {
     uint8_t control_counter;
 
     /**
-     * Measured PWM supply voltage.
+     * Measured PWM supply voltage (up to 40.95 V).
      *
-     * Range: 0..65535 (0..655.35 V)
+     * Range: 0..4095 (0..40.95 V)
      * Scale: 0.01
      * Offset: 0
      */
     uint16_t supply_v;
 
     /**
-     * Frames the firmware rejected since power-up (bad length, unknown id, bad crc, repeated, stale); wraps at 2^24.
+     * The rig's sample period, rounded to the microsecond (1e6 / sample rate); a host whose period differs refuses to start.
      *
-     * Range: 0..16777215 (0..16777215 -)
+     * Range: 0..16383 (0..16383 us)
      * Scale: 1
      * Offset: 0
      */
-    uint32_t rejected_frames;
+    uint16_t sample_period_us;
+
+    /**
+     * Frames the firmware rejected since power-up (bad length, unknown id, bad crc, repeated, stale); wraps at 2^14.
+     *
+     * Range: 0..16383 (0..16383 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint16_t rejected_frames;
 };
 
 /**
@@ -1608,7 +1618,7 @@ bool sma_rig_rig_status_supply_v_is_in_phys_range(double value);
  *
  * @return Encoded signal.
  */
-uint32_t sma_rig_rig_status_rejected_frames_encode(double value);
+uint16_t sma_rig_rig_status_sample_period_us_encode(double value);
 
 /**
  * Decode given signal by applying scaling and offset.
@@ -1617,7 +1627,7 @@ uint32_t sma_rig_rig_status_rejected_frames_encode(double value);
  *
  * @return Decoded signal.
  */
-double sma_rig_rig_status_rejected_frames_decode(uint32_t value);
+double sma_rig_rig_status_sample_period_us_decode(uint16_t value);
 
 /**
  * Check that given signal is in allowed range.
@@ -1626,7 +1636,47 @@ double sma_rig_rig_status_rejected_frames_decode(uint32_t value);
  *
  * @return true if in range, false otherwise.
  */
-bool sma_rig_rig_status_rejected_frames_is_in_range(uint32_t value);
+bool sma_rig_rig_status_sample_period_us_is_in_range(uint16_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool sma_rig_rig_status_sample_period_us_is_in_phys_range(double value);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+uint16_t sma_rig_rig_status_rejected_frames_encode(double value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+double sma_rig_rig_status_rejected_frames_decode(uint16_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool sma_rig_rig_status_rejected_frames_is_in_range(uint16_t value);
 
 /**
  * Check that given physical value is in allowed range before encoding.

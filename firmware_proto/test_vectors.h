@@ -8,7 +8,7 @@
 #include "sma_rig.h"
 #include "sma_rig_e2e.h"
 
-#define VEC_MAX_SIGNALS (9)
+#define VEC_MAX_SIGNALS (10)
 
 static int vec_unpack_pwm_cmd(const uint8_t *data, size_t size, double *values)
 {
@@ -111,7 +111,8 @@ static int vec_unpack_rig_status(const uint8_t *data, size_t size, double *value
     values[5] = sma_rig_rig_status_fault_supply_low_decode(msg.fault_supply_low);
     values[6] = sma_rig_rig_status_control_counter_decode(msg.control_counter);
     values[7] = sma_rig_rig_status_supply_v_decode(msg.supply_v);
-    values[8] = sma_rig_rig_status_rejected_frames_decode(msg.rejected_frames);
+    values[8] = sma_rig_rig_status_sample_period_us_decode(msg.sample_period_us);
+    values[9] = sma_rig_rig_status_rejected_frames_decode(msg.rejected_frames);
     return 0;
 }
 
@@ -128,7 +129,8 @@ static int vec_pack_rig_status(const double *values, uint8_t *data, size_t size)
     msg.fault_supply_low = sma_rig_rig_status_fault_supply_low_encode(values[5]);
     msg.control_counter = sma_rig_rig_status_control_counter_encode(values[6]);
     msg.supply_v = sma_rig_rig_status_supply_v_encode(values[7]);
-    msg.rejected_frames = sma_rig_rig_status_rejected_frames_encode(values[8]);
+    msg.sample_period_us = sma_rig_rig_status_sample_period_us_encode(values[8]);
+    msg.rejected_frames = sma_rig_rig_status_rejected_frames_encode(values[9]);
     return sma_rig_rig_status_pack(data, &msg, size);
 }
 
@@ -198,7 +200,7 @@ static const struct vec_message vec_messages[] = {
     {"PWM_CMD", 5u, {"crc", "counter", "enable", "duty", "answers_seq"}, vec_unpack_pwm_cmd, vec_pack_pwm_cmd},
     {"ENCODER", 7u, {"crc", "counter", "pwm_active", "fault", "lockstep", "counts", "rig_time_us"}, vec_unpack_encoder, vec_pack_encoder},
     {"RIG_CONTROL", 4u, {"crc", "counter", "command", "mode"}, vec_unpack_rig_control, vec_pack_rig_control},
-    {"RIG_STATUS", 9u, {"crc", "counter", "state", "fault_watchdog", "fault_overcurrent", "fault_supply_low", "control_counter", "supply_V", "rejected_frames"}, vec_unpack_rig_status, vec_pack_rig_status},
+    {"RIG_STATUS", 10u, {"crc", "counter", "state", "fault_watchdog", "fault_overcurrent", "fault_supply_low", "control_counter", "supply_V", "sample_period_us", "rejected_frames"}, vec_unpack_rig_status, vec_pack_rig_status},
     {"EMU_TRUTH_A", 4u, {"crc", "seq8", "theta_rad", "omega_rad_s"}, vec_unpack_emu_truth_a, vec_pack_emu_truth_a},
     {"EMU_TRUTH_B", 5u, {"crc", "seq8", "sigma_MPa", "temp_C", "xi"}, vec_unpack_emu_truth_b, vec_pack_emu_truth_b},
 };
@@ -225,22 +227,22 @@ static const struct vec_frame vec_frames[] = {
     {"RIG_CONTROL start lockstep", 0x020u, 8u, {0x5C, 0x51, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00}, SMA_RIG_CHECK_OK, 2, {92.0, 1.0, 1.0, 1.0}},
     {"RIG_CONTROL stop", 0x020u, 8u, {0xB3, 0x22, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00}, SMA_RIG_CHECK_OK, 2, {179.0, 2.0, 2.0, 0.0}},
     {"RIG_CONTROL clear_faults", 0x020u, 8u, {0xE1, 0x79, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00}, SMA_RIG_CHECK_OK, 2, {225.0, 9.0, 3.0, 1.0}},
-    {"RIG_STATUS boot", 0x021u, 8u, {0x41, 0x00, 0x00, 0xB0, 0x04, 0x00, 0x00, 0x00}, SMA_RIG_CHECK_OK, 3, {65.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 12.0, 0.0}},
-    {"RIG_STATUS running", 0x021u, 8u, {0xD2, 0x25, 0x10, 0xA3, 0x04, 0x03, 0x00, 0x00}, SMA_RIG_CHECK_OK, 3, {210.0, 5.0, 2.0, 0.0, 0.0, 0.0, 1.0, 11.870000000000001, 3.0}},
-    {"RIG_STATUS every fault", 0x021u, 8u, {0xB5, 0xFE, 0xF1, 0x52, 0x03, 0xFF, 0xFF, 0xFF}, SMA_RIG_CHECK_OK, 3, {181.0, 14.0, 3.0, 1.0, 1.0, 1.0, 15.0, 8.5, 16777215.0}},
+    {"RIG_STATUS boot", 0x021u, 8u, {0x55, 0x00, 0x00, 0xB0, 0x84, 0x3E, 0x00, 0x00}, SMA_RIG_CHECK_OK, 3, {85.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 12.0, 1000.0, 0.0}},
+    {"RIG_STATUS running", 0x021u, 8u, {0x74, 0x25, 0x10, 0xA3, 0x84, 0x38, 0x0D, 0x00}, SMA_RIG_CHECK_OK, 3, {116.0, 5.0, 2.0, 0.0, 0.0, 0.0, 1.0, 11.870000000000001, 5000.0, 3.0}},
+    {"RIG_STATUS every fault", 0x021u, 8u, {0xE3, 0xFE, 0xF1, 0xFF, 0xFF, 0xFF, 0xFF, 0xFF}, SMA_RIG_CHECK_OK, 3, {227.0, 14.0, 3.0, 1.0, 1.0, 1.0, 15.0, 40.95, 16383.0, 16383.0}},
     {"EMU_TRUTH_A initial state", 0x700u, 8u, {0xB3, 0x00, 0x0A, 0x04, 0xF4, 0x00, 0x00, 0x00}, SMA_RIG_CHECK_OK, 4, {179.0, 0.0, -0.7853979999999999, 0.0}},
     {"EMU_TRUTH_A largest values", 0x700u, 8u, {0xA6, 0xFF, 0xFF, 0xFF, 0x7F, 0x00, 0x00, 0x80}, SMA_RIG_CHECK_OK, 4, {166.0, 255.0, 8.388607, -83.88608}},
     {"EMU_TRUTH_B initial state", 0x701u, 8u, {0x9B, 0x00, 0x52, 0x26, 0x60, 0x6D, 0x40, 0x9C}, SMA_RIG_CHECK_OK, 5, {155.0, 0.0, 98.10000000000001, 20.0, 1.0}},
     {"EMU_TRUTH_B range ends", 0x701u, 8u, {0x29, 0xC8, 0x00, 0x00, 0xFE, 0xFF, 0x03, 0x00}, SMA_RIG_CHECK_OK, 5, {41.0, 200.0, -1310.72, 605.35, 0.0}},
     {"ENCODER crc off by one bit", 0x011u, 8u, {0xB0, 0x11, 0x0C, 0xFE, 0x47, 0x1F, 0x00, 0x00}, SMA_RIG_CHECK_BAD_CRC, -1, {0.0}},
     {"PWM_CMD one payload bit flipped", 0x010u, 8u, {0x9A, 0x11, 0x01, 0x40, 0xD2, 0x04, 0x00, 0x00}, SMA_RIG_CHECK_BAD_CRC, -1, {0.0}},
-    {"RIG_STATUS spare bit set", 0x021u, 8u, {0xD2, 0x25, 0x10, 0xA3, 0x04, 0x03, 0x00, 0x80}, SMA_RIG_CHECK_BAD_CRC, -1, {0.0}},
+    {"RIG_STATUS last payload bit flipped", 0x021u, 8u, {0x74, 0x25, 0x10, 0xA3, 0x84, 0x38, 0x0D, 0x80}, SMA_RIG_CHECK_BAD_CRC, -1, {0.0}},
     {"ENCODER payload on the PWM_CMD id (other data id)", 0x010u, 8u, {0xB1, 0x11, 0x0C, 0xFE, 0x47, 0x1F, 0x00, 0x00}, SMA_RIG_CHECK_BAD_CRC, -1, {0.0}},
     {"PWM_CMD all-zero payload", 0x010u, 8u, {0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00}, SMA_RIG_CHECK_BAD_CRC, -1, {0.0}},
     {"ENCODER all-ones payload", 0x011u, 8u, {0xFF, 0xFF, 0xFF, 0xFF, 0xFF, 0xFF, 0xFF, 0xFF}, SMA_RIG_CHECK_BAD_CRC, -1, {0.0}},
     {"PWM_CMD truncated to 7 bytes", 0x010u, 7u, {0x9A, 0x11, 0x00, 0x40, 0xD2, 0x04, 0x00}, SMA_RIG_CHECK_BAD_LENGTH, -1, {0.0}},
     {"ENCODER with no payload", 0x011u, 0u, {0}, SMA_RIG_CHECK_BAD_LENGTH, -1, {0.0}},
-    {"RIG_STATUS with 4 bytes", 0x021u, 4u, {0xD2, 0x25, 0x10, 0xA3}, SMA_RIG_CHECK_BAD_LENGTH, -1, {0.0}},
+    {"RIG_STATUS with 4 bytes", 0x021u, 4u, {0x74, 0x25, 0x10, 0xA3}, SMA_RIG_CHECK_BAD_LENGTH, -1, {0.0}},
     {"valid ENCODER payload on id 0x000", 0x000u, 8u, {0xB1, 0x11, 0x0C, 0xFE, 0x47, 0x1F, 0x00, 0x00}, SMA_RIG_CHECK_UNKNOWN_ID, -1, {0.0}},
     {"valid ENCODER payload on id 0x012", 0x012u, 8u, {0xB1, 0x11, 0x0C, 0xFE, 0x47, 0x1F, 0x00, 0x00}, SMA_RIG_CHECK_UNKNOWN_ID, -1, {0.0}},
     {"valid PWM_CMD payload on id 0x7FF", 0x7FFu, 8u, {0x9A, 0x11, 0x00, 0x40, 0xD2, 0x04, 0x00, 0x00}, SMA_RIG_CHECK_UNKNOWN_ID, -1, {0.0}},

@@ -249,8 +249,8 @@ class CoupledEKF(Estimator):
     the wire rests on a flat branch, where xi is certain). The offset, and its variance,
     contract as the branch approaches a major curve's end
     (:func:`sma_hil.model.offset_contraction`): every branch meets it there, so an error of xi
-    does not outlive the transformation it belongs to. The transformation's slope is linearised over the temperature's spread
-    (:func:`sma_hil.model.stress_tangent`).
+    does not outlive the transformation it belongs to. The transformation's slope is
+    linearised over the temperature's spread (:func:`sma_hil.model.stress_tangent`).
 
     A correction that would give h0 a negative value stops at zero, and one that is not finite
     is rejected. After each accepted update the carried plant state is rebuilt from y: the

@@ -67,6 +67,7 @@ class Emulator:
         self.codec = codec or protocol.load()
         self.p = model.Params.from_config(cfg)
         self.dt_s = 1.0 / cfg.loop.rate_Hz
+        self._period_us = protocol.period_us(cfg.loop.rate_Hz)
         self.force_lockstep = lockstep
         self.faults = FrameFaults(faults or FaultSpec(seed=cfg.emulator.seed))
         self.on_event = on_event
@@ -238,7 +239,8 @@ class Emulator:
             "state": self.state, "fault_watchdog": int(self.fault_watchdog),
             "fault_overcurrent": int(self.fault_overcurrent),
             "fault_supply_low": int(self.fault_supply_low), "supply_V": supply,
-            "rejected_frames": rejected, "control_counter": self._control_counter.last or 0},
+            "rejected_frames": rejected, "control_counter": self._control_counter.last or 0,
+            "sample_period_us": self._period_us},
             counter=self._tx_counters["RIG_STATUS"])
         self._send(self._status.frame_id, data)
 

@@ -32,6 +32,7 @@ from . import model, protocol, rt
 from .buses import Frame
 from .config import Config
 from .control import Controller
+from .errors import InputError
 from .safety import HeatBound, Supervisor
 
 #: Time the rig may take to send its first ENCODER frame after RIG_CONTROL start.
@@ -123,6 +124,7 @@ class Loop:
         #: recorded) perf_counter times per cycle (benchmarks).
         self.stage_log: list[tuple[float, ...]] | None = None
         self._pump = pump
+        self._connected = False
 
     # ---- helpers off the cycle ------------------------------------------------------------
     def log_time_ns(self, seq: int) -> int:
@@ -338,6 +340,14 @@ class Loop:
                 return None
             rt.wait_until(min(due, deadline, now + _PUMP_IDLE_S), clock)
 
+    def connect(self) -> None:
+        """Meet the rig before the run (done by :meth:`run` when not done before): wait up to
+        START_TIMEOUT_S for a RIG_STATUS, to continue its RIG_CONTROL counter and to check its
+        sample rate. Raises InputError when the rig samples at another rate."""
+        if not self._connected:
+            self._connected = True
+            self._await_status()
+
     def _await_status(self) -> None:
         """Wait for a RIG_STATUS to continue the rig's RIG_CONTROL counter sequence."""
         deadline = time.perf_counter() + START_TIMEOUT_S
@@ -349,7 +359,24 @@ class Loop:
             if decoded.check == protocol.CHECK_OK:
                 self._control_tx = int(decoded.values["control_counter"])
                 self._status_counter.classify(decoded.counter)
+                self._agree_rate(int(decoded.values["sample_period_us"]))
                 return
+
+    def _agree_rate(self, rig_period_us: int) -> None:
+        """Refuse to start (InputError) when the rig samples at another rate than this run: its
+        frames would all be misplaced in time. 0 is a rig that does not tell (a warning)."""
+        ours = protocol.period_us(self.cfg.loop.rate_Hz)
+        if rig_period_us == ours:
+            return
+        if rig_period_us == 0:
+            self._event("warning", "rig_rate_unknown", "the rig does not report its sample "
+                        f"period: assuming {ours} us ({self.cfg.loop.rate_Hz:g} Hz)", 0)
+            return
+        text = (f"rig: it samples every {rig_period_us} us ({1e6 / rig_period_us:g} Hz) "
+                f"but this run is at {self.cfg.loop.rate_Hz:g} Hz ({ours} us): give the rig's "
+                "rate with --rate (or loop.rate_Hz)")
+        self._event("error", "rate_mismatch", text, 0)
+        raise InputError(text)
 
     def handle(self, msg: can.Message, t_rx: float) -> None:
         """Validate one received frame and act on it; ``t_rx`` is when recv returned it
@@ -391,7 +418,7 @@ class Loop:
         end_seq = int(round(self.duration_s / self.dt_s))
         timeout_s = protocol.LOCKSTEP_TIMEOUT_S if self.lockstep else self.safety.encoder_timeout_s
         try:
-            self._await_status()
+            self.connect()
             self.send_control("start")
             last_valid = time.perf_counter()
             started = False

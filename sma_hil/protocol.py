@@ -421,6 +421,12 @@ class Unwrapper:
         return latest
 
 
+def period_us(rate_Hz: float) -> int:
+    """The sample period a rig at ``rate_Hz`` reports in RIG_STATUS ``sample_period_us``:
+    1e6 / rate_Hz rounded to the microsecond."""
+    return round(1e6 / rate_Hz)
+
+
 def sample_index(rig_time_us: int, period_us: float) -> int:
     """The sample index of an unwrapped rig timestamp: round(rig_time_us / period_us)."""
     return round(rig_time_us / period_us)

@@ -279,6 +279,7 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
             if fault_spec.active:
                 recorder.event(time.time_ns(), "info", "faults",
                                f"injecting {cfg.emulator.faults} (seed {fault_spec.seed})")
+            loop.connect()
             print(f"sma-hil run: {bus_text}; {input_text}; V_max {cfg.safety.V_max_V:g} V; "
                   f"{cfg.loop.duration_s:g} s{' in lockstep' if lockstep else ''}; log "
                   f"{log_path}", file=out, flush=True)

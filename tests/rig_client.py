@@ -66,6 +66,16 @@ class RigClient:
                 self.truth.append({"message": decoded.message, **decoded.values})
             return decoded
 
+    def freshest_encoder(self) -> dict:
+        """The newest ENCODER frame: every frame already queued is read (a client that fell
+        behind the rig catches up), then the next one is waited for if none was queued."""
+        newest = None
+        while (msg := self.bus.recv(timeout=0)) is not None:
+            decoded = self.codec.decode(msg.arbitration_id, bytes(msg.data))
+            if decoded.check == protocol.CHECK_OK and decoded.message == "ENCODER":
+                newest = decoded.values
+        return newest if newest is not None else self.next_encoder()
+
     def wait_status(self, timeout: float) -> dict:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:

@@ -70,7 +70,8 @@ def rig(kind: str, cfg: config.Config = CFG):
         with slcan_process_rig() as (_, client):
             yield client
     else:
-        with in_process_rig(cfg, kind="virtual" if kind == "virtual" else "socketcan") as (_, client):
+        bus = "virtual" if kind == "virtual" else "socketcan"
+        with in_process_rig(cfg, kind=bus) as (_, client):
             yield client
 
 
@@ -149,7 +150,9 @@ def test_watchdog_drives_zero_volts_and_recovers(kind):
             seq = round(values["rig_time_us"] / PERIOD_US)
             client.command(seq, duty)
         assert values["pwm_active"] == 1 or client.next_encoder()["pwm_active"] == 1
-        last_cmd_seq = seq
+        # the last command answers the newest sample: the watchdog counts from its arrival
+        last_cmd_seq = round(client.freshest_encoder()["rig_time_us"] / PERIOD_US)
+        client.command(last_cmd_seq, duty)
         while True:  # commands stop here
             values = client.next_encoder()
             seq = round(values["rig_time_us"] / PERIOD_US)
@@ -286,3 +289,41 @@ def test_full_pty_drops_whole_lines_never_pieces():
     finally:
         os.close(host)
         bus.shutdown()
+
+
+@pytest.mark.parametrize("rig_Hz,host_Hz", [(2000.0, 1000.0), (1000.0, 500.0), (200.0, 1000.0)])
+def test_a_host_at_another_rate_than_the_rig_refuses_to_start(tmp_path, rig_Hz, host_Hz):
+    """The rig reports its period in RIG_STATUS; a run at another rate stops before the rig
+    starts (InputError: exit 2 at the CLI), with the reason logged and the log closed."""
+    from harness import rig_thread
+    from logs import read_topics
+
+    from sma_hil import session
+    from sma_hil.errors import InputError
+
+    with rig_thread(CFG.replace(loop={"rate_Hz": rig_Hz}), codec=CODEC) as (emulator, channel):
+        log = tmp_path / "run.mcap"
+        with pytest.raises(InputError) as err:
+            session.execute(CFG, session.RunOptions(
+                interface="virtual", channel=channel, rate_Hz=host_Hz, duration_s=0.5,
+                log=str(log), live=False))
+        assert emulator.stats.samples == 0 and not emulator.streaming and not emulator.enable
+    text = str(err.value)
+    assert f"{rig_Hz:g} Hz" in text and f"{host_Hz:g} Hz" in text and "--rate" in text
+    assert "\n" not in text
+    topics = read_topics(log)
+    assert [e["kind"] for e in topics["/events"] if e["level"] == "error"] == ["rate_mismatch"]
+    assert not topics.get("/rig/encoder")
+
+
+def test_rate_mismatch_across_processes_exits_2(cli, tmp_path):
+    """`sma-hil emulate --slcan-pty --rate 2000` against a 1000 Hz host: exit 2, one line (it
+    once "completed" with every frame misplaced); at the rig's rate the run completes."""
+    with emulate_process("--rate", "2000") as (proc, device):
+        common = ("run", "-i", "slcan", "-c", device, "--duration", "0.3", "-q")
+        res = cli(*common, "--log", str(tmp_path / "refused.mcap"), timeout=60)
+        assert res.returncode == 2, res.stderr
+        (line,) = res.stderr.strip().splitlines()
+        assert "2000 Hz" in line and "1000 Hz" in line and "Traceback" not in line
+        ok = cli(*common, "--rate", "2000", "--log", str(tmp_path / "ok.mcap"), timeout=60)
+        assert ok.returncode == 0, ok.stderr

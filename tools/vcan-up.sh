@@ -11,7 +11,7 @@ if [ "$(id -u)" -ne 0 ]; then
 fi
 for iface in "$@"; do
   if ! ip link show "$iface" >/dev/null 2>&1; then
-    if ! modprobe vcan 2>/dev/null && ! grep -qw vcan /proc/modules; then
+    if ! modprobe vcan 2>/dev/null && ! grep -qsw vcan /proc/modules; then
       echo "vcan-up: this kernel has no vcan module (no SocketCAN here): use tools/vcan-vm" >&2
       exit 1
     fi
