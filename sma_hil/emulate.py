@@ -35,7 +35,7 @@ def serve_forever(cfg: Config, *, interface: str | None = None, channel: str | N
             raise InputError("emulate: --slcan-pty opens its own device; drop -i/-c/--can-config")
         bus = SlcanPtyBus()
         print(f"slcan-pty {bus.device}", flush=True)
-        print(f"sma-hil emulate: SLCAN on {bus.device}; connect with "
+        print(f"sma-hil emulate: SLCAN on {bus.device}; connect one client with "
               f"`sma-hil run -i slcan -c {bus.device}`", file=sys.stderr, flush=True)
     else:
         chosen = cfg.bus

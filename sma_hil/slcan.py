@@ -30,6 +30,9 @@ _DISCONNECTED_POLL_S = 0.01
 class SlcanPtyBus(can.BusABC):
     """A python-can bus that is the adapter end of an SLCAN pseudo-terminal.
 
+    Like an adapter's serial port, the device has one client: two readers of it would share
+    its bytes between them, each taking frames the other never sees.
+
     ``channel_info`` and :attr:`device` give the slave device path for the host to open.
     """
 

@@ -291,6 +291,65 @@ def test_full_pty_drops_whole_lines_never_pieces():
         bus.shutdown()
 
 
+@pytest.mark.slow
+def test_the_stock_slcan_client_under_load_reads_only_whole_frames():
+    """python-can's own slcan client (one byte per read, not BufferedSlcanBus) on the pty while
+    two processes burn both CPUs and the rig sends faster than the client reads: the device
+    fills and frames are dropped, but every frame the client reads is one the rig sent, whole
+    (a piece of a line once made it raise ValueError from fromhex)."""
+    import subprocess
+    import sys
+
+    from can.interfaces.slcan import slcanBus
+
+    from sma_hil.slcan import SlcanPtyBus
+
+    def payload(i: int) -> bytes:
+        return i.to_bytes(4, "big") + (i * 2654435761 % 2**32).to_bytes(4, "big")
+
+    burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    rig = SlcanPtyBus()
+    client = slcanBus(channel=rig.device, bitrate=1_000_000, sleep_after_open=0)
+    stop = threading.Event()
+
+    def send() -> None:
+        i = 0
+        while not stop.is_set():
+            rig.recv(0)                                  # serve the client's commands
+            rig.send(can.Message(arbitration_id=0x11, data=payload(i), is_extended_id=False))
+            i += 1
+            if i % 64 == 0:
+                time.sleep(0.0005)
+
+    sender = threading.Thread(target=send, daemon=True)
+    try:
+        deadline = time.monotonic() + 5.0
+        while not rig.is_open and time.monotonic() < deadline:
+            rig.recv(0.05)
+        assert rig.is_open, "the client never opened the channel"
+        sender.start()
+        got = []
+        end = time.monotonic() + 3.0
+        while time.monotonic() < end:
+            msg = client.recv(0.5)
+            if msg is not None:
+                got.append(msg)
+    finally:
+        stop.set()
+        sender.join(5)
+        client.shutdown()
+        rig.shutdown()
+        for b in burners:
+            b.kill()
+            b.wait()
+    assert len(got) > 500 and rig.dropped_tx > 0, (len(got), rig.dropped_tx)
+    for msg in got:
+        i = int.from_bytes(msg.data[:4], "big")
+        assert msg.arbitration_id == 0x11 and bytes(msg.data) == payload(i), msg
+    indices = [int.from_bytes(m.data[:4], "big") for m in got]
+    assert indices == sorted(set(indices)), "frames out of order or repeated"
+
+
 @pytest.mark.parametrize("rig_Hz,host_Hz", [(2000.0, 1000.0), (1000.0, 500.0), (200.0, 1000.0)])
 def test_a_host_at_another_rate_than_the_rig_refuses_to_start(tmp_path, rig_Hz, host_Hz):
     """The rig reports its period in RIG_STATUS; a run at another rate stops before the rig
