@@ -50,7 +50,7 @@ def set_link(name: str, *, up: bool) -> None:
 #: emulated CPU runs Python about 20 times slower than the machine under it, and its vCPUs wait
 #: for the machine's CPUs, so frames arrive in bursts tens of ms apart; the shipped 50 ms are
 #: tested on the virtual bus and the SLCAN pty. These tests are about the bus layer.
-VM_TIMEOUTS_TOML = "[safety]\nencoder_timeout_s = 0.25\n[emulator]\nwatchdog_s = 0.25\n"
+VM_TIMEOUTS_TOML = "[safety]\nencoder_timeout_s = 0.5\n[emulator]\nwatchdog_s = 0.5\n"
 
 
 @pytest.fixture
