@@ -11,7 +11,7 @@ coupled filter's NEES (its four coordinates, and each logged state's term) and N
 the two-sided 95 % chi-square bounds for that number of runs.
 
     python tools/estimation_matrix.py studies/estimation.toml --out DIR [--workers N]
-        [--seeds N] [--only INPUT,...]
+        [--seeds N] [--only INPUT,...] [--summary-only]
 
 A stand-in for ``sma-hil study`` (Dask), which will run the same cells.
 """
@@ -123,19 +123,21 @@ def summarise(study: dict[str, Any], rows: list[dict], seconds: float) -> str:
     for r in rows:
         groups[(r["kind"], r["input"], r["truth"], float(r["temp_error_C"]),
                 r["estimator"])].append(r)
-    intro = (f"{len(rows)} runs of `tools/estimation_matrix.py` (the last invocation: "
-             f"{seconds / 60:.0f} min); " + " ".join(INTRO.split()))
+    took = f" (the last invocation: {seconds / 60:.0f} min)" if seconds else ""
+    intro = (f"{len(rows)} runs of `tools/estimation_matrix.py`{took}; "
+             + " ".join(INTRO.split()))
     lines = [f"# Estimation matrix: {study['study']['name']}", "", intro, "",
              "| input | truth | T0 error | seeds | T RMS paper | T RMS coupled | ratio | claim "
              "| sigma RMS paper / coupled (MPa) | theta RMS paper / coupled (mrad) | rej | "
              "catch-ups | trips |", "|" + "---|" * 13]
-    failures = 0
+    failures = missing = 0
     for name in study["inputs"]:
         for truth in study["truths"]:
             for err in study["initial_errors"]["temp_C"]:
                 p = groups.get(("matrix", name, truth, float(err), "paper"), [])
                 c = groups.get(("matrix", name, truth, float(err), "coupled"), [])
                 if not p or not c:
+                    missing += 1
                     continue
                 tp, tc = _mean(p, "rms_temp_C"), _mean(c, "rms_temp_C")
                 exact = truth == "exact" and float(err) == 0.0
@@ -151,7 +153,11 @@ def summarise(study: dict[str, Any], rows: list[dict], seconds: float) -> str:
                     f"{_mean(c, 'rms_theta_rad') * 1e3:.3f} | "
                     f"{sum(int(r['rejected']) for r in c)} | "
                     f"{sum(int(r['catch_ups']) for r in c)} | {trips} |")
-    lines += ["", f"Cells failing their temperature claim: {failures}.", ""]
+    lines += ["", f"Cells failing their temperature claim: {failures}."]
+    if missing:
+        lines.append(f"Cells not in the table yet: {missing} (the study was interrupted; running "
+                     "it again with the same --out fills them).")
+    lines.append("")
     consistency = [k for k in groups if k[0] == "consistency"]
     if consistency:
         lines += ["## Consistency", "",
@@ -185,6 +191,8 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--seeds", type=int, help="seeds per cell instead of the study's")
     ap.add_argument("--only", help="only these inputs (comma-separated names)")
+    ap.add_argument("--summary-only", action="store_true",
+                    help="write DIR/summary.md from the table as it is, running nothing")
     args = ap.parse_args()
     try:
         study = load_study(args.study)
@@ -194,6 +202,10 @@ def main() -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     table = args.out / "runs.csv"
     done = read_table(table)
+    if args.summary_only:
+        (args.out / "summary.md").write_text(summarise(study, done, 0.0), encoding="utf-8")
+        print(f"wrote {args.out / 'summary.md'} from {len(done)} runs in {table}")
+        return 0
     have = {_key(r) for r in done}
     todo = [c for c in cells(study, args.seeds, set(args.only.split(",")) if args.only else None)
             if _key(c) not in have]
