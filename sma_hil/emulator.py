@@ -94,8 +94,6 @@ class Emulator:
         self.lockstep = lockstep
         self._reset_plant()
         self._last_status_wall = -1.0
-        #: Set to an array.array("d") to record each real-time wake's lateness (benchmarks).
-        self.schedule_error_s = None
         #: Set to a callable (sample k, true state) to take the truth off the bus.
         self.truth_sink: Callable[[int, model.PlantState], None] | None = None
 
@@ -337,8 +335,6 @@ class Emulator:
             self._check_watchdog(now)
             self._sample()
             self._rt_sent = True
-            if self.schedule_error_s is not None:
-                self.schedule_error_s.append(time.perf_counter() - deadline)
         following = deadline + self.dt_s
         if now < following:
             return following

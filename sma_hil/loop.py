@@ -443,9 +443,7 @@ class Loop:
                         last_valid = t_rx
                         started = True
                     continue
-                silent = t_rx - last_valid
-                if silent > limit and self.safety.trip(
-                        "encoder_timeout", f"no valid ENCODER frame for {silent * 1e3:.0f} ms"):
+                if self.safety.check_silence(t_rx - last_valid, limit):
                     self._event("error", "trip", f"encoder_timeout: {self.safety.detail}")
         except can.CanError as exc:
             self.safety.trip("bus_error", f"bus failed: {exc}")

@@ -128,15 +128,3 @@ def fifo(priority: int) -> Iterator[str]:
         yield f"SCHED_FIFO {priority}"
     finally:
         os.sched_setscheduler(0, *before)
-
-
-class SyntheticClock:
-    """A clock for lockstep runs: sample k is at ``k * dt_s`` after the run's start."""
-
-    def __init__(self, start_ns: int, dt_s: float) -> None:
-        self.start_ns = start_ns
-        self.dt_ns = dt_s * 1e9
-
-    def at(self, k: int) -> int:
-        """log_time in ns of sample k."""
-        return self.start_ns + int(round(k * self.dt_ns))

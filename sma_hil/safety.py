@@ -82,7 +82,10 @@ class Supervisor:
         return self.V_max_V
 
     def trip(self, cause: str, detail: str) -> bool:
-        """Latch a trip; True if this call tripped (the first cause wins)."""
+        """Latch a trip (``cause`` one of TRIP_CAUSES); True if this call tripped (the first cause
+        wins)."""
+        if cause not in TRIP_CAUSES:
+            raise ValueError(f"unknown trip cause {cause!r}")
         if self.tripped is not None:
             return False
         self.tripped = cause
@@ -107,9 +110,11 @@ class Supervisor:
                              f"{self.T_max_C:g} C (estimated {temp_C:.1f} C)")
         return False
 
-    def check_silence(self, silent_s: float) -> bool:
-        """Trip when no valid ENCODER frame came for the encoder timeout."""
-        if silent_s > self.encoder_timeout_s and not math.isnan(silent_s):
+    def check_silence(self, silent_s: float, limit_s: float | None = None) -> bool:
+        """Trip when no valid ENCODER frame came for ``limit_s`` (default: the encoder
+        timeout); a NaN silence never trips."""
+        limit = self.encoder_timeout_s if limit_s is None else limit_s
+        if silent_s > limit and not math.isnan(silent_s):
             return self.trip("encoder_timeout",
                              f"no valid ENCODER frame for {silent_s * 1e3:.0f} ms")
         return False

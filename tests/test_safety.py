@@ -61,3 +61,22 @@ def test_the_supervisor_trips_on_the_bound_with_the_estimate_below_t_max():
     assert "heat balance" in sup.detail and "estimated 30.0 C" in sup.detail
     assert sup.clamp(5.0) == 0.0
     assert not without.check_estimate(30.0, True, True) and without.tripped is None
+
+
+def test_silence_trips_past_its_limit_and_never_on_nan():
+    limits = config.Config().safety
+    sup = Supervisor(limits)
+    assert not sup.check_silence(math.nan)
+    assert not sup.check_silence(limits.encoder_timeout_s)          # not yet past it
+    assert not sup.check_silence(0.5, limit_s=1.0)                  # a longer limit (start-up)
+    assert sup.tripped is None
+    assert sup.check_silence(limits.encoder_timeout_s * 1.01)
+    assert sup.tripped == "encoder_timeout" and "ms" in sup.detail
+    assert not sup.check_silence(10.0), "a second trip must not replace the first"
+
+
+def test_a_trip_cause_outside_the_list_is_a_programming_error():
+    sup = Supervisor(config.Config().safety)
+    with pytest.raises(ValueError):
+        sup.trip("overheated", "not a cause the log knows")
+    assert sup.tripped is None
