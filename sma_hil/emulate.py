@@ -8,11 +8,10 @@ SIGTERM, printing the firmware's events on stderr, then its statistics; exit cod
 
 from __future__ import annotations
 
-import signal
 import sys
 import threading
 
-from . import buses, faults, protocol
+from . import buses, faults, protocol, rt
 from .config import Config
 from .emulator import Emulator
 from .errors import InputError
@@ -56,15 +55,10 @@ def serve_forever(cfg: Config, *, interface: str | None = None, channel: str | N
     if spec.active:
         on_event("info", "faults", f"injecting {faults_spec or cfg.emulator.faults} "
                  f"(seed {spec.seed})")
-    old = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            old[sig] = signal.signal(sig, lambda signum, frame: stop.set())
     try:
-        stats = emulator.serve(stop)
+        with rt.StopOnSignals(stop):
+            stats = emulator.serve(stop)
     finally:
-        for sig, handler in old.items():
-            signal.signal(sig, handler)
         bus.shutdown()
     rejected = ", ".join(f"{k} {v}" for k, v in sorted(stats.rejected.items())) or "none"
     injected = ", ".join(f"{k} {v}" for k, v in sorted(stats.faults.items())) or "none"

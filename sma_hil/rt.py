@@ -20,7 +20,9 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import os
+import signal
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -128,3 +130,29 @@ def fifo(priority: int) -> Iterator[str]:
         yield f"SCHED_FIFO {priority}"
     finally:
         os.sched_setscheduler(0, *before)
+
+
+class StopOnSignals:
+    """SIGINT / SIGTERM set ``stop`` (the first one received is kept in ``received``); the
+    previous handlers come back on exit. Outside the main thread, where Python cannot take
+    signals, it does nothing."""
+
+    def __init__(self, stop: threading.Event) -> None:
+        self.stop = stop
+        self.received: int | None = None
+        self._old: dict[int, object] = {}
+
+    def _handler(self, signum: int, frame) -> None:
+        if self.received is None:
+            self.received = signum
+        self.stop.set()
+
+    def __enter__(self) -> StopOnSignals:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)

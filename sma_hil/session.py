@@ -144,30 +144,6 @@ def _shutdown(bus: can.BusABC) -> None:
         pass
 
 
-class _Signals:
-    """SIGINT / SIGTERM set the stop event; the previous handlers come back on exit."""
-
-    def __init__(self, stop: threading.Event) -> None:
-        self.stop = stop
-        self.received: int | None = None
-        self._old: dict[int, object] = {}
-
-    def _handler(self, signum: int, frame) -> None:
-        if self.received is None:
-            self.received = signum
-        self.stop.set()
-
-    def __enter__(self) -> _Signals:
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._old[sig] = signal.signal(sig, self._handler)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
-
-
 class _StatusLine:
     """A live status line on a terminal, from its own thread (never on the cycle)."""
 
@@ -252,7 +228,7 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
                         queue_size=cfg.log.queue_size, chunk_size_bytes=cfg.log.chunk_size_bytes,
                         flush_interval_s=cfg.log.flush_interval_s, can_frames=cfg.log.can_frames,
                         blocking=lockstep)
-    signals = _Signals(stop)
+    signals = rt.StopOnSignals(stop)
     with signals:  # from here on SIGINT / SIGTERM end the run cleanly at 0 V
         emulator: Emulator | None = None
         try:
