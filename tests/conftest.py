@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import os
-import shutil
 import subprocess
-import sys
 
 import pytest
+from harness import cli_command
 
 
 def vcan_missing() -> str | None:
@@ -31,17 +29,12 @@ def pytest_runtest_setup(item: pytest.Item) -> None:
             pytest.skip(reason)
 
 
-def _command() -> list[str]:
-    exe = shutil.which("sma-hil", path=os.path.dirname(sys.executable)) or shutil.which("sma-hil")
-    return [exe] if exe else [sys.executable, "-m", "sma_hil"]
-
-
 @pytest.fixture
 def cli():
     """Run ``sma-hil ARGS`` as a subprocess; returns the CompletedProcess (text mode)."""
 
     def run(*args: str, timeout: float = 120, **kwargs) -> subprocess.CompletedProcess:
-        return subprocess.run([*_command(), *args], capture_output=True, text=True,
+        return subprocess.run([*cli_command(), *args], capture_output=True, text=True,
                               timeout=timeout, **kwargs)
 
     return run

@@ -8,7 +8,9 @@ The commands are checked on the wire: every PWM_CMD the host put on the bus (its
 from __future__ import annotations
 
 import json
+import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -78,7 +80,10 @@ def injected(topics: dict) -> dict[str, int]:
 
 
 def cli_command() -> list[str]:
-    return [sys.executable, "-m", "sma_hil"]
+    """How the tests start ``sma-hil``: the installed console script beside this Python (what
+    a user runs), else ``python -m sma_hil``."""
+    exe = shutil.which("sma-hil", path=os.path.dirname(sys.executable))
+    return [exe] if exe else [sys.executable, "-m", "sma_hil"]
 
 
 @contextmanager

@@ -8,13 +8,13 @@ import os
 import re
 import signal
 import subprocess
-import sys
 import threading
 import time
 
 import can
 import numpy as np
 import pytest
+from harness import cli_command
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from logs import event_kinds, metadata, read_topics
@@ -69,12 +69,12 @@ def test_pid_step_lockstep_virtual(tmp_path):
 
 
 def test_pid_step_lockstep_across_processes_over_slcan(tmp_path):
-    emu = subprocess.Popen([sys.executable, "-m", "sma_hil", "emulate", "--slcan-pty"],
+    emu = subprocess.Popen([*cli_command(), "emulate", "--slcan-pty"],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         device = re.search(r"/dev/pts/\d+", emu.stdout.readline()).group(0)
         log = tmp_path / "slcan.mcap"
-        res = subprocess.run([sys.executable, "-m", "sma_hil", "run", "-i", "slcan", "-c", device,
+        res = subprocess.run([*cli_command(), "run", "-i", "slcan", "-c", device,
                               "--lockstep", "--controller", "pid", "--reference",
                               "step:theta=0.2", "--duration", "15", "--log", str(log), "-q"],
                              capture_output=True, text=True, timeout=300)
@@ -193,7 +193,7 @@ def test_no_command_outside_limits_for_any_controller_output(outputs):
 @pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_signals_send_zero_volts_and_close_a_valid_log(tmp_path, sig, code):
     log = tmp_path / "sig.mcap"
-    proc = subprocess.Popen([sys.executable, "-m", "sma_hil", "run", "--duration", "60",
+    proc = subprocess.Popen([*cli_command(), "run", "--duration", "60",
                              "--profile", "constant:volts=8", "--log", str(log), "-q"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(3.0)
