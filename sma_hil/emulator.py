@@ -83,8 +83,9 @@ class Emulator:
                     for n in ("none", "start", "stop", "clear_faults")}
         self.MODE_LOCKSTEP = self._control.choice("mode", "lockstep")
         self._seq_bits = self._cmd.bit_length("answers_seq")
-        self._cmd_counter = protocol.CounterTracker()
-        self._control_counter = protocol.CounterTracker()
+        self._seq8_modulus = 1 << self._truth_a.bit_length("seq8")
+        self._cmd_counter = self._cmd.counter_tracker()
+        self._control_counter = self._control.counter_tracker()
         self._tx_counters = {"ENCODER": 0, "RIG_STATUS": 0}
         self._status_every = max(1, round(cfg.loop.rate_Hz / cfg.emulator.status_rate_Hz))
         self.state = self.STATE["boot"]
@@ -199,7 +200,7 @@ class Emulator:
             self.fault_watchdog = False
             self._event("info", "rig_watchdog_clear", "valid PWM_CMD: watchdog fault cleared")
         self._update_state()
-        if self.streaming and answers == (self.k & 0xFFFF):
+        if self.streaming and answers == self.k % (1 << self._seq_bits):
             self.answered_k = self.k
 
     def _on_control(self, values: dict) -> None:
@@ -230,7 +231,8 @@ class Emulator:
         self.bus.send(Frame(arbitration_id=frame_id, data=data, is_extended_id=False))
 
     def _send_status(self) -> None:
-        self._tx_counters["RIG_STATUS"] = (self._tx_counters["RIG_STATUS"] + 1) & 0xF
+        self._tx_counters["RIG_STATUS"] = ((self._tx_counters["RIG_STATUS"] + 1)
+                                           % self._status.counter_modulus)
         supply = self.faults.supply_V(self.k * self.dt_s, self.p.V_supply_V)
         rejected = sum(self.stats.rejected.values())
         data = self._status.encode({
@@ -257,7 +259,8 @@ class Emulator:
             f.counts["sag"] += 1
         self.last_counts = counts
         counts += f.spike_counts() + f.slip(t_s)
-        self._tx_counters["ENCODER"] = (self._tx_counters["ENCODER"] + 1) & 0xF
+        self._tx_counters["ENCODER"] = ((self._tx_counters["ENCODER"] + 1)
+                                        % self._enc.counter_modulus)
         running = self.state == self.STATE["running"] and self.enable
         payload = self._enc.encode({
             "counts": counts, "rig_time_us": round(t_s * 1e6), "pwm_active": int(running),
@@ -270,7 +273,7 @@ class Emulator:
         if self.truth_sink is not None:
             self.truth_sink(k, s)
         else:
-            seq8 = k & 0xFF
+            seq8 = k % self._seq8_modulus
             self._send(self._truth_a.frame_id, self._truth_a.encode(
                 {"seq8": seq8, "theta_rad": s.theta_rad, "omega_rad_s": s.omega_rad_s}))
             self._send(self._truth_b.frame_id, self._truth_b.encode(

@@ -101,8 +101,9 @@ class Loop:
         self._enc, self._cmd, self._control, self._status_msg = (
             c["ENCODER"], c["PWM_CMD"], c["RIG_CONTROL"], c["RIG_STATUS"])
         self._truth_a, self._truth_b = c["EMU_TRUTH_A"], c["EMU_TRUTH_B"]
-        self._enc_counter = protocol.CounterTracker()
-        self._status_counter = protocol.CounterTracker()
+        self._enc_counter = self._enc.counter_tracker()
+        self._status_counter = self._status_msg.counter_tracker()
+        self._seq8_modulus = 1 << self._truth_a.bit_length("seq8")
         self._rig_clock = protocol.Unwrapper(self._enc.bit_length("rig_time_us"))
         self._tx_counter = 0
         self._control_tx = 0
@@ -149,7 +150,7 @@ class Loop:
 
     def send_control(self, command: str) -> None:
         """Send RIG_CONTROL ``command`` (start, stop, clear_faults) in this run's mode."""
-        self._control_tx = (self._control_tx + 1) & 0xF
+        self._control_tx = (self._control_tx + 1) % self._control.counter_modulus
         ctl = self._control
         mode = ctl.choice("mode", "lockstep" if self.lockstep else "real_time")
         data = ctl.encode({"command": ctl.choice("command", command), "mode": mode},
@@ -161,7 +162,7 @@ class Loop:
         tripped or stopping; it becomes the voltage in force for the next prediction."""
         duty = model.volts_to_duty(self.p, volts)
         enable = 1 if self.safety.tripped is None and not self._stopping else 0
-        self._tx_counter = (self._tx_counter + 1) & 0xF
+        self._tx_counter = (self._tx_counter + 1) % self._cmd.counter_modulus
         self.volts, self.duty = volts, duty
         return self._cmd.encode({"duty": duty, "enable": enable, "answers_seq": seq},
                                 counter=self._tx_counter)
@@ -299,7 +300,7 @@ class Loop:
         if pending is None or pending[0] != seq8:
             return
         ref = max(self.last_seq, self._last_truth_seq) + 1
-        seq = ref - ((ref - seq8) & 0xFF)
+        seq = ref - (ref - seq8) % self._seq8_modulus
         self._last_truth_seq = seq
         theta = pending[1]
         self.stats.truth += 1
