@@ -171,7 +171,7 @@ class Emulator:
         if decoded.message == self._cmd.name:
             self._on_command(decoded.values, decoded.counter)
         elif decoded.message == self._control.name:
-            if self._control_counter.classify(decoded.counter) in ("repeated", "stale"):
+            if self._control_counter.classify(decoded.counter) not in protocol.COUNTER_ACCEPTED:
                 self._reject("control_counter")
                 return
             self._on_control(decoded.values)
@@ -182,7 +182,7 @@ class Emulator:
         tracker = self._cmd_counter
         reference = tracker.last, tracker.lost
         verdict = tracker.classify(counter)
-        if verdict in ("repeated", "stale"):
+        if verdict not in protocol.COUNTER_ACCEPTED:
             self._reject(f"command_{verdict}")
             return
         answers = int(values["answers_seq"])

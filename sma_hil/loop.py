@@ -190,7 +190,7 @@ class Loop:
         tracker = self._enc_counter
         reference = tracker.last, tracker.lost
         verdict = tracker.classify(counter)
-        if verdict in ("repeated", "stale"):
+        if verdict not in protocol.COUNTER_ACCEPTED:
             self._reject(f"counter_{verdict}", self._enc.frame_id, data)
             return
         rig_us = self._rig_clock.unwrap(values["rig_time_us"])
@@ -309,7 +309,7 @@ class Loop:
         self._truth_a_pending = None
 
     def _on_status(self, values: dict, counter: int, data: bytes) -> None:
-        if self._status_counter.classify(counter) in ("repeated", "stale"):
+        if self._status_counter.classify(counter) not in protocol.COUNTER_ACCEPTED:
             self._reject("status_counter", self._status_msg.frame_id, data)
             return
         flags = [name for name in ("fault_watchdog", "fault_overcurrent", "fault_supply_low")
