@@ -214,20 +214,24 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
         host_bus = buses.open_selected(cfg.bus, codec.sent_by("RIG", "RIG_EMULATOR"))
         bus_text = buses.describe(host_bus)
     try:  # after the bus: a run that cannot open its bus leaves no empty log directory
-        log_path.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
+        try:
+            log_path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise InputError(f"run: cannot create the log directory {log_path.parent}: "
+                             f"{exc.strerror}") from None
+        recorder = Recorder(log_path, config_toml=config.dumps(cfg), bus=bus_text,
+                            attachments={protocol.DBC_NAME: (protocol.proto_dir()
+                                                             / protocol.DBC_NAME).read_bytes()},
+                            queue_size=cfg.log.queue_size,
+                            chunk_size_bytes=cfg.log.chunk_size_bytes,
+                            flush_interval_s=cfg.log.flush_interval_s,
+                            can_frames=cfg.log.can_frames, blocking=lockstep)
+    except BaseException:  # nothing of the run owns the buses yet: close them here
         _shutdown(host_bus)
         if rig_bus is not None:
             _shutdown(rig_bus)
-        raise InputError(f"run: cannot create the log directory {log_path.parent}: "
-                         f"{exc.strerror}") from None
+        raise
     stop = stop or threading.Event()
-    recorder = Recorder(log_path, config_toml=config.dumps(cfg), bus=bus_text,
-                        attachments={protocol.DBC_NAME:
-                                     (protocol.proto_dir() / protocol.DBC_NAME).read_bytes()},
-                        queue_size=cfg.log.queue_size, chunk_size_bytes=cfg.log.chunk_size_bytes,
-                        flush_interval_s=cfg.log.flush_interval_s, can_frames=cfg.log.can_frames,
-                        blocking=lockstep)
     signals = rt.StopOnSignals(stop)
     with signals:  # from here on SIGINT / SIGTERM end the run cleanly at 0 V
         emulator: Emulator | None = None

@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import _command
+from harness import cli_command
 
 
 @pytest.fixture(autouse=True)
@@ -26,7 +26,7 @@ def long_log(tmp_path_factory) -> Path:
     """A 30 s lockstep run's log: long enough that reviewing, plotting or replaying it takes
     seconds."""
     path = tmp_path_factory.mktemp("long") / "long.mcap"
-    res = subprocess.run([*_command(), "run", "--lockstep", "--duration", "30", "--log",
+    res = subprocess.run([*cli_command(), "run", "--lockstep", "--duration", "30", "--log",
                           str(path), "-q"], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stdout + res.stderr
     return path
@@ -106,7 +106,7 @@ def test_a_signal_ends_a_command_in_one_line_and_leaves_no_partial_file(tmp_path
             "review --plot": ["review", str(long_log), "--plot", str(target)],
             "run at start": ["run", "--lockstep", "--duration", "5", "--log", str(target),
                              "-q"]}[case]
-    proc = subprocess.Popen([*_command(), *args], stdout=subprocess.PIPE,
+    proc = subprocess.Popen([*cli_command(), *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     _ready(proc)
     if case != "run at start":
@@ -131,7 +131,7 @@ def test_a_signal_ends_a_command_in_one_line_and_leaves_no_partial_file(tmp_path
 def test_a_reader_that_closes_stdout_early_does_not_fail_the_run(tmp_path):
     """``sma-hil run ... | head -1``: the summary's reader goes away; the run's exit code
     stands."""
-    cmd = " ".join([*_command(), "run", "--lockstep", "--duration", "0.3", "--log",
+    cmd = " ".join([*cli_command(), "run", "--lockstep", "--duration", "0.3", "--log",
                     str(tmp_path / "r.mcap"), "-q"])
     res = subprocess.run(["bash", "-o", "pipefail", "-c", f"{cmd} | head -1"],
                          capture_output=True, text=True, timeout=120, env=os.environ)
@@ -147,7 +147,7 @@ def _stderr_on_a_terminal(*args: str) -> tuple[int, bytes]:
     import select
 
     master, slave = pty.openpty()
-    proc = subprocess.Popen([*_command(), *args], stdout=subprocess.DEVNULL, stderr=slave)
+    proc = subprocess.Popen([*cli_command(), *args], stdout=subprocess.DEVNULL, stderr=slave)
     os.close(slave)
     data = b""
     while True:
@@ -170,6 +170,6 @@ def test_long_work_shows_progress_on_a_terminal_and_nothing_elsewhere(long_log, 
     assert code == 0 and f"reading {long_log.name}".encode() in seen
     code, seen = _stderr_on_a_terminal("replay", str(long_log))
     assert code == 0 and b"replaying" in seen
-    res = subprocess.run([*_command(), "review", str(long_log)], capture_output=True, text=True,
+    res = subprocess.run([*cli_command(), "review", str(long_log)], capture_output=True, text=True,
                          timeout=120)
     assert res.returncode == 0 and res.stderr == ""          # not a terminal: no bar
