@@ -100,13 +100,19 @@ def emulate_process(*args: str):
         assert match, f"no pty path in {line!r}"
         yield proc, match.group(0)
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-        try:
-            _, proc.err_text = proc.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            _, proc.err_text = proc.communicate()
+        interrupt(proc, 10)
+
+
+def interrupt(proc: subprocess.Popen, timeout_s: float) -> None:
+    """SIGINT ``proc`` if it still runs and wait for it (SIGKILL after ``timeout_s``); its
+    stderr is kept in ``proc.err_text``."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+    try:
+        _, proc.err_text = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        _, proc.err_text = proc.communicate()
 
 
 @contextmanager

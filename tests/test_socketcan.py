@@ -12,7 +12,6 @@ from __future__ import annotations
 import fcntl
 import json
 import os
-import signal
 import socket
 import struct
 import subprocess
@@ -22,7 +21,7 @@ from contextlib import contextmanager
 
 import can
 import pytest
-from harness import cli_command, events_of
+from harness import cli_command, events_of, interrupt
 from harness import run as embedded_run
 from logs import read_topics
 from mcap.reader import make_reader
@@ -80,13 +79,7 @@ def emulate_on(channel: str, *args: str):
         assert f"on socketcan {channel}" in line, line
         yield proc
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-        try:
-            _, proc.err_text = proc.communicate(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            _, proc.err_text = proc.communicate()
+        interrupt(proc, 30)
 
 
 def host_run(channel: str, log, *args: str, timeout: float = 600) -> subprocess.CompletedProcess:
