@@ -200,7 +200,10 @@ def test_the_runtime_killed_leaves_the_rig_to_its_watchdog(tmp_path):
         assert run.returncode == -signal.SIGKILL
         status, frames, temps = rig_state(device)
     state = {v: k for k, v in {"boot": 0, "idle": 1, "running": 2, "fault": 3}.items()}
-    assert state[status["state"]] == "fault" and status["fault_watchdog"] == 1
+    recovered = review.read_log(log)
+    # a rig found idle means the run stopped it before the kill: its events say why
+    why = [f"{e.kind}: {e.message}" for e in recovered.events if e.level != "info"]
+    assert state[status["state"]] == "fault" and status["fault_watchdog"] == 1, why
     assert all(f["pwm_active"] == 0 and f["fault"] == 1 for f in frames)
     assert temps[-1] < temps[0], "the wire is still heated"
     assert "rig_watchdog: no valid PWM_CMD for 50 ms: 0 V" in rig.err_text
@@ -208,7 +211,6 @@ def test_the_runtime_killed_leaves_the_rig_to_its_watchdog(tmp_path):
     # The recorder's writer process outlives the killed run: it sees its input end, logs that
     # and finishes the file (a truncated file, were it killed too, is recovered by review:
     # tests/test_recorder_kill.py).
-    recovered = review.read_log(log)
     assert recovered.recovery is None
     assert [e.kind for e in recovered.events][-1] == "recorder_input_lost"
     assert len(recovered.series["/loop/timing"]) >= 2000       # what was handed over
