@@ -444,11 +444,12 @@ def summarize(log: Log) -> dict[str, Any]:
     cycles = len(timing) if len(timing) else len(log.series["/rig/command"])
     recorded = log.frames_recorded
     trip = None
+    # trip times count from the run's start (its sample 0), not from the set-up before it
+    t0_ns = next((e.log_time_ns for e in log.events if e.kind == "start"), log.start_ns)
     for e in log.events:
         if e.kind == "trip":
             cause, _, detail = e.message.partition(": ")
-            trip = {"cause": cause, "time_s": (e.log_time_ns - log.start_ns) / 1e9,
-                    "detail": detail}
+            trip = {"cause": cause, "time_s": (e.log_time_ns - t0_ns) / 1e9, "detail": detail}
             break
     return {
         "version": log.metadata.get("version"),
