@@ -134,9 +134,10 @@ def test_lockstep_arm_moves_as_the_model_says():
 
 @pytest.mark.parametrize("kind", ["virtual", VCAN])
 def test_watchdog_drives_zero_volts_and_recovers(kind):
-    """Real time: at the shipped 1 kHz in-process, at 200 Hz on kernel SocketCAN (which may be
-    a VM's emulated CPU)."""
-    cfg = CFG if kind == "virtual" else CFG.replace(loop={"rate_Hz": 200.0})
+    """Real time: at the shipped 1 kHz in-process, at 100 Hz on kernel SocketCAN (which may be
+    a VM's emulated CPU, 20 times slower: 200 Hz failed there under load, the client's answer
+    reaching the rig 3 samples after the frame it answered)."""
+    cfg = CFG if kind == "virtual" else CFG.replace(loop={"rate_Hz": 100.0})
     DT = 1.0 / cfg.loop.rate_Hz
     PERIOD_US = DT * 1e6
     watchdog = cfg.emulator.watchdog_s
