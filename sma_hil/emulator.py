@@ -84,6 +84,8 @@ class Emulator:
         self.MODE_LOCKSTEP = self._control.choice("mode", "lockstep")
         self._seq_bits = self._cmd.bit_length("answers_seq")
         self._seq8_modulus = 1 << self._truth_a.bit_length("seq8")
+        self._enc_range, self._status_range = self._enc.counter_range(), \
+            self._status.counter_range()
         self._cmd_counter = self._cmd.counter_tracker()
         self._control_counter = self._control.counter_tracker()
         self._tx_counters = {"ENCODER": 0, "RIG_STATUS": 0}
@@ -232,7 +234,7 @@ class Emulator:
 
     def _send_status(self) -> None:
         self._tx_counters["RIG_STATUS"] = ((self._tx_counters["RIG_STATUS"] + 1)
-                                           % self._status.counter_modulus)
+                                           % self._status_range)
         supply = self.faults.supply_V(self.k * self.dt_s, self.p.V_supply_V)
         rejected = sum(self.stats.rejected.values())
         data = self._status.encode({
@@ -260,7 +262,7 @@ class Emulator:
         self.last_counts = counts
         counts += f.spike_counts() + f.slip(t_s)
         self._tx_counters["ENCODER"] = ((self._tx_counters["ENCODER"] + 1)
-                                        % self._enc.counter_modulus)
+                                        % self._enc_range)
         running = self.state == self.STATE["running"] and self.enable
         payload = self._enc.encode({
             "counts": counts, "rig_time_us": round(t_s * 1e6), "pwm_active": int(running),

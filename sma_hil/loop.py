@@ -104,6 +104,8 @@ class Loop:
         self._enc_counter = self._enc.counter_tracker()
         self._status_counter = self._status_msg.counter_tracker()
         self._seq8_modulus = 1 << self._truth_a.bit_length("seq8")
+        self._cmd_range, self._control_range = self._cmd.counter_range(), \
+            self._control.counter_range()
         self._rig_clock = protocol.Unwrapper(self._enc.bit_length("rig_time_us"))
         self._tx_counter = 0
         self._control_tx = 0
@@ -150,7 +152,7 @@ class Loop:
 
     def send_control(self, command: str) -> None:
         """Send RIG_CONTROL ``command`` (start, stop, clear_faults) in this run's mode."""
-        self._control_tx = (self._control_tx + 1) % self._control.counter_modulus
+        self._control_tx = (self._control_tx + 1) % self._control_range
         ctl = self._control
         mode = ctl.choice("mode", "lockstep" if self.lockstep else "real_time")
         data = ctl.encode({"command": ctl.choice("command", command), "mode": mode},
@@ -162,7 +164,7 @@ class Loop:
         tripped or stopping; it becomes the voltage in force for the next prediction."""
         duty = model.volts_to_duty(self.p, volts)
         enable = 1 if self.safety.tripped is None and not self._stopping else 0
-        self._tx_counter = (self._tx_counter + 1) % self._cmd.counter_modulus
+        self._tx_counter = (self._tx_counter + 1) % self._cmd_range
         self.volts, self.duty = volts, duty
         return self._cmd.encode({"duty": duty, "enable": enable, "answers_seq": seq},
                                 counter=self._tx_counter)

@@ -227,11 +227,15 @@ class MessageCodec:
                 return name
         return str(value)
 
-    def counter_tracker(self) -> CounterTracker:
-        """A fresh tracker for a stream of this message (its counter must exist)."""
+    def counter_range(self) -> int:
+        """2**bits of the counter, what a sender's counter wraps at (ValueError without one)."""
         if self.counter_modulus is None:
             raise ValueError(f"{self.name} has no {COUNTER_SIGNAL} signal")
-        return CounterTracker(self.counter_modulus)
+        return self.counter_modulus
+
+    def counter_tracker(self) -> CounterTracker:
+        """A fresh tracker for a stream of this message (its counter must exist)."""
+        return CounterTracker(self.counter_range())
 
     def _crc(self, data: bytes) -> int:
         table = CRC8_TABLE

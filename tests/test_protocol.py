@@ -286,3 +286,19 @@ def test_value_tables_name_and_number_both_ways():
     with pytest.raises(KeyError):
         codec["RIG_CONTROL"].choice("command", "explode")
     assert codec["RIG_STATUS"].label("state", 99) == "99"
+
+
+def test_counter_ranges_come_from_the_dbc():
+    """What each sender's counter wraps at is 2**(its counter signal's bits) in the DBC; the
+    truth frames have no counter."""
+    import cantools
+
+    db = cantools.database.load_file(str(protocol.proto_dir() / protocol.DBC_NAME))
+    for m in db.messages:
+        sig = next((s for s in m.signals if s.name == protocol.COUNTER_SIGNAL), None)
+        if sig is None:
+            with pytest.raises(ValueError):
+                CODEC[m.name].counter_range()
+        else:
+            assert CODEC[m.name].counter_range() == 2 ** sig.length
+            assert CODEC[m.name].counter_tracker().modulus == 2 ** sig.length
