@@ -27,6 +27,7 @@ def serve_forever(cfg: Config, *, interface: str | None = None, channel: str | N
         cfg = cfg.replace(loop={"rate_Hz": rate_Hz})
     if bitrate is not None:         # validated as `run` validates it
         cfg = cfg.replace(bus={"bitrate": bitrate})
+    codec = protocol.load()
     spec = faults.parse(faults_spec if faults_spec is not None else cfg.emulator.faults,
                         cfg.emulator.seed)
     if slcan_pty:
@@ -44,14 +45,14 @@ def serve_forever(cfg: Config, *, interface: str | None = None, channel: str | N
         if buses.selection(chosen) == "embedded":
             raise InputError("emulate: name the bus the rig is on (-i/-c), or --slcan-pty, or "
                              "--can-config for python-can's own configuration")
-        bus = buses.open_selected(chosen, protocol.load().sent_by("HOST"))
+        bus = buses.open_selected(chosen, codec.sent_by("HOST"))
         print(f"sma-hil emulate: on {buses.describe(bus)}", file=sys.stderr, flush=True)
 
     def on_event(level: str, kind: str, message: str) -> None:
         print(f"sma-hil emulate: {level}: {kind}: {message}", file=sys.stderr, flush=True)
 
     stop = stop or threading.Event()
-    emulator = Emulator(cfg, bus, lockstep=lockstep, faults=spec, on_event=on_event)
+    emulator = Emulator(cfg, bus, codec=codec, lockstep=lockstep, faults=spec, on_event=on_event)
     if spec.active:
         on_event("info", "faults", f"injecting {faults_spec or cfg.emulator.faults} "
                  f"(seed {spec.seed})")

@@ -67,7 +67,7 @@ class Emulator:
         self.codec = codec or protocol.load()
         self.p = model.Params.from_config(cfg)
         self.dt_s = 1.0 / cfg.loop.rate_Hz
-        self._period_us = protocol.period_us(cfg.loop.rate_Hz)
+        self._reported_period_us = protocol.period_us(cfg.loop.rate_Hz)
         self.force_lockstep = lockstep
         self.faults = FrameFaults(faults or FaultSpec(seed=cfg.emulator.seed))
         self.on_event = on_event
@@ -83,6 +83,7 @@ class Emulator:
                     for n in ("none", "start", "stop", "clear_faults")}
         self.MODE_LOCKSTEP = self._control.choice("mode", "lockstep")
         self._seq_bits = self._cmd.bit_length("answers_seq")
+        self._seq_modulus = 1 << self._seq_bits
         self._seq8_modulus = 1 << self._truth_a.bit_length("seq8")
         self._enc_range, self._status_range = self._enc.counter_range(), \
             self._status.counter_range()
@@ -202,7 +203,7 @@ class Emulator:
             self.fault_watchdog = False
             self._event("info", "rig_watchdog_clear", "valid PWM_CMD: watchdog fault cleared")
         self._update_state()
-        if self.streaming and answers == self.k % (1 << self._seq_bits):
+        if self.streaming and answers == self.k % self._seq_modulus:
             self.answered_k = self.k
 
     def _on_control(self, values: dict) -> None:
@@ -242,7 +243,7 @@ class Emulator:
             "fault_overcurrent": int(self.fault_overcurrent),
             "fault_supply_low": int(self.fault_supply_low), "supply_V": supply,
             "rejected_frames": rejected, "control_counter": self._control_counter.last or 0,
-            "sample_period_us": self._period_us},
+            "sample_period_us": self._reported_period_us},
             counter=self._tx_counters["RIG_STATUS"])
         self._send(self._status.frame_id, data)
 

@@ -12,6 +12,7 @@ import os
 import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -77,6 +78,38 @@ def injected(topics: dict) -> dict[str, int]:
     """The emulator's count per injected fault (the faults_injected event: ``k=v, ...``)."""
     (event,) = events_of(topics, "faults_injected")
     return {k: int(v) for k, v in re.findall(r"(\w+)=(\d+)", event["message"])}
+
+
+def kernel_can_error() -> Exception | None:
+    """Why this kernel cannot open a CAN socket (None when it can)."""
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+    except (AttributeError, OSError) as exc:       # AttributeError: no AF_CAN on this OS
+        return exc
+    return None
+
+
+def vcan_missing() -> str | None:
+    """Why the kernel SocketCAN tests cannot run here (None when vcan0 and vcan1 are up)."""
+    try:
+        with socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW) as sock:
+            for name in ("vcan0", "vcan1"):
+                sock.bind((name,))
+    except (AttributeError, OSError) as exc:
+        return (f"no kernel SocketCAN vcan0/vcan1 here ({exc}): tools/vcan-up.sh brings them up "
+                "where the kernel has CAN; tools/vcan-vm -- python -m pytest -m vcan runs these "
+                "tests in a VM where it has not")
+    return None
+
+
+def patient_timeouts(directory: Path, seconds: float = 0.5) -> str:
+    """A configuration file giving the host's encoder timeout and the rig's watchdog
+    ``seconds`` (the shipped 50 ms are for a bench machine: tests whose subject is not the
+    timing run with these on a loaded or emulated CPU); its path."""
+    path = directory / "patient.toml"
+    path.write_text(f"[safety]\nencoder_timeout_s = {seconds}\n"
+                    f"[emulator]\nwatchdog_s = {seconds}\n")
+    return str(path)
 
 
 def cli_command() -> list[str]:

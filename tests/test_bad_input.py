@@ -13,6 +13,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from harness import kernel_can_error
 from mcap.writer import Writer
 
 from sma_hil import cli as entry
@@ -221,16 +222,7 @@ def test_through_the_console_script(cli, files, args):
 
 
 
-def _kernel_has_can() -> bool:
-    import socket
-    try:
-        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
-    except OSError:
-        return False
-    return True
-
-
-@pytest.mark.skipif(_kernel_has_can(), reason="this kernel has CAN: nothing to say")
+@pytest.mark.skipif(kernel_can_error() is None, reason="this kernel has CAN: nothing to say")
 @pytest.mark.parametrize("command", ["run", "emulate"])
 def test_socketcan_without_kernel_can_says_so(capsys, cli, command):
     assert_one_line(*sma_hil(capsys, command, "-i", "socketcan", "-c", "vcan0",

@@ -23,6 +23,7 @@ from harness import (
     emulate_process,
     event_seq,
     events_of,
+    patient_timeouts,
     timed,
 )
 from logs import read_topics
@@ -233,10 +234,9 @@ def test_the_runtime_stopped_by_a_signal_leaves_the_rig_idle(tmp_path, sig, code
     log = tmp_path / "run.mcap"
     # the subject is the signal, not the timing: a 2-core CI machine under load may stall a
     # process for tens of ms, which the default 50 ms timeouts would rightly trip on
-    patient = tmp_path / "patient.toml"
-    patient.write_text("[emulator]\nwatchdog_s = 0.5\n[safety]\nencoder_timeout_s = 0.5\n")
-    with emulate_process("--config", str(patient)) as (rig, device):
-        run = host_process(device, log, "--config", str(patient), "--profile",
+    patient = patient_timeouts(tmp_path)
+    with emulate_process("--config", patient) as (rig, device):
+        run = host_process(device, log, "--config", patient, "--profile",
                            "constant:volts=8", "--duration", "600",
                            *(["--lockstep"] if lockstep else []))
         wait_for_cycles(log, 2000, run)

@@ -21,7 +21,7 @@ from contextlib import contextmanager
 
 import can
 import pytest
-from harness import cli_command, events_of, interrupt
+from harness import cli_command, events_of, interrupt, patient_timeouts
 from harness import run as embedded_run
 from logs import read_topics
 from mcap.reader import make_reader
@@ -45,18 +45,14 @@ def set_link(name: str, *, up: bool) -> None:
         fcntl.ioctl(sock, siocsifflags, struct.pack("16sH14x", name.encode(), flags))
 
 
-#: The real-time runs' timeouts (the host's encoder timeout, the rig's watchdog): a VM's
-#: emulated CPU runs Python about 20 times slower than the machine under it, and its vCPUs wait
-#: for the machine's CPUs, so frames arrive in bursts tens of ms apart; the shipped 50 ms are
-#: tested on the virtual bus and the SLCAN pty. These tests are about the bus layer.
-VM_TIMEOUTS_TOML = "[safety]\nencoder_timeout_s = 0.5\n[emulator]\nwatchdog_s = 0.5\n"
-
-
 @pytest.fixture
 def vm_timeouts(tmp_path) -> str:
-    path = tmp_path / "timeouts.toml"
-    path.write_text(VM_TIMEOUTS_TOML)
-    return str(path)
+    """The real-time runs' timeouts (the host's encoder timeout, the rig's watchdog), 0.5 s: a
+    VM's emulated CPU runs Python about 20 times slower than the machine under it, and its
+    vCPUs wait for the machine's CPUs, so frames arrive in bursts 30-140 ms apart (measured);
+    the shipped 50 ms are tested on the virtual bus and the SLCAN pty. These tests are about
+    the bus layer."""
+    return patient_timeouts(tmp_path)
 
 
 def _off_the_cycle_cpu() -> None:
