@@ -84,7 +84,7 @@ def _write_mcap(path: Path, cfg: config.Config, rows, spec: str) -> None:
     """The simulation as an sma-hil log: /plant/truth and /rig/command per sample, log time
     t_s on a synthetic clock, seq the sample index."""
     from . import model
-    from .recorder import Recorder
+    from .log.recorder import Recorder
 
     p = model.Params.from_config(cfg)
     t_ns = round(rows[0, 0] * 1e9)
@@ -101,7 +101,7 @@ def _write_mcap(path: Path, cfg: config.Config, rows, spec: str) -> None:
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
-    from . import replay
+    from .log import replay
 
     return replay.main(args.file, args.estimator, args.out, force=args.force)
 
@@ -109,17 +109,17 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 def _cmd_review(args: argparse.Namespace) -> int:
     import json
 
-    from . import review
+    from .log import reader, review
 
     if args.plot:
         outputs.check(args.plot, "--plot", force=args.force, inputs=(args.file,))
-    log = review.read_log(args.file, progress=sys.stderr.isatty())
+    log = reader.read_log(args.file, progress=sys.stderr.isatty())
     if log.recovery is not None:
         print(f"sma-hil review: warning: {args.file}: {log.recovery.describe()}",
               file=sys.stderr)
     figures = review.summarize(log)
     if args.plot:
-        from .plot import plot
+        from .log.plot import plot
 
         plot(log, figures, args.plot)
         print(f"wrote {args.plot}", file=sys.stderr)
@@ -160,7 +160,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_emulate(args: argparse.Namespace) -> int:
-    from . import emulate
+    from .rig import emulate
 
     cfg = _load_config(args)
     return emulate.serve_forever(cfg, interface=args.interface, channel=args.channel,

@@ -28,11 +28,12 @@ from dataclasses import dataclass, field
 
 import can
 
-from . import model, protocol, rt
-from .buses import Frame
+from . import model, rt
 from .config import Config
 from .control import Controller
 from .errors import InputError
+from .rig import protocol
+from .rig.buses import Frame
 from .safety import HeatBound, Supervisor
 
 #: Time the rig may take to send its first ENCODER frame after RIG_CONTROL start.

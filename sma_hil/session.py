@@ -34,12 +34,13 @@ from typing import TextIO
 
 import can
 
-from . import __version__, buses, config, ekf, faults, outputs, protocol, rt
+from . import __version__, config, ekf, outputs, rt
 from .control import Controller, OpenLoop, make_controller
-from .emulator import Emulator
 from .errors import InputError
+from .log.recorder import Recorder
 from .loop import CycleStats, Loop
-from .recorder import Recorder
+from .rig import buses, faults, protocol
+from .rig.emulator import Emulator
 
 EXIT_TRIPPED = 3
 EXIT_LOG_INCOMPLETE = 4
@@ -305,7 +306,7 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
 def print_summary(outcome: RunOutcome, out: TextIO) -> None:
     """The end-of-run summary: how it ended, then the log's review (the same figures as
     ``sma-hil review``, estimate-against-truth RMS included when the rig is emulated)."""
-    from . import review
+    from .log import reader, review
 
     console = outputs.console(out, highlight=False)
     s = outcome.stats
@@ -316,7 +317,7 @@ def print_summary(outcome: RunOutcome, out: TextIO) -> None:
                       f"({outcome.log_error})[/bold red]; {outcome.log_path} holds what it wrote "
                       "before")
     try:
-        log = review.read_log(outcome.log_path)
+        log = reader.read_log(outcome.log_path)
     except InputError as exc:  # a recorder that stopped before its first chunk
         console.print(f"[red]no review: {exc}[/red]")
         return

@@ -25,8 +25,10 @@ import reception
 from logs import read_topics
 from mcap.reader import make_reader
 
-from sma_hil import config, protocol, review, session
-from sma_hil.buses import virtual_channel
+from sma_hil import config, session
+from sma_hil.log import review
+from sma_hil.rig import protocol
+from sma_hil.rig.buses import virtual_channel
 
 CFG = config.Config()
 DBC = cantools.database.load_file(str(protocol.proto_dir() / protocol.DBC_NAME))
@@ -151,7 +153,7 @@ def interrupt(proc: subprocess.Popen, timeout_s: float) -> None:
 @contextmanager
 def rig_thread(cfg: config.Config = CFG, **kwargs):
     """An Emulator serving in a thread on a fresh virtual channel; yields (emulator, channel)."""
-    from sma_hil.emulator import Emulator
+    from sma_hil.rig.emulator import Emulator
 
     channel = virtual_channel()
     bus = can.Bus(interface="virtual", channel=channel)

@@ -2,7 +2,7 @@
 
 The emulator's frame faults are seeded and drawn once per sample in sample order, so the
 frames a run puts on the bus are known in advance: :func:`expected` replays the same fault
-stream (:class:`sma_hil.faults.FrameFaults`, with 8-byte tokens standing for the payloads)
+stream (:class:`sma_hil.rig.faults.FrameFaults`, with 8-byte tokens standing for the payloads)
 and applies the receiver rules of PROTOCOL.md to it, independently of ``sma_hil.loop``:
 
 1. a mangled frame fails the crc (CRC-8 catches every single-bit error): ``bad_crc``;
@@ -22,7 +22,7 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass, field
 
-from sma_hil.faults import FrameFaults, parse
+from sma_hil.rig.faults import FrameFaults, parse
 
 #: PROTOCOL.md: the host takes as its first frame one from the first 100 ms of the sequence.
 START_WINDOW_S = 0.1

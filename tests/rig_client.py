@@ -11,7 +11,7 @@ import time
 
 import can
 
-from sma_hil import protocol
+from sma_hil.rig import protocol
 
 
 class RigClient:

@@ -17,7 +17,7 @@ from harness import kernel_can_error
 from mcap.writer import Writer
 
 from sma_hil import cli as entry
-from sma_hil.recorder import METADATA_NAME, TOPICS
+from sma_hil.log.schema import METADATA_NAME, TOPICS
 
 
 @pytest.fixture(autouse=True)

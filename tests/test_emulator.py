@@ -18,10 +18,11 @@ import pytest
 from harness import emulate_process
 from rig_client import RigClient, lockstep_exchange
 
-from sma_hil import config, model, protocol
-from sma_hil.buses import open_bus, virtual_channel
-from sma_hil.emulator import Emulator
-from sma_hil.faults import parse
+from sma_hil import config, model
+from sma_hil.rig import protocol
+from sma_hil.rig.buses import open_bus, virtual_channel
+from sma_hil.rig.emulator import Emulator
+from sma_hil.rig.faults import parse
 
 CFG = config.Config()
 P = model.Params.from_config(CFG)
@@ -242,7 +243,7 @@ def test_emulate_bad_input_exit_2(cli):
 
 
 def test_pty_closed_without_host_drops_frames_and_does_not_block():
-    from sma_hil.slcan import SlcanPtyBus
+    from sma_hil.rig.slcan import SlcanPtyBus
 
     bus = SlcanPtyBus()
     try:
@@ -260,7 +261,7 @@ def test_full_pty_drops_whole_lines_never_pieces():
     as a bad payload in python-can's slcan client)."""
     import re
 
-    from sma_hil.slcan import SlcanPtyBus
+    from sma_hil.rig.slcan import SlcanPtyBus
 
     bus = SlcanPtyBus()
     host = os.open(bus.device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
@@ -303,7 +304,7 @@ def test_the_stock_slcan_client_under_load_reads_only_whole_frames():
 
     from can.interfaces.slcan import slcanBus
 
-    from sma_hil.slcan import SlcanPtyBus
+    from sma_hil.rig.slcan import SlcanPtyBus
 
     def payload(i: int) -> bytes:
         return i.to_bytes(4, "big") + (i * 2654435761 % 2**32).to_bytes(4, "big")

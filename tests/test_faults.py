@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from sma_hil.faults import FaultError, FaultSpec, FrameFaults, parse
+from sma_hil.rig.faults import FaultError, FaultSpec, FrameFaults, parse
 
 N = 20000
 

@@ -19,11 +19,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from logs import event_kinds, metadata, read_topics
 
-from sma_hil import config, ekf, model, protocol, session
-from sma_hil.buses import virtual_channel
+from sma_hil import config, ekf, model, session
 from sma_hil.control import Controller
-from sma_hil.emulator import Emulator
 from sma_hil.loop import Loop
+from sma_hil.rig import protocol
+from sma_hil.rig.buses import virtual_channel
+from sma_hil.rig.emulator import Emulator
 from sma_hil.safety import Supervisor
 
 CFG = config.Config()

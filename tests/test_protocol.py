@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from crc_reference import bitwise_crc8
 
-from sma_hil import protocol
+from sma_hil.rig import protocol
 
 VECTORS = json.loads((protocol.proto_dir() / "test_vectors.json").read_text())
 CODEC = protocol.load()
@@ -258,12 +258,12 @@ def test_proto_dir_falls_back_to_the_installed_package(tmp_path):
     """The installed layout (sma_hil/firmware_proto inside the package) is found too."""
     site = tmp_path / "site"
     pkg = site / "sma_hil"
-    shutil.copytree(Path(protocol.__file__).parent, pkg,
-                    ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copytree(Path(protocol.__file__).parents[1], pkg,
+                    ignore=shutil.ignore_patterns("__pycache__", "firmware_proto"))
     shutil.copytree(protocol.proto_dir(), pkg / "firmware_proto")
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
-    code = ("from sma_hil import protocol; c = protocol.load(); "
+    code = ("from sma_hil.rig import protocol; c = protocol.load(); "
             "print(protocol.proto_dir()); print(len(list(c)))")
     env = dict(os.environ, PYTHONPATH=str(site))
     out = subprocess.run([sys.executable, "-c", code], cwd=elsewhere, env=env,

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from sma_hil import protocol
+from sma_hil.rig import protocol
 
 ROOT = Path(__file__).resolve().parent.parent
 PROTO = ROOT / "firmware_proto"

@@ -8,7 +8,7 @@ from crc_reference import bitwise_crc8
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sma_hil import protocol
+from sma_hil.rig import protocol
 
 CODEC = protocol.load()
 MESSAGES = [mc.name for mc in CODEC]

@@ -18,9 +18,11 @@ from mcap.reader import NonSeekingReader, make_reader
 from mcap.stream_reader import StreamReader
 
 import sma_hil
-from sma_hil import config, review
+from sma_hil import config
 from sma_hil.errors import InputError
-from sma_hil.recorder import TOPICS, Recorder, encode_message, schema_of
+from sma_hil.log import reader
+from sma_hil.log.recorder import Recorder
+from sma_hil.log.schema import TOPICS, encode_message, schema_of
 
 CONFIG_TOML = config.dumps(config.Config())
 DBC = b'VERSION "test"\n\nBO_ 256 ENCODER: 8 RIG\n'
@@ -326,6 +328,6 @@ def test_writer_process_death_is_reported_with_the_loss(tmp_path):
     assert stats.error is not None and "exit code -9" in stats.error
     assert stats.error.endswith("; 2000 messages not written")
     assert rec.close() == stats
-    log = review.read_log(path)
+    log = reader.read_log(path)
     assert log.recovery is not None
     assert list(log.series["/rig/command"]["seq"]) == list(range(1000))

@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 from logs import event_kinds, read_topics
 
-from sma_hil import review
+from sma_hil.log import reader
 
 RECORD_AT_1KHZ = r"""
 import sys, time
-from sma_hil.recorder import Recorder
+from sma_hil.log.recorder import Recorder
 
 rec = Recorder(sys.argv[1], config_toml="", bus="kill-test", flush_interval_s=1.0)
 rec.start()
@@ -81,7 +81,7 @@ def _record_and_kill(tmp_path, topics: str, victims: str) -> tuple[object, int]:
     return path, handed
 
 
-def _seqs(log: review.Log, topics: str) -> dict[str, np.ndarray]:
+def _seqs(log: reader.Log, topics: str) -> dict[str, np.ndarray]:
     recorded = ("/rig/encoder", "/rig/command", "/ekf/state", "/plant/truth") \
         if topics == "full" else ("/rig/command",)
     seqs = {t: log.series[t]["seq"] for t in recorded}
@@ -95,7 +95,7 @@ def test_sigkill_of_writer_and_recorder_loses_at_most_about_a_second(cli, tmp_pa
     """"full": chunks fill (256 kB) before the flush interval; "sparse" (command and timing
     only, ~60 kB/s): only the 1 s flush interval closes chunks."""
     path, handed = _record_and_kill(tmp_path, topics, "both")
-    log = review.read_log(path)
+    log = reader.read_log(path)
     assert log.recovery is not None and log.recovery.chunks >= 2
     seqs = _seqs(log, topics)
     for topic, seq in seqs.items():
@@ -119,7 +119,7 @@ def test_sigkill_of_recorder_leaves_a_complete_file(cli, tmp_path):
     path, handed = _record_and_kill(tmp_path, "full", "parent")
     topics = read_topics(path)              # make_reader with CRC validation: a complete file
     assert event_kinds(topics) == ["recorder_input_lost"]
-    log = review.read_log(path)
+    log = reader.read_log(path)
     assert log.recovery is None
     for topic, seq in _seqs(log, "full").items():
         assert np.array_equal(seq, np.arange(len(seq))), topic

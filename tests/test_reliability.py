@@ -23,12 +23,14 @@ from can.interfaces.virtual import VirtualBus
 from harness import CFG, assert_safe, check_reception, event_seq, events_of, injected, run
 from logs import read_topics
 
-from sma_hil import config, ekf, protocol, review
-from sma_hil.buses import virtual_channel
+from sma_hil import config, ekf
 from sma_hil.control import make_controller
-from sma_hil.emulator import Emulator
+from sma_hil.log import review
+from sma_hil.log.recorder import Recorder
 from sma_hil.loop import Loop
-from sma_hil.recorder import Recorder
+from sma_hil.rig import protocol
+from sma_hil.rig.buses import virtual_channel
+from sma_hil.rig.emulator import Emulator
 
 #: A rig that starts hot, so under 9 V the arm rises through 0.9 rad in 3 s: the estimator has
 #: motion to track and a lost or wrong sample matters.

@@ -29,9 +29,9 @@ from harness import (
 from logs import read_topics
 from rig_client import RigClient
 
-from sma_hil import review
-from sma_hil.buses import open_bus
-from sma_hil.replay import replay
+from sma_hil.log import reader, review
+from sma_hil.log.replay import replay
+from sma_hil.rig.buses import open_bus
 
 pytestmark = pytest.mark.slow
 HOT_TOML = "[plant]\ntemp0_C = 70.0\n"
@@ -128,7 +128,7 @@ def test_the_rig_process_killed_mid_run_trips_within_the_timeout(tmp_path, locks
     assert rig.returncode == -signal.SIGKILL
     assert run.returncode == 3, out + err
     assert "Traceback" not in err
-    assert review.read_log(log).recovery is None          # complete: footer and index
+    assert reader.read_log(log).recovery is None          # complete: footer and index
     topics = read_topics(log)
     (trip,) = events_of(topics, "trip")
     cause = trip["message"].split(":", 1)[0]
@@ -156,8 +156,8 @@ def wait_for_cycles(log, n: int, proc: subprocess.Popen, timeout_s: float = 30.0
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and proc.poll() is None:
         try:
-            if review.read_log(log).messages and \
-                    len(review.read_log(log).series["/loop/timing"]) >= n:
+            if reader.read_log(log).messages and \
+                    len(reader.read_log(log).series["/loop/timing"]) >= n:
                 return
         except Exception:  # the head is not on disk yet
             pass
@@ -201,7 +201,7 @@ def test_the_runtime_killed_leaves_the_rig_to_its_watchdog(tmp_path):
         assert run.returncode == -signal.SIGKILL
         status, frames, temps = rig_state(device)
     state = {v: k for k, v in {"boot": 0, "idle": 1, "running": 2, "fault": 3}.items()}
-    recovered = review.read_log(log)
+    recovered = reader.read_log(log)
     # a rig found idle means the run stopped it before the kill: its events say why
     why = [f"{e.kind}: {e.message}" for e in recovered.events if e.level != "info"]
     assert state[status["state"]] == "fault" and status["fault_watchdog"] == 1, why
@@ -252,7 +252,7 @@ def test_the_runtime_stopped_by_a_signal_leaves_the_rig_idle(tmp_path, sig, code
             client.bus.shutdown()
     assert "Traceback" not in err and "stopped by" in out
     assert status["state"] == 1 and not (status["fault_watchdog"] or status["fault_supply_low"])
-    assert review.read_log(log).recovery is None
+    assert reader.read_log(log).recovery is None
     topics = read_topics(log)
     assert_safe(topics)
     assert "0 V sent" in events_of(topics, "stop")[0]["message"]
@@ -312,7 +312,7 @@ def test_the_disk_filling_mid_run_is_reported_and_the_run_ends_at_zero_volts(tmp
     if limit_bytes == 20_000:
         assert "no review:" in text and "truncated before the first complete chunk" in text
         return
-    recovered = review.read_log(log)
+    recovered = reader.read_log(log)
     assert recovered.recovery is not None
     assert 100 < len(recovered.series["/loop/timing"]) < 5001
     volts = recovered.series["/rig/command"]["voltage_V"]

@@ -9,9 +9,9 @@ import pytest
 from harness import CFG, rig_thread
 from rig_client import RigClient
 
-from sma_hil import faults, protocol
-from sma_hil.buses import virtual_channel
-from sma_hil.emulator import Emulator
+from sma_hil.rig import faults, protocol
+from sma_hil.rig.buses import virtual_channel
+from sma_hil.rig.emulator import Emulator
 
 CODEC = protocol.load()
 PERIOD_US = 1e6 / CFG.loop.rate_Hz

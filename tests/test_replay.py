@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 from logs import read_topics
 
-from sma_hil import config, review, session
-from sma_hil.replay import replay
+from sma_hil import config, session
+from sma_hil.log import reader, review
+from sma_hil.log.replay import replay
 
 
 @pytest.fixture(scope="module")
@@ -25,7 +26,7 @@ def faulty_log(tmp_path_factory):
 
 
 def test_replay_reproduces_online_estimates_exactly(faulty_log):
-    log = review.read_log(faulty_log)
+    log = reader.read_log(faulty_log)
     result = replay(log)
     online = read_topics(faulty_log)["/ekf/state"]
     assert len(online) == len(result.seq)

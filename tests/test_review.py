@@ -15,9 +15,10 @@ from mcap.stream_reader import breakup_chunk
 from mcap.writer import Writer
 from scipy.stats import chi2
 
-from sma_hil import config, model, profiles, review
+from sma_hil import config, model, profiles
 from sma_hil.errors import InputError
-from sma_hil.recorder import Recorder
+from sma_hil.log import reader, review
+from sma_hil.log.recorder import Recorder
 
 STATES = ("theta_rad", "omega_rad_s", "sigma_MPa", "temp_C")
 
@@ -130,7 +131,7 @@ def test_truncated_file_recovers_every_complete_chunk(cli, tmp_path):
     for cut in (ends[2][0] + 1, (ends[5][0] + ends[6][0]) // 2, ends[-1][0] + 3,
                 len(data) - 100, len(data) - 1):
         cut_file.write_bytes(data[:cut])
-        log = review.read_log(cut_file)
+        log = reader.read_log(cut_file)
         complete = [n for end, n in ends if end <= cut]
         assert log.recovery is not None
         assert log.recovery.chunks == len(complete)
@@ -191,7 +192,7 @@ def _bad_files(tmp_path):
 def test_bad_files_are_one_line_and_exit_2(cli, tmp_path):
     for name, (path, words) in _bad_files(tmp_path).items():
         with pytest.raises(InputError) as info:
-            review.read_log(path)
+            reader.read_log(path)
         assert words in str(info.value), name
         res = cli("review", str(path))
         assert res.returncode == 2, (name, res.stderr)
@@ -225,7 +226,7 @@ def test_simulate_mcap_holds_the_model_run(cli, tmp_path):
     cfg = config.Config()
     p = model.Params.from_config(cfg)
     rows = model.simulate(p, profiles.voltage_profile("switching-step"), 2.0, 0.002)
-    log = review.read_log(out)
+    log = reader.read_log(out)
     truth, cmd = log.series["/plant/truth"], log.series["/rig/command"]
     assert np.array_equal(truth["seq"], np.arange(len(rows)))
     assert np.array_equal(truth.log_time_ns, np.round(rows[:, 0] * 1e9).astype(np.int64))
@@ -248,7 +249,7 @@ def test_a_damaged_chunk_costs_only_its_messages(cli, tmp_path, damage):
     chunk through the file's index, say how many messages were lost, and exit 0."""
     path = tmp_path / "run.mcap"
     _record_run(path, np.random.default_rng(4), cycles=3000, chunk_size=16384)
-    whole = review.read_log(path)
+    whole = reader.read_log(path)
     ends = _chunk_ends(path)
     assert len(ends) > 6
     data = bytearray(path.read_bytes())
@@ -260,7 +261,7 @@ def test_a_damaged_chunk_costs_only_its_messages(cli, tmp_path, damage):
         data[end - 5000:end] = bytes(5000)
     damaged = tmp_path / "damaged.mcap"
     damaged.write_bytes(bytes(data))
-    log = review.read_log(damaged)
+    log = reader.read_log(damaged)
     assert log.recovery is not None and log.recovery.damaged
     lost = whole.messages - log.messages
     assert 0 < lost < whole.messages / 5
@@ -280,7 +281,7 @@ def test_review_names_the_trip_the_bus_and_the_version(cli, tmp_path):
               "--log", str(log), "-q")
     assert res.returncode == 3, res.stderr
     s = json.loads(cli("review", str(log), "--json").stdout)
-    meta = review.read_log(log).metadata
+    meta = reader.read_log(log).metadata
     assert s["version"] == meta["version"] and s["bus"] == meta["bus"]
     trip = s["trip"]
     assert trip["cause"] == "estimator_divergence" and "50 consecutive" in trip["detail"]

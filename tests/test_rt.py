@@ -98,7 +98,7 @@ def test_a_real_run_puts_its_cycle_and_its_log_writer_on_different_cpus(tmp_path
                 kids = [int(k) for k in fh.read().split()]
             for kid in kids:
                 with open(f"/proc/{kid}/cmdline", "rb") as fh:
-                    if b"sma_hil.recorder_child" in fh.read():
+                    if b"sma_hil.log.writer" in fh.read():
                         writer = kid
             if writer is not None and _allowed(proc.pid) != {CPUS[-1]}:
                 writer = None                        # the cycle has not started yet

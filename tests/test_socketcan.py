@@ -26,7 +26,8 @@ from harness import run as embedded_run
 from logs import read_topics
 from mcap.reader import make_reader
 
-from sma_hil import buses, config, protocol, rt
+from sma_hil import config, rt
+from sma_hil.rig import buses, protocol
 
 pytestmark = [pytest.mark.vcan, pytest.mark.slow]
 

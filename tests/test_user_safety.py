@@ -12,7 +12,7 @@ import re
 import pytest
 from logs import read_topics
 
-from sma_hil import review
+from sma_hil.log import reader
 
 
 @pytest.fixture(autouse=True)
@@ -34,7 +34,7 @@ def test_the_main_job_ignores_python_cans_configuration(cli, lab_canrc):
     res = cli("run", "--lockstep", "--duration", "0.3", "--log", "main.mcap", "-q",
               env=lab_canrc)
     assert res.returncode == 0, res.stderr
-    log = review.read_log("main.mcap")
+    log = reader.read_log("main.mcap")
     assert log.metadata["bus"].startswith("embedded emulated rig")
 
 
@@ -107,7 +107,7 @@ def test_help_shows_every_profile_reference_and_fault(cli):
     what the code accepts."""
     import dataclasses
 
-    from sma_hil import faults
+    from sma_hil.rig import faults
 
     text = cli("run", "--help").stdout
     for key in (f.name for f in dataclasses.fields(faults.FaultSpec)):

@@ -23,9 +23,10 @@ import time
 import can
 import numpy as np
 
-from sma_hil import config, protocol
-from sma_hil.buses import Frame, open_bus, virtual_channel
-from sma_hil.emulator import Emulator
+from sma_hil import config
+from sma_hil.rig import protocol
+from sma_hil.rig.buses import Frame, open_bus, virtual_channel
+from sma_hil.rig.emulator import Emulator
 
 
 class Responder:

@@ -39,9 +39,10 @@ import bench_floor
 import bench_model
 import numpy as np
 
-from sma_hil import buses, config, control, ekf, protocol, rt, session
+from sma_hil import config, control, ekf, rt, session
+from sma_hil.log.recorder import Recorder
 from sma_hil.loop import Loop
-from sma_hil.recorder import Recorder
+from sma_hil.rig import buses, protocol
 
 STAGES = ("decode", "correct", "control+safety", "encode+send", "predict",
           "recorder hand-off")
@@ -102,7 +103,7 @@ def realtime_in_process(cfg: config.Config, tmp: Path, cpu: int | None, priority
                         floor_pct: float | None) -> None:
     import can
 
-    from sma_hil.emulator import Emulator
+    from sma_hil.rig.emulator import Emulator
 
     channel = buses.virtual_channel()
     rig, host = (can.Bus(interface="virtual", channel=channel) for _ in range(2))

@@ -15,11 +15,11 @@ import argparse
 import statistics
 import time
 
-from sma_hil import protocol
+from sma_hil.rig import protocol
 
 
 def sma_hil_cycle(codec: protocol.Codec):
-    """One cycle with sma_hil.protocol; returns the callable and its trackers."""
+    """One cycle with sma_hil.rig.protocol; returns the callable and its trackers."""
     enc, pwm = codec["ENCODER"], codec["PWM_CMD"]
     enc_id, pwm_id = enc.frame_id, pwm.frame_id
     host_t, rig_t = enc.counter_tracker(), pwm.counter_tracker()
@@ -99,7 +99,7 @@ def main() -> None:
         t_peer.append(time_batch(cantools_cycle, codec, args.cycles))
     m_ours, m_peer = statistics.median(t_ours), statistics.median(t_peer)
     print("protocol codec: encode + decode + check of one ENCODER and one PWM_CMD per cycle")
-    print(f"  sma_hil.protocol  us/cycle: median {m_ours:.2f}  min {min(t_ours):.2f}  "
+    print(f"  sma_hil.rig.protocol  us/cycle: median {m_ours:.2f}  min {min(t_ours):.2f}  "
           f"max {max(t_ours):.2f}  ({args.repeats} x {args.cycles} cycles)")
     print(f"  cantools          us/cycle: median {m_peer:.2f}  min {min(t_peer):.2f}  "
           f"max {max(t_peer):.2f}")

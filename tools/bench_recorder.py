@@ -31,8 +31,10 @@ from pathlib import Path
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
-from sma_hil import config, review
-from sma_hil.recorder import TOPICS, Recorder, encode_message, schema_of
+from sma_hil import config
+from sma_hil.log import reader, review
+from sma_hil.log.recorder import Recorder
+from sma_hil.log.schema import TOPICS, encode_message, schema_of
 
 CONFIG_TOML = config.dumps(config.Config())
 MESSAGES_PER_CYCLE = 7
@@ -202,13 +204,13 @@ def main() -> None:
               f"{messages:,} messages, {size_mb:.0f} MB (recorded in {gen_s:.1f} s, "
               f"{messages / gen_s:,.0f} messages/s)")
         t0 = time.perf_counter()
-        log = review.read_log(path)
+        log = reader.read_log(path)
         figures = review.summarize(log)
         review_s = time.perf_counter() - t0
         assert figures["cycles"] == cycles_n and log.messages == messages
         print(f"  read_log + summarize: {review_s:.1f} s  ({messages / review_s:,.0f} "
               f"messages/s, {cycles_n / review_s:,.0f} cycles/s; target < 60 s)")
-        from sma_hil.plot import plot
+        from sma_hil.log.plot import plot
 
         t0 = time.perf_counter()
         plot(log, figures, tmp / "long.png")

@@ -1,7 +1,7 @@
 """Replay speed on a real run's log: read it, re-run each estimator over it.
 
 Records a lockstep run of --minutes (10 by default: 600,000 cycles at 1 kHz) on the embedded
-rig, then times ``review.read_log`` (messages/s) and ``replay.replay`` with the run's coupled
+rig, then times ``reader.read_log`` (messages/s) and ``replay.replay`` with the run's coupled
 filter and with the paper's (cycles/s), checking that the coupled replay reproduces the online
 estimates exactly.
 
@@ -15,8 +15,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from sma_hil import config, review, session
-from sma_hil.replay import replay
+from sma_hil import config, session
+from sma_hil.log import reader
+from sma_hil.log.replay import replay
 
 
 def main() -> None:
@@ -32,7 +33,7 @@ def main() -> None:
         print(f"recorded {outcome.stats.cycles:,} cycles in lockstep in "
               f"{time.perf_counter() - t0:.1f} s ({path.stat().st_size / 1e6:.0f} MB)")
         t0 = time.perf_counter()
-        log = review.read_log(path)
+        log = reader.read_log(path)
         read_s = time.perf_counter() - t0
         print(f"  read_log: {read_s:.1f} s ({log.messages / read_s:,.0f} messages/s)")
         for kind in ("coupled", "paper"):

@@ -8,7 +8,7 @@ Writes, in firmware_proto/ (every file but the ones named hand-written in PROTOC
                            the hand-written sma_rig_e2e.c
     test_vectors.json      the protocol's test vectors: the cases listed below, packed by
                            cantools' own encoder and protected by this script's bit-by-bit
-                           CRC (independent of sma_hil.protocol's table-driven codec)
+                           CRC (independent of sma_hil.rig.protocol's table-driven codec)
     test_vectors.h         the vectors as C data with per-message pack/unpack glue over the
                            generated code, for the hand-written check_vectors.c
     PROTOCOL.md            only the message tables between the "generated" markers

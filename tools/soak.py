@@ -46,7 +46,9 @@ from pathlib import Path
 import numpy as np
 from mcap.reader import make_reader
 
-from sma_hil import config, outputs, protocol, review, session
+from sma_hil import config, outputs, session
+from sma_hil.log import reader, review
+from sma_hil.rig import protocol
 
 FRAME_FAULTS = ("drop", "delay", "duplicate", "reorder", "corrupt", "replay")
 #: chi-square, 1 dof, 99.9 % point
@@ -122,7 +124,7 @@ def wire_commands(path: Path, codec: protocol.Codec) -> np.ndarray:
 def check(seg: Segment, outcome: session.RunOutcome, cfg: config.Config,
           codec: protocol.Codec) -> Verdict:
     """Read the segment's log and make every check of the module docstring."""
-    log = review.read_log(outcome.log_path)
+    log = reader.read_log(outcome.log_path)
     st = outcome.stats
     kinds = Counter(e.kind for e in log.events)
     injected: dict[str, int] = {}

@@ -29,8 +29,8 @@ import can
 import serial
 from can.interfaces.slcan import slcanBus
 
-from . import config
-from .errors import InputError
+from .. import config
+from ..errors import InputError
 
 
 class BufferedSlcanBus(slcanBus):

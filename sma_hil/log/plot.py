@@ -17,9 +17,10 @@ from typing import Any
 
 import numpy as np
 
-from . import config, model, outputs
-from .errors import InputError
-from .review import NIS_BAND_95, STATES, Log, Series, paired
+from .. import config, model, outputs
+from ..errors import InputError
+from .reader import STATES, Log, Series
+from .review import NIS_BAND_95, paired
 
 _MAX_POINTS = 4000
 _FORMATS = (".png", ".svg", ".pdf")
@@ -283,7 +284,7 @@ def _summary_text(ax: Any, log: Log, figures: dict[str, Any]) -> None:
 
 
 def plot(log: Log, figures: dict[str, Any], out: str | Path) -> Path:
-    """Draw the review figure of ``log`` (``figures``: its :func:`~sma_hil.review.summarize`)
+    """Draw the review figure of ``log`` (``figures``: its :func:`~sma_hil.log.review.summarize`)
     into ``out`` (.png, .svg or .pdf); an unwritable path raises InputError."""
     from matplotlib.figure import Figure
     from matplotlib.gridspec import GridSpec

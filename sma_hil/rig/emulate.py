@@ -11,10 +11,11 @@ from __future__ import annotations
 import sys
 import threading
 
-from . import buses, faults, protocol, rt
-from .config import Config
+from .. import rt
+from ..config import Config
+from ..errors import InputError
+from . import buses, faults, protocol
 from .emulator import Emulator
-from .errors import InputError
 from .slcan import SlcanPtyBus
 
 

@@ -21,7 +21,7 @@ from typing import NamedTuple
 
 import cantools
 
-from sma_hil.errors import InputError
+from ..errors import InputError
 
 DBC_NAME = "sma_rig.dbc"
 DATA_ID_ATTRIBUTE = "E2E_DataID"
@@ -88,11 +88,11 @@ def e2e_crc(data_id: int, data: bytes) -> int:
 
 def proto_dir() -> Path:
     """The firmware_proto directory: the checkout's (beside sma_hil/), else the installed one."""
-    here = Path(__file__).resolve().parent
-    checkout = here.parent / "firmware_proto"
+    package = Path(__file__).resolve().parents[1]
+    checkout = package.parent / "firmware_proto"
     if (checkout / DBC_NAME).is_file():
         return checkout
-    return here / "firmware_proto"
+    return package / "firmware_proto"
 
 
 class Decoded(NamedTuple):

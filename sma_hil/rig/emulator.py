@@ -32,9 +32,10 @@ from dataclasses import dataclass, field
 
 import can
 
-from . import model, protocol, rt
+from .. import model, rt
+from ..config import Config
+from . import protocol
 from .buses import Frame
-from .config import Config
 from .faults import FaultSpec, FrameFaults
 
 EventSink = Callable[[str, str, str], None]

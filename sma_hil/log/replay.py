@@ -22,10 +22,10 @@ from typing import TextIO
 
 import numpy as np
 
-from . import config, ekf, outputs
-from .errors import InputError
+from .. import config, ekf, outputs
+from ..errors import InputError
+from .reader import STATES, Log, read_log
 from .recorder import Recorder
-from .review import STATES, Log, read_log
 
 
 @dataclass

@@ -1,8 +1,8 @@
 """The recorder's writer process: batches of hand-offs in, the MCAP file out.
 
-Started by :class:`sma_hil.recorder.Recorder` as ``python -P -m sma_hil.recorder_child``.
+Started by :class:`sma_hil.log.recorder.Recorder` as ``python -P -m sma_hil.log.writer``.
 
-- stdin: frames of :data:`~sma_hil.recorder.FRAME_HEADER` (payload bytes, message count) and a
+- stdin: frames of :data:`~sma_hil.log.pipe.FRAME_HEADER` (payload bytes, message count) and a
   pickle. The first is the file's specification (path, configuration TOML, bus, attachments,
   chunk size, flush interval, whether CAN frames are recorded); each later one a batch
   ``(messages, dropped per topic so far, latest dropped log time, final)``.
@@ -32,18 +32,9 @@ from typing import Any
 
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
-from . import __version__
-from .recorder import (
-    _ENCODERS,
-    _EVENT,
-    _TOPIC_NAMES,
-    FRAME_HEADER,
-    METADATA_NAME,
-    TOPICS,
-    UNSENDABLE,
-    _encode_event,
-    schema_of,
-)
+from .. import __version__
+from .pipe import FRAME_HEADER, UNSENDABLE
+from .schema import ENCODERS, EVENT, METADATA_NAME, TOPIC_NAMES, TOPICS, encode_event, schema_of
 
 _READ_BYTES = 1 << 20
 _TIME_LIMIT = 1 << 64          # MCAP times are unsigned 64-bit
@@ -100,7 +91,7 @@ class _FileWriter:
 
     def __init__(self, spec: dict[str, Any]) -> None:
         self.spec = spec
-        n = len(_TOPIC_NAMES)
+        n = len(TOPIC_NAMES)
         self.written = [0] * n
         self.invalid = 0
         self.invalid_reported = 0
@@ -135,7 +126,7 @@ class _FileWriter:
         w = Writer(self.fh, chunk_size=spec["chunk_size_bytes"],
                    compression=CompressionType.ZSTD, enable_data_crcs=True)
         w.start(profile="", library=f"sma-hil/{__version__}; {LIBRARY_IDENTIFIER}")
-        for code, topic in enumerate(_TOPIC_NAMES):
+        for code, topic in enumerate(TOPIC_NAMES):
             schema_id = w.register_schema(TOPICS[topic][0], "jsonschema",
                                           json.dumps(schema_of(topic)).encode())
             self.channel_ids[code] = w.register_channel(topic, "json", schema_id)
@@ -170,7 +161,7 @@ class _FileWriter:
 
     def _write(self, items: Any) -> None:
         add = self.writer.add_message
-        encoders, channels, written = _ENCODERS, self.channel_ids, self.written
+        encoders, channels, written = ENCODERS, self.channel_ids, self.written
         for item in items:
             code = item[0]
             try:
@@ -183,7 +174,7 @@ class _FileWriter:
                 data = encoders[code](item)
             except (TypeError, ValueError, OverflowError) as exc:
                 self.invalid += 1
-                self.invalid_last = f"{_TOPIC_NAMES[code]}: {exc}"
+                self.invalid_last = f"{TOPIC_NAMES[code]}: {exc}"
                 continue
             add(channels[code], t, data, t, written[code] & 0xFFFFFFFF)
             written[code] += 1
@@ -195,7 +186,7 @@ class _FileWriter:
         if dropped != self.reported_drops:
             new = [d - r for d, r in zip(dropped, self.reported_drops, strict=True)]
             self.reported_drops = dropped
-            parts = ", ".join(f"{_TOPIC_NAMES[i]} {k}" for i, k in enumerate(new) if k)
+            parts = ", ".join(f"{TOPIC_NAMES[i]} {k}" for i, k in enumerate(new) if k)
             self._own_event(
                 max(self.drop_time_ns, self.last_time_ns), "warning", "queue_overflow",
                 f"recorder queue full: dropped {sum(new)} messages ({parts}); "
@@ -209,10 +200,10 @@ class _FileWriter:
                 f"(last: {self.invalid_last}); {self.invalid} in total")
 
     def _own_event(self, log_time_ns: int, level: str, kind: str, message: str) -> None:
-        data = _encode_event((_EVENT, log_time_ns, level, kind, message))
-        self.writer.add_message(self.channel_ids[_EVENT], log_time_ns, data, log_time_ns,
-                                self.written[_EVENT] & 0xFFFFFFFF)
-        self.written[_EVENT] += 1
+        data = encode_event((EVENT, log_time_ns, level, kind, message))
+        self.writer.add_message(self.channel_ids[EVENT], log_time_ns, data, log_time_ns,
+                                self.written[EVENT] & 0xFFFFFFFF)
+        self.written[EVENT] += 1
 
     def flush(self) -> None:
         """Close the open chunk, flush and fsync."""

@@ -8,7 +8,7 @@ The hand-off methods (:meth:`Recorder.encoder`, :meth:`~Recorder.command`, ...) 
 control cycle: each appends one tuple to a local list (no JSON, no disk, no lock; safe from
 several threads). Once ``_BATCH`` messages are held, the next data hand-off (encoder, command,
 ekf, truth, timing: on the loop's cycle they all come after the command is sent) pickles the
-list and writes it to a pipe read by a writer process (:mod:`sma_hil.recorder_child`), which
+list and writes it to a pipe read by a writer process (:mod:`sma_hil.log.writer`), which
 formats JSON and writes through the ``mcap`` library with its own interpreter on its own core:
 the serialisation does not hold this process's GIL. :meth:`~Recorder.frame` and
 :meth:`~Recorder.event` only append (a received frame and a rejection come before the command;
@@ -51,204 +51,21 @@ import json
 import math
 import os
 import pickle
-import re
 import select
-import struct
 import subprocess
 import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, BinaryIO
+from typing import BinaryIO
 
-from .errors import InputError
-
-METADATA_NAME = "sma_hil"
-LEVELS = ("info", "warning", "error")
-DIRECTIONS = ("rx", "tx")
-
-_NUM = {"type": ["number", "null"]}
-_INT = {"type": "integer"}
-
-
-def _num(description: str) -> dict[str, Any]:
-    return {**_NUM, "description": description}
-
-
-def _int(description: str, minimum: int | None = 0) -> dict[str, Any]:
-    out: dict[str, Any] = {**_INT, "description": description}
-    if minimum is not None:
-        out["minimum"] = minimum
-    return out
-
-
-_SEQ = _int("encoder sample index this message belongs to")
-
-#: topic -> (schema name, properties in field order). Numbers are nullable: a NaN is written as
-#: null (e.g. the innovation before the filter's first update).
-TOPICS: dict[str, tuple[str, dict[str, dict[str, Any]]]] = {
-    "/rig/encoder": ("sma_hil.Encoder", {
-        "seq": _SEQ,
-        "counts": _int("encoder position in counts", minimum=None),
-        "theta_rad": _num("arm angle from the horizontal, positive up, rad"),
-        "rig_time_us": _int("the rig's own timestamp of the sample, us", minimum=None),
-    }),
-    "/rig/command": ("sma_hil.Command", {
-        "seq": _SEQ,
-        "duty": _num("PWM duty in [0, 1]"),
-        "voltage_V": _num("commanded effective voltage, V"),
-        "reference_rad": _num("the controller's angle reference, rad (null in open loop)"),
-    }),
-    "/ekf/state": ("sma_hil.EkfState", {
-        "seq": _SEQ,
-        "theta_rad": _num("estimated arm angle, rad"),
-        "omega_rad_s": _num("estimated arm angular velocity, rad/s"),
-        "sigma_MPa": _num("estimated wire stress, MPa"),
-        "temp_C": _num("estimated wire temperature, degC"),
-        "var": {"type": "array", "items": _NUM, "minItems": 4, "maxItems": 4,
-                "description": "state variances, same order: rad^2, (rad/s)^2, MPa^2, degC^2"},
-        "innovation_rad": _num("measurement innovation, rad"),
-        "nis": _num("normalised innovation squared"),
-    }),
-    "/plant/truth": ("sma_hil.PlantTruth", {
-        "seq": _SEQ,
-        "theta_rad": _num("true arm angle, rad"),
-        "omega_rad_s": _num("true arm angular velocity, rad/s"),
-        "sigma_MPa": _num("true wire stress, MPa"),
-        "temp_C": _num("true wire temperature, degC"),
-        "xi": _num("martensite fraction"),
-        "strain": _num("wire strain"),
-    }),
-    "/loop/timing": ("sma_hil.LoopTiming", {
-        "cycle": _int("control cycle index"),
-        "latency_us": _num("encoder frame received to command sent, us"),
-        "period_us": _num("time since the previous cycle, us"),
-        "deadline_miss": {"type": "boolean", "description": "the command was late"},
-    }),
-    "/can/frames": ("sma_hil.CanFrame", {
-        "id": _int("CAN arbitration id"),
-        "dlc": _int("data length, bytes"),
-        "data_hex": {"type": "string", "pattern": "^([0-9a-f]{2})*$",
-                     "description": "payload as lower-case hex"},
-        "dir": {"type": "string", "enum": list(DIRECTIONS),
-                "description": "rx: received by the host, tx: sent by the host"},
-    }),
-    "/events": ("sma_hil.Event", {
-        "level": {"type": "string", "enum": list(LEVELS)},
-        "kind": {"type": "string", "description": "machine-readable kind, e.g. trip, fault"},
-        "message": {"type": "string"},
-    }),
-}
-
-_TOPIC_NAMES = tuple(TOPICS)
-_ENC, _CMD, _EKF, _TRUTH, _TIMING, _FRAME, _EVENT = range(len(_TOPIC_NAMES))
-
-
-def schema_of(topic: str) -> dict[str, Any]:
-    """The JSON schema (draft 2020-12) of ``topic``'s messages."""
-    name, props = TOPICS[topic]
-    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": name,
-            "type": "object", "properties": props, "required": list(props),
-            "additionalProperties": False}
-
-
-# JSON templates in field order. No field name contains "nan", "inf" or "None", so those
-# substrings in a formatted message can only come from a non-finite number or a None.
-_TEMPLATES = (
-    '{"seq":%d,"counts":%d,"theta_rad":%s,"rig_time_us":%d}',
-    '{"seq":%d,"duty":%s,"voltage_V":%s,"reference_rad":%s}',
-    '{"seq":%d,"theta_rad":%s,"omega_rad_s":%s,"sigma_MPa":%s,"temp_C":%s,'
-    '"var":[%s,%s,%s,%s],"innovation_rad":%s,"nis":%s}',
-    '{"seq":%d,"theta_rad":%s,"omega_rad_s":%s,"sigma_MPa":%s,"temp_C":%s,"xi":%s,"strain":%s}',
-    '{"cycle":%d,"latency_us":%s,"period_us":%s,"deadline_miss":%s}',
-    '{"id":%d,"dlc":%d,"data_hex":"%s","dir":"%s"}',
-)
-_NULLS = re.compile(r"(?<=[:,\[])(?:-?nan|-?inf|None)(?=[,\]}])")
-
-
-def _json(text: str) -> bytes:
-    if "nan" in text or "inf" in text or "None" in text:
-        text = _NULLS.sub("null", text)
-    return text.encode()
-
-
-def _is_number(v: Any) -> bool:
-    t = type(v)
-    if t is float or t is int or v is None:
-        return True
-    dtype = getattr(v, "dtype", None)          # numpy scalars
-    return dtype is not None and dtype.kind in "iuf"
-
-
-_PLAIN_NUMBERS = frozenset({float, int})
-
-
-def _check_numbers(values: tuple[Any, ...]) -> tuple[Any, ...]:
-    """``values`` if each formats as a JSON number or null (a bool or a string would not)."""
-    if not _PLAIN_NUMBERS.issuperset(map(type, values)):
-        for v in values:
-            if not _is_number(v):
-                raise TypeError(f"not a number: {v!r}")
-    return values
-
-
-def _encode_encoder(it: tuple) -> bytes:
-    return _json(_TEMPLATES[_ENC] % _check_numbers(it[2:6]))
-
-
-def _encode_command(it: tuple) -> bytes:
-    return _json(_TEMPLATES[_CMD] % _check_numbers(it[2:6]))
-
-
-def _encode_ekf(it: tuple) -> bytes:
-    snapshot = tuple(it[3])
-    if len(snapshot) != 10:
-        raise ValueError(f"EKF snapshot has {len(snapshot)} values, expected 10")
-    return _json(_TEMPLATES[_EKF] % _check_numbers((it[2], *snapshot)))
-
-
-def _encode_truth(it: tuple) -> bytes:
-    return _json(_TEMPLATES[_TRUTH] % _check_numbers(it[2:9]))
-
-
-def _encode_timing(it: tuple) -> bytes:
-    _check_numbers(it[2:5])
-    return _json(_TEMPLATES[_TIMING] % (it[2], it[3], it[4], "true" if it[5] else "false"))
-
-
-def _encode_frame(it: tuple) -> bytes:
-    direction = it[4]
-    if direction not in DIRECTIONS:
-        raise ValueError(f"frame direction {direction!r} is not 'rx' or 'tx'")
-    if isinstance(it[3], int):
-        raise TypeError("frame data must be bytes")
-    data = bytes(it[3])
-    return (_TEMPLATES[_FRAME] % (it[2], len(data), data.hex(), direction)).encode()
-
-
-def _encode_event(it: tuple) -> bytes:
-    level, kind, message = it[2:5]
-    if level not in LEVELS:
-        raise ValueError(f"event level {level!r} is not one of {', '.join(LEVELS)}")
-    if not isinstance(kind, str) or not isinstance(message, str):
-        raise TypeError("event kind and message must be strings")
-    return json.dumps({"level": level, "kind": kind, "message": message}).encode()
-
-
-_ENCODERS: tuple[Callable[[tuple], bytes], ...] = (
-    _encode_encoder, _encode_command, _encode_ekf, _encode_truth, _encode_timing, _encode_frame,
-    _encode_event)
-
-
-def encode_message(topic: str, *fields: Any) -> bytes:
-    """The JSON bytes the recorder writes for one message on ``topic`` (fields in the order of
-    the hand-off method, without the log time). For tools and benchmarks; raises on bad input."""
-    code = _TOPIC_NAMES.index(topic)
-    return _ENCODERS[code]((code, 0, *fields))
+from ..errors import InputError
+from . import pipe
+from .schema import COMMAND, EKF, ENCODER, EVENT, FRAME, TIMING, TOPIC_NAMES, TRUTH
 
 
 @dataclass(frozen=True)
@@ -275,30 +92,10 @@ _MAX_FRAME = 4096      # most messages pickled into one frame (bounds one hand-o
 _HOLD_S = 0.05         # longest a message waits here for a batch (the flusher's period)
 _PIPE_BYTES = 1 << 20  # pipe capacity asked for (Linux; the default is 64 kB)
 _START_TIMEOUT_S = 60.0
-_PROTOCOL = pickle.HIGHEST_PROTOCOL
-_CHILD = f"{__package__}.recorder_child"
-_PACKAGE_PARENT = str(Path(__file__).resolve().parent.parent)
-
-#: Wire format to the writer process: each frame is this header (payload bytes, message
-#: count) and a pickle: first the file's specification (a dict), then batches
-#: ``(messages, dropped per topic so far, latest dropped log time, final)``.
-FRAME_HEADER = struct.Struct("<II")
-#: Code of a message that could not be pickled, sent as ``(UNSENDABLE, topic code, reason)``.
-UNSENDABLE = len(_TOPIC_NAMES)
+_CHILD = f"{__package__}.writer"
+_PACKAGE_PARENT = str(Path(__file__).resolve().parents[2])
 
 _monotonic = time.monotonic
-
-
-def _sendable(items: list[tuple]) -> list[tuple]:
-    """``items`` with each message that cannot be pickled replaced by an UNSENDABLE record."""
-    out = []
-    for item in items:
-        try:
-            pickle.dumps(item, _PROTOCOL)
-        except Exception as exc:  # any pickling failure: the writer counts it as invalid
-            item = (UNSENDABLE, item[0], f"cannot be passed on: {type(exc).__name__}: {exc}")
-        out.append(item)
-    return out
 
 
 class Recorder:
@@ -333,7 +130,7 @@ class Recorder:
         self._flusher: threading.Thread | None = None
         self._stop_flusher = threading.Event()
         self._lock = threading.Lock()      # one sender at a time (hand-offs never wait)
-        n = len(_TOPIC_NAMES)
+        n = len(TOPIC_NAMES)
         self._dropped = [0] * n
         self._drop_time_ns = 0
         self._pending: memoryview | None = None   # a frame not yet fully written
@@ -360,7 +157,7 @@ class Recorder:
                 rig_time_us: int) -> None:
         """An encoder sample as decoded (theta in rad, the rig's timestamp in us)."""
         buf = self._buf
-        buf.append((_ENC, log_time_ns, seq, counts, theta_rad, rig_time_us))
+        buf.append((ENCODER, log_time_ns, seq, counts, theta_rad, rig_time_us))
         if len(buf) >= self._send_at:
             self._send()
 
@@ -369,7 +166,7 @@ class Recorder:
         """The command sent for sample ``seq``: PWM duty in [0, 1], its voltage in V and the
         controller's angle reference in rad (nan, logged as null: open loop)."""
         buf = self._buf
-        buf.append((_CMD, log_time_ns, seq, duty, voltage_V, reference_rad))
+        buf.append((COMMAND, log_time_ns, seq, duty, voltage_V, reference_rad))
         if len(buf) >= self._send_at:
             self._send()
 
@@ -377,7 +174,7 @@ class Recorder:
         """The estimate after sample ``seq``: (theta_rad, omega_rad_s, sigma_MPa, temp_C,
         var0..var3, innovation_rad, nis); NaN is recorded as null."""
         buf = self._buf
-        buf.append((_EKF, log_time_ns, seq, snapshot))
+        buf.append((EKF, log_time_ns, seq, snapshot))
         if len(buf) >= self._send_at:
             self._send()
 
@@ -385,7 +182,7 @@ class Recorder:
               sigma_MPa: float, temp_C: float, xi: float, strain: float) -> None:
         """The emulated plant's true state at sample ``seq``."""
         buf = self._buf
-        buf.append((_TRUTH, log_time_ns, seq, theta_rad, omega_rad_s, sigma_MPa, temp_C, xi,
+        buf.append((TRUTH, log_time_ns, seq, theta_rad, omega_rad_s, sigma_MPa, temp_C, xi,
                     strain))
         if len(buf) >= self._send_at:
             self._send()
@@ -394,7 +191,7 @@ class Recorder:
                deadline_miss: bool) -> None:
         """One control cycle's latency (frame received to command sent) and period, in us."""
         buf = self._buf
-        buf.append((_TIMING, log_time_ns, cycle, latency_us, period_us, deadline_miss))
+        buf.append((TIMING, log_time_ns, cycle, latency_us, period_us, deadline_miss))
         if len(buf) >= self._send_at:
             self._send()
 
@@ -404,14 +201,14 @@ class Recorder:
         if not self._can_frames:
             return
         buf = self._buf
-        buf.append((_FRAME, log_time_ns, frame_id, data, direction))
+        buf.append((FRAME, log_time_ns, frame_id, data, direction))
         if len(buf) >= self._cap:
             self._send()
 
     def event(self, log_time_ns: int, level: str, kind: str, message: str) -> None:
         """An event: ``level`` "info", "warning" or "error"; ``kind`` e.g. "trip", "fault"."""
         buf = self._buf
-        buf.append((_EVENT, log_time_ns, level, kind, message))
+        buf.append((EVENT, log_time_ns, level, kind, message))
         if len(buf) >= self._cap:
             self._send()
 
@@ -461,10 +258,10 @@ class Recorder:
         items = buf[:n]
         body = (items, tuple(self._dropped), self._drop_time_ns, final)
         try:
-            payload = pickle.dumps(body, _PROTOCOL)
+            payload = pickle.dumps(body, pipe.PICKLE_PROTOCOL)
         except Exception:  # some message cannot be pickled: send the rest, flag that one
-            payload = pickle.dumps((_sendable(items), *body[1:]), _PROTOCOL)
-        self._pending = memoryview(FRAME_HEADER.pack(len(payload), n) + payload)
+            payload = pickle.dumps((pipe.sendable(items), *body[1:]), pipe.PICKLE_PROTOCOL)
+        self._pending = memoryview(pipe.FRAME_HEADER.pack(len(payload), n) + payload)
         self._pending_n = n
         del buf[:n]
 
@@ -538,8 +335,8 @@ class Recorder:
             raise RuntimeError("Recorder.start() called after start or close")
         self._spawn()
         try:
-            spec = pickle.dumps(self._spec, _PROTOCOL)
-            self._pending = memoryview(FRAME_HEADER.pack(len(spec), 0) + spec)
+            spec = pickle.dumps(self._spec, pipe.PICKLE_PROTOCOL)
+            self._pending = memoryview(pipe.FRAME_HEADER.pack(len(spec), 0) + spec)
             self._write_all()
             reply = self._wfd is not None and self._read_line(_START_TIMEOUT_S)
         except BaseException:
@@ -710,5 +507,5 @@ class Recorder:
         if not self._done:
             self._poll_reports(until_end=False)
         error = self._error if self._done else self._writer_error or self._gone
-        return RecorderStats(written=dict(zip(_TOPIC_NAMES, self._written, strict=True)),
+        return RecorderStats(written=dict(zip(TOPIC_NAMES, self._written, strict=True)),
                              dropped=sum(self._dropped), invalid=self._invalid, error=error)

@@ -28,7 +28,7 @@ from __future__ import annotations
 import random
 from dataclasses import dataclass, fields
 
-from .errors import InputError
+from ..errors import InputError
 
 _RATES = ("drop", "delay", "duplicate", "reorder", "corrupt", "replay", "spike", "cmd_drop")
 

@@ -1,0 +1,198 @@
+"""The log's schema: its topics, their fields and JSON schemas, the metadata record's name, the
+event levels, and the encoders that turn a hand-off tuple into the JSON bytes the file holds.
+
+This is the contract docs/LOG.md describes; the recorder, its writer process, the reader and
+the tools that validate a log all take it from here. Topic codes (:data:`ENCODER` ...
+:data:`EVENT`) index :data:`TOPIC_NAMES` and :data:`ENCODERS`: a hand-off tuple is
+``(code, log time ns, *fields)``.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Callable
+from typing import Any
+
+METADATA_NAME = "sma_hil"
+LEVELS = ("info", "warning", "error")
+DIRECTIONS = ("rx", "tx")
+
+_NUM = {"type": ["number", "null"]}
+_INT = {"type": "integer"}
+
+
+def _num(description: str) -> dict[str, Any]:
+    return {**_NUM, "description": description}
+
+
+def _int(description: str, minimum: int | None = 0) -> dict[str, Any]:
+    out: dict[str, Any] = {**_INT, "description": description}
+    if minimum is not None:
+        out["minimum"] = minimum
+    return out
+
+
+_SEQ = _int("encoder sample index this message belongs to")
+
+#: topic -> (schema name, properties in field order). Numbers are nullable: a NaN is written as
+#: null (e.g. the innovation before the filter's first update).
+TOPICS: dict[str, tuple[str, dict[str, dict[str, Any]]]] = {
+    "/rig/encoder": ("sma_hil.Encoder", {
+        "seq": _SEQ,
+        "counts": _int("encoder position in counts", minimum=None),
+        "theta_rad": _num("arm angle from the horizontal, positive up, rad"),
+        "rig_time_us": _int("the rig's own timestamp of the sample, us", minimum=None),
+    }),
+    "/rig/command": ("sma_hil.Command", {
+        "seq": _SEQ,
+        "duty": _num("PWM duty in [0, 1]"),
+        "voltage_V": _num("commanded effective voltage, V"),
+        "reference_rad": _num("the controller's angle reference, rad (null in open loop)"),
+    }),
+    "/ekf/state": ("sma_hil.EkfState", {
+        "seq": _SEQ,
+        "theta_rad": _num("estimated arm angle, rad"),
+        "omega_rad_s": _num("estimated arm angular velocity, rad/s"),
+        "sigma_MPa": _num("estimated wire stress, MPa"),
+        "temp_C": _num("estimated wire temperature, degC"),
+        "var": {"type": "array", "items": _NUM, "minItems": 4, "maxItems": 4,
+                "description": "state variances, same order: rad^2, (rad/s)^2, MPa^2, degC^2"},
+        "innovation_rad": _num("measurement innovation, rad"),
+        "nis": _num("normalised innovation squared"),
+    }),
+    "/plant/truth": ("sma_hil.PlantTruth", {
+        "seq": _SEQ,
+        "theta_rad": _num("true arm angle, rad"),
+        "omega_rad_s": _num("true arm angular velocity, rad/s"),
+        "sigma_MPa": _num("true wire stress, MPa"),
+        "temp_C": _num("true wire temperature, degC"),
+        "xi": _num("martensite fraction"),
+        "strain": _num("wire strain"),
+    }),
+    "/loop/timing": ("sma_hil.LoopTiming", {
+        "cycle": _int("control cycle index"),
+        "latency_us": _num("encoder frame received to command sent, us"),
+        "period_us": _num("time since the previous cycle, us"),
+        "deadline_miss": {"type": "boolean", "description": "the command was late"},
+    }),
+    "/can/frames": ("sma_hil.CanFrame", {
+        "id": _int("CAN arbitration id"),
+        "dlc": _int("data length, bytes"),
+        "data_hex": {"type": "string", "pattern": "^([0-9a-f]{2})*$",
+                     "description": "payload as lower-case hex"},
+        "dir": {"type": "string", "enum": list(DIRECTIONS),
+                "description": "rx: received by the host, tx: sent by the host"},
+    }),
+    "/events": ("sma_hil.Event", {
+        "level": {"type": "string", "enum": list(LEVELS)},
+        "kind": {"type": "string", "description": "machine-readable kind, e.g. trip, fault"},
+        "message": {"type": "string"},
+    }),
+}
+
+TOPIC_NAMES = tuple(TOPICS)
+ENCODER, COMMAND, EKF, TRUTH, TIMING, FRAME, EVENT = range(len(TOPIC_NAMES))
+
+
+def schema_of(topic: str) -> dict[str, Any]:
+    """The JSON schema (draft 2020-12) of ``topic``'s messages."""
+    name, props = TOPICS[topic]
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": name,
+            "type": "object", "properties": props, "required": list(props),
+            "additionalProperties": False}
+
+
+# JSON templates in field order. No field name contains "nan", "inf" or "None", so those
+# substrings in a formatted message can only come from a non-finite number or a None.
+_TEMPLATES = (
+    '{"seq":%d,"counts":%d,"theta_rad":%s,"rig_time_us":%d}',
+    '{"seq":%d,"duty":%s,"voltage_V":%s,"reference_rad":%s}',
+    '{"seq":%d,"theta_rad":%s,"omega_rad_s":%s,"sigma_MPa":%s,"temp_C":%s,'
+    '"var":[%s,%s,%s,%s],"innovation_rad":%s,"nis":%s}',
+    '{"seq":%d,"theta_rad":%s,"omega_rad_s":%s,"sigma_MPa":%s,"temp_C":%s,"xi":%s,"strain":%s}',
+    '{"cycle":%d,"latency_us":%s,"period_us":%s,"deadline_miss":%s}',
+    '{"id":%d,"dlc":%d,"data_hex":"%s","dir":"%s"}',
+)
+_NULLS = re.compile(r"(?<=[:,\[])(?:-?nan|-?inf|None)(?=[,\]}])")
+
+
+def _json(text: str) -> bytes:
+    if "nan" in text or "inf" in text or "None" in text:
+        text = _NULLS.sub("null", text)
+    return text.encode()
+
+
+def _is_number(v: Any) -> bool:
+    t = type(v)
+    if t is float or t is int or v is None:
+        return True
+    dtype = getattr(v, "dtype", None)          # numpy scalars
+    return dtype is not None and dtype.kind in "iuf"
+
+
+_PLAIN_NUMBERS = frozenset({float, int})
+
+
+def _check_numbers(values: tuple[Any, ...]) -> tuple[Any, ...]:
+    """``values`` if each formats as a JSON number or null (a bool or a string would not)."""
+    if not _PLAIN_NUMBERS.issuperset(map(type, values)):
+        for v in values:
+            if not _is_number(v):
+                raise TypeError(f"not a number: {v!r}")
+    return values
+
+
+def _encode_encoder(it: tuple) -> bytes:
+    return _json(_TEMPLATES[ENCODER] % _check_numbers(it[2:6]))
+
+
+def _encode_command(it: tuple) -> bytes:
+    return _json(_TEMPLATES[COMMAND] % _check_numbers(it[2:6]))
+
+
+def _encode_ekf(it: tuple) -> bytes:
+    snapshot = tuple(it[3])
+    if len(snapshot) != 10:
+        raise ValueError(f"EKF snapshot has {len(snapshot)} values, expected 10")
+    return _json(_TEMPLATES[EKF] % _check_numbers((it[2], *snapshot)))
+
+
+def _encode_truth(it: tuple) -> bytes:
+    return _json(_TEMPLATES[TRUTH] % _check_numbers(it[2:9]))
+
+
+def _encode_timing(it: tuple) -> bytes:
+    _check_numbers(it[2:5])
+    return _json(_TEMPLATES[TIMING] % (it[2], it[3], it[4], "true" if it[5] else "false"))
+
+
+def _encode_frame(it: tuple) -> bytes:
+    direction = it[4]
+    if direction not in DIRECTIONS:
+        raise ValueError(f"frame direction {direction!r} is not 'rx' or 'tx'")
+    if isinstance(it[3], int):
+        raise TypeError("frame data must be bytes")
+    data = bytes(it[3])
+    return (_TEMPLATES[FRAME] % (it[2], len(data), data.hex(), direction)).encode()
+
+
+def encode_event(it: tuple) -> bytes:
+    level, kind, message = it[2:5]
+    if level not in LEVELS:
+        raise ValueError(f"event level {level!r} is not one of {', '.join(LEVELS)}")
+    if not isinstance(kind, str) or not isinstance(message, str):
+        raise TypeError("event kind and message must be strings")
+    return json.dumps({"level": level, "kind": kind, "message": message}).encode()
+
+
+ENCODERS: tuple[Callable[[tuple], bytes], ...] = (
+    _encode_encoder, _encode_command, _encode_ekf, _encode_truth, _encode_timing, _encode_frame,
+    encode_event)
+
+
+def encode_message(topic: str, *fields: Any) -> bytes:
+    """The JSON bytes the recorder writes for one message on ``topic`` (fields in the order of
+    the hand-off method, without the log time). For tools and benchmarks; raises on bad input."""
+    code = TOPIC_NAMES.index(topic)
+    return ENCODERS[code]((code, 0, *fields))
