@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from crc_reference import bitwise_crc8
+from crc_reference import XOR_OUT, bitwise_crc8
 
 from sma_hil.rig import protocol
 
@@ -20,6 +20,26 @@ VECTORS = json.loads((protocol.proto_dir() / "test_vectors.json").read_text())
 CODEC = protocol.load()
 
 
+def test_the_crc_oracle_meets_the_standards_check_value_and_residue():
+    """The oracle against the CRC catalogue's CRC-8/SAE-J1850: the check value 0x4B of
+    b"123456789", and a codeword (a message followed by its crc) leaving the residue 0xC4 in
+    the register before the final xor."""
+    assert bitwise_crc8(b"123456789") == 0x4B
+    assert bitwise_crc8(b"123456789\x4b") ^ XOR_OUT == 0xC4
+    assert bitwise_crc8(b"") == 0x00
+
+
+def test_every_valid_vector_carries_the_oracles_e2e_crc():
+    """The committed vectors answer to the oracle: over the data id, low byte first, and every
+    payload byte but the crc byte."""
+    for vec in VECTORS["frames"]:
+        if vec["check"] != protocol.CHECK_OK:
+            continue
+        data = bytes.fromhex(vec["data"])
+        did = VECTORS["data_ids"][vec["message"]]
+        i = CODEC.db.get_message_by_name(vec["message"]).get_signal_by_name("crc").start // 8
+        assert data[i] == bitwise_crc8(did.to_bytes(2, "little") + data[:i] + data[i + 1:]), \
+            vec["name"]
 
 
 def test_crc_matches_the_published_check_value_and_a_bitwise_implementation():

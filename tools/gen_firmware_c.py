@@ -7,8 +7,9 @@ Writes, in firmware_proto/ (every file but the ones named hand-written in PROTOC
     sma_rig_e2e_table.c    each message's E2E layout (data id, crc byte, counter bits), read by
                            the hand-written sma_rig_e2e.c
     test_vectors.json      the protocol's test vectors: the cases listed below, packed by
-                           cantools' own encoder and protected by this script's bit-by-bit
-                           CRC (independent of sma_hil.rig.protocol's table-driven codec)
+                           cantools' own encoder and protected by the tests' bit-by-bit CRC
+                           oracle, tests/crc_reference.py (independent of
+                           sma_hil.rig.protocol's table-driven codec)
     test_vectors.h         the vectors as C data with per-message pack/unpack glue over the
                            generated code, for the hand-written check_vectors.c
     PROTOCOL.md            only the message tables between the "generated" markers
@@ -31,7 +32,11 @@ from pathlib import Path
 import cantools
 from cantools.database.can.c_source import camel_to_snake_case as snake
 
-PROTO = Path(__file__).resolve().parent.parent / "firmware_proto"
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "tests"))
+from crc_reference import bitwise_crc8  # noqa: E402  (the one CRC reference, in tests/)
+
+PROTO = ROOT / "firmware_proto"
 DB_NAME = "sma_rig"
 BEGIN = "<!-- generated message tables: tools/gen_firmware_c.py, do not edit by hand -->"
 END = "<!-- end of generated message tables -->"
@@ -113,16 +118,6 @@ STALENESS = [
 ]
 
 
-def crc8_bitwise(data: bytes) -> int:
-    """CRC-8 SAE J1850 (poly 0x1D, init 0xFF, final xor 0xFF) computed bit by bit."""
-    crc = 0xFF
-    for byte in data:
-        crc ^= byte
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
-    return crc ^ 0xFF
-
-
 def data_id(message) -> int:
     return int(message.dbc.attributes["E2E_DataID"].value)
 
@@ -134,7 +129,7 @@ def crc_byte(message) -> int:
 def protect(message, payload: bytes) -> bytes:
     """Put the E2E profile 1 crc into ``payload`` of ``message``."""
     i, did = crc_byte(message), data_id(message)
-    crc = crc8_bitwise(bytes((did & 0xFF, did >> 8)) + payload[:i] + payload[i + 1:])
+    crc = bitwise_crc8(bytes((did & 0xFF, did >> 8)) + payload[:i] + payload[i + 1:])
     return payload[:i] + bytes((crc,)) + payload[i + 1:]
 
 
@@ -193,7 +188,7 @@ def vectors(db) -> dict:
                  "the physical values of every signal of a valid frame.",
         "crc": {"algorithm": "CRC-8 SAE J1850, AUTOSAR E2E profile 1", "poly": "0x1D",
                 "init": "0xFF", "xor_out": "0xFF",
-                "check_data": b"123456789".hex(), "check_crc": crc8_bitwise(b"123456789")},
+                "check_data": b"123456789".hex(), "check_crc": bitwise_crc8(b"123456789")},
         "data_ids": {m.name: data_id(m) for m in db.messages},
         "frames": frames,
         "counter_sequences": [
