@@ -27,7 +27,7 @@ import signal
 import sys
 import threading
 import time
-from contextlib import nullcontext
+from contextlib import ExitStack, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
@@ -173,134 +173,211 @@ class _StatusLine:
         self.out.flush()
 
 
-def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | None = None,
-            out: TextIO = sys.stderr) -> RunOutcome:
-    """Run the main job; returns its outcome (the summary is the caller's to print)."""
-    cfg = effective_config(cfg, opts)
-    lockstep = cfg.loop.lockstep
-    dt = 1.0 / cfg.loop.rate_Hz
-    codec = protocol.load()
-    fault_spec = faults.parse(cfg.emulator.faults, cfg.emulator.seed)
-    embedded = buses.selection(cfg.bus) == "embedded"
-    if fault_spec.active and not embedded:
-        raise InputError("--faults applies to the embedded emulated rig; on a bus, give it to "
-                         "`sma-hil emulate`")
-    if opts.reference is not None and cfg.loop.controller != "pid":
-        raise InputError("--reference is the angle reference of --controller pid; without it "
-                         f"the run would play the voltage profile {cfg.loop.profile!r}")
-    if opts.profile is not None and cfg.loop.controller == "pid":
-        raise InputError("--profile is an open-loop input, but the configuration's controller "
-                         "is pid: give --controller none with it, or drop it")
-    controller = make_controller(cfg, dt)
-    estimator = ekf.make_estimator(cfg, dt)
-    input_text, above = _describe_input(cfg, controller, dt)
-    try:
-        cpu = rt.cycle_cpu(cfg.loop.cpu) if cfg.loop.pin_cpu else None
-    except ValueError as exc:
-        raise InputError(f"run: loop.cpu: {exc}") from None
-    if opts.log:
-        log_path = outputs.check(opts.log, "--log", force=opts.force,
-                                 creatable_dir=cfg.log.dir)
-    else:
-        log_path = default_log_path(cfg.log.dir)
-    if log_path.suffix.lower() != ".mcap":
-        raise InputError(f"run: --log must end in .mcap (got {log_path})")
-    rig_bus: can.BusABC | None = None
-    if embedded:
-        channel = buses.virtual_channel()
-        rig_bus = can.Bus(interface="virtual", channel=channel)
-        host_bus = can.Bus(interface="virtual", channel=channel)
-        bus_text = f"embedded emulated rig on virtual channel {channel}"
-    else:
-        host_bus = buses.open_selected(cfg.bus, codec.sent_by("RIG", "RIG_EMULATOR"))
-        bus_text = buses.describe(host_bus)
-    try:  # after the bus: a run that cannot open its bus leaves no empty log directory
+class Run:
+    """One run of the loop, assembled once for the command line, the tests and the tools.
+
+    Entering a Run checks the options (bad input raises :class:`InputError` before anything
+    is opened), takes SIGINT and SIGTERM (they end the run cleanly at 0 V), opens the bus (or,
+    for the embedded emulated rig, a fresh virtual channel with the emulator on it), creates
+    the log's directory and the recorder, starts the recorder's writer off the cycle's CPU,
+    and builds the loop. Each resource is put on an :class:`~contextlib.ExitStack` the moment
+    it exists, so whatever fails later, what was opened is closed in reverse order: the
+    recorder finishes its file, the buses shut down, the signal handlers come back.
+    :meth:`execute` then talks to the rig (rate agreement), prints the banner, runs the cycle
+    under the configured scheduling and finishes the log. Usage::
+
+        with Run(cfg, RunOptions(lockstep=True, duration_s=5, log="a.mcap")) as run:
+            outcome = run.execute()
+
+    ``host_bus`` is a bus the caller opened for the host (the run owns it from then on: it is
+    shut down at exit); with ``rig_bus`` too, the embedded emulator runs on that one, pumped in
+    the loop's thread. ``controller`` replaces the configuration's controller (any
+    :class:`~sma_hil.control.Controller`).
+    """
+
+    def __init__(self, cfg: config.Config, opts: RunOptions | None = None, *,
+                 controller: Controller | None = None, host_bus: can.BusABC | None = None,
+                 rig_bus: can.BusABC | None = None, stop: threading.Event | None = None,
+                 out: TextIO = sys.stderr) -> None:
+        self.opts = opts or RunOptions()
+        self.cfg = effective_config(cfg, self.opts)
+        self.stop = stop or threading.Event()
+        self.out = out
+        self._given = (host_bus, rig_bus)
+        self._controller = controller
+        self._stack = ExitStack()
+        self.loop: Loop | None = None
+        self.emulator: Emulator | None = None
+        self.recorder: Recorder | None = None
+        self.signals = rt.StopOnSignals(self.stop)
+        self.log_path = Path()
+        self.bus_text = ""
+        #: What the cycle ran under (CPU, policy), once :meth:`execute` has run it.
+        self.scheduling = ""
+
+    def _check(self) -> None:
+        cfg, opts = self.cfg, self.opts
+        self.embedded = self._given[1] is not None or (
+            self._given[0] is None and buses.selection(cfg.bus) == "embedded")
+        self.fault_spec = faults.parse(cfg.emulator.faults, cfg.emulator.seed)
+        if self.fault_spec.active and not self.embedded:
+            raise InputError("--faults applies to the embedded emulated rig; on a bus, give it "
+                             "to `sma-hil emulate`")
+        if opts.reference is not None and cfg.loop.controller != "pid":
+            raise InputError("--reference is the angle reference of --controller pid; without "
+                             f"it the run would play the voltage profile {cfg.loop.profile!r}")
+        if opts.profile is not None and cfg.loop.controller == "pid":
+            raise InputError("--profile is an open-loop input, but the configuration's "
+                             "controller is pid: give --controller none with it, or drop it")
+        dt = 1.0 / cfg.loop.rate_Hz
+        self.controller = self._controller or make_controller(cfg, dt)
+        self.estimator = ekf.make_estimator(cfg, dt)
+        if self._controller is not None:
+            self.input_text, self.above = f"controller {self._controller.name}", ""
+        else:
+            self.input_text, self.above = _describe_input(cfg, self.controller, dt)
         try:
-            log_path.parent.mkdir(parents=True, exist_ok=True)
+            self.cpu = rt.cycle_cpu(cfg.loop.cpu) if cfg.loop.pin_cpu else None
+        except ValueError as exc:
+            raise InputError(f"run: loop.cpu: {exc}") from None
+        if opts.log:
+            self.log_path = outputs.check(opts.log, "--log", force=opts.force,
+                                          creatable_dir=cfg.log.dir)
+        else:
+            self.log_path = default_log_path(cfg.log.dir)
+        if self.log_path.suffix.lower() != ".mcap":
+            raise InputError(f"run: --log must end in .mcap (got {self.log_path})")
+
+    def _open_buses(self) -> tuple[can.BusABC, can.BusABC | None]:
+        host_bus, rig_bus = self._given
+        if host_bus is not None:
+            self._stack.callback(_shutdown, host_bus)
+            if rig_bus is not None:
+                self._stack.callback(_shutdown, rig_bus)
+            self.bus_text = (f"embedded emulated rig on {buses.describe(rig_bus)}"
+                             if rig_bus is not None else buses.describe(host_bus))
+        elif self.embedded:
+            channel = buses.virtual_channel()
+            rig_bus = can.Bus(interface="virtual", channel=channel)
+            self._stack.callback(_shutdown, rig_bus)
+            host_bus = can.Bus(interface="virtual", channel=channel)
+            self._stack.callback(_shutdown, host_bus)
+            self.bus_text = f"embedded emulated rig on virtual channel {channel}"
+        else:
+            host_bus = buses.open_selected(self.cfg.bus,
+                                           self.codec.sent_by("RIG", "RIG_EMULATOR"))
+            self._stack.callback(_shutdown, host_bus)
+            self.bus_text = buses.describe(host_bus)
+        return host_bus, rig_bus
+
+    def _open_recorder(self) -> Recorder:
+        cfg = self.cfg
+        try:  # after the bus: a run that cannot open its bus leaves no empty log directory
+            self.log_path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise InputError(f"run: cannot create the log directory {log_path.parent}: "
+            raise InputError(f"run: cannot create the log directory {self.log_path.parent}: "
                              f"{exc.strerror}") from None
-        recorder = Recorder(log_path, config_toml=config.dumps(cfg), bus=bus_text,
-                            attachments={protocol.DBC_NAME: (protocol.proto_dir()
-                                                             / protocol.DBC_NAME).read_bytes()},
+        dbc = (protocol.proto_dir() / protocol.DBC_NAME).read_bytes()
+        recorder = Recorder(self.log_path, config_toml=config.dumps(cfg), bus=self.bus_text,
+                            attachments={protocol.DBC_NAME: dbc},
                             queue_size=cfg.log.queue_size,
                             chunk_size_bytes=cfg.log.chunk_size_bytes,
                             flush_interval_s=cfg.log.flush_interval_s,
-                            can_frames=cfg.log.can_frames, blocking=lockstep)
-    except BaseException:  # nothing of the run owns the buses yet: close them here
-        _shutdown(host_bus)
-        if rig_bus is not None:
-            _shutdown(rig_bus)
-        raise
-    stop = stop or threading.Event()
-    signals = rt.StopOnSignals(stop)
-    with signals:  # from here on SIGINT / SIGTERM end the run cleanly at 0 V
-        emulator: Emulator | None = None
-        try:
-            recorder.start()
-            rt.keep_off(recorder.writer_pid, cpu)
-            loop: Loop | None = None
-            if embedded:
-                assert rig_bus is not None
+                            can_frames=cfg.log.can_frames, blocking=cfg.loop.lockstep)
+        self._stack.callback(recorder.close)
+        recorder.start()
+        rt.keep_off(recorder.writer_pid, self.cpu)
+        return recorder
 
-                def on_event(level: str, kind: str, message: str) -> None:
-                    stamp = loop.log_time_ns(emulator.k) if loop and emulator else time.time_ns()
-                    recorder.event(stamp, level, kind, message)
-
-                emulator = Emulator(cfg, rig_bus, codec=codec, lockstep=lockstep, faults=fault_spec,
-                                    on_event=on_event)
-            loop = Loop(cfg, host_bus, estimator=estimator, controller=controller,
-                        recorder=recorder, codec=codec, lockstep=lockstep,
-                        pump=emulator.pump if emulator is not None else None)
-            if emulator is not None:
-                emulator.truth_sink = loop.record_truth
-            recorder.event(time.time_ns(), "info", "config",
-                           f"sma-hil {__version__}; estimator {estimator.name}; controller "
-                           f"{controller.name}; bus {bus_text}")
-            if fault_spec.active:
-                recorder.event(time.time_ns(), "info", "faults",
-                               f"injecting {cfg.emulator.faults} (seed {fault_spec.seed})")
-            loop.connect()
-            print(f"sma-hil run: {bus_text}; {input_text}; V_max {cfg.safety.V_max_V:g} V; "
-                  f"{cfg.loop.duration_s:g} s{' in lockstep' if lockstep else ''}; log "
-                  f"{log_path}", file=out, flush=True)
-            if above:
-                print(f"sma-hil run: warning: {above}", file=out, flush=True)
-                recorder.event(time.time_ns(), "warning", "input_above_V_max", above)
-            live = opts.live and out.isatty()
-            gc.freeze()  # what setup made is never scanned again: full collections stay short
-            with nullcontext() if lockstep else rt.switch_interval():
-                with _StatusLine(loop, out) if live else nullcontext(), rt.pinned(cpu), \
-                        rt.fifo(0 if lockstep or cpu is None else cfg.loop.rt_priority) \
-                        as scheduling:
-                    recorder.event(time.time_ns(), "info", "scheduling",
-                                   f"cycle on {'any CPU' if cpu is None else f'CPU {cpu}'}, "
-                                   f"{scheduling}")
-                    reason = loop.run(stop)
-            if loop.safety.clamped:
-                recorder.event(loop.log_time_ns(loop.last_seq), "warning", "commands_clamped",
-                               f"{loop.safety.clamped} commands above V_max "
-                               f"{cfg.safety.V_max_V:g} V were clamped to it")
-            if emulator is not None and emulator.faults.counts and fault_spec.active:
-                injected = ", ".join(f"{k}={v}" for k, v in emulator.faults.counts.items() if v)
-                recorder.event(time.time_ns(), "info", "faults_injected", injected or "none")
-        finally:
-            recorder.close()
-            _shutdown(host_bus)
+    def __enter__(self) -> Run:
+        self._check()
+        self.codec = protocol.load()
+        with self._stack:               # unwound here only if the assembly fails
+            self._stack.enter_context(self.signals)
+            host_bus, rig_bus = self._open_buses()
+            self.recorder = recorder = self._open_recorder()
+            lockstep = self.cfg.loop.lockstep
             if rig_bus is not None:
-                _shutdown(rig_bus)
-    if signals.received is not None:
-        code = 128 + signals.received
-        reason = f"stopped by {signal.Signals(signals.received).name}"
-    elif reason == "tripped":
-        code = EXIT_TRIPPED
-    elif recorder.stats.error is not None:
-        code = EXIT_LOG_INCOMPLETE
-    else:
-        code = 0
-    return RunOutcome(reason=reason, exit_code=code, trip=loop.safety.tripped,
-                      trip_detail=loop.safety.detail, log_path=log_path, stats=loop.stats,
-                      bus=bus_text, log_error=recorder.stats.error)
+                self.emulator = Emulator(self.cfg, rig_bus, codec=self.codec, lockstep=lockstep,
+                                         faults=self.fault_spec, on_event=self._rig_event)
+            self.loop = Loop(self.cfg, host_bus, estimator=self.estimator,
+                             controller=self.controller, recorder=recorder, codec=self.codec,
+                             lockstep=lockstep,
+                             pump=self.emulator.pump if self.emulator is not None else None)
+            if self.emulator is not None:
+                self.emulator.truth_sink = self.loop.record_truth
+            self._stack = self._stack.pop_all()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stack.close()
+
+    def _rig_event(self, level: str, kind: str, message: str) -> None:
+        """The embedded rig's events, at its sample's log time once the loop has one."""
+        assert self.recorder is not None
+        loop, emulator = self.loop, self.emulator
+        stamp = loop.log_time_ns(emulator.k) if loop and emulator else time.time_ns()
+        self.recorder.event(stamp, level, kind, message)
+
+    def execute(self) -> RunOutcome:
+        """Run the cycle to its end (duration, trip, signal or bus failure), leave the rig at
+        0 V and close the log; returns the outcome (the summary is the caller's to print)."""
+        assert self.loop is not None and self.recorder is not None, "execute() inside `with`"
+        cfg, loop, recorder, out = self.cfg, self.loop, self.recorder, self.out
+        lockstep = cfg.loop.lockstep
+        recorder.event(time.time_ns(), "info", "config",
+                       f"sma-hil {__version__}; estimator {self.estimator.name}; controller "
+                       f"{self.controller.name}; bus {self.bus_text}")
+        if self.fault_spec.active:
+            recorder.event(time.time_ns(), "info", "faults",
+                           f"injecting {cfg.emulator.faults} (seed {self.fault_spec.seed})")
+        loop.connect()
+        print(f"sma-hil run: {self.bus_text}; {self.input_text}; V_max "
+              f"{cfg.safety.V_max_V:g} V; {loop.duration_s:g} s"
+              f"{' in lockstep' if lockstep else ''}; log {self.log_path}", file=out, flush=True)
+        if self.above:
+            print(f"sma-hil run: warning: {self.above}", file=out, flush=True)
+            recorder.event(time.time_ns(), "warning", "input_above_V_max", self.above)
+        live = self.opts.live and out.isatty()
+        cpu = self.cpu
+        gc.freeze()  # what setup made is never scanned again: full collections stay short
+        with nullcontext() if lockstep else rt.switch_interval():
+            with _StatusLine(loop, out) if live else nullcontext(), rt.pinned(cpu), \
+                    rt.fifo(0 if lockstep or cpu is None else cfg.loop.rt_priority) \
+                    as scheduling:
+                recorder.event(time.time_ns(), "info", "scheduling",
+                               f"cycle on {'any CPU' if cpu is None else f'CPU {cpu}'}, "
+                               f"{scheduling}")
+                self.scheduling = scheduling
+                reason = loop.run(self.stop)
+        if loop.safety.clamped:
+            recorder.event(loop.log_time_ns(loop.last_seq), "warning", "commands_clamped",
+                           f"{loop.safety.clamped} commands above V_max "
+                           f"{cfg.safety.V_max_V:g} V were clamped to it")
+        emulator = self.emulator
+        if emulator is not None and emulator.faults.counts and self.fault_spec.active:
+            injected = ", ".join(f"{k}={v}" for k, v in emulator.faults.counts.items() if v)
+            recorder.event(time.time_ns(), "info", "faults_injected", injected or "none")
+        stats = recorder.close()
+        if self.signals.received is not None:
+            code = 128 + self.signals.received
+            reason = f"stopped by {signal.Signals(self.signals.received).name}"
+        elif reason == "tripped":
+            code = EXIT_TRIPPED
+        elif stats.error is not None:
+            code = EXIT_LOG_INCOMPLETE
+        else:
+            code = 0
+        return RunOutcome(reason=reason, exit_code=code, trip=loop.safety.tripped,
+                          trip_detail=loop.safety.detail, log_path=self.log_path,
+                          stats=loop.stats, bus=self.bus_text, log_error=stats.error)
+
+
+def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | None = None,
+            out: TextIO = sys.stderr) -> RunOutcome:
+    """Run the main job (:class:`Run`); returns its outcome."""
+    with Run(cfg, opts, stop=stop, out=out) as run:
+        return run.execute()
 
 
 def print_summary(outcome: RunOutcome, out: TextIO) -> None:

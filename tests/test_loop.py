@@ -3,40 +3,31 @@ safety trips, signals, and the default run from the console script."""
 
 from __future__ import annotations
 
+import io
 import math
 import os
 import re
 import signal
 import subprocess
-import threading
+import tempfile
 import time
 
-import can
 import numpy as np
 import pytest
-from harness import cli_command
+from harness import cli_command, run, wire_commands
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from logs import event_kinds, metadata, read_topics
 
-from sma_hil import config, ekf, model, session
+from sma_hil import config, model, session
 from sma_hil.control import Controller
-from sma_hil.loop import Loop
 from sma_hil.rig import protocol
-from sma_hil.rig.buses import virtual_channel
-from sma_hil.rig.emulator import Emulator
 from sma_hil.safety import Supervisor
 
 CFG = config.Config()
 V_MAX = CFG.safety.V_max_V
 #: The documented closed-loop behaviour: a 0.2 rad step is reached within 0.02 rad by 10 s.
 STEP_TOL_RAD, STEP_TIME_S = 0.02, 10.0
-
-
-def run(tmp_path, cfg=CFG, name="run.mcap", **options) -> tuple[session.RunOutcome, dict]:
-    options.setdefault("live", False)
-    outcome = session.execute(cfg, session.RunOptions(log=str(tmp_path / name), **options))
-    return outcome, read_topics(outcome.log_path)
 
 
 def by_seq(messages: list[dict], field: str) -> dict[int, float]:
@@ -158,33 +149,12 @@ class _Wild(Controller):
 def test_no_command_outside_limits_for_any_controller_output(outputs):
     sup = Supervisor(CFG.safety)
     assert all(0.0 <= sup.clamp(v) <= V_MAX for v in outputs)
-    channel = virtual_channel()
-    rig_bus = can.Bus(interface="virtual", channel=channel)
-    host_bus = can.Bus(interface="virtual", channel=channel)
-    codec = protocol.load()
-    emulator = Emulator(CFG, rig_bus, codec=codec, lockstep=True)
-    seen: list[float] = []
-
-    class Recording:
-        """Collects the duty of every PWM_CMD the rig receives."""
-
-        def __getattr__(self, name):
-            return lambda *a: None
-
-    original = emulator.handle
-
-    def handle(msg):
-        if msg.arbitration_id == codec["PWM_CMD"].frame_id:
-            seen.append(codec.decode(msg.arbitration_id, bytes(msg.data)).values["duty"])
-        original(msg)
-
-    emulator.handle = handle
-    loop = Loop(CFG, host_bus, estimator=ekf.make_estimator(CFG, 0.001), controller=_Wild(outputs),
-                recorder=Recording(), codec=codec, lockstep=True, duration_s=0.2,
-                pump=emulator.pump)
-    loop.run(threading.Event())
-    rig_bus.shutdown()
-    host_bus.shutdown()
+    with tempfile.TemporaryDirectory() as tmp, session.Run(
+            CFG, session.RunOptions(log=f"{tmp}/wild.mcap", lockstep=True, duration_s=0.2,
+                                    live=False),
+            controller=_Wild(outputs), out=io.StringIO()) as wild:
+        outcome = wild.execute()
+        seen = [m["duty"] for m in wire_commands(read_topics(outcome.log_path))]
     max_duty = (V_MAX / CFG.pwm.V_supply_V) ** 2
     assert len(seen) >= 200
     assert all(0.0 <= d <= max_duty + 2e-5 for d in seen)

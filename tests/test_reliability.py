@@ -10,27 +10,31 @@ once, signals on the embedded rig, the controller's output clamp) are not repeat
 
 from __future__ import annotations
 
+import io
 import math
 import re
 import threading
 import time
-from contextlib import contextmanager
 
 import can
 import numpy as np
 import pytest
 from can.interfaces.virtual import VirtualBus
-from harness import CFG, assert_safe, check_reception, event_seq, events_of, injected, run
+from harness import (
+    CFG,
+    assert_safe,
+    check_reception,
+    event_seq,
+    events_of,
+    injected,
+    rig_thread,
+    run,
+)
 from logs import read_topics
 
-from sma_hil import config, ekf
-from sma_hil.control import make_controller
+from sma_hil import session
 from sma_hil.log import review
-from sma_hil.log.recorder import Recorder
-from sma_hil.loop import Loop
-from sma_hil.rig import protocol
 from sma_hil.rig.buses import virtual_channel
-from sma_hil.rig.emulator import Emulator
 
 #: A rig that starts hot, so under 9 V the arm rises through 0.9 rad in 3 s: the estimator has
 #: motion to track and a lost or wrong sample matters.
@@ -270,39 +274,12 @@ class FlakyBus(VirtualBus):
         super().send(msg, timeout)
 
 
-@contextmanager
-def host_and_rig(tmp_path, cfg, host_bus, rig_bus, *, lockstep: bool, duration_s: float,
-                 profile: str = "constant:volts=9"):
-    """The loop on ``host_bus`` against an emulator on ``rig_bus`` (pumped in lockstep, its own
-    thread in real time), as session.execute assembles them; yields (loop, emulator, events):
-    the emulator's events with the monotonic time each was raised."""
-    codec = protocol.load()
-    dt = 1.0 / cfg.loop.rate_Hz
-    rec = Recorder(tmp_path / "run.mcap", config_toml=config.dumps(cfg), bus="virtual (test)",
-                   blocking=lockstep)
-    rig_events: list[tuple[float, str, str]] = []
-    emulator = Emulator(cfg, rig_bus, codec=codec, lockstep=lockstep,
-                        on_event=lambda level, kind, text: rig_events.append(
-                            (time.monotonic(), kind, text)))
-    loop = Loop(cfg, host_bus, estimator=ekf.make_estimator(cfg, dt),
-                controller=make_controller(cfg, dt, profile=profile), recorder=rec, codec=codec,
-                lockstep=lockstep, duration_s=duration_s,
-                pump=emulator.pump if lockstep else None)
-    stop = threading.Event()
-    thread = None
-    if not lockstep:
-        thread = threading.Thread(target=emulator.serve, args=(stop,), daemon=True)
-        thread.start()
-    rec.start()
-    try:
-        yield loop, emulator, rig_events
-    finally:
-        rec.close()
-        stop.set()
-        if thread is not None:
-            thread.join(5)
-        for bus in (host_bus, rig_bus):
-            bus.shutdown()
+def host_run(tmp_path, cfg, *, lockstep: bool, duration_s: float, **buses) -> session.Run:
+    """The run as ``sma-hil run`` assembles it (:class:`session.Run`), on the buses given:
+    ``host_bus`` and, for the embedded rig pumped in the loop's thread, ``rig_bus``."""
+    opts = session.RunOptions(log=str(tmp_path / "run.mcap"), lockstep=lockstep,
+                              duration_s=duration_s, profile="constant:volts=9", live=False)
+    return session.Run(cfg, opts, out=io.StringIO(), **buses)
 
 
 def test_a_send_that_raises_trips_bus_error_and_the_stop_still_goes_out(tmp_path):
@@ -311,12 +288,14 @@ def test_a_send_that_raises_trips_bus_error_and_the_stop_still_goes_out(tmp_path
     channel = virtual_channel()
     host = FlakyBus(channel, fail_sends={1001})     # send 1 is RIG_CONTROL start: cycle 999
     rig = can.Bus(interface="virtual", channel=channel)
-    with host_and_rig(tmp_path, HOT, host, rig, lockstep=True, duration_s=3.0) as (
-            loop, emulator, _):
-        assert loop.run(threading.Event()) == "tripped"
-    assert loop.safety.tripped == "bus_error"
-    assert "No buffer space available" in loop.safety.detail
-    assert loop.stats.cycles == 999
+    with host_run(tmp_path, HOT, lockstep=True, duration_s=3.0, host_bus=host,
+                  rig_bus=rig) as assembled:
+        outcome = assembled.execute()
+    assert outcome.reason == "tripped" and outcome.exit_code == session.EXIT_TRIPPED
+    assert outcome.trip == "bus_error"
+    assert "No buffer space available" in outcome.trip_detail
+    assert outcome.stats.cycles == 999
+    emulator = assembled.emulator
     topics = read_topics(tmp_path / "run.mcap")
     assert [m["seq"] for m in topics["/rig/command"]] == [*range(999), 999]
     (trip,) = events_of(topics, "trip")
@@ -333,16 +312,16 @@ def test_a_bus_shut_down_under_the_host_leaves_the_rig_to_its_watchdog(tmp_path)
     stop event says so). The rig, still running, hears no command and its own watchdog drives
     0 V within the watchdog time. The log is a valid, closed file."""
     cfg = HOT.replace(safety={"encoder_timeout_s": 0.5})     # so the cause is the bus error
-    channel = virtual_channel()
-    host = can.Bus(interface="virtual", channel=channel)
-    rig = can.Bus(interface="virtual", channel=channel)
-    with host_and_rig(tmp_path, cfg, host, rig, lockstep=False, duration_s=5.0) as (
-            loop, emulator, rig_events):
-        threading.Timer(0.6, host.shutdown).start()
-        assert loop.run(threading.Event()) == "tripped"
-        time.sleep(0.3)
-        assert loop.safety.tripped == "bus_error"
-        assert "closed bus" in loop.safety.detail
+    rig_events: list[tuple[float, str, str]] = []
+    with rig_thread(cfg, on_event=lambda level, kind, text: rig_events.append(
+            (time.monotonic(), kind, text))) as (emulator, channel):
+        host = can.Bus(interface="virtual", channel=channel)
+        with host_run(tmp_path, cfg, lockstep=False, duration_s=5.0, host_bus=host) as assembled:
+            threading.Timer(0.6, host.shutdown).start()
+            outcome = assembled.execute()
+            time.sleep(0.3)
+        assert outcome.reason == "tripped" and outcome.trip == "bus_error"
+        assert "closed bus" in outcome.trip_detail
         assert emulator.fault_watchdog and emulator.state == emulator.STATE["fault"]
         assert emulator.volts == 0.0 and emulator.stats.watchdog_trips == 1
         (t_trip,) = [t for t, kind, _ in rig_events if kind == "rig_watchdog"]

@@ -12,8 +12,10 @@ encode and send, then after the send the estimator's prediction and the recorder
 medians and p99 in microseconds. Beside them, the machine's floor for the same length of time:
 cyclictest's 1 kHz wake-ups (tools/bench_floor.py), and the loop's misses as a multiple of its.
 Then lockstep: simulated seconds per wall second for the whole stack with logging (embedded
-rig: the median of three runs, beside the plant model step's cost measured just before as a
-reference of the machine's speed, which drifts; and the SLCAN process).
+rig: the whole `sma-hil run --lockstep` process from its banner to its exit, summary included,
+the median of three runs, beside the plant model step's cost measured just before as a
+reference of the machine's speed, which drifts; and the SLCAN process). Every run is assembled
+by :class:`sma_hil.session.Run`, as the command line's.
 
     python tools/bench_loop.py [--seconds S] [--lockstep-seconds S] [--no-pin] [--no-fifo]
                                [--no-floor]
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import io
 import re
 import shlex
 import shutil
@@ -31,7 +34,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -39,10 +41,8 @@ import bench_floor
 import bench_model
 import numpy as np
 
-from sma_hil import config, control, ekf, rt, session
-from sma_hil.log.recorder import Recorder
+from sma_hil import config, rt, session
 from sma_hil.loop import Loop
-from sma_hil.rig import buses, protocol
 
 STAGES = ("decode", "correct", "control+safety", "encode+send", "predict",
           "recorder hand-off")
@@ -74,49 +74,20 @@ def _report(name: str, loop: Loop, floor_pct: float | None) -> None:
     print(f"    per stage, median/p99 us: {cells}")
 
 
-def _loop(cfg: config.Config, bus, path: Path, lockstep: bool, cpu: int | None,
-          pump=None) -> tuple[Loop, Recorder]:
-    dt = 1.0 / cfg.loop.rate_Hz
-    rec = Recorder(path, config_toml=config.dumps(cfg), bus=buses.describe(bus),
-                   blocking=lockstep)
-    rec.start()
-    rt.keep_off(rec.writer_pid, cpu)
-    loop = Loop(cfg, bus, estimator=ekf.make_estimator(cfg, dt),
-                controller=control.make_controller(cfg, dt), recorder=rec,
-                codec=protocol.load(), lockstep=lockstep, pump=pump)
-    loop.stage_log = []
-    return loop, rec
-
-
-def _run(loop: Loop, cpu: int | None, priority: int) -> str:
-    """Run as ``sma-hil run`` does: setup frozen out of the gc, short switch interval, pinned
-    and then SCHED_FIFO at ``priority`` where permitted; returns what the cycle ran under."""
+def _bench_run(cfg: config.Config, opts: session.RunOptions, floor_pct: float | None,
+               name: str) -> None:
+    """One real-time run as ``sma-hil run`` assembles and schedules it (:class:`session.Run`:
+    pinned and SCHED_FIFO as the configuration says), with the loop's stage times kept."""
     gc.collect()
-    gc.freeze()
-    with rt.switch_interval(), rt.pinned(cpu), \
-            rt.fifo(0 if cpu is None else priority) as scheduling:
-        loop.run(threading.Event())
-    return scheduling
+    with session.Run(cfg, opts, out=io.StringIO()) as run:
+        run.loop.stage_log = []
+        run.execute()
+    _report(f"{name}; {run.scheduling}", run.loop, floor_pct)
 
 
-def realtime_in_process(cfg: config.Config, tmp: Path, cpu: int | None, priority: int,
-                        floor_pct: float | None) -> None:
-    import can
-
-    from sma_hil.rig.emulator import Emulator
-
-    channel = buses.virtual_channel()
-    rig, host = (can.Bus(interface="virtual", channel=channel) for _ in range(2))
-    emulator = Emulator(cfg, rig)
-    loop, rec = _loop(cfg, host, tmp / "rt.mcap", False, cpu, pump=emulator.pump)
-    emulator.truth_sink = loop.record_truth
-    try:
-        scheduling = _run(loop, cpu, priority)
-    finally:
-        rec.close()
-        rig.shutdown()
-        host.shutdown()
-    _report(f"in-process (virtual bus, pumped rig; {scheduling})", loop, floor_pct)
+def realtime_in_process(cfg: config.Config, tmp: Path, floor_pct: float | None) -> None:
+    _bench_run(cfg, session.RunOptions(log=str(tmp / "rt.mcap"), live=False), floor_pct,
+               "in-process (virtual bus, pumped rig)")
 
 
 def _slcan_emulator(*args: str) -> tuple[subprocess.Popen, str]:
@@ -125,19 +96,15 @@ def _slcan_emulator(*args: str) -> tuple[subprocess.Popen, str]:
     return proc, re.search(r"/dev/pts/\d+", proc.stdout.readline()).group(0)
 
 
-def realtime_own_process(cfg: config.Config, tmp: Path, cpu: int | None, priority: int,
-                         floor_pct: float | None) -> None:
+def realtime_own_process(cfg: config.Config, tmp: Path, floor_pct: float | None) -> None:
     proc, device = _slcan_emulator()
-    bus = buses.open_bus("slcan", device, 1_000_000)
-    loop, rec = _loop(cfg, bus, tmp / "rt-slcan.mcap", False, cpu)
     try:
-        scheduling = _run(loop, cpu, priority)
+        _bench_run(cfg, session.RunOptions(interface="slcan", channel=device,
+                                           log=str(tmp / "rt-slcan.mcap"), live=False),
+                   floor_pct, "own process (SLCAN pty)")
     finally:
-        rec.close()
-        bus.shutdown()
         proc.send_signal(signal.SIGINT)
         proc.wait(10)
-    _report(f"own process (SLCAN pty; {scheduling})", loop, floor_pct)
 
 
 def machine_floor(seconds: float) -> float | None:
@@ -157,6 +124,21 @@ def machine_floor(seconds: float) -> float | None:
     return f.miss_pct or None
 
 
+def _whole_process(args: list[str]) -> float:
+    """Seconds from ``sma-hil run ARGS -q``'s banner (the set-up done, the rig answering) to
+    the process's exit (the cycle, the log's close and the printed summary)."""
+    proc = subprocess.Popen([sys.executable, "-m", "sma_hil", "run", *args, "-q"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    line = proc.stderr.readline()
+    t0 = time.perf_counter()
+    if not line.startswith("sma-hil run:"):
+        proc.kill()
+        raise SystemExit(f"bench_loop: sma-hil run did not start: {line.strip()}")
+    proc.stderr.read()
+    proc.wait()
+    return time.perf_counter() - t0
+
+
 def lockstep(cfg: config.Config, tmp: Path, repeats: int = 3) -> None:
     # This machine's speed drifts by half over minutes: the plant step's cost, measured here,
     # tells a slow phase from a slow change (tools/bench_model.py; 4.47 us on 2026-12-14).
@@ -164,19 +146,19 @@ def lockstep(cfg: config.Config, tmp: Path, repeats: int = 3) -> None:
     print(f"  machine reference: plant model step {step_us:.2f} us/sample (bench_model)")
     factors = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        outcome = session.execute(cfg, session.RunOptions(
-            lockstep=True, log=str(tmp / "ls.mcap"), live=False))
-        factors.append(outcome.stats.cycles / cfg.loop.rate_Hz / (time.perf_counter() - t0))
-    print(f"  embedded rig, logging: median {statistics.median(factors):.1f}x real time "
-          f"(runs: {', '.join(f'{f:.1f}' for f in factors)}; "
-          f"{cfg.loop.duration_s:g} s simulated each, start and close included)")
+        wall = _whole_process(["--lockstep", "--duration", f"{cfg.loop.duration_s:g}",
+                               "--log", str(tmp / "ls.mcap"), "--force"])
+        factors.append(cfg.loop.duration_s / wall)
+    print(f"  embedded rig, logging, the whole `sma-hil run --lockstep` process: median "
+          f"{statistics.median(factors):.1f}x real time (runs: "
+          f"{', '.join(f'{f:.1f}' for f in factors)}; {cfg.loop.duration_s:g} s simulated "
+          "each, from its banner to its exit: start-up excluded, summary and close included)")
     proc, device = _slcan_emulator()
     try:
         t0 = time.perf_counter()
         outcome = session.execute(cfg, session.RunOptions(
             interface="slcan", channel=device, lockstep=True, log=str(tmp / "ls-slcan.mcap"),
-            live=False))
+            live=False), out=io.StringIO())
         wall = time.perf_counter() - t0
     finally:
         proc.send_signal(signal.SIGINT)
@@ -197,8 +179,11 @@ def main() -> None:
     ap.add_argument("--no-floor", action="store_true", help="skip the cyclictest floor")
     args = ap.parse_args()
     base = config.Config()
-    priority = 0 if args.no_fifo else base.loop.rt_priority
-    cpu = None if args.no_pin else rt.cycle_cpu(base.loop.cpu)
+    if args.no_pin:
+        base = base.replace(loop={"pin_cpu": False})
+    if args.no_fifo:
+        base = base.replace(loop={"rt_priority": 0})
+    cpu = rt.cycle_cpu(base.loop.cpu) if base.loop.pin_cpu else None
     with tempfile.TemporaryDirectory() as tmp:
         cfg = base.replace(loop={"duration_s": args.seconds})
         print(f"real time at {cfg.loop.rate_Hz:g} Hz for {args.seconds:g} s, "
@@ -206,8 +191,8 @@ def main() -> None:
               f"{'unpinned' if cpu is None else f'on CPU {cpu}, log writer off it'}; "
               f"targets: p99 latency < {0.1e6 / cfg.loop.rate_Hz:.0f} us, misses < 0.1 %")
         floor_pct = None if args.no_floor else machine_floor(args.seconds)
-        realtime_in_process(cfg, Path(tmp), cpu, priority, floor_pct)
-        realtime_own_process(cfg, Path(tmp), cpu, priority, floor_pct)
+        realtime_in_process(cfg, Path(tmp), floor_pct)
+        realtime_own_process(cfg, Path(tmp), floor_pct)
         print(f"lockstep, {args.lockstep_seconds:g} s simulated (target >= 10x real time)")
         lockstep(base.replace(loop={"duration_s": args.lockstep_seconds}), Path(tmp))
 
