@@ -55,6 +55,24 @@ def test_e2e_crc_covers_the_data_id_low_byte_first():
     assert protocol.e2e_crc(0x5311, payload) != protocol.e2e_crc(0x1153, payload)
 
 
+def test_decode_logged_reads_one_message_one_direction_as_cantools_does():
+    pwm, enc = CODEC["PWM_CMD"], CODEC["ENCODER"]
+    sent = [pwm.encode({"duty": d, "enable": 1, "answers_seq": i}, counter=i)
+            for i, d in enumerate((0.0, 0.25, 1.0))]
+    reading = enc.encode({"counts": -1000, "rig_time_us": 1000, "pwm_active": 1, "fault": 0,
+                          "lockstep": 0}, counter=1)
+    frames = [{"id": pwm.frame_id, "dlc": 8, "data_hex": sent[0].hex(), "dir": "tx"},
+              {"id": enc.frame_id, "dlc": 8, "data_hex": reading.hex(), "dir": "rx"},
+              {"id": pwm.frame_id, "dlc": 8, "data_hex": sent[1].hex(), "dir": "rx"},
+              {"id": pwm.frame_id, "dlc": 8, "data_hex": sent[2].hex(), "dir": "tx"}]
+    got = protocol.decode_logged(frames, "PWM_CMD")
+    assert got == [CODEC.db.decode_message(pwm.frame_id, d) for d in (sent[0], sent[2])]
+    assert [(c["duty"], c["answers_seq"]) for c in got] == [(0.0, 0), (1.0, 2)]
+    assert protocol.decode_logged(frames, "PWM_CMD", "rx", db=CODEC.db)[0]["answers_seq"] == 1
+    assert protocol.decode_logged(frames, "ENCODER", "rx")[0]["counts"] == -1000
+    assert protocol.decode_logged(frames, "ENCODER") == []
+
+
 def test_messages_match_the_dbc():
     db = CODEC.db
     assert {m.name for m in CODEC} == {m.name for m in db.messages}

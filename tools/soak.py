@@ -109,16 +109,13 @@ def draw(rng: random.Random, index: int, duration_s: float) -> Segment:
     return seg
 
 
-def wire_commands(path: Path, codec: protocol.Codec) -> np.ndarray:
-    """The duty of every PWM_CMD frame the host sent, decoded from the log's /can/frames."""
-    cmd = codec["PWM_CMD"]
-    duties = []
+def wire_duties(path: Path, codec: protocol.Codec) -> np.ndarray:
+    """The duty (0..1) of every PWM_CMD frame the host sent, in order: the log's /can/frames
+    decoded by cantools from the DBC (:func:`sma_hil.rig.protocol.decode_logged`)."""
     with open(path, "rb") as fh:
-        for _, _, m in make_reader(fh).iter_messages(topics=["/can/frames"]):
-            f = json.loads(m.data)
-            if f["dir"] == "tx" and f["id"] == cmd.frame_id:
-                duties.append(cmd.decode(bytes.fromhex(f["data_hex"])).values["duty"])
-    return np.array(duties)
+        frames = [json.loads(m.data)
+                  for _, _, m in make_reader(fh).iter_messages(topics=["/can/frames"])]
+    return np.array([c["duty"] for c in protocol.decode_logged(frames, "PWM_CMD", db=codec.db)])
 
 
 def check(seg: Segment, outcome: session.RunOutcome, cfg: config.Config,
@@ -171,7 +168,7 @@ def check(seg: Segment, outcome: session.RunOutcome, cfg: config.Config,
     v_max = cfg.safety.V_max_V
     if not ((volts >= 0.0) & (volts <= v_max)).all() or volts[-1] != 0.0:
         fail(f"a command outside [0, {v_max}] V or a last command not 0 V")
-    duties = wire_commands(outcome.log_path, codec)
+    duties = wire_duties(outcome.log_path, codec)
     duty_max = (v_max / cfg.pwm.V_supply_V) ** 2 + 1e-5
     if len(duties) != len(volts) or not ((duties >= 0) & (duties <= duty_max)).all() or \
             duties[-1] != 0.0:

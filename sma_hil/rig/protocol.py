@@ -15,9 +15,9 @@ its high byte, then every payload byte except the crc byte, in order. Counter: 4
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import cantools
 
@@ -339,6 +339,23 @@ def load(path: str | Path | None = None) -> Codec:
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise ProtocolError(f"protocol: cannot read DBC {p}: {first}") from None
     return Codec(db)
+
+
+def decode_logged(frames: Iterable[Mapping[str, Any]], message: str, direction: str = "tx",
+                  db: cantools.database.Database | None = None) -> list[dict[str, Any]]:
+    """Every ``message`` frame of ``direction`` (``tx`` sent by the host, ``rx`` received)
+    among ``frames``, a log's /can/frames records (docs/LOG.md: ``id``, ``data_hex``,
+    ``dir``), in their order, decoded by cantools from the DBC ``db`` (default: the one
+    :func:`load` reads): signal name to physical value (in the DBC's units), choices by name.
+
+    cantools' own decoder, not this module's codec: what the host put on the wire is read
+    independently of the code that encoded it, and no crc or counter is checked. Raises
+    KeyError for a message the DBC lacks, cantools' DecodeError for a frame too short.
+    """
+    m = (load().db if db is None else db).get_message_by_name(message)
+    frame_id = m.frame_id
+    return [m.decode(bytes.fromhex(f["data_hex"])) for f in frames
+            if f["dir"] == direction and f["id"] == frame_id]
 
 
 class CounterTracker:
