@@ -190,9 +190,9 @@ class Run:
             outcome = run.execute()
 
     ``host_bus`` is a bus the caller opened for the host (the run owns it from then on: it is
-    shut down at exit); with ``rig_bus`` too, the embedded emulator runs on that one, pumped in
-    the loop's thread. ``controller`` replaces the configuration's controller (any
-    :class:`~sma_hil.control.Controller`).
+    shut down at exit, or when the assembly fails); with ``rig_bus`` too, the embedded emulator
+    runs on that one, pumped in the loop's thread. ``controller`` replaces the configuration's
+    controller (any :class:`~sma_hil.control.Controller`).
     """
 
     def __init__(self, cfg: config.Config, opts: RunOptions | None = None, *,
@@ -251,9 +251,6 @@ class Run:
     def _open_buses(self) -> tuple[can.BusABC, can.BusABC | None]:
         host_bus, rig_bus = self._given
         if host_bus is not None:
-            self._stack.callback(_shutdown, host_bus)
-            if rig_bus is not None:
-                self._stack.callback(_shutdown, rig_bus)
             self.bus_text = (f"embedded emulated rig on {buses.describe(rig_bus)}"
                              if rig_bus is not None else buses.describe(host_bus))
         elif self.embedded:
@@ -290,9 +287,12 @@ class Run:
         return recorder
 
     def __enter__(self) -> Run:
-        self._check()
-        self.codec = protocol.load()
         with self._stack:               # unwound here only if the assembly fails
+            for bus in self._given:
+                if bus is not None:
+                    self._stack.callback(_shutdown, bus)
+            self._check()
+            self.codec = protocol.load()
             self._stack.enter_context(self.signals)
             host_bus, rig_bus = self._open_buses()
             self.recorder = recorder = self._open_recorder()

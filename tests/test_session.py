@@ -1,0 +1,85 @@
+"""The run's assembly (:class:`sma_hil.session.Run`): whatever step fails, what was opened
+before it is closed, and the signal handlers come back; a run that completes leaves its buses
+shut down and its log closed."""
+
+from __future__ import annotations
+
+import io
+import signal
+
+import can
+import pytest
+from harness import CFG, assert_safe
+from logs import read_topics
+
+from sma_hil import session
+from sma_hil.errors import InputError
+from sma_hil.rig.buses import virtual_channel
+
+
+def _pair(channel: str | None = None) -> tuple[can.BusABC, can.BusABC]:
+    channel = channel or virtual_channel()
+    return (can.Bus(interface="virtual", channel=channel),
+            can.Bus(interface="virtual", channel=channel))
+
+
+def _opts(log: str | None, **kw) -> session.RunOptions:
+    return session.RunOptions(log=log, lockstep=True, duration_s=0.5, live=False, **kw)
+
+
+def test_a_log_directory_that_cannot_be_made_closes_the_buses_already_open(tmp_path):
+    """The bus is opened before the log's directory is made (a bad bus leaves no empty
+    directory behind); when the directory then cannot be made, both buses are shut down and
+    the handlers of SIGINT and SIGTERM are the ones from before."""
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory")
+    host, rig = _pair()
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    with pytest.raises(InputError, match="cannot create the log directory"):
+        with session.Run(CFG.replace(log={"dir": str(blocker / "logs")}), _opts(None),
+                         host_bus=host, rig_bus=rig, out=io.StringIO()):
+            pytest.fail("the run was entered")
+    assert host._is_shutdown and rig._is_shutdown
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+
+
+def test_a_failure_after_the_recorder_started_still_closes_a_valid_log(tmp_path):
+    """An error inside the run (here the rig never answers: the host's bus has nobody on it,
+    so the rate agreement times out) closes the log as a valid file and shuts the bus."""
+    host, _ = _pair()
+    log = tmp_path / "run.mcap"
+    cfg = CFG.replace(safety={"encoder_timeout_s": 0.05})
+    with session.Run(cfg, _opts(str(log)), host_bus=host, out=io.StringIO()) as run:
+        outcome = run.execute()
+    assert outcome.exit_code == session.EXIT_TRIPPED, outcome.reason
+    assert host._is_shutdown
+    topics = read_topics(log)               # a valid, closed file (CRCs checked)
+    assert not topics["/rig/command"] or topics["/rig/command"][-1]["voltage_V"] == 0.0
+
+
+def test_a_completed_run_shuts_its_buses_and_its_log_is_whole(tmp_path):
+    host, rig = _pair()
+    with session.Run(CFG, _opts(str(tmp_path / "run.mcap")), host_bus=host, rig_bus=rig,
+                     out=io.StringIO()) as run:
+        outcome = run.execute()
+        assert not host._is_shutdown        # the buses live as long as the run
+    assert outcome.exit_code == 0 and outcome.stats.cycles == 501
+    assert host._is_shutdown and rig._is_shutdown
+    topics = read_topics(outcome.log_path)
+    assert [m["seq"] for m in topics["/rig/encoder"]] == list(range(501))
+    assert_safe(topics)
+
+
+def test_bad_input_is_refused_before_anything_is_sent(tmp_path):
+    """Bad input raises before a frame goes out; the buses handed to the run are its own
+    from then on, so they are shut down too."""
+    channel = virtual_channel()
+    host, rig = _pair(channel)
+    sniffer = can.Bus(interface="virtual", channel=channel)
+    with pytest.raises(InputError, match="--log must end in .mcap"):
+        with session.Run(CFG, _opts(str(tmp_path / "run.txt")), host_bus=host, rig_bus=rig):
+            pytest.fail("the run was entered")
+    assert host._is_shutdown and rig._is_shutdown
+    assert sniffer.recv(0.2) is None
+    sniffer.shutdown()
+    assert not list(tmp_path.iterdir())
