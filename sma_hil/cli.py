@@ -46,22 +46,20 @@ def _cmd_config(args: argparse.Namespace) -> int:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from . import model, profiles
+    from . import api
 
     cfg = _load_config(args)
     spec = args.profile or cfg.loop.profile
-    voltage = profiles.voltage_profile(spec)
     duration = args.duration if args.duration is not None else cfg.loop.duration_s
     dt = args.dt if args.dt is not None else 1.0 / cfg.loop.rate_Hz
     out = args.out
     if out == "-":
-        _write_csv(sys.stdout, model.simulate(model.Params.from_config(cfg), voltage, duration,
-                                              dt))
+        _write_csv(sys.stdout, api.simulate(cfg, profile=spec, duration_s=duration, dt_s=dt))
         return 0
     path = outputs.check(out, "--out", force=args.force)
     if path.suffix.lower() not in (".csv", ".mcap"):
         raise InputError(f"simulate: --out must end in .csv or .mcap (got {out})")
-    rows = model.simulate(model.Params.from_config(cfg), voltage, duration, dt)
+    rows = api.simulate(cfg, profile=spec, duration_s=duration, dt_s=dt)
     with outputs.atomic(path) as tmp:
         if path.suffix.lower() == ".mcap":
             _write_mcap(tmp, cfg, rows, spec)
@@ -141,16 +139,14 @@ def _add_bus_options(p: argparse.ArgumentParser, default: str) -> None:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from . import session
+    from . import api, session
 
-    cfg = _load_config(args)
-    opts = session.RunOptions(
+    outcome = api.run(
+        _load_config(args), controller=args.controller, log=args.log, live=not args.quiet,
         interface=args.interface, channel=args.channel, bitrate=args.bitrate,
-        profile=args.profile, controller=args.controller, reference=args.reference,
-        duration_s=args.duration, rate_Hz=args.rate, estimator=args.estimator,
-        lockstep=args.lockstep, log=args.log, faults=args.faults, live=not args.quiet,
-        force=args.force, can_config=args.can_config)
-    outcome = session.execute(cfg, opts)
+        profile=args.profile, reference=args.reference, duration_s=args.duration,
+        rate_Hz=args.rate, estimator=args.estimator, lockstep=args.lockstep,
+        faults=args.faults, force=args.force, can_config=args.can_config)
     try:
         session.print_summary(outcome, sys.stdout)
         sys.stdout.flush()

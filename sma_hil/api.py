@@ -1,0 +1,84 @@
+"""The Python API: what a notebook or a test script calls, the same functions the command line
+runs (``sma-hil run``, ``simulate``, ``review`` are thin layers over these).
+
+    import sma_hil
+
+    cfg = sma_hil.load_config("rig.toml")          # None: the shipped defaults
+    outcome = sma_hil.run(cfg, profile="constant:volts=6", duration_s=5, lockstep=True,
+                          log="runs/six-volts.mcap")
+    log = sma_hil.read_log(outcome.log_path)
+    theta = log.series["/ekf/state"]["theta_rad"]   # numpy columns, one per field
+    figures = sma_hil.review(outcome.log_path)       # the figures of `sma-hil review --json`
+
+Without a bus named, :func:`run` drives the embedded emulated rig (as ``sma-hil run`` does); a
+real rig needs its bus named (``interface="socketcan", channel="can0"``). A controller is the
+configuration's (``controller="pid"``, ``"none"`` for the profile), or any object implementing
+:class:`sma_hil.control.Controller`. Bad input raises :class:`sma_hil.errors.InputError` (one
+line, as the command line prints it); the rig always ends at 0 V and the log closed.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from . import config, model, profiles
+from .control import Controller
+from .log import reader
+from .log.review import summary
+from .session import Run, RunOptions, RunOutcome
+
+
+def load_config(path: str | Path | None = None) -> config.Config:
+    """The configuration in the TOML file ``path`` over the shipped defaults (None: the
+    defaults alone)."""
+    return config.load(path)
+
+
+def run(cfg: config.Config | str | Path | None = None, *,
+        controller: str | Controller | None = None, log: str | Path | None = None,
+        stop: threading.Event | None = None, out: TextIO = sys.stderr,
+        **options: Any) -> RunOutcome:
+    """One run of the loop (``sma-hil run``): returns how it ended, with its log's path.
+
+    ``cfg`` is a :class:`~sma_hil.config.Config`, a TOML file's path or None (the defaults).
+    ``options`` are the command line's, by their names in :class:`~sma_hil.session.RunOptions`:
+    ``profile``, ``reference``, ``duration_s``, ``rate_Hz``, ``estimator``, ``lockstep``,
+    ``faults``, ``force``, ``live`` (the status line on a terminal ``out``; off by default), and
+    for a real bus ``interface``, ``channel``, ``bitrate`` (or ``can_config``).
+    ``stop`` ends the run early when set (from another thread); SIGINT and SIGTERM do too.
+    The banner and any warning go to ``out``.
+    """
+    if not isinstance(cfg, config.Config):
+        cfg = load_config(cfg)
+    custom = controller if isinstance(controller, Controller) else None
+    opts = RunOptions(**{"live": False, **options}, controller=None if custom else controller,
+                      log=None if log is None else str(log))
+    with Run(cfg, opts, controller=custom, stop=stop, out=out) as assembled:
+        return assembled.execute()
+
+
+def simulate(cfg: config.Config | None = None, *, profile: str | None = None,
+             duration_s: float | None = None, dt_s: float | None = None) -> np.ndarray:
+    """The plant alone under a voltage profile, offline (``sma-hil simulate``): one row per
+    sample, columns :data:`sma_hil.model.SIM_COLUMNS` (t_s, voltage_V, theta_rad, ...). The
+    profile, duration (s) and step (s) default to the configuration's loop."""
+    cfg = cfg or config.Config()
+    dt = 1.0 / cfg.loop.rate_Hz if dt_s is None else dt_s
+    return model.simulate(model.Params.from_config(cfg),
+                          profiles.voltage_profile(profile or cfg.loop.profile),
+                          cfg.loop.duration_s if duration_s is None else duration_s, dt)
+
+
+def read_log(path: str | Path) -> reader.Log:
+    """A run's log, every topic as numpy columns (:class:`sma_hil.log.reader.Log`)."""
+    return reader.read_log(path)
+
+
+def review(path: str | Path) -> dict[str, Any]:
+    """The figures of ``sma-hil review --json`` for the log at ``path`` (docs/LOG.md)."""
+    return summary(path)
