@@ -55,8 +55,9 @@ def run(cfg: config.Config | str | Path | None = None, *,
     """
     if not isinstance(cfg, config.Config):
         cfg = load_config(cfg)
-    custom = controller if isinstance(controller, Controller) else None
-    opts = RunOptions(**{"live": False, **options}, controller=None if custom else controller,
+    custom, named = (controller, None) if isinstance(controller, Controller) else \
+        (None, controller)
+    opts = RunOptions(**{"live": False, **options}, controller=named,
                       log=None if log is None else str(log))
     with Run(cfg, opts, controller=custom, stop=stop, out=out) as assembled:
         return assembled.execute()

@@ -368,7 +368,8 @@ def from_dict(raw: dict[str, Any], *, drop_retired: bool = False) -> Config:
     A key of :data:`RETIRED` is refused with its reason, or with ``drop_retired`` (the
     configuration a log of an earlier version carries) left out."""
     groups: dict[str, Any] = {}
-    group_types = {f.name: f.default_factory for f in fields(Config)}
+    defaults = Config()
+    group_types = {f.name: type(getattr(defaults, f.name)) for f in fields(Config)}
     for name in raw:
         if name not in group_types:
             raise ConfigError(f"config: unknown table [{name}] "

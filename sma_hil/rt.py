@@ -24,8 +24,10 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from types import FrameType
+from typing import Any
 
 _PR_SET_TIMERSLACK = 29
 #: Sleep to this far before a deadline, then spin (seconds).
@@ -132,6 +134,10 @@ def fifo(priority: int) -> Iterator[str]:
         os.sched_setscheduler(0, *before)
 
 
+#: What :func:`signal.signal` takes and returns: a function, SIG_DFL / SIG_IGN, or None.
+SignalHandler = Callable[[int, FrameType | None], Any] | int | None
+
+
 class StopOnSignals:
     """SIGINT / SIGTERM set ``stop`` (the first one received is kept in ``received``); the
     previous handlers come back on exit. Outside the main thread, where Python cannot take
@@ -140,7 +146,7 @@ class StopOnSignals:
     def __init__(self, stop: threading.Event) -> None:
         self.stop = stop
         self.received: int | None = None
-        self._old: dict[int, object] = {}
+        self._old: dict[int, SignalHandler] = {}
 
     def _handler(self, signum: int, frame) -> None:
         if self.received is None:

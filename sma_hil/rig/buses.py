@@ -23,6 +23,7 @@ import select
 import termios
 import time
 import uuid
+import weakref
 from collections.abc import Iterable
 
 import can
@@ -118,6 +119,11 @@ def _is_pty(path: str) -> bool:
     return os.path.realpath(path).startswith("/dev/pts/")
 
 
+#: The interface and channel each bus :func:`open_bus` opened was asked for, for
+#: :func:`describe` (python-can's own channel_info differs between interfaces).
+_OPENED: weakref.WeakKeyDictionary[can.BusABC, tuple[str, str]] = weakref.WeakKeyDictionary()
+
+
 def virtual_channel() -> str:
     """A fresh channel name for an in-process virtual bus (isolates concurrent runs)."""
     return f"sma-hil-{uuid.uuid4().hex[:12]}"
@@ -126,8 +132,7 @@ def virtual_channel() -> str:
 def describe(bus: can.BusABC) -> str:
     """A one-line description of a bus for logs and the status line: its python-can interface
     and channel (``slcan /dev/pts/3``, ``socketcan vcan0``)."""
-    name = getattr(bus, "sma_hil_interface", None) or type(bus).__name__
-    channel = getattr(bus, "sma_hil_channel", None) or bus.channel_info
+    name, channel = _OPENED.get(bus, (type(bus).__name__, bus.channel_info))
     return f"{name} {channel}"
 
 
@@ -163,10 +168,11 @@ def open_bus(interface: str | None, channel: str | None, bitrate: int | None,
                 raise InputError("bus: slcan needs a channel (-c /dev/ttyACM0 or a pty path)")
             if _is_pty(str(chan)):
                 kwargs.setdefault("sleep_after_open", 0.0)
-            bus = BufferedSlcanBus(channel=chan, bitrate=resolved.get("bitrate"), **kwargs)
+            bus: can.BusABC = BufferedSlcanBus(channel=chan, bitrate=resolved.get("bitrate"),
+                                               **kwargs)
         else:
             bus = can.Bus(**{**resolved, **kwargs})
-        bus.sma_hil_interface, bus.sma_hil_channel = name, chan
+        _OPENED[bus] = (name, str(chan) if chan else bus.channel_info)
         return bus
     except InputError:
         raise
