@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, cast
 
 import cantools
 
@@ -354,7 +354,7 @@ def decode_logged(frames: Iterable[Mapping[str, Any]], message: str, direction: 
     """
     m = (load().db if db is None else db).get_message_by_name(message)
     frame_id = m.frame_id
-    return [m.decode(bytes.fromhex(f["data_hex"])) for f in frames
+    return [cast(dict[str, Any], m.decode(bytes.fromhex(f["data_hex"]))) for f in frames
             if f["dir"] == direction and f["id"] == frame_id]
 
 
