@@ -15,7 +15,9 @@ effective wire voltage and the measured arm angle (docs/MODEL.md, "The filters")
 Per sample the caller runs ``predict(volts)`` with the voltage applied over the last sample,
 then ``update(theta_rad)`` with the new angle, or ``update(None)`` when there is none (a
 predict-only step). A sample whose normalised innovation squared exceeds the gate (or that is
-not finite) leaves the estimate unchanged and counts in ``rejected``. Covariance updates are
+not finite) leaves the estimate unchanged and counts in ``rejected``. :class:`Driver` makes
+those calls in the one order the loop, replay, :func:`run_estimator` and the scenario share,
+missing samples and the first sample included. Covariance updates are
 the cancellation-free form for a measurement that is a sum of states, computed on one
 triangle, so P stays exactly symmetric.
 
@@ -508,6 +510,55 @@ class CoupledEKF(Estimator):
         return True
 
 
+class Driver:
+    """The one sequence of an estimator's calls over a run's samples: the loop, replay,
+    :func:`run_estimator` and :mod:`sma_hil.scenario` all step their estimator through it.
+
+    The estimate starts as the prior of sample 0 (:attr:`seq`). Each sample k is two halves,
+    which the loop splits around its command: :meth:`correct` with the angle measured at k,
+    then :meth:`predict` to k + 1 with the voltage applied from k on. Samples missing before
+    k (a gap in the indices: frames lost or rejected) are predict-only steps, ``update(None)``
+    then a prediction at the voltage in force (the rig holds its last command; 0 V before
+    any), so a first sample after 0 is reached from the initial estimate at 0 V; an angle of
+    None is a predict-only step too. A gated sample is the estimator's own verdict:
+    :meth:`correct` returns False and the estimate is unchanged.
+
+    ``also`` (optional) is called with the voltage at every prediction, gaps included, to
+    step something with the filter (the loop's heat bound). Nothing here allocates: it runs
+    on the loop's hot path.
+    """
+
+    __slots__ = ("est", "seq", "volts", "_also")
+
+    def __init__(self, est: Estimator, also: Callable[[float], None] | None = None) -> None:
+        self.est = est
+        #: The sample the estimate is the prior of.
+        self.seq = 0
+        #: The effective voltage in force (V): the last one predicted with.
+        self.volts = 0.0
+        self._also = also
+
+    def correct(self, seq: int, theta_rad: float | None) -> bool:
+        """Sample ``seq`` (at least :attr:`seq`: samples come in order): predict-only steps
+        through the samples missing before it, then the update with its angle ``theta_rad``
+        (rad; None: none). Returns the update's verdict: True if the angle was used."""
+        est = self.est
+        while self.seq < seq:
+            est.update(None)
+            self.predict(self.volts)
+        return est.update(theta_rad)
+
+    def predict(self, volts: float) -> None:
+        """The prediction to the next sample with the effective voltage ``volts`` (V) applied
+        over this one; it is the voltage in force from now on."""
+        self.est.predict(volts)
+        also = self._also
+        if also is not None:
+            also(volts)
+        self.volts = volts
+        self.seq += 1
+
+
 def filter_initial_state(cfg: Config) -> PlantState:
     """The filter's initial plant state: the plant's, offset by ``cfg.estimator.x0_error_*``
     (the stress follows from the offset angle and temperature)."""
@@ -609,18 +660,21 @@ def simulate_truth(cfg: Config, voltage: Callable[[float], float], duration_s: f
 
 
 def run_estimator(est: Estimator, volts: np.ndarray, z_rad: np.ndarray) -> np.ndarray:
-    """Replay a run offline: one :meth:`Estimator.snapshot` row per sample (n x 10).
+    """Replay a run offline through :class:`Driver`: one :meth:`Estimator.snapshot` row per
+    sample (n x 10).
 
     The filter's initial state is the estimate at sample 0, which is corrected with z_0; each
-    later sample k predicts with volts[k-1] and corrects with z_k (nan: predict-only).
+    later sample k predicts with volts[k-1] (V) and corrects with z_k (rad; nan: missing, a
+    predict-only step).
     """
     n = len(z_rad)
     out = np.empty((n, len(SNAPSHOT_FIELDS)))
     vs, zs = volts.tolist(), z_rad.tolist()
+    drive = Driver(est)
     for k in range(n):
         if k:
-            est.predict(vs[k - 1])
+            drive.predict(vs[k - 1])
         zk = zs[k]
-        est.update(None if zk != zk else zk)
+        drive.correct(k, None if zk != zk else zk)
         out[k] = est.snapshot()
     return out

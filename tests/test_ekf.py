@@ -265,6 +265,57 @@ def test_non_finite_angle_is_rejected(kind):
     assert np.array_equal(est.x, prior) and not np.array_equal(prior, x_before)
 
 
+def test_driver_makes_the_loops_calls_in_order():
+    """The one order (ekf.Driver): from the prior of sample 0, a first sample at 2 is reached
+    by predict-only steps at 0 V; a missing angle is an update(None); missing samples are
+    predict-only steps at the voltage in force; ``also`` steps with every prediction."""
+    calls: list[tuple[str, float | None]] = []
+
+    class Recording:
+        def update(self, theta_rad: float | None) -> bool:
+            calls.append(("update", theta_rad))
+            return theta_rad is not None
+
+        def predict(self, volts: float) -> None:
+            calls.append(("predict", volts))
+
+    heat: list[float] = []
+    drive = ekf.Driver(Recording(), heat.append)  # type: ignore[arg-type]
+    assert drive.correct(2, 0.1)
+    drive.predict(5.0)
+    assert not drive.correct(3, None)
+    drive.predict(6.0)
+    assert drive.correct(6, 0.3)
+    none, at_0, at_6 = ("update", None), ("predict", 0.0), ("predict", 6.0)
+    assert calls == [none, at_0, none, at_0, ("update", 0.1), ("predict", 5.0), none, at_6,
+                     none, at_6, none, at_6, ("update", 0.3)]
+    assert heat == [0.0, 0.0, 5.0, 6.0, 6.0, 6.0]
+    assert (drive.seq, drive.volts) == (6, 6.0)
+
+
+@pytest.mark.parametrize("kind", ["paper", "coupled"])
+def test_skipped_samples_and_missing_angles_are_the_same_predict_only_steps(kind):
+    """The loop's and replay's form (samples absent from the sequence) and run_estimator's
+    (nan angles) give the same estimates to the bit, a late first sample and a gated spike
+    included."""
+    truth = ekf.simulate_truth(CFG, lambda t: 0.0 if t < 0.0025 else 7.0, 0.2, DT)
+    z = truth.z_rad.copy()
+    z[:3] = np.nan
+    z[50:60] = np.nan
+    z[120] += 50 * COUNT_RAD
+    est = ekf.make_estimator(CFG, DT, kind)
+    out = ekf.run_estimator(est, truth.volts, z)
+    twin = ekf.make_estimator(CFG, DT, kind)
+    drive = ekf.Driver(twin)
+    present = np.flatnonzero(np.isfinite(z))
+    verdicts = []
+    for k in present.tolist():
+        verdicts.append(drive.correct(k, float(z[k])))
+        assert twin.snapshot() == tuple(out[k].tolist())
+        drive.predict(float(truth.volts[k]))
+    assert verdicts.count(False) == est.rejected == twin.rejected == 1
+
+
 # --- convergence from a wrong initial state (the paper's figure 10) ---------------------------
 
 @pytest.mark.parametrize("kind", ["paper", "coupled"])
