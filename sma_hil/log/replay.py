@@ -63,22 +63,15 @@ def replay(log: Log, kind: str | None = None, progress: bool = False) -> ReplayR
     for s, v in zip(cmd["seq"].tolist(), cmd["voltage_V"].tolist(), strict=True):
         volts_of.setdefault(s, v)
     est = ekf.make_estimator(cfg, dt, kind)
+    drive = ekf.Driver(est)
     seqs, thetas = enc["seq"].tolist(), enc["theta_rad"].tolist()
     out = np.empty((len(seqs), 10))
-    last, volts = -1, 0.0
     t0 = time.perf_counter()
     with outputs.progress(len(seqs), "replaying", show=progress) as report:
         for i, (seq, theta) in enumerate(zip(seqs, thetas, strict=True)):
-            steps = seq - max(last, 0)
-            for _ in range(steps - 1):
-                est.predict(volts)
-                est.update(None)
-            if steps > 0:
-                est.predict(volts)
-            est.update(theta)
+            drive.correct(seq, theta)
             out[i] = est.snapshot()
-            volts = volts_of.get(seq, 0.0)
-            last = seq
+            drive.predict(volts_of.get(seq, 0.0))
             if i % 2000 == 0:
                 report(i)
     elapsed = time.perf_counter() - t0
