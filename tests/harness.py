@@ -32,7 +32,6 @@ from sma_hil.rig.buses import virtual_channel
 
 CFG = config.Config()
 DBC = cantools.database.load_file(str(protocol.proto_dir() / protocol.DBC_NAME))
-PWM_CMD = DBC.get_message_by_name("PWM_CMD")
 
 
 def run(tmp_path: Path, cfg: config.Config = CFG, name: str = "run.mcap",
@@ -45,8 +44,7 @@ def run(tmp_path: Path, cfg: config.Config = CFG, name: str = "run.mcap",
 
 def wire_commands(topics: dict) -> list[dict]:
     """Every PWM_CMD the host sent, decoded from the DBC: duty, enable, answers_seq."""
-    return [DBC.decode_message(PWM_CMD.frame_id, bytes.fromhex(f["data_hex"]))
-            for f in topics["/can/frames"] if f["dir"] == "tx" and f["id"] == PWM_CMD.frame_id]
+    return protocol.decode_logged(topics["/can/frames"], "PWM_CMD", "tx", DBC)
 
 
 def assert_safe(topics: dict, cfg: config.Config = CFG, *, final_zero: bool = True) -> None:
