@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import can
 
-from . import model, rt
+from . import ekf, model, rt
 from .config import Config
 from .control import Controller
 from .errors import InputError
@@ -122,8 +122,10 @@ class Loop:
         self._rig_faults = ""
         self._stopping = False
         self._t0_ns = time.time_ns()
-        #: The sample the estimator's prior is for (its prediction runs after each send).
-        self._prior_seq = 0
+        #: The estimator's calls (its prediction runs after each send); the heat bound steps with
+        #: its predictions.
+        heat = self.safety.heat
+        self._drive = ekf.Driver(estimator, None if heat is None else heat.advance)
         #: Set to a list to collect (rx, decoded, corrected, controlled, sent, predicted,
         #: recorded) perf_counter times per cycle (benchmarks).
         self.stage_log: list[tuple[float, ...]] | None = None
@@ -177,14 +179,6 @@ class Loop:
         self.rec.command(self.log_time_ns(seq), seq, self.duty, volts)
 
     # ---- the cycle --------------------------------------------------------------------------
-    def _advance(self, volts: float) -> None:
-        """The estimator's prediction and the heat bound, one sample at ``volts``."""
-        self.est.predict(volts)
-        heat = self.safety.heat
-        if heat is not None:
-            heat.advance(volts)
-        self._prior_seq += 1
-
     def _on_encoder(self, values: dict, counter: int, data: bytes, t_rx: float,
                     t_decoded: float) -> None:
         if self.last_seq < 0 and values["rig_time_us"] > START_WINDOW_S * 1e6:
@@ -207,10 +201,7 @@ class Loop:
         est, clock = self.est, time.perf_counter
         counts = values["counts"]
         theta = counts * self.rad_per_count
-        while self._prior_seq < seq:
-            est.update(None)
-            self._advance(self.volts)
-        accepted = est.update(theta)
+        accepted = self._drive.correct(seq, theta)
         self.last_seq = seq
         snap = est.snapshot()
         t_est = clock()
@@ -230,7 +221,7 @@ class Loop:
         t_tx = clock()
         # The command is on the bus: now the prediction to the next sample, with the voltage
         # just sent (the filter's order is unchanged, only its cost is off the latency path).
-        self._advance(volts)
+        self._drive.predict(volts)
         t_pred = clock()
         # Everything below is bookkeeping.
         st, rec = self.stats, self.rec
