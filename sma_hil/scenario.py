@@ -3,10 +3,11 @@
 The fast path of studies: the emulator's plant (:func:`sma_hil.model.step`) with its encoder's
 quantisation, the estimator the configuration names, the profile or the PID on the estimate,
 the safety clamp to [0, V_max] and the supervisor's innovation and temperature checks, sample by
-sample exactly as the loop orders them (correct with the new angle, command, predict). The
-truth may have other parameters than the estimator (a mis-set convection coefficient, a warmer
-room) and the estimator may start off the truth. Each run draws the encoder's sub-count zero
-offset from its seed (a real encoder's counts do not line up with the arm's rest angle).
+sample exactly as the loop orders them (correct with the new angle, command, predict: the
+loop's :class:`sma_hil.ekf.Driver`). The truth may have other parameters than the estimator (a
+mis-set convection coefficient, a warmer room) and the estimator may start off the truth. Each
+run draws the encoder's sub-count zero offset from its seed (a real encoder's counts do not line
+up with the arm's rest angle).
 
 :func:`run` returns per-state errors and the filter's consistency figures (:class:`Result`).
 """
@@ -115,6 +116,7 @@ def run(sc: Scenario) -> Result:
         kick = rng.standard_normal(n) * math.sqrt(e.q_omega_rad2_per_s3 * dt)
     heat_l, kick_l = heat.tolist(), kick.tolist()
     est = ekf.make_estimator(cfg, dt, sc.estimator)
+    drive = ekf.Driver(est)
     ctl = make_controller(cfg, dt, profile=sc.profile or None, controller=sc.controller,
                           reference=sc.reference or None)
     ctl.reset()
@@ -132,7 +134,7 @@ def run(sc: Scenario) -> Result:
     for k in range(n):
         t = k * dt
         z = round((s.theta_rad + zero) / count) * count - zero
-        ok = est.update(z)
+        ok = drive.correct(k, z)
         run_length = 0 if ok else run_length + 1
         longest = max(longest, run_length)
         snap = est.snapshot()
@@ -151,7 +153,7 @@ def run(sc: Scenario) -> Result:
         s = model.step(p_truth, s, volts, dt, heat_W_per_m=heat_l[k])
         if kick_l[k]:
             s = s._replace(omega_rad_s=s.omega_rad_s + kick_l[k])
-        est.predict(volts)
+        drive.predict(volts)
     err = estimate - truth
     return Result(np.arange(n) * dt, truth, estimate, variance, nees, err * err / variance, nis,
                   accepted, volts_out, ref, safety.tripped, longest, est.catch_ups)
