@@ -7,6 +7,9 @@ way) on the same default run (switching-step, 1 kHz, encoder-quantised angle), i
 batches so both see the same machine load. Prints the median microseconds per step, the ratio
 measured side by side, a per-step p99 of our filters against the 50 us budget (5% of a 1 ms
 cycle), and the steps per second of an offline replay (:func:`sma_hil.ekf.run_estimator`).
+Then what the shared driver costs the loop: the per-sample medians of the correction (on the
+frame-to-command latency path) and the prediction through :class:`sma_hil.ekf.Driver`, against
+the same calls made inline, in alternating batches, with the ratio.
 
 Targets: paper >= 10x faster than its filterpy peer, coupled >= 3x, both well inside 50 us.
 
@@ -152,6 +155,32 @@ def _p99_per_step(est: ekf.Estimator, volts: list[float], z: list[float]) -> flo
     return float(np.percentile(times, 99)) / 1e3
 
 
+def _time_halves(est: ekf.Estimator, volts: list[float], z: list[float],
+                 driven: bool) -> tuple[float, float]:
+    """Median ns per sample of the correction and of the prediction, each timed alone, through
+    :class:`sma_hil.ekf.Driver` or, ``driven`` false, its peer: the same calls inline."""
+    clock = time.perf_counter_ns
+    drive = ekf.Driver(est)
+    correct, predict = drive.correct, drive.predict
+    update, step = est.update, est.predict
+    corrections, predictions = [], []
+    for k, (v, zk) in enumerate(zip(volts, z, strict=True)):
+        t0 = clock()
+        if driven:
+            correct(k, zk)
+        else:
+            update(zk)
+        t1 = clock()
+        if driven:
+            predict(v)
+        else:
+            step(v)
+        t2 = clock()
+        corrections.append(t1 - t0)
+        predictions.append(t2 - t1)
+    return statistics.median(corrections), statistics.median(predictions)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=3000, help="samples per timed batch")
@@ -198,6 +227,22 @@ def main() -> None:
         rate = len(z_all) / (time.perf_counter() - t0)
         print(f"offline replay ({kind}, ekf.run_estimator with snapshots): {rate:,.0f} steps/s "
               f"({rate * dt:,.0f}x real time)")
+    for kind in ("paper", "coupled"):
+        runs: dict[bool, list[tuple[float, float]]] = {False: [], True: []}
+        for r in range(args.repeats):
+            start = (r * args.samples) % max(1, n - args.samples)
+            volts = volts_all[start:start + args.samples]
+            z = z_all[start + 1:start + 1 + args.samples]
+            for driven in (False, True) if r % 2 == 0 else (True, False):
+                runs[driven].append(_time_halves(ekf.make_estimator(cfg, dt, kind), volts, z,
+                                                 driven))
+        (c_in, p_in), (c_dr, p_dr) = ((statistics.median(t[0] for t in runs[d]),
+                                       statistics.median(t[1] for t in runs[d]))
+                                      for d in (False, True))
+        print(f"ekf.Driver ({kind}): correction {c_dr / 1e3:.3f} us against {c_in / 1e3:.3f} us "
+              f"inline, ratio {c_dr / c_in:.2f} ({c_dr - c_in:+.0f} ns); prediction "
+              f"{p_dr / 1e3:.2f} us against {p_in / 1e3:.2f} us, ratio {p_dr / p_in:.2f} "
+              "(per-sample medians, each half timed alone)")
 
 
 if __name__ == "__main__":
