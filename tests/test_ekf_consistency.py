@@ -91,13 +91,14 @@ def test_covariance_stays_symmetric_positive_definite_over_a_million_steps():
     z[spikes] += 50 * 2 * math.pi / CFG.encoder.counts_per_rev
     for kind in ("paper", "coupled"):
         est = ekf.make_estimator(CFG, dt, kind)
+        drive = ekf.Driver(est)
         vs, zs = truth.volts.tolist(), z.tolist()
-        est.update(zs[0])
         smallest = math.inf
-        for k in range(1, n):
-            est.predict(vs[k - 1])
+        for k in range(n):
+            if k:
+                drive.predict(vs[k - 1])
             zk = zs[k]
-            est.update(None if zk != zk else zk)
+            drive.correct(k, None if zk != zk else zk)
             if k % 1000 == 0 or k == n - 1:
                 Pk = est.coordinates()[1]
                 assert np.all(np.isfinite(Pk)) and np.array_equal(Pk, Pk.T)
