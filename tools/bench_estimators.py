@@ -127,6 +127,18 @@ class CoupledPeer(ExtendedKalmanFilter):
                                          temp, off)
 
 
+def _to_batch_start(est: ekf.Estimator, peer: PaperPeer | CoupledPeer | None,
+                    volts: list[float], z: list[float]) -> None:
+    """The filters stepped, untimed, over the samples before a batch (``volts``, ``z``): the
+    timed batch then starts from filters that track the run, as online. A fresh filter on a
+    later slice of the run is far off and gates nearly every sample, a much cheaper step."""
+    for v, zk in zip(volts, z, strict=True):
+        est.predict(v)
+        est.update(zk)
+        if peer is not None:
+            peer.step(v, zk)
+
+
 def _time_ours(est: ekf.Estimator, volts: list[float], z: list[float]) -> float:
     predict, update = est.predict, est.update
     t0 = time.perf_counter()
@@ -164,20 +176,20 @@ def _time_halves(est: ekf.Estimator, volts: list[float], z: list[float],
     correct, predict = drive.correct, drive.predict
     update, step = est.update, est.predict
     corrections, predictions = [], []
-    for k, (v, zk) in enumerate(zip(volts, z, strict=True)):
+    for k, (v, zk) in enumerate(zip(volts, z, strict=True), 1):
         t0 = clock()
-        if driven:
-            correct(k, zk)
-        else:
-            update(zk)
-        t1 = clock()
         if driven:
             predict(v)
         else:
             step(v)
+        t1 = clock()
+        if driven:
+            correct(k, zk)
+        else:
+            update(zk)
         t2 = clock()
-        corrections.append(t1 - t0)
-        predictions.append(t2 - t1)
+        predictions.append(t1 - t0)
+        corrections.append(t2 - t1)
     return statistics.median(corrections), statistics.median(predictions)
 
 
@@ -199,19 +211,23 @@ def main() -> None:
     targets = {"paper": 10.0, "coupled": 3.0}
     for kind in ("paper", "coupled"):
         ours_t, peer_t = [], []
+        gated = 0
         for r in range(args.repeats):
             start = (r * args.samples) % max(1, n - args.samples)
             volts = volts_all[start:start + args.samples]
             z = z_all[start + 1:start + 1 + args.samples]
             est = ekf.make_estimator(cfg, dt, kind)
             peer = peers[kind](cfg, dt)
+            _to_batch_start(est, peer, volts_all[:start], z_all[1:start + 1])
+            before = est.rejected
             ours_t.append(_time_ours(est, volts, z))
+            gated += est.rejected - before
             peer_t.append(_time_peer(peer, volts, z))
         ours_med, peer_med = statistics.median(ours_t), statistics.median(peer_t)
         p99 = _p99_per_step(ekf.make_estimator(cfg, dt, kind), volts_all[:n], z_all[1:])
         print(f"{kind:8s} ours {ours_med:6.2f} us/step  filterpy {peer_med:6.2f} us/step  "
               f"ratio {peer_med / ours_med:5.1f}x (target >= {targets[kind]:g}x)  "
-              f"p99 {p99:5.1f} us (budget 50 us)")
+              f"p99 {p99:5.1f} us (budget 50 us); gated in the timed batches: {gated}")
     p = model.Params.from_config(cfg)
     s = model.initial_state(p)
     t0 = time.perf_counter()
@@ -234,8 +250,9 @@ def main() -> None:
             volts = volts_all[start:start + args.samples]
             z = z_all[start + 1:start + 1 + args.samples]
             for driven in (False, True) if r % 2 == 0 else (True, False):
-                runs[driven].append(_time_halves(ekf.make_estimator(cfg, dt, kind), volts, z,
-                                                 driven))
+                est = ekf.make_estimator(cfg, dt, kind)
+                _to_batch_start(est, None, volts_all[:start], z_all[1:start + 1])
+                runs[driven].append(_time_halves(est, volts, z, driven))
         (c_in, p_in), (c_dr, p_dr) = ((statistics.median(t[0] for t in runs[d]),
                                        statistics.median(t[1] for t in runs[d]))
                                       for d in (False, True))
