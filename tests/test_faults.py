@@ -109,3 +109,29 @@ def test_bad_specs_are_one_line(spec):
     with pytest.raises(FaultError) as info:
         parse(spec)
     assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("kind", ["stuck", "sag"])
+def test_a_window_is_counted_once_per_entry_by_the_faults(kind):
+    """A stuck-encoder or supply-sag window is one injected fault, counted by the faults at the
+    window's first sample, also where k * dt - dt rounds below the window's start while
+    (k - 1) * dt does not (5.985 s at 1 kHz); a new stream (sample 0 again) entering it again
+    counts it again."""
+    f = FrameFaults(parse(f"{kind}_at_s=5.985,{kind}_for_s=0.1"))
+    dt = 1e-3
+    inside = f.stuck if kind == "stuck" else f.sagging
+    assert any(inside(k * dt) and inside((k - 1) * dt) and not inside(k * dt - dt)
+               for k in range(6200)), "the rounding case is not in the window"
+
+    def sample(k: int) -> None:
+        if kind == "stuck":
+            assert f.encoder_stuck(k * dt, (k - 1) * dt) == f.stuck(k * dt)
+        else:
+            f.count_sag(k * dt, (k - 1) * dt)
+
+    for stream in (1, 2):
+        for k in range(6200):
+            sample(k)
+        assert f.counts[kind] == stream
+    assert sum(v for name, v in f.counts.items() if name != kind) == 0
+

@@ -99,7 +99,7 @@ class FrameFaults:
     """Applies the frame faults to the stream of outgoing ENCODER payloads.
 
     :meth:`outgoing` takes sample k's payload and returns the payloads to put on the bus now,
-    in order; :attr:`counts` counts each injected fault.
+    in order; :attr:`counts` counts each injected fault (only the methods here write it).
     """
 
     def __init__(self, spec: FaultSpec) -> None:
@@ -115,10 +115,11 @@ class FrameFaults:
     def outgoing(self, k: int, payload: bytes) -> list[bytes]:
         """Payloads to send at sample k, given sample k's own payload."""
         s, rng, out = self.spec, self.rng, []
-        due = [p for when, p in self._delayed if when <= k]
-        if due:
-            self._delayed = [(w, p) for w, p in self._delayed if w > k]
-            out.extend(due)
+        if self._delayed:
+            due = [p for when, p in self._delayed if when <= k]
+            if due:
+                self._delayed = [(w, p) for w, p in self._delayed if w > k]
+                out.extend(due)
         if s.replay:
             self._history.append(payload)
             del self._history[:-s.replay_age - 1]
@@ -173,14 +174,33 @@ class FrameFaults:
         return False
 
     def stuck(self, t_s: float) -> bool:
-        """True while the encoder is stuck."""
+        """True while the encoder is stuck at rig time t_s (s)."""
         s = self.spec
         return s.stuck_at_s >= 0 and s.stuck_at_s <= t_s < s.stuck_at_s + s.stuck_for_s
 
     def sagging(self, t_s: float) -> bool:
-        """True while the supply sags."""
+        """True while the supply sags at rig time t_s (s)."""
         s = self.spec
         return s.sag_at_s >= 0 and s.sag_at_s <= t_s < s.sag_at_s + s.sag_for_s
+
+    def encoder_stuck(self, t_s: float, t_prev_s: float) -> bool:
+        """True while the encoder is stuck at the sample taken at rig time t_s (s), whose
+        previous sample was taken at t_prev_s; the window is counted once, at its first sample.
+
+        ``t_prev_s`` is the previous sample's own time, (k - 1) * dt, not t_s - dt: that can
+        round below a window's start where (k - 1) * dt does not, counting the window twice.
+        """
+        if not self.stuck(t_s):
+            return False
+        if self.counts["stuck"] == 0 or not self.stuck(t_prev_s):
+            self.counts["stuck"] += 1
+        return True
+
+    def count_sag(self, t_s: float, t_prev_s: float) -> None:
+        """Count a supply sag window once, at its first sample (taken at rig time t_s, s; the
+        previous sample at t_prev_s, as in :meth:`encoder_stuck`)."""
+        if self.sagging(t_s) and (self.counts["sag"] == 0 or not self.sagging(t_prev_s)):
+            self.counts["sag"] += 1
 
     def supply_V(self, t_s: float, nominal_V: float) -> float:
         """The supply voltage at rig time t_s."""
