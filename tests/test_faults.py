@@ -3,10 +3,13 @@ and a seed reproduces the same faults."""
 
 from __future__ import annotations
 
+import ast
 import math
+from pathlib import Path
 
 import pytest
 
+import sma_hil
 from sma_hil.rig.faults import FaultError, FaultSpec, FrameFaults, parse
 
 N = 20000
@@ -135,3 +138,21 @@ def test_a_window_is_counted_once_per_entry_by_the_faults(kind):
         assert f.counts[kind] == stream
     assert sum(v for name, v in f.counts.items() if name != kind) == 0
 
+
+def test_nothing_outside_the_faults_writes_their_counts():
+    """FrameFaults.counts is written by its own methods only (an assignment to ``.counts[...]``
+    or to ``.counts`` anywhere else in the package is a count kept behind the faults' back)."""
+    root = Path(sma_hil.__file__).parent
+    writers = []
+    for path in root.rglob("*.py"):
+        if path.name == "faults.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            targets = (node.targets if isinstance(node, ast.Assign)
+                       else [node.target] if isinstance(node, ast.AugAssign | ast.AnnAssign)
+                       else [])
+            for t in targets:
+                t = t.value if isinstance(t, ast.Subscript) else t
+                if isinstance(t, ast.Attribute) and t.attr == "counts":
+                    writers.append(f"{path.relative_to(root)}:{node.lineno}")
+    assert not writers

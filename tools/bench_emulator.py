@@ -37,6 +37,8 @@ class Responder:
         self.enc, self.cmd = codec["ENCODER"], codec["PWM_CMD"]
         self.arrivals: list[tuple[int, float]] = []
         self.counter = 0
+        self.counter_range = self.cmd.counter_range()
+        self.seq_modulus = 1 << self.cmd.bit_length("answers_seq")
 
     def start(self, lockstep: bool) -> None:
         status = None
@@ -66,9 +68,9 @@ class Responder:
             values = self.enc.decode(bytes(msg.data)).values
             seq = protocol.sample_index(unwrap.unwrap(values["rig_time_us"]), self.period_us)
             self.arrivals.append((seq, t))
-            self.counter = (self.counter + 1) & 0xF
-            data = self.cmd.encode({"duty": 0.0, "enable": 1, "answers_seq": seq & 0xFFFF},
-                                   counter=self.counter)
+            self.counter = (self.counter + 1) % self.counter_range
+            data = self.cmd.encode({"duty": 0.0, "enable": 1,
+                                    "answers_seq": seq % self.seq_modulus}, counter=self.counter)
             self.bus.send(Frame(arbitration_id=self.cmd.frame_id, data=data,
                                 is_extended_id=False))
 
@@ -97,8 +99,7 @@ def in_process(cfg: config.Config, samples: int, lockstep: bool, pumped: bool = 
         thread.start()
     responder = Responder(host, codec, 1e6 / cfg.loop.rate_Hz)
     if pumped:
-        emulator.pump()
-        while not emulator._last_status_wall > 0:
+        while emulator.last_status_wall is None:      # its first RIG_STATUS, for start()
             emulator.pump()
     responder.start(lockstep)
     t0 = time.perf_counter()
