@@ -22,7 +22,9 @@ from sma_hil import config, model
 from sma_hil.rig import protocol
 from sma_hil.rig.buses import open_bus, virtual_channel
 from sma_hil.rig.emulator import Emulator
-from sma_hil.rig.faults import parse
+from sma_hil.rig.faults import FrameFaults, parse
+from sma_hil.rig.firmware import Firmware
+from sma_hil.rig.schedules import LockstepSchedule, RealTimeSchedule
 
 CFG = config.Config()
 P = model.Params.from_config(CFG)
@@ -127,7 +129,7 @@ def test_lockstep_arm_moves_as_the_model_says():
     truth_b = [t for t in client.truth if t["message"] == "EMU_TRUTH_B"]
     assert len(truth_a) >= len(duties) and len(truth_b) >= len(duties)
     for k in range(len(duties)):
-        assert truth_a[k]["seq8"] == k & 0xFF
+        assert truth_a[k]["seq8"] == k % (1 << CODEC["EMU_TRUTH_A"].bit_length("seq8"))
         assert abs(truth_a[k]["theta_rad"] - states[k].theta_rad) <= 5.1e-7
         assert abs(truth_b[k]["temp_C"] - states[k].temp_C) <= 0.0051
         assert abs(truth_b[k]["xi"] - states[k].xi) <= 0.000051
@@ -182,7 +184,8 @@ def test_invalid_frames_are_rejected_counted_and_never_applied():
         good = bytearray(client.command(0, 0.0, enable=False))
         client.next_encoder()
         hot = bytearray(CODEC["PWM_CMD"].encode(
-            {"duty": 1.0, "enable": 1, "answers_seq": 1}, counter=(client.cmd_counter + 1) & 0xF))
+            {"duty": 1.0, "enable": 1, "answers_seq": 1},
+            counter=(client.cmd_counter + 1) % CODEC["PWM_CMD"].counter_range()))
         hot[3] ^= 0x40  # corrupt a duty bit: the checksum no longer matches
         client.send_raw(CODEC["PWM_CMD"].frame_id, bytes(hot))
         client.send_raw(CODEC["PWM_CMD"].frame_id, bytes(good))  # a repeated counter
@@ -232,6 +235,151 @@ def lockstep_exchange_until_silent(client: RigClient) -> list[dict]:
             return frames
         frames.append(values)
         client.command(round(values["rig_time_us"] / PERIOD_US), 0.0)
+
+
+class ScheduledRig:
+    """The firmware under one schedule on a synthetic clock, and a host that answers each new
+    sample it receives intact with a PWM_CMD (duty by sample, arriving DT / 4 after it).
+
+    Nothing here reads a clock: the real-time schedule is pumped at its own deadlines, the
+    lockstep one at a standing time (so its liveness watchdog never passes)."""
+
+    def __init__(self, lockstep: bool, faults: str = "") -> None:
+        self.sent: list[protocol.Decoded] = []
+        self.truth: list[tuple] = []
+        self.fw = fw = Firmware(CFG, CODEC, FrameFaults(parse(faults)),
+                                lambda frame_id, data: self.sent.append(
+                                    CODEC.decode(frame_id, data)))
+        fw.truth_sink = lambda k, s: self.truth.append((k, *s[:5]))
+        ctl = CODEC["RIG_CONTROL"]
+        fw.receive(ctl.frame_id, ctl.encode({
+            "command": ctl.choice("command", "start"),
+            "mode": ctl.choice("mode", "lockstep" if lockstep else "real_time")}, counter=1), 0.0)
+        self.lockstep = lockstep
+        self.schedule = LockstepSchedule(fw) if lockstep else RealTimeSchedule(fw)
+        self.newest = -1
+        self.counter = 0
+        self.read = 0
+
+    def answer(self, now_s: float, duty_of) -> None:
+        cmd = CODEC["PWM_CMD"]
+        for d in self.sent[self.read:]:
+            if d.message != "ENCODER" or d.check != protocol.CHECK_OK:
+                continue
+            seq = protocol.sample_index(d.values["rig_time_us"], PERIOD_US)
+            if seq > self.newest:                  # a late, repeated or replayed frame: not
+                self.newest = seq
+                self.counter = (self.counter + 1) % cmd.counter_range()
+                self.fw.receive(cmd.frame_id, cmd.encode({
+                    "duty": duty_of(seq), "enable": 1,
+                    "answers_seq": seq % (1 << cmd.bit_length("answers_seq"))},
+                    counter=self.counter), now_s + DT / 4)
+        self.read = len(self.sent)
+
+    def run(self, samples: int, duty_of) -> None:
+        now = 0.0
+        for _ in range(10 * samples):          # a schedule that stalls fails, never hangs
+            if self.fw.k >= samples:
+                return
+            due = self.schedule.pump(now)
+            self.answer(now, duty_of)
+            if not self.lockstep:
+                now = due
+        raise AssertionError(f"stalled at sample {self.fw.k}")
+
+    def frames(self, message: str) -> list[tuple]:
+        """(check, values but crc and the lockstep bit) of every ``message`` frame sent."""
+        return [(d.check, d.values and {k: v for k, v in d.values.items()
+                                        if k not in ("crc", "lockstep")})
+                for d in self.sent if d.message == message]
+
+
+SCHEDULE_FAULTS = ("drop=0.03,delay=0.03,duplicate=0.03,reorder=0.03,corrupt=0.03,replay=0.03,"
+                   "spike=0.01,stuck_at_s=0.2,stuck_for_s=0.1,sag_at_s=0.5,sag_for_s=0.1,sag_V=8,"
+                   "slip_at_s=0.7,seed=11")
+
+
+def test_lockstep_and_real_time_give_one_sample_sequence():
+    """At one seed, with a host answering every sample it receives, the firmware under the
+    lockstep schedule and under the real-time one sends the same frames, sample for sample:
+    the same encoder counts, faults and RIG_STATUS, the same truth; only the mode bit differs.
+    (Lockstep advances at once past a sample its fault injection kept off the bus; in real
+    time nobody answers that sample either, and the duty in force holds to the next.)"""
+    def duty_of(seq: int) -> float:
+        return model.volts_to_duty(P, 9.0 if seq < 600 else 4.0)
+
+    rigs = {mode: ScheduledRig(mode, SCHEDULE_FAULTS) for mode in (True, False)}
+    for rig in rigs.values():
+        rig.run(1000, duty_of)
+    lockstep, real_time = rigs[True], rigs[False]
+    assert lockstep.frames("ENCODER") == real_time.frames("ENCODER")
+    assert lockstep.frames("RIG_STATUS") == real_time.frames("RIG_STATUS")
+    assert lockstep.truth == real_time.truth
+    assert [t[0] for t in lockstep.truth] == list(range(len(lockstep.truth)))
+    assert len(lockstep.truth) > 1000
+    assert lockstep.fw.faults.counts == real_time.fw.faults.counts
+    assert lockstep.fw.stats == real_time.fw.stats
+    for rig, bit in ((lockstep, 1), (real_time, 0)):
+        valid = [d.values for d in rig.sent if d.message == "ENCODER" and d.values]
+        assert {v["lockstep"] for v in valid} == {bit}
+    assert min(v for kind, v in lockstep.fw.faults.counts.items() if kind != "cmd_drop") > 0
+    encoder = [v for _, v in lockstep.frames("ENCODER") if v]
+    assert any(v["fault"] for v in encoder) and any(v["pwm_active"] for v in encoder)
+
+
+def test_the_real_time_schedule_keeps_absolute_deadlines_and_catches_up():
+    """Sample k at t0 + k dt whatever the pumps' times; a late pump sends the missed samples in
+    one burst, each with its own rig time, and the next deadline is where it always was."""
+    rig = ScheduledRig(lockstep=False)
+    t0 = 100.0
+    assert rig.schedule.pump(t0) == t0 + DT          # sample 0 at once, advanced at t0 + dt
+    assert rig.schedule.pump(t0 + 0.5 * DT) == t0 + DT
+    assert len(rig.frames("ENCODER")) == 1
+    due = rig.schedule.pump(t0 + 10.5 * DT)
+    assert due == pytest.approx(t0 + 11 * DT, abs=1e-9)
+    times = [v["rig_time_us"] for _, v in rig.frames("ENCODER")]
+    assert times == [round(k * PERIOD_US) for k in range(11)]
+    assert rig.schedule.pump(due) == pytest.approx(t0 + 12 * DT, abs=1e-9)
+    assert rig.fw.k == 11
+
+
+def test_the_lockstep_schedule_waits_for_the_answer_or_its_liveness_watchdog():
+    """PROTOCOL.md: sample k+1 only once the command answering k is applied; with no answer the
+    plant stays frozen until the liveness watchdog passes, then advances at 0 V with the
+    watchdog fault (in RUNNING)."""
+    rig = ScheduledRig(lockstep=True)
+    fw, w = rig.fw, rig.fw.watchdog_s
+    assert w == max(CFG.emulator.watchdog_s, protocol.LOCKSTEP_TIMEOUT_S)
+    assert rig.schedule.pump(0.0) == w
+    assert rig.schedule.pump(0.5 * w) == w and fw.k == 0
+    rig.answer(0.6 * w, lambda seq: model.volts_to_duty(P, 9.0))
+    assert rig.schedule.pump(0.6 * w) == pytest.approx(1.6 * w) and fw.k == 1
+    assert fw.state == fw.STATE["running"] and not fw.fault_watchdog
+    rig.schedule.pump(0.6 * w + 0.99 * w)
+    assert fw.k == 1                                   # still waiting for the answer to 1
+    rig.schedule.pump(0.6 * w + 1.01 * w)
+    assert fw.k == 2 and fw.fault_watchdog and fw.volts == 0.0
+    assert fw.stats.watchdog_trips == 1
+    assert [v["fault"] for _, v in rig.frames("ENCODER")] == [0, 0, 1]
+
+
+def test_the_rig_reports_before_it_is_started():
+    """Between streams RIG_STATUS goes out at its rate, the first one ending BOOT."""
+    channel = virtual_channel()
+    rig, host = (can.Bus(interface="virtual", channel=channel) for _ in range(2))
+    try:
+        emulator = Emulator(CFG, rig, codec=CODEC)
+        assert emulator.last_status_wall is None and emulator.state == emulator.STATE["boot"]
+        due = emulator.pump()
+        assert emulator.last_status_wall is not None
+        assert due == pytest.approx(emulator.last_status_wall + 1 / CFG.emulator.status_rate_Hz)
+        msg = host.recv(1.0)
+        status = CODEC.decode(msg.arbitration_id, bytes(msg.data))
+        assert status.message == "RIG_STATUS" and status.values["state"] == emulator.STATE["idle"]
+        assert emulator.pump() == due and host.recv(0) is None
+    finally:
+        rig.shutdown()
+        host.shutdown()
 
 
 def test_emulate_bad_input_exit_2(cli):
