@@ -11,6 +11,8 @@ from __future__ import annotations
 import sys
 import threading
 
+import can
+
 from .. import rt
 from ..config import Config
 from ..errors import InputError
@@ -31,13 +33,15 @@ def serve_forever(cfg: Config, *, interface: str | None = None, channel: str | N
     codec = protocol.load()
     spec = faults.parse(faults_spec if faults_spec is not None else cfg.emulator.faults,
                         cfg.emulator.seed)
+    bus: can.BusABC
     if slcan_pty:
         if interface or channel or can_config:
             raise InputError("emulate: --slcan-pty opens its own device; drop -i/-c/--can-config")
-        bus = SlcanPtyBus()
-        print(f"slcan-pty {bus.device}", flush=True)
-        print(f"sma-hil emulate: SLCAN on {bus.device}; connect one client with "
-              f"`sma-hil run -i slcan -c {bus.device}`", file=sys.stderr, flush=True)
+        pty = SlcanPtyBus()
+        print(f"slcan-pty {pty.device}", flush=True)
+        print(f"sma-hil emulate: SLCAN on {pty.device}; connect one client with "
+              f"`sma-hil run -i slcan -c {pty.device}`", file=sys.stderr, flush=True)
+        bus = pty
     else:
         chosen = cfg.bus
         if interface or channel or can_config:
