@@ -62,6 +62,9 @@ Triangle6 = tuple[float, ...]
 SNAPSHOT_FIELDS = ("theta_rad", "omega_rad_s", "sigma_MPa", "temp_C", "var_theta_rad2",
                    "var_omega_rad2_s2", "var_sigma_MPa2", "var_temp_C2", "innovation_rad",
                    "nis")
+#: Where the estimate's angle, rate and temperature are in a snapshot.
+SNAP_THETA, SNAP_OMEGA, SNAP_TEMP = (SNAPSHOT_FIELDS.index(f) for f in
+                                     ("theta_rad", "omega_rad_s", "temp_C"))
 
 
 class Estimator(ABC):

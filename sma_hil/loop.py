@@ -25,12 +25,14 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import can
 
 from . import ekf, model, rt
 from .config import Config
 from .control import Controller
+from .ekf import SNAP_OMEGA, SNAP_TEMP, SNAP_THETA, Estimator
 from .errors import InputError
 from .rig import protocol
 from .rig.buses import Frame
@@ -76,11 +78,90 @@ class Status:
     cycles: int = 0
 
 
+class SignalSink(Protocol):
+    """What the loop hands its signals to (:class:`sma_hil.log.recorder.Recorder`; anything
+    with these methods). Log times in ns; each call only queues: it runs on the cycle."""
+
+    def encoder(self, log_time_ns: int, seq: int, counts: int, theta_rad: float,
+                rig_time_us: int) -> None: ...
+
+    def command(self, log_time_ns: int, seq: int, duty: float, voltage_V: float,
+                reference_rad: float = math.nan) -> None: ...
+
+    def ekf(self, log_time_ns: int, seq: int, snapshot: tuple[float, ...]) -> None: ...
+
+    def truth(self, log_time_ns: int, seq: int, theta_rad: float, omega_rad_s: float,
+              sigma_MPa: float, temp_C: float, xi: float, strain: float) -> None: ...
+
+    def timing(self, log_time_ns: int, cycle: int, latency_us: float, period_us: float,
+               deadline_miss: bool) -> None: ...
+
+    def frame(self, log_time_ns: int, frame_id: int, data: bytes, direction: str) -> None: ...
+
+    def event(self, log_time_ns: int, level: str, kind: str, message: str) -> None: ...
+
+
+class TruthTap:
+    """The emulated plant's truth on its way to the log, off the cycle's latency path.
+
+    Two sources: an emulator in this process hands each sample's exact state to
+    :meth:`hold` (its ``truth_sink``), and the loop passes what it held on with the next
+    cycle's signals (:meth:`pass_on`, after the command is sent); an emulator elsewhere sends
+    EMU_TRUTH_A/B frames, paired by their 8-bit sample index (:meth:`on_frame`), whose full
+    index is the one nearest above the latest seen.
+    """
+
+    def __init__(self, codec: protocol.Codec, recorder: SignalSink, p: model.Params,
+                 stats: CycleStats, log_time_ns: Callable[[int], int]) -> None:
+        self._rec, self._p, self._stats, self._log_time_ns = recorder, p, stats, log_time_ns
+        self._a_name = codec["EMU_TRUTH_A"].name
+        self._seq8_modulus = 1 << codec["EMU_TRUTH_A"].bit_length("seq8")
+        self._a_pending: tuple[int, float, float] | None = None
+        self._held: list[tuple[int, int, model.PlantState]] = []
+        self._last_seq = -1
+
+    def hold(self, log_time_ns: int, seq: int, state: model.PlantState) -> None:
+        """Keep the true ``state`` of sample ``seq`` until :meth:`pass_on`."""
+        self._held.append((log_time_ns, seq, state))
+
+    def pass_on(self) -> None:
+        """Hand what is held to the recorder."""
+        held = self._held
+        if not held:
+            return
+        rec, p = self._rec, self._p
+        for stamp, seq, s in held:
+            rec.truth(stamp, seq, s.theta_rad, s.omega_rad_s, s.sigma_Pa / 1e6, s.temp_C, s.xi,
+                      model.strain(p, s.theta_rad))
+        self._stats.truth += len(held)
+        held.clear()
+
+    def on_frame(self, name: str, values: dict, host_seq: int) -> None:
+        """An EMU_TRUTH_A or _B frame's values; ``host_seq`` is the loop's latest sample."""
+        seq8 = int(values["seq8"])
+        if name == self._a_name:
+            self._a_pending = (seq8, float(values["theta_rad"]), float(values["omega_rad_s"]))
+            return
+        pending = self._a_pending
+        if pending is None or pending[0] != seq8:
+            return
+        ref = max(host_seq, self._last_seq) + 1
+        seq = ref - (ref - seq8) % self._seq8_modulus
+        self._last_seq = seq
+        theta = pending[1]
+        self._stats.truth += 1
+        self._rec.truth(self._log_time_ns(seq), seq, theta, pending[2],
+                        float(values["sigma_MPa"]), float(values["temp_C"]), float(values["xi"]),
+                        model.strain(self._p, theta))
+        self._a_pending = None
+
+
 class Loop:
     """The host's control loop on a bus; :meth:`run` blocks until the run ends."""
 
-    def __init__(self, cfg: Config, bus: can.BusABC, *, estimator, controller: Controller,
-                 recorder, codec: protocol.Codec | None = None, lockstep: bool = False,
+    def __init__(self, cfg: Config, bus: can.BusABC, *, estimator: Estimator,
+                 controller: Controller, recorder: SignalSink,
+                 codec: protocol.Codec | None = None, lockstep: bool = False,
                  duration_s: float | None = None, pump: Callable[[], float] | None = None) -> None:
         self.cfg = cfg
         self.bus = bus
@@ -102,9 +183,10 @@ class Loop:
         self._enc, self._cmd, self._control, self._status_msg = (
             c["ENCODER"], c["PWM_CMD"], c["RIG_CONTROL"], c["RIG_STATUS"])
         self._truth_a, self._truth_b = c["EMU_TRUTH_A"], c["EMU_TRUTH_B"]
+        #: The plant's truth, when the rig is emulated, on its way to the log.
+        self.truth = TruthTap(self.codec, recorder, self.p, self.stats, self.log_time_ns)
         self._enc_counter = self._enc.counter_tracker()
         self._status_counter = self._status_msg.counter_tracker()
-        self._seq8_modulus = 1 << self._truth_a.bit_length("seq8")
         self._cmd_range, self._control_range = self._cmd.counter_range(), \
             self._control.counter_range()
         self._rig_clock = protocol.Unwrapper(self._enc.bit_length("rig_time_us"))
@@ -116,9 +198,6 @@ class Loop:
         self._offset_s = math.inf
         self._last_rx = 0.0
         self._first_cmd_seq = -1
-        self._truth_a_pending: tuple[int, float, float] | None = None
-        self._truth_held: list[tuple[int, int, model.PlantState]] = []
-        self._last_truth_seq = -1
         self._rig_faults = ""
         self._stopping = False
         self._t0_ns = time.time_ns()
@@ -179,41 +258,54 @@ class Loop:
         self.rec.command(self.log_time_ns(seq), seq, self.duty, volts)
 
     # ---- the cycle --------------------------------------------------------------------------
-    def _on_encoder(self, values: dict, counter: int, data: bytes, t_rx: float,
-                    t_decoded: float) -> None:
+    def _take(self, values: dict, counter: int, data: bytes) -> int | None:
+        """The unwrapped rig time (us) of an ENCODER frame the protocol lets the host take,
+        or None for one it rejects (counted and logged; PROTOCOL.md's reception rules)."""
         if self.last_seq < 0 and values["rig_time_us"] > START_WINDOW_S * 1e6:
             self._reject("before_start", self._enc.frame_id, data)
-            return
+            return None
         tracker = self._enc_counter
         reference = tracker.last, tracker.lost
         verdict = tracker.classify(counter)
         if verdict not in protocol.COUNTER_ACCEPTED:
             self._reject(f"counter_{verdict}", self._enc.frame_id, data)
-            return
+            return None
         rig_us = self._rig_clock.unwrap(values["rig_time_us"])
-        seq = protocol.sample_index(rig_us, self._period_us)
-        last = self.last_seq
-        if seq <= last:
+        if protocol.sample_index(rig_us, self._period_us) <= self.last_seq:
             # a rejected frame leaves the counter reference where it was (PROTOCOL.md)
             tracker.last, tracker.lost = reference
             self._reject("stale_seq", self._enc.frame_id, data)
-            return
-        est, clock = self.est, time.perf_counter
-        counts = values["counts"]
-        theta = counts * self.rad_per_count
-        accepted = self._drive.correct(seq, theta)
-        self.last_seq = seq
-        snap = est.snapshot()
-        t_est = clock()
+            return None
+        return rig_us
+
+    def _check_rig(self, seq: int, temp_est_C: float, accepted: bool, rig_fault: bool) -> bool:
+        """The supervisor's checks of this sample: the estimate, and a fault the rig reports
+        (after the grace that lets a fault from before the run's first command clear)."""
         safety = self.safety
-        tripped = safety.check_estimate(snap[3], accepted, True)
-        rig_fault = values["fault"] and self._first_cmd_seq >= 0 and \
-            (seq - self._first_cmd_seq) * self.dt_s > FAULT_GRACE_S
-        if rig_fault:
+        tripped = safety.check_estimate(temp_est_C, accepted, True)
+        if rig_fault and self._first_cmd_seq >= 0 and \
+                (seq - self._first_cmd_seq) * self.dt_s > FAULT_GRACE_S:
             tripped = safety.trip("rig_fault",
                                   f"the rig reports a fault {self._rig_faults}".strip()) or tripped
+        return tripped
+
+    def _on_encoder(self, values: dict, counter: int, data: bytes, t_rx: float,
+                    t_decoded: float) -> None:
+        """One control cycle: take the sample, correct, control, send; then, with the command
+        on the bus, the prediction to the next sample and the bookkeeping."""
+        rig_us = self._take(values, counter, data)
+        if rig_us is None:
+            return
+        clock = time.perf_counter
+        seq = protocol.sample_index(rig_us, self._period_us)
+        theta = values["counts"] * self.rad_per_count
+        accepted = self._drive.correct(seq, theta)
+        last, self.last_seq = self.last_seq, seq
+        snap = self.est.snapshot()
+        t_est = clock()
+        tripped = self._check_rig(seq, snap[SNAP_TEMP], accepted, values["fault"])
         t_s = seq * self.dt_s
-        volts = safety.clamp(self.controller.output(t_s, snap[0], snap[1]))
+        volts = self.safety.clamp(self.controller.output(t_s, snap[SNAP_THETA], snap[SNAP_OMEGA]))
         t_ctl = clock()
         data_tx = self._command_frame(seq, volts)
         self.bus.send(Frame(arbitration_id=self._cmd.frame_id, data=data_tx,
@@ -223,28 +315,45 @@ class Loop:
         # just sent (the filter's order is unchanged, only its cost is off the latency path).
         self._drive.predict(volts)
         t_pred = clock()
-        # Everything below is bookkeeping.
+        self._record(seq, values["counts"], theta, rig_us, volts, snap, data_tx, t_rx, t_tx)
+        self._account(seq, last, accepted, tripped)
+        status = self.status
+        status.t_s, status.theta_rad, status.volts = t_s, theta, volts
+        status.temp_C, status.misses, status.cycles = snap[SNAP_TEMP], self.stats.deadline_misses, \
+            self.stats.cycles
+        if self.stage_log is not None:
+            self.stage_log.append((t_rx, t_decoded, t_est, t_ctl, t_tx, t_pred, clock()))
+
+    def _record(self, seq: int, counts: int, theta_rad: float, rig_us: int, volts: float,
+                snap: tuple[float, ...], data_tx: bytes, t_rx: float, t_tx: float) -> None:
+        """The cycle's signals to the recorder, its timing (a deadline miss in real time: the
+        command sent after the next sample was due) and the truth held for it."""
         st, rec = self.stats, self.rec
         st.frames_tx += 1
         st.cycles += 1
         now_ns = self.log_time_ns(seq)
         if self._first_cmd_seq < 0:
             self._first_cmd_seq = seq
+        t_s = seq * self.dt_s
         miss = False
         if not self.lockstep:
             self._offset_s = min(self._offset_s + _DRIFT_PPM * self.dt_s, t_rx - t_s)
             miss = t_tx > self._offset_s + t_s + self.dt_s
             if miss:
                 st.deadline_misses += 1
-        rec.encoder(now_ns, seq, counts, theta, rig_us)
+        rec.encoder(now_ns, seq, counts, theta_rad, rig_us)
         rec.command(now_ns, seq, self.duty, volts, self.controller.reference(t_s))
         rec.frame(now_ns, self._cmd.frame_id, data_tx, "tx")
         rec.ekf(now_ns, seq, snap)
         period_us = (t_rx - self._last_rx) * 1e6 if st.cycles > 1 else math.nan
         rec.timing(now_ns, st.cycles, (t_tx - t_rx) * 1e6, period_us, miss)
-        if self._truth_held:
-            self._pass_truth_on()
         self._last_rx = t_rx
+        self.truth.pass_on()
+
+    def _account(self, seq: int, last: int, accepted: bool, tripped: bool) -> None:
+        """The cycle's counts and events: missing samples before it, a gated sample, an
+        estimator catch-up, a trip."""
+        st, est = self.stats, self.est
         if seq - last > 1:
             gap = seq - last - 1
             st.missing_samples += gap
@@ -262,45 +371,13 @@ class Loop:
                         f"{est.innovation_rad:.3g} rad after a run of gated samples); its "
                         "covariance widened and the sample taken", seq)
         if tripped:
-            self._event("error", "trip", f"{safety.tripped}: {safety.detail}", seq)
-        status = self.status
-        status.t_s, status.theta_rad, status.volts = t_s, theta, volts
-        status.temp_C, status.misses, status.cycles = snap[3], st.deadline_misses, st.cycles
-        if self.stage_log is not None:
-            self.stage_log.append((t_rx, t_decoded, t_est, t_ctl, t_tx, t_pred, clock()))
+            self._event("error", "trip", f"{self.safety.tripped}: {self.safety.detail}", seq)
 
     def record_truth(self, seq: int, state: model.PlantState) -> None:
         """The true state at sample ``seq`` from an emulator in this process (its
         ``truth_sink``): held, and handed to the recorder with the next cycle's signals, after
         its command is sent."""
-        self._truth_held.append((self.log_time_ns(seq), seq, state))
-
-    def _pass_truth_on(self) -> None:
-        held = self._truth_held
-        rec, p = self.rec, self.p
-        for stamp, seq, s in held:
-            rec.truth(stamp, seq, s.theta_rad, s.omega_rad_s, s.sigma_Pa / 1e6, s.temp_C, s.xi,
-                      model.strain(p, s.theta_rad))
-        self.stats.truth += len(held)
-        held.clear()
-
-    def _on_truth(self, name: str, values: dict) -> None:
-        seq8 = int(values["seq8"])
-        if name == self._truth_a.name:
-            self._truth_a_pending = (seq8, float(values["theta_rad"]),
-                                     float(values["omega_rad_s"]))
-            return
-        pending = self._truth_a_pending
-        if pending is None or pending[0] != seq8:
-            return
-        ref = max(self.last_seq, self._last_truth_seq) + 1
-        seq = ref - (ref - seq8) % self._seq8_modulus
-        self._last_truth_seq = seq
-        theta = pending[1]
-        self.stats.truth += 1
-        self.rec.truth(self.log_time_ns(seq), seq, theta, pending[2], float(values["sigma_MPa"]),
-                       float(values["temp_C"]), float(values["xi"]), model.strain(self.p, theta))
-        self._truth_a_pending = None
+        self.truth.hold(self.log_time_ns(seq), seq, state)
 
     def _on_status(self, values: dict, counter: int, data: bytes) -> None:
         if self._status_counter.classify(counter) not in protocol.COUNTER_ACCEPTED:
@@ -398,7 +475,7 @@ class Loop:
         if name == self._enc.name:
             self._on_encoder(decoded.values, decoded.counter, data, t_rx, time.perf_counter())
         elif name == self._truth_a.name or name == self._truth_b.name:
-            self._on_truth(name, decoded.values)
+            self.truth.on_frame(name, decoded.values, self.last_seq)
         elif name == self._status_msg.name:
             self._on_status(decoded.values, decoded.counter, data)
 
@@ -466,5 +543,5 @@ class Loop:
                 if attempt == 2:
                     self._event("error", "safe_stop_failed", f"could not send 0 V: {exc}")
                 time.sleep(0.01)
-        self._pass_truth_on()
+        self.truth.pass_on()
         self._event("info", "stop", f"run stopped after {self.stats.cycles} cycles; {outcome}")
