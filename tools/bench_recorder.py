@@ -84,7 +84,7 @@ def _plain_writer(path: Path, cycles: list[tuple], chunk_size: int) -> None:
             add(e, t, encode_message("/rig/encoder", k, int(th * 1273.2), th, k * 1000), t, k)
             add(ek, t, encode_message("/ekf/state", k, (th, om, sig, temp, 1e-7, 1e-3, 4.0, 2.0,
                                                          1e-4, nis)), t, k)
-            add(c, t, encode_message("/rig/command", k, v * v / 144.0, v), t, k)
+            add(c, t, encode_message("/rig/command", k, v * v / 144.0, v, math.nan), t, k)
             add(f, t, encode_message("/can/frames", 0x201, tx, "tx"), t, k)
             add(tr, t, encode_message("/plant/truth", k, th, om, sig, temp, 0.5, 0.03), t, k)
             add(ti, t, encode_message("/loop/timing", k, lat, 1000.0, lat > 900.0), t, k)
