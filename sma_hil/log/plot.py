@@ -19,8 +19,10 @@ import numpy as np
 
 from .. import config, model, outputs
 from ..errors import InputError
-from .reader import STATES, Log, Series
-from .review import NIS_BAND_95, paired
+from .figures import NIS_BAND_95
+from .reader import Log, Series
+from .review import paired
+from .schema import STATES
 
 _MAX_POINTS = 4000
 _FORMATS = (".png", ".svg", ".pdf")

@@ -30,7 +30,6 @@ from ..errors import InputError
 from .schema import METADATA_NAME, TOPICS
 
 MAGIC = b"\x89MCAP0\r\n"
-STATES = ("theta_rad", "omega_rad_s", "sigma_MPa", "temp_C")
 _NUMERIC_TOPICS = ("/rig/encoder", "/rig/command", "/ekf/state", "/plant/truth", "/loop/timing")
 _INT_FIELDS = frozenset({"seq", "counts", "rig_time_us", "cycle"})
 #: Fields added after 0.1: a log without them reads them as null.

@@ -24,8 +24,9 @@ import numpy as np
 
 from .. import config, ekf, outputs
 from ..errors import InputError
-from .reader import STATES, Log, read_log
+from .reader import Log, read_log
 from .recorder import Recorder
+from .schema import STATES
 
 
 @dataclass

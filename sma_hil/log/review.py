@@ -18,47 +18,34 @@ The summary's figures (:func:`summarize`):
 - ``frames``: /can/frames messages per direction (null when the recorder had CAN frames off),
   and ``rejected``: events of kind ``frame_rejected`` (the loop logs one per rejected frame);
 - ``rms_error``: root mean square of estimate minus truth over the samples present on both
-  /ekf/state and /plant/truth (paired by ``seq``; non-finite values skipped);
+  /ekf/state and /plant/truth (paired by ``seq``, the first message of a seq on each should
+  one repeat; non-finite values skipped);
 - ``nis``: over the samples the estimator used (NIS at or below its gate; a gated sample is
   a rejected glitch, not evidence of the filter's consistency): the mean NIS and the fraction
   inside ``band``, the two-sided 95 % chi-square interval of 1 dof (a consistent filter has a
   mean of 1 and 95 % inside), and ``accepted``, the count;
-- ``tracking``: the closed loop's reference minus the measured angle (RMS and largest, rad;
-  null in open loop);
+- ``tracking``: the closed loop's reference minus the measured angle of the command's
+  sample (its first /rig/encoder message), RMS and largest, rad; null in open loop;
 - ``trip``: the safety trip's cause, log time from the start (s) and detail (null without);
 - ``version``, ``bus``: of the run (its metadata);
 - ``events``: count per kind.
 
 A figure that the log cannot give (no truth, no estimator, no loop) is null; the keys are
-always present.
+always present. The figures are computed by :class:`sma_hil.log.figures.Figures`, the same
+accumulator the recorder's writer keeps as it writes (a run's own summary); its sums are
+exact, so both give the same figures to the bit.
 """
 
 from __future__ import annotations
 
-import math
-import tomllib
-from collections import Counter
 from pathlib import Path
-from statistics import NormalDist
 from typing import Any
 
 import numpy as np
 
-from .reader import STATES, Log, Series, read_log
-
-REJECTED_KIND = "frame_rejected"
-# two-sided 95 % interval of chi-square with 1 dof: the squares of the normal's 51.25 % and
-# 98.75 % quantiles (no scipy import on the command line's path)
-NIS_BAND_95 = (NormalDist().inv_cdf(0.5125) ** 2, NormalDist().inv_cdf(0.9875) ** 2)
-DEFAULT_GATE = 25.0
-
-
-def _finite(a: np.ndarray) -> np.ndarray:
-    return a[np.isfinite(a)]
-
-
-def _num(x: Any) -> float | None:
-    return None if x is None or not math.isfinite(x) else float(x)
+from .figures import Figures, gate_of
+from .reader import Log, Series, read_log
+from .schema import STATES
 
 
 def paired(log: Log) -> tuple[Series, Series, np.ndarray, np.ndarray] | None:
@@ -72,88 +59,28 @@ def paired(log: Log) -> tuple[Series, Series, np.ndarray, np.ndarray] | None:
     return (ekf, truth, i, j) if len(i) else None
 
 
-def _gate(log: Log) -> float:
-    """The estimator's innovation gate in the run's configuration (the default where the log
-    does not say): samples above it were gated out, not used."""
-    try:
-        gate = tomllib.loads(log.metadata.get("config", "")).get("estimator", {}).get(
-            "gate_chi2", DEFAULT_GATE)
-        return float(gate)
-    except (tomllib.TOMLDecodeError, TypeError, ValueError):
-        return DEFAULT_GATE
-
-
 def summarize(log: Log) -> dict[str, Any]:
-    """The review summary (docs/LOG.md) as a JSON-ready dict (see the module docstring)."""
-    timing = log.series["/loop/timing"]
-    lat = _finite(timing["latency_us"]) if len(timing) else np.empty(0)
-    latency: dict[str, float | None] = dict.fromkeys(("p50", "p99", "p999", "max"))
-    if len(lat):
-        p50, p99, p999 = np.percentile(lat, [50.0, 99.0, 99.9])
-        latency = {"p50": float(p50), "p99": float(p99), "p999": float(p999),
-                   "max": float(lat.max())}
-    kinds = Counter(e.kind for e in log.events)
-    rms: dict[str, float | None] = dict.fromkeys(STATES)
-    pairs = paired(log)
-    if pairs is not None:
-        ekf, truth, i, j = pairs
-        for name in STATES:
-            err = _finite(ekf[name][i] - truth[name][j])
-            rms[name] = float(np.sqrt(np.mean(err * err))) if len(err) else None
-    nis_values = _finite(log.series["/ekf/state"]["nis"])
-    nis_values = nis_values[nis_values <= _gate(log)]
-    lo, hi = NIS_BAND_95
-    nis: dict[str, Any] = {"mean": None, "within_95": None, "accepted": len(nis_values),
-                           "band": [lo, hi]}
-    if len(nis_values):
-        nis["mean"] = float(nis_values.mean())
-        nis["within_95"] = float(np.mean((nis_values >= lo) & (nis_values <= hi)))
-    cycles = len(timing) if len(timing) else len(log.series["/rig/command"])
-    recorded = log.frames_recorded
-    trip = None
-    # trip times count from the run's start (its sample 0), not from the set-up before it
-    t0_ns = next((e.log_time_ns for e in log.events if e.kind == "start"), log.start_ns)
+    """The review summary (docs/LOG.md) as a JSON-ready dict (see the module docstring):
+    :class:`~sma_hil.log.figures.Figures` fed the whole log's columns."""
+    meta = log.metadata
+    figures = Figures(version=meta.get("version"), bus=meta.get("bus"),
+                      gate=gate_of(meta.get("config", "")), can_frames=log.frames_recorded)
+    if log.messages:
+        figures.span(log.start_ns, log.end_ns)
+    s = log.series
+    timing, enc, cmd = s["/loop/timing"], s["/rig/encoder"], s["/rig/command"]
+    ekf, truth = s["/ekf/state"], s["/plant/truth"]
+    figures.timing(timing["latency_us"], int(np.count_nonzero(timing["deadline_miss"])))
+    figures.encoder(enc["seq"], enc["theta_rad"])
+    figures.command(cmd["seq"], cmd["reference_rad"])
+    figures.ekf(ekf["seq"], np.column_stack([ekf[name] for name in STATES]), ekf["nis"])
+    figures.truth(truth["seq"], np.column_stack([truth[name] for name in STATES]))
+    figures.frames(log.frames["rx"], log.frames["tx"])
     for e in log.events:
-        if e.kind == "trip":
-            cause, _, detail = e.message.partition(": ")
-            trip = {"cause": cause, "time_s": (e.log_time_ns - t0_ns) / 1e9, "detail": detail}
-            break
-    return {
-        "version": log.metadata.get("version"),
-        "bus": log.metadata.get("bus"),
-        "duration_s": (log.end_ns - log.start_ns) / 1e9,
-        "cycles": cycles,
-        "deadline_misses": int(timing["deadline_miss"].sum()) if len(timing) else None,
-        "latency_us": latency,
-        "frames": {"rx": log.frames["rx"] if recorded else None,
-                   "tx": log.frames["tx"] if recorded else None,
-                   "rejected": kinds.get(REJECTED_KIND, 0)},
-        "rms_error": rms,
-        "nis": nis,
-        "tracking": tracking(log),
-        "trip": trip,
-        "events": dict(sorted(kinds.items())),
-    }
-
-
-def tracking(log: Log) -> dict[str, float] | None:
-    """The closed loop's tracking error, reference minus the measured angle, over the cycles
-    with a reference (None in open loop): RMS and largest magnitude, rad."""
-    cmd, enc = log.series["/rig/command"], log.series["/rig/encoder"]
-    if not len(cmd) or not len(enc):
-        return None
-    ref = cmd["reference_rad"]
-    has = np.isfinite(ref)
-    if not has.any():
-        return None
-    angle = dict(zip(enc["seq"].tolist(), enc["theta_rad"].tolist(), strict=True))
-    err = np.array([r - angle[q] for q, r in zip(cmd["seq"][has].tolist(), ref[has].tolist(),
-                                                  strict=True) if q in angle])
-    err = err[np.isfinite(err)]
-    if not len(err):
-        return None
-    return {"rms_rad": float(np.sqrt(np.mean(err * err))),
-            "max_abs_rad": float(np.max(np.abs(err)))}
+        figures.event(e.log_time_ns, e.kind, e.message)
+    out = figures.summary()
+    assert out is not None, "a whole log fed at once is always followed"
+    return out
 
 
 def summary(path: str | Path) -> dict[str, Any]:
@@ -169,15 +96,22 @@ def _fmt(x: float | int | None, unit: str = "", spec: str = ".4g") -> str:
 
 
 def render(log: Log, figures: dict[str, Any]) -> Any:
-    """The summary as a rich Table (the same figures as the JSON)."""
+    """:func:`table` of ``log``'s figures, titled with its file name."""
+    return table(figures, log.path.name)
+
+
+def table(figures: dict[str, Any], name: str) -> Any:
+    """The summary as a rich Table (the same figures as the JSON), titled with ``name`` (the
+    log's file name); ``figures`` as :func:`summarize` or the recorder
+    (:attr:`sma_hil.log.recorder.Recorder.figures`) gives them."""
     from rich.table import Table
 
-    table = Table(title=f"sma-hil review: {log.path.name}", show_header=False,
-                  title_justify="left")
+    table = Table(title=f"sma-hil review: {name}", show_header=False, title_justify="left")
     table.add_column("figure", style="bold")
     table.add_column("value")
-    table.add_row("version / bus", f"{log.metadata.get('version', '?')} / "
-                                   f"{log.metadata.get('bus', '?')}")
+    version, bus = figures["version"], figures["bus"]
+    table.add_row("version / bus", f"{'?' if version is None else version} / "
+                                   f"{'?' if bus is None else bus}")
     table.add_row("duration", _fmt(figures["duration_s"], "s", ".3f"))
     table.add_row("cycles", _fmt(figures["cycles"]))
     table.add_row("deadline misses", _fmt(figures["deadline_misses"]))

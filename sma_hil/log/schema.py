@@ -93,6 +93,8 @@ TOPICS: dict[str, tuple[str, dict[str, dict[str, Any]]]] = {
 
 TOPIC_NAMES = tuple(TOPICS)
 ENCODER, COMMAND, EKF, TRUTH, TIMING, FRAME, EVENT = range(len(TOPIC_NAMES))
+#: The states /ekf/state estimates and /plant/truth gives, in the order of both topics' fields.
+STATES = ("theta_rad", "omega_rad_s", "sigma_MPa", "temp_C")
 
 
 def schema_of(topic: str) -> dict[str, Any]:
