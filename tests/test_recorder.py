@@ -21,7 +21,7 @@ import sma_hil
 from sma_hil import config
 from sma_hil.errors import InputError
 from sma_hil.log import reader
-from sma_hil.log.recorder import Recorder
+from sma_hil.log.recorder import Recorder, RecorderState
 from sma_hil.log.schema import TOPICS, encode_message, schema_of
 
 CONFIG_TOML = config.dumps(config.Config())
@@ -324,10 +324,89 @@ def test_writer_process_death_is_reported_with_the_loss(tmp_path):
     _wait_until_exited(pid)
     for k in range(1000, 3000):
         rec.command(k, k, 0.5, 6.0)
+    assert rec.state is RecorderState.FAILED
+    t0 = time.monotonic()
     stats = rec.close()
+    assert time.monotonic() - t0 < 5.0
     assert stats.error is not None and "exit code -9" in stats.error
     assert stats.error.endswith("; 2000 messages not written")
+    assert rec.state is RecorderState.CLOSED and rec.figures is None
     assert rec.close() == stats
     log = reader.read_log(path)
     assert log.recovery is not None
     assert list(log.series["/rig/command"]["seq"]) == list(range(1000))
+
+
+def test_states_and_figures_of_a_recorder_that_finishes(tmp_path):
+    rec = Recorder(tmp_path / "ok.mcap", config_toml="", bus="none")
+    assert rec.state is RecorderState.NEW and rec.figures is None
+    rec.start()
+    assert rec.state is RecorderState.RUNNING
+    rec.command(5, 0, 0.5, 6.0)
+    assert rec.figures is None                      # not before close
+    rec.close()
+    assert rec.state is RecorderState.CLOSED
+    assert rec.figures["cycles"] == 1 and rec.figures["bus"] == "none"
+    unwritable = Recorder(tmp_path / "no" / "dir.mcap", config_toml="", bus="none")
+    with pytest.raises(InputError):
+        unwritable.start()
+    assert unwritable.state is RecorderState.CLOSED and unwritable.figures is None
+
+
+def _gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    return False
+
+
+@pytest.mark.parametrize("backlog", ["pipe with room", "pipe full"])
+def test_close_kills_a_writer_that_does_not_finish_in_time(tmp_path, backlog):
+    """The writer is stopped (SIGSTOP: a hung disk, a debugger): close waits its timeout,
+    kills it and says so; the hand-offs it could not pass on are counted."""
+    path = tmp_path / "stopped.mcap"
+    rec = Recorder(path, config_toml="", bus="none", queue_size=1000)
+    rec.start()
+    pid = rec.writer_pid
+    os.kill(pid, signal.SIGSTOP)
+    for k in range(1000 if backlog == "pipe with room" else 100000):
+        rec.command(k, k, 0.5, 6.0)
+    t0 = time.monotonic()
+    stats = rec.close(timeout_s=1.0)
+    elapsed = time.monotonic() - t0
+    assert 1.0 <= elapsed < 5.0
+    assert stats.error.startswith("the writer process did not finish the file within 1 s "
+                                  "and was killed")
+    if backlog == "pipe full":
+        assert stats.dropped > 0 and stats.error.endswith(" messages not written")
+    assert rec.state is RecorderState.CLOSED and rec.figures is None
+    assert _gone(pid)
+    assert rec.close() == stats
+
+
+def test_close_frees_a_sender_stuck_in_a_blocking_write(tmp_path):
+    """A blocking recorder whose writer stops: the producing thread blocks in its write with
+    the pipe full. close() still returns at its timeout (the writer killed, the stuck write
+    broken), and the producer comes back."""
+    path = tmp_path / "stuck.mcap"
+    rec = Recorder(path, config_toml="", bus="none", blocking=True)
+    rec.start()
+    pid = rec.writer_pid
+    os.kill(pid, signal.SIGSTOP)
+
+    def produce() -> None:
+        for k in range(200000):
+            rec.command(k, k, 0.5, 6.0)
+
+    producer = threading.Thread(target=produce, daemon=True)
+    producer.start()
+    time.sleep(1.0)
+    assert producer.is_alive()                      # blocked: the pipe is full
+    t0 = time.monotonic()
+    stats = rec.close(timeout_s=1.0)
+    assert time.monotonic() - t0 < 5.0
+    producer.join(10.0)
+    assert not producer.is_alive()
+    assert "did not finish the file within 1 s and was killed" in stats.error
+    assert rec.figures is None and _gone(pid)

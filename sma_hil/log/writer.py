@@ -8,8 +8,13 @@ Started by :class:`sma_hil.log.recorder.Recorder` as ``python -P -m sma_hil.log.
   ``(messages, dropped per topic so far, latest dropped log time, final)``.
 - stdout: JSON lines. The answer to the specification (``{"started": true}``, or
   ``{"strerror": ...}`` when the file cannot be written), a progress report after every flush
-  (``written`` per topic, ``invalid``, ``error``; skipped while nobody reads them), and the
-  final report (``"final": true``) once the summary and index are written.
+  (``written`` per topic, ``invalid``, ``error``; each under PIPE_BUF, so written whole or
+  skipped while nobody reads them), and the final report (``"final": true``) once the summary
+  and index are written, with the file's review figures (``figures``: what
+  :func:`sma_hil.log.review.summarize` gives of the file, kept by a
+  :class:`~sma_hil.log.figures.Figures` as the batches are written; null when the file failed
+  or the figures could not be followed). The final report is written blocking and may be of
+  any length: the recorder reads it to the end of the pipe.
 
 The writer closes the current chunk and flushes and fsyncs the file at least every flush
 interval. SIGINT and SIGTERM are ignored: it stops when its input ends, because the recorder
@@ -28,13 +33,16 @@ import select
 import signal
 import sys
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from .. import __version__
 from .pipe import FRAME_HEADER, UNSENDABLE
 from .schema import ENCODERS, EVENT, METADATA_NAME, TOPIC_NAMES, TOPICS, encode_event, schema_of
+
+if TYPE_CHECKING:
+    from .figures import Figures
 
 _READ_BYTES = 1 << 20
 _TIME_LIMIT = 1 << 64          # MCAP times are unsigned 64-bit
@@ -86,7 +94,7 @@ class _Input:
         return FRAME_HEADER.unpack_from(self.buf)[1]
 
 
-class _FileWriter:
+class FileWriter:
     """The MCAP file of one run, written from batches of hand-offs."""
 
     def __init__(self, spec: dict[str, Any]) -> None:
@@ -106,6 +114,20 @@ class _FileWriter:
         self.channel_ids = [0] * n
         self.fh: Any = None
         self.writer: Writer | None = None
+        self.figures: Figures | None = None
+
+    def keep_figures(self) -> None:
+        """From now on, keep the file's review figures as batches are written. (numpy is
+        imported here, after the recorder has its answer: the start does not wait for it.)"""
+        spec = self.spec
+        try:
+            from .figures import PENDING, Figures, gate_of
+
+            self.figures = Figures(version=__version__, bus=spec["bus"],
+                                   gate=gate_of(spec["config_toml"]),
+                                   can_frames=spec["can_frames"], pending=PENDING)
+        except Exception as exc:  # the file is written whatever becomes of the figures
+            self._lose_figures(exc)
 
     def open(self) -> str | None:
         """Open the file and write its head; the OS's reason (strerror) when that fails."""
@@ -162,6 +184,9 @@ class _FileWriter:
     def _write(self, items: Any) -> None:
         add = self.writer.add_message
         encoders, channels, written = ENCODERS, self.channel_ids, self.written
+        kept: list[list[tuple]] = [[] for _ in TOPIC_NAMES]
+        keep = [k.append for k in kept]
+        first = last = None
         for item in items:
             code = item[0]
             try:
@@ -178,8 +203,30 @@ class _FileWriter:
                 continue
             add(channels[code], t, data, t, written[code] & 0xFFFFFFFF)
             written[code] += 1
-            if t > self.last_time_ns:
-                self.last_time_ns = t
+            keep[code](item)
+            if last is None:
+                first = last = t
+            elif t > last:
+                last = t
+            elif t < first:
+                first = t
+        if last is None:
+            return
+        if last > self.last_time_ns:
+            self.last_time_ns = last
+        figures = self.figures
+        if figures is not None:
+            try:
+                figures.add_hand_offs(kept)
+                figures.span(first, last)
+            except Exception as exc:  # e.g. an int too large for a float: the figures go
+                self._lose_figures(exc)
+
+    def _lose_figures(self, exc: Exception) -> None:
+        """The figures cannot follow the file (the file itself is unaffected)."""
+        self.figures = None
+        print(f"sma_hil.log.writer: review figures given up: {type(exc).__name__}: {exc}",
+              file=sys.stderr)
 
     def _report_losses(self) -> None:
         dropped = self.dropped
@@ -204,6 +251,9 @@ class _FileWriter:
         self.writer.add_message(self.channel_ids[EVENT], log_time_ns, data, log_time_ns,
                                 self.written[EVENT] & 0xFFFFFFFF)
         self.written[EVENT] += 1
+        if self.figures is not None:
+            self.figures.span(log_time_ns, log_time_ns)
+            self.figures.event(log_time_ns, kind, message)
 
     def flush(self) -> None:
         """Close the open chunk, flush and fsync."""
@@ -244,6 +294,16 @@ class _FileWriter:
         except OSError:
             pass                    # the file is already failing; the first error is kept
 
+    def final_figures(self) -> dict[str, Any] | None:
+        """The review figures of the finished file (None: it failed, or they were lost)."""
+        if self.error is not None or self.figures is None:
+            return None
+        try:
+            return self.figures.summary()
+        except Exception as exc:  # the file is finished whatever the figures do
+            self._lose_figures(exc)
+            return None
+
     def report(self) -> dict[str, Any]:
         error = self.error
         if error is not None and self.unwritten:
@@ -278,11 +338,12 @@ def main() -> int:
         inp.read(None)
         frames = inp.frames()
     spec = pickle.loads(frames.pop(0)[0])
-    writer = _FileWriter(spec)
+    writer = FileWriter(spec)
     strerror = writer.open()
     _report(out, {"strerror": strerror} if strerror else {"started": True}, wait=True)
     if strerror:
         return 0
+    writer.keep_figures()
     os.set_blocking(out, False)
     interval = spec["flush_interval_s"]
     next_flush = time.monotonic() + interval
@@ -305,7 +366,8 @@ def main() -> int:
         flush_if_due()
     writer.finish(inp.cut_off())
     os.set_blocking(out, True)
-    _report(out, {**writer.report(), "final": True}, wait=True)
+    _report(out, {**writer.report(), "final": True, "figures": writer.final_figures()},
+            wait=True)
     return 0
 
 
