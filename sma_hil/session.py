@@ -355,8 +355,8 @@ class Run:
                            f"{loop.safety.clamped} commands above V_max "
                            f"{cfg.safety.V_max_V:g} V were clamped to it")
         emulator = self.emulator
-        if emulator is not None and emulator.faults.counts and self.fault_spec.active:
-            injected = ", ".join(f"{k}={v}" for k, v in emulator.faults.counts.items() if v)
+        if emulator is not None and self.fault_spec.active:
+            injected = ", ".join(f"{k}={v}" for k, v in emulator.faults.injected().items())
             recorder.event(time.time_ns(), "info", "faults_injected", injected or "none")
         stats = recorder.close()
         if self.signals.received is not None:

@@ -34,15 +34,16 @@ class RigClient:
         """Send RIG_CONTROL, continuing the rig's counter from its RIG_STATUS."""
         if self.ctl_counter is None:
             self.ctl_counter = int(self.wait_status(2.0)["control_counter"])
-        self.ctl_counter = (self.ctl_counter + 1) & 0xF
+        self.ctl_counter = (self.ctl_counter + 1) % self.ctl.counter_range()
         mode = self.ctl.choice("mode", "lockstep" if lockstep else "real_time")
         data = self.ctl.encode({"command": self.ctl.choice("command", command), "mode": mode},
                                counter=self.ctl_counter)
         self.send_raw(self.ctl.frame_id, data)
 
     def command(self, seq: int, duty: float, enable: bool = True) -> bytes:
-        self.cmd_counter = (self.cmd_counter + 1) & 0xF
-        data = self.cmd.encode({"duty": duty, "enable": int(enable), "answers_seq": seq & 0xFFFF},
+        self.cmd_counter = (self.cmd_counter + 1) % self.cmd.counter_range()
+        answers = seq % (1 << self.cmd.bit_length("answers_seq"))
+        data = self.cmd.encode({"duty": duty, "enable": int(enable), "answers_seq": answers},
                                counter=self.cmd_counter)
         self.send_raw(self.cmd.frame_id, data)
         return data

@@ -536,3 +536,22 @@ def test_rate_mismatch_across_processes_exits_2(cli, tmp_path):
         assert "2000 Hz" in line and "1000 Hz" in line and "Traceback" not in line
         ok = cli(*common, "--rate", "2000", "--log", str(tmp_path / "ok.mcap"), timeout=60)
         assert ok.returncode == 0, ok.stderr
+
+
+def test_an_extended_id_is_never_a_protocol_frame():
+    """PROTOCOL.md: every frame of the protocol has a standard (11-bit) id; an extended frame
+    with the id of PWM_CMD is unknown_id, not a command."""
+    from sma_hil.rig.buses import virtual_channel
+    from sma_hil.rig.emulator import Emulator
+
+    bus = can.Bus(interface="virtual", channel=virtual_channel())
+    rig = Emulator(CFG, bus, codec=CODEC)
+    try:
+        cmd = CODEC["PWM_CMD"]
+        data = cmd.encode({"duty": 0.5, "enable": 1, "answers_seq": 0}, counter=1)
+        rig.handle(can.Message(arbitration_id=cmd.frame_id, data=data, is_extended_id=True))
+        assert rig.stats.rejected == {"unknown_id": 1} and rig.stats.commands_applied == 0
+        rig.handle(can.Message(arbitration_id=cmd.frame_id, data=data, is_extended_id=False))
+        assert rig.stats.rejected == {"unknown_id": 1}
+    finally:
+        bus.shutdown()

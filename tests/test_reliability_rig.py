@@ -17,6 +17,10 @@ CODEC = protocol.load()
 PERIOD_US = 1e6 / CFG.loop.rate_Hz
 
 
+#: The range of PWM_CMD's answers_seq, from the DBC.
+SEQ_RANGE = 1 << CODEC["PWM_CMD"].bit_length("answers_seq")
+
+
 def _seq(values: dict) -> int:
     return round(values["rig_time_us"] / PERIOD_US)
 
@@ -32,9 +36,9 @@ def test_a_stale_command_leaves_the_counter_reference_where_it_was():
             seq = _seq(client.next_encoder())
             client.command(seq, 0.0, enable=False)
             cmd = CODEC["PWM_CMD"]
-            next_counter = (client.cmd_counter + 1) & 0xF
+            next_counter = (client.cmd_counter + 1) % cmd.counter_range()
             client.send_raw(cmd.frame_id, cmd.encode(
-                {"duty": 1.0, "enable": 1, "answers_seq": (seq - 100) & 0xFFFF},
+                {"duty": 1.0, "enable": 1, "answers_seq": (seq - 100) % SEQ_RANGE},
                 counter=next_counter))
             client.command(seq + 1, 0.25, enable=False)       # the same counter, genuinely next
             assert client.cmd_counter == next_counter
@@ -42,7 +46,7 @@ def test_a_stale_command_leaves_the_counter_reference_where_it_was():
             client.wait_status(1.0)
             assert emulator.stats.rejected == {"command_stale_seq": 1}
             assert emulator.stats.commands_applied == 2
-            assert emulator.last_answered == (seq + 1) & 0xFFFF
+            assert emulator.last_answered == (seq + 1) % SEQ_RANGE
             assert emulator.duty == cmd.decode(cmd.encode(
                 {"duty": 0.25, "enable": 0, "answers_seq": 0})).values["duty"]
             assert not emulator.enable
@@ -91,8 +95,8 @@ def test_a_fault_window_is_counted_once(window):
                    faults=faults.parse(window))
     try:
         for _ in range(6200):
-            rig._sample()
-            rig._advance()
+            rig.firmware.sample()
+            rig.firmware.advance()
     finally:
         rig.bus.shutdown()
     kind = window.split("_", 1)[0]

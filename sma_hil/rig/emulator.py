@@ -138,18 +138,11 @@ class Emulator:
     def truth_sink(self, sink: TruthSink | None) -> None:
         self.firmware.truth_sink = sink
 
-    def _sample(self) -> bool:
-        """Take and send sample k outside any schedule (tests/test_reliability_rig.py)."""
-        return self.firmware.sample()
-
-    def _advance(self) -> None:
-        """Advance the plant to sample k+1 outside any schedule (tests/test_reliability_rig.py)."""
-        self.firmware.advance()
-
     # ---- serving ------------------------------------------------------------------------------
     def handle(self, msg: can.Message) -> None:
         """Validate and apply one received frame (it arrived now)."""
-        self.firmware.receive(msg.arbitration_id, bytes(msg.data), time.perf_counter())
+        self.firmware.receive(msg.arbitration_id, bytes(msg.data), time.perf_counter(),
+                              msg.is_extended_id)
 
     def pump(self) -> float:
         """Serve the rig in the caller's thread, never blocking: handle every pending frame,
@@ -181,5 +174,5 @@ class Emulator:
                     self.handle(msg)
             elif wait > 0:
                 rt.wait_until(due, clock)
-        self.stats.faults = {k: v for k, v in self.faults.counts.items() if v}
+        self.stats.faults = self.faults.injected()
         return self.stats

@@ -112,6 +112,10 @@ class FrameFaults:
         self._held: bytes | None = None
         self._history: list[bytes] = []
 
+    def injected(self) -> dict[str, int]:
+        """The faults injected so far, by kind, without the kinds never injected."""
+        return {kind: n for kind, n in self.counts.items() if n}
+
     def outgoing(self, k: int, payload: bytes) -> list[bytes]:
         """Payloads to send at sample k, given sample k's own payload."""
         s, rng, out = self.spec, self.rng, []

@@ -172,11 +172,13 @@ class Firmware:
             self.state = self._idle
 
     # ---- receiving --------------------------------------------------------------------------
-    def receive(self, frame_id: int, data: bytes, now_s: float) -> None:
-        """Check one frame that arrived at ``now_s`` (s) and act on it if valid."""
+    def receive(self, frame_id: int, data: bytes, now_s: float,
+                is_extended_id: bool = False) -> None:
+        """Check one frame that arrived at ``now_s`` (s) and act on it if valid (an extended
+        id is never one of the protocol's: PROTOCOL.md's unknown_id)."""
         if self.stopped_dead:
             return
-        decoded = self.codec.decode(frame_id, data)
+        decoded = self.codec.decode(frame_id, data, is_extended_id)
         if decoded.check != protocol.CHECK_OK:
             self._reject(decoded.check)
             return
