@@ -30,7 +30,7 @@ import time
 from contextlib import ExitStack, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TextIO
+from typing import Any, TextIO
 
 import can
 
@@ -79,6 +79,9 @@ class RunOutcome:
     stats: CycleStats
     bus: str
     log_error: str | None = None
+    figures: dict[str, Any] | None = None
+    """The log's review figures (:func:`sma_hil.log.review.summarize` of the file), kept by
+    the recorder as it wrote; None when the log is incomplete."""
 
 
 def effective_config(cfg: config.Config, opts: RunOptions) -> config.Config:
@@ -370,7 +373,8 @@ class Run:
             code = 0
         return RunOutcome(reason=reason, exit_code=code, trip=loop.safety.tripped,
                           trip_detail=loop.safety.detail, log_path=self.log_path,
-                          stats=loop.stats, bus=self.bus_text, log_error=stats.error)
+                          stats=loop.stats, bus=self.bus_text, log_error=stats.error,
+                          figures=recorder.figures)
 
 
 def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | None = None,
@@ -382,7 +386,9 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
 
 def print_summary(outcome: RunOutcome, out: TextIO) -> None:
     """The end-of-run summary: how it ended, then the log's review (the same figures as
-    ``sma-hil review``, estimate-against-truth RMS included when the rig is emulated)."""
+    ``sma-hil review``, estimate-against-truth RMS included when the rig is emulated). The
+    figures are the ones the recorder's writer kept as it wrote the file; only when it could
+    not (the log is incomplete) is the file read back for them."""
     from .log import reader, review
 
     console = outputs.console(out, highlight=False)
@@ -393,17 +399,19 @@ def print_summary(outcome: RunOutcome, out: TextIO) -> None:
         console.print(f"[bold red]the log is incomplete: the recorder stopped "
                       f"({outcome.log_error})[/bold red]; {outcome.log_path} holds what it wrote "
                       "before")
-    try:
-        log = reader.read_log(outcome.log_path)
-    except InputError as exc:  # a recorder that stopped before its first chunk
-        console.print(f"[red]no review: {exc}[/red]")
-        return
-    if any(e.kind == "safe_stop_failed" for e in log.events):
+    figures = outcome.figures
+    if figures is None:
+        try:
+            figures = review.summarize(reader.read_log(outcome.log_path))
+        except InputError as exc:  # a recorder that stopped before its first chunk
+            console.print(f"[red]no review: {exc}[/red]")
+            return
+    if figures["events"].get("safe_stop_failed"):
         left = "the final 0 V could not be sent: the rig's own watchdog drives 0 V"
     else:
         left = "the rig was left at 0 V"
     if outcome.trip:
         console.print(f"[bold red]safety trip: {outcome.trip}[/bold red]: {outcome.trip_detail}; "
                       f"{left}")
-    console.print(review.render(log, review.summarize(log)))
+    console.print(review.table(figures, outcome.log_path.name))
     console.print(f"log: {outcome.log_path}")

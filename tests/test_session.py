@@ -83,3 +83,31 @@ def test_bad_input_is_refused_before_anything_is_sent(tmp_path):
     assert sniffer.recv(0.2) is None
     sniffer.shutdown()
     assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("options", [
+    {"controller": "pid", "reference": "step:theta=0.2,t=0.2"},
+    {"profile": "constant:volts=9", "faults": "drop=0.05,corrupt=0.05,replay=0.02,seed=5"},
+    {"profile": "constant:volts=9", "faults": "stop_after=300"},          # ends in a trip
+    {"estimator": "paper"},
+], ids=["pid", "frame faults", "trip", "paper filter"])
+def test_the_run_summary_is_the_review_of_its_file(tmp_path, options):
+    """The figures the run prints come from the recorder's accumulators, not from reading the
+    file back; they are exactly what ``review`` computes from the file."""
+    from harness import run
+
+    from sma_hil.log import review
+
+    outcome, _ = run(tmp_path, CFG.replace(plant={"temp0_C": 70.0}), lockstep=True,
+                     duration_s=1.0, **options)
+    assert outcome.figures is not None
+    assert outcome.figures == review.summary(outcome.log_path)
+
+
+def test_the_printed_summary_is_the_review_table(tmp_path, cli):
+    log = tmp_path / "run.mcap"
+    ran = cli("run", "--lockstep", "--duration", "2", "--log", str(log), "-q", timeout=120)
+    reviewed = cli("review", str(log), timeout=120)
+    assert ran.returncode == 0 and reviewed.returncode == 0, ran.stderr + reviewed.stderr
+    table = reviewed.stdout.strip()
+    assert table and table in ran.stdout
