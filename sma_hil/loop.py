@@ -428,7 +428,7 @@ class Loop:
             if msg is None or msg.arbitration_id != self._status_msg.frame_id:
                 continue
             decoded = self._status_msg.decode(bytes(msg.data))
-            if decoded.check == protocol.CHECK_OK:
+            if isinstance(decoded, protocol.Decoded) and decoded.counter is not None:
                 self._control_tx = int(decoded.values["control_counter"])
                 self._status_counter.classify(decoded.counter)
                 self._agree_rate(int(decoded.values["sample_period_us"]))
@@ -467,17 +467,19 @@ class Loop:
                 stamp -= age_ns
                 t_rx -= age_ns * 1e-9
         self.rec.frame(stamp, msg.arbitration_id, data, "rx")
-        decoded = self.codec.decode(msg.arbitration_id, data)
-        if decoded.check != protocol.CHECK_OK:
+        decoded = self.codec.decode(msg.arbitration_id, data, msg.is_extended_id)
+        if isinstance(decoded, protocol.Rejected):
             self._reject(decoded.check, msg.arbitration_id, data)
             return
-        name = decoded.message
+        name, counter = decoded.message, decoded.counter
         if name == self._enc.name:
-            self._on_encoder(decoded.values, decoded.counter, data, t_rx, time.perf_counter())
+            assert counter is not None      # ENCODER has a counter (the DBC)
+            self._on_encoder(decoded.values, counter, data, t_rx, time.perf_counter())
         elif name == self._truth_a.name or name == self._truth_b.name:
             self.truth.on_frame(name, decoded.values, self.last_seq)
         elif name == self._status_msg.name:
-            self._on_status(decoded.values, decoded.counter, data)
+            assert counter is not None      # RIG_STATUS has a counter (the DBC)
+            self._on_status(decoded.values, counter, data)
 
     # ---- the run ----------------------------------------------------------------------------
     def run(self, stop: threading.Event) -> str:

@@ -59,7 +59,7 @@ class RigClient:
             if msg is None:
                 return None
             decoded = self.codec.decode(msg.arbitration_id, bytes(msg.data))
-            if decoded.check != protocol.CHECK_OK:
+            if isinstance(decoded, protocol.Rejected):
                 continue
             if decoded.message == "RIG_STATUS":
                 self.status.append(decoded.values)
@@ -73,7 +73,7 @@ class RigClient:
         newest = None
         while (msg := self.bus.recv(timeout=0)) is not None:
             decoded = self.codec.decode(msg.arbitration_id, bytes(msg.data))
-            if decoded.check == protocol.CHECK_OK and decoded.message == "ENCODER":
+            if isinstance(decoded, protocol.Decoded) and decoded.message == "ENCODER":
                 newest = decoded.values
         return newest if newest is not None else self.next_encoder()
 

@@ -245,7 +245,7 @@ class ScheduledRig:
     lockstep one at a standing time (so its liveness watchdog never passes)."""
 
     def __init__(self, lockstep: bool, faults: str = "") -> None:
-        self.sent: list[protocol.Decoded] = []
+        self.sent: list[protocol.Decoded | protocol.Rejected] = []
         self.truth: list[tuple] = []
         self.fw = fw = Firmware(CFG, CODEC, FrameFaults(parse(faults)),
                                 lambda frame_id, data: self.sent.append(
@@ -264,7 +264,7 @@ class ScheduledRig:
     def answer(self, now_s: float, duty_of) -> None:
         cmd = CODEC["PWM_CMD"]
         for d in self.sent[self.read:]:
-            if d.message != "ENCODER" or d.check != protocol.CHECK_OK:
+            if d.message != "ENCODER" or isinstance(d, protocol.Rejected):
                 continue
             seq = protocol.sample_index(d.values["rig_time_us"], PERIOD_US)
             if seq > self.newest:                  # a late, repeated or replayed frame: not
@@ -289,8 +289,8 @@ class ScheduledRig:
 
     def frames(self, message: str) -> list[tuple]:
         """(check, values but crc and the lockstep bit) of every ``message`` frame sent."""
-        return [(d.check, d.values and {k: v for k, v in d.values.items()
-                                        if k not in ("crc", "lockstep")})
+        return [(d.check, isinstance(d, protocol.Decoded) and
+                 {k: v for k, v in d.values.items() if k not in ("crc", "lockstep")})
                 for d in self.sent if d.message == message]
 
 
@@ -320,7 +320,8 @@ def test_lockstep_and_real_time_give_one_sample_sequence():
     assert lockstep.fw.faults.counts == real_time.fw.faults.counts
     assert lockstep.fw.stats == real_time.fw.stats
     for rig, bit in ((lockstep, 1), (real_time, 0)):
-        valid = [d.values for d in rig.sent if d.message == "ENCODER" and d.values]
+        valid = [d.values for d in rig.sent
+                 if d.message == "ENCODER" and isinstance(d, protocol.Decoded)]
         assert {v["lockstep"] for v in valid} == {bit}
     assert min(v for kind, v in lockstep.fw.faults.counts.items() if kind != "cmd_drop") > 0
     encoder = [v for _, v in lockstep.frames("ENCODER") if v]

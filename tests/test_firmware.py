@@ -27,7 +27,7 @@ class Rig:
     """A Firmware whose frames are collected (decoded) and whose host is this object."""
 
     def __init__(self, cfg: config.Config = CFG, faults: str = "") -> None:
-        self.sent: list[protocol.Decoded] = []
+        self.sent: list[protocol.Decoded | protocol.Rejected] = []
         self.events: list[str] = []
         self.fw = Firmware(cfg, CODEC, FrameFaults(parse(faults)),
                            lambda frame_id, data: self.sent.append(CODEC.decode(frame_id, data)),

@@ -12,6 +12,7 @@ import subprocess
 import tempfile
 import time
 
+import can
 import numpy as np
 import pytest
 from harness import cli_command, run, wire_commands
@@ -19,9 +20,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from logs import event_kinds, metadata, read_topics
 
-from sma_hil import config, model, session
-from sma_hil.control import Controller
+from sma_hil import config, ekf, model, session
+from sma_hil.control import Controller, OpenLoop
+from sma_hil.loop import Loop
 from sma_hil.rig import protocol
+from sma_hil.rig.buses import virtual_channel
 from sma_hil.safety import Supervisor
 
 CFG = config.Config()
@@ -204,3 +207,35 @@ def test_run_bad_input_exit_2(cli, args, tmp_path):
     assert res.returncode == 2, res.stdout + res.stderr
     assert len(res.stderr.strip().splitlines()) == 1, res.stderr
     assert not os.path.exists(tmp_path / "runs") or not list((tmp_path / "runs").glob("*.mcap"))
+
+
+def test_an_extended_frame_is_never_taken_for_the_rigs():
+    """An ENCODER payload under an extended id (another node's frame on a shared bus) is
+    rejected as unknown_id, not taken as a sample (PROTOCOL.md: standard ids only)."""
+    class Events:
+        """The loop's signals, only the events kept."""
+
+        def __init__(self) -> None:
+            self.events: list[tuple[str, str]] = []
+
+        def event(self, log_time_ns, level, kind, message):
+            self.events.append((kind, message))
+
+        def __getattr__(self, name):
+            return lambda *args: None
+
+    codec = protocol.load()
+    bus = can.Bus(interface="virtual", channel=virtual_channel())
+    sink = Events()
+    loop = Loop(CFG, bus, estimator=ekf.make_estimator(CFG, 0.001),
+                controller=OpenLoop(lambda t: 0.0), recorder=sink, codec=codec)
+    enc = codec["ENCODER"]
+    data = enc.encode({"counts": 0, "rig_time_us": 0, "fault": 0, "pwm_active": 0,
+                       "lockstep": 0}, counter=1)
+    try:
+        loop.handle(can.Message(arbitration_id=enc.frame_id, data=data, is_extended_id=True),
+                    time.perf_counter())
+        assert loop.stats.rejected == {"unknown_id": 1} and loop.last_seq == -1
+        assert sink.events[0][0] == "frame_rejected"
+    finally:
+        bus.shutdown()

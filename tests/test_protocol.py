@@ -123,8 +123,9 @@ def test_frame_vector(vec):
     assert got.check == vec["check"]
     assert got.message == vec["message"]
     if vec["check"] != protocol.CHECK_OK:
-        assert got.values is None and got.counter is None
+        assert isinstance(got, protocol.Rejected)
         return
+    assert isinstance(got, protocol.Decoded)
     mc = CODEC[vec["message"]]
     assert set(got.values) == set(vec["values"])
     for name, expected in vec["values"].items():
@@ -208,7 +209,7 @@ def test_decode_never_raises_on_odd_inputs():
     assert CODEC.decode(enc.frame_id, good, is_extended_id=True).check == \
         protocol.CHECK_UNKNOWN_ID
     for frame_id in (-1, 0x800, 1 << 29, 10**30):
-        assert CODEC.decode(frame_id, good) == (protocol.CHECK_UNKNOWN_ID, None, None, None)
+        assert CODEC.decode(frame_id, good) == protocol.Rejected(protocol.CHECK_UNKNOWN_ID, None)
     assert CODEC.decode(enc.frame_id, good + b"\x00").check == protocol.CHECK_BAD_LENGTH
     assert CODEC.decode(enc.frame_id, b"").check == protocol.CHECK_BAD_LENGTH
 

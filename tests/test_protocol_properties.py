@@ -98,7 +98,7 @@ def test_random_bytes_on_any_id_are_classified_and_counted(frames):
         else:
             expected = protocol.CHECK_OK
         assert got.check == expected
-        assert (got.values is None) == (expected != protocol.CHECK_OK)
+        assert isinstance(got, protocol.Rejected) == (expected != protocol.CHECK_OK)
         assert got.message == (None if mc is None else mc.name)
     assert sum(tally.values()) == len(frames)
 

@@ -215,7 +215,8 @@ def _plant_panels(axes: list[Any], log: Log) -> None:
 
 def _latency_panel(ax: Any, log: Log, figures: dict[str, Any]) -> None:
     timing = log.series["/loop/timing"]
-    lat = timing["latency_us"][np.isfinite(timing["latency_us"])] if len(timing) else []
+    lat = timing["latency_us"][np.isfinite(timing["latency_us"])] if len(timing) else \
+        np.empty(0)
     ax.set_title("loop latency", fontsize=10)
     if not len(lat):
         _note(ax, "no /loop/timing\n(offline simulation)")

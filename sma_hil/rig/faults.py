@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import random
 from dataclasses import dataclass, fields
+from typing import Any
 
 from ..errors import InputError
 
@@ -71,7 +72,7 @@ class FaultSpec:
 def parse(spec: str, default_seed: int = 0) -> FaultSpec:
     """Parse ``key=value,...`` (empty: no faults)."""
     kinds = {f.name: f.type for f in fields(FaultSpec)}
-    values: dict[str, float | int] = {}
+    values: dict[str, Any] = {}       # each an int or a float, as its field's type says
     for item in filter(None, (part.strip() for part in spec.split(","))):
         key, eq, text = item.partition("=")
         key = key.strip()

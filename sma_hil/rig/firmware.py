@@ -179,19 +179,19 @@ class Firmware:
         if self.stopped_dead:
             return
         decoded = self.codec.decode(frame_id, data, is_extended_id)
-        if decoded.check != protocol.CHECK_OK:
+        if isinstance(decoded, protocol.Rejected):
             self._reject(decoded.check)
             return
+        counter = decoded.counter
         if decoded.message == self._cmd.name:
-            values, counter = decoded.values, decoded.counter
-            assert values is not None and counter is not None     # valid, with a counter
-            self._on_command(values, counter, now_s)
+            assert counter is not None      # PWM_CMD has a counter (the DBC)
+            self._on_command(decoded.values, counter, now_s)
         elif decoded.message == self._control.name:
-            values, counter = decoded.values, decoded.counter
-            assert values is not None and counter is not None
+            assert counter is not None      # RIG_CONTROL has a counter (the DBC)
             if self._control_counter.classify(counter) not in protocol.COUNTER_ACCEPTED:
                 self._reject("control_counter")
                 return
+            values = decoded.values
             self._on_control(values, now_s)
 
     def _on_command(self, values: dict[str, float | int], counter: int, now_s: float) -> None:

@@ -96,17 +96,26 @@ def proto_dir() -> Path:
 
 
 class Decoded(NamedTuple):
-    """One received frame, checked and decoded.
+    """A received frame that passed every check, decoded: ``values`` holds the physical value
+    of every signal (counter and crc included: int for integer signals, float for scaled
+    ones); ``counter`` is None for a message without one."""
 
-    ``check`` is one of the CHECK_* constants; ``values`` (physical values of every signal,
-    counter and crc included: int for integer signals, float for scaled ones) and ``counter``
-    are None unless the check is CHECK_OK; ``message`` is None only for unknown ids.
-    """
+    message: str
+    values: dict[str, float | int]
+    counter: int | None
+
+    @property
+    def check(self) -> str:
+        """:data:`CHECK_OK`."""
+        return CHECK_OK
+
+
+class Rejected(NamedTuple):
+    """A received frame that failed a check: ``check`` is one of the other CHECK_* constants;
+    ``message`` is the DBC's name for its id, None for an unknown id."""
 
     check: str
     message: str | None
-    values: dict[str, float | int] | None
-    counter: int | None
 
 
 class _Field(NamedTuple):
@@ -139,6 +148,8 @@ def _field(message: cantools.database.Message, signal: cantools.database.Signal)
     is_int = scale == 1 and offset == 0
     attrs = signal.dbc.attributes if signal.dbc is not None else {}
     wraps = WRAPS_ATTRIBUTE in attrs and bool(attrs[WRAPS_ATTRIBUTE].value)
+    lo: float
+    hi: float
     if is_int:
         lo, hi = raw_lo, raw_hi
         if signal.minimum is not None:
@@ -271,12 +282,12 @@ class MessageCodec:
         data = v.to_bytes(self.length, "little")
         return (v | (self._crc(data) << self._crc_start)).to_bytes(self.length, "little")
 
-    def decode(self, data: bytes) -> Decoded:
+    def decode(self, data: bytes) -> Decoded | Rejected:
         """Check ``data`` (length, crc) and decode it; never raises for bytes-like ``data``."""
         if len(data) != self.length:
-            return Decoded(CHECK_BAD_LENGTH, self.name, None, None)
+            return Rejected(CHECK_BAD_LENGTH, self.name)
         if self._crc(data) != data[self._crc_pos]:
-            return Decoded(CHECK_BAD_CRC, self.name, None, None)
+            return Rejected(CHECK_BAD_CRC, self.name)
         v = int.from_bytes(data, "little")
         values: dict[str, float | int] = {}
         for name, start, mask, sign in self._ints:
@@ -284,7 +295,7 @@ class MessageCodec:
         for name, start, mask, sign, scale, offset in self._floats:
             values[name] = ((((v >> start) & mask) ^ sign) - sign) * scale + offset
         counter = self._counter
-        return Decoded(CHECK_OK, self.name, values,
+        return Decoded(self.name, values,
                        None if counter is None else (v >> counter[0]) & counter[1])
 
 
@@ -316,11 +327,12 @@ class Codec:
         wanted = set(nodes)
         return tuple(m.frame_id for m in self.db.messages if wanted & set(m.senders))
 
-    def decode(self, frame_id: int, data: bytes, is_extended_id: bool = False) -> Decoded:
+    def decode(self, frame_id: int, data: bytes,
+               is_extended_id: bool = False) -> Decoded | Rejected:
         """Check and decode any frame; an id the DBC lacks (or any extended id) is unknown."""
         m = None if is_extended_id else self._by_id.get(frame_id)
         if m is None:
-            return Decoded(CHECK_UNKNOWN_ID, None, None, None)
+            return Rejected(CHECK_UNKNOWN_ID, None)
         return m.decode(data)
 
 
@@ -338,6 +350,8 @@ def load(path: str | Path | None = None) -> Codec:
     except Exception as exc:  # cantools raises parse errors of several types
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise ProtocolError(f"protocol: cannot read DBC {p}: {first}") from None
+    if not isinstance(db, cantools.database.can.Database):     # a DBC is a CAN database
+        raise ProtocolError(f"protocol: {p} is not a CAN database")
     return Codec(db)
 
 
