@@ -220,18 +220,23 @@ def test_a_final_report_longer_than_the_pipe_arrives_whole(tmp_path):
     assert figures == _review(path)
 
 
-def test_seqs_that_go_back_across_batches_give_no_figures(tmp_path):
-    """Truth handed over after every estimate, in another order (no loop does that): the
-    writer cannot pair it as it goes, says so (no figures), and the file reviews as usual."""
+@pytest.mark.parametrize("n", [3000, 30000])
+def test_seqs_that_go_back_across_batches_give_no_figures(tmp_path, n):
+    """Truth handed over after every estimate, in another order (no loop does that): within
+    one of the writer's batches for the figures (16384 hand-offs) it pairs as the file does;
+    across them the writer cannot pair it as it goes and says so (no figures), and the file
+    reviews as usual."""
     path = tmp_path / "shuffled.mcap"
     rng = np.random.default_rng(5)
     with Recorder(path, config_toml="", bus="none", blocking=True) as rec:
-        for k in range(3000):
+        for k in range(n):
             rec.ekf(k, k, (0.0, 0.0, 100.0, 20.0, 1.0, 1.0, 1.0, 1.0, 0.0, 1.0))
-        for k in rng.permutation(3000).tolist():
+        for k in rng.permutation(n).tolist():
             rec.truth(k, k, 0.1, 0.0, 100.0, 20.0, 0.5, 0.0)
-    assert rec.stats.error is None and rec.figures is None
-    assert _review(path)["rms_error"]["theta_rad"] == pytest.approx(0.1)
+    assert rec.stats.error is None
+    summary = _review(path)
+    assert summary["rms_error"]["theta_rad"] == pytest.approx(0.1)
+    assert rec.figures == (summary if n == 3000 else None)
 
 
 def test_figures_fed_in_batches_equal_figures_fed_at_once():

@@ -31,7 +31,6 @@ import tomllib
 from array import array
 from collections import Counter
 from collections.abc import Callable, Sequence
-from itertools import chain
 from statistics import NormalDist
 from typing import Any
 
@@ -68,24 +67,27 @@ def _as_read(v: Any) -> float | None:
     return None if v is None else float(str(v))
 
 
-def numbers(rows: Sequence[Sequence[Any]]) -> np.ndarray:
-    """Rows of numeric hand-off fields as the log reads them back, float64 with NaN for null:
-    the writer formats each with "%s" and writes null for None and a non-finite value. Plain
-    floats, ints and None convert straight; any other type (numpy's float32, say) through its
-    text, as in the file."""
-    if not _READ_AS_IS.issuperset(map(type, chain.from_iterable(rows))):
-        rows = [[_as_read(v) for v in row] for row in rows]
-    out = np.array(rows, dtype=float).reshape(len(rows), -1)
+def numbers(values: Sequence[Any], plain: bool = False) -> np.ndarray:
+    """A numeric hand-off field of several messages as the log reads it back, float64 with NaN
+    for null: the writer formats each number with "%s" and writes null for None and for a
+    non-finite value. Floats, ints and None convert straight (all of them with ``plain``: no
+    type is looked at); any other type (numpy's float32, say) through its text, as in the
+    file."""
+    if not plain and not _READ_AS_IS.issuperset(map(type, values)):
+        values = [_as_read(v) for v in values]
+    out = np.array(values, dtype=float)
     out[np.isinf(out)] = np.nan
     return out
 
 
 def seqs(values: Sequence[Any]) -> np.ndarray:
-    """``seq`` (or ``cycle``) hand-off fields as the log reads them back: the integer "%d"
-    writes (its ``int``), read as a JSON number (float64) and then as int64."""
-    if not all(type(v) is int for v in values):
-        values = [int(v) for v in values]
-    return np.array(values, dtype=float).astype(np.int64)
+    """A ``seq`` hand-off field of several messages as the log reads it back: the integer "%d"
+    writes (its ``int``: a float is truncated), read as a JSON number (float64), then as
+    int64."""
+    out = np.array(values, dtype=float)
+    if not np.array_equal(out, np.trunc(out)):
+        out = np.array([int(v) for v in values], dtype=float)
+    return out.astype(np.int64)
 
 
 # -- exact sums and joins ----------------------------------------------------------------------
@@ -322,30 +324,36 @@ class Figures:
 
     # -- hand-offs ---------------------------------------------------------------------------
 
-    def add_hand_offs(self, by_topic: Sequence[Sequence[tuple]]) -> None:
-        """One batch of hand-off tuples ``(topic code, log time ns, *fields)`` as written to
-        the file, by topic code (:mod:`sma_hil.log.schema`); the batch's log times go to
-        :meth:`span` separately."""
+    def add_hand_offs(self, by_topic: Sequence[Sequence[tuple]], plain: bool = False) -> None:
+        """Hand-off tuples ``(topic code, log time ns, *fields)`` as written to the file, by
+        topic code (:mod:`sma_hil.log.schema`), each topic's in the file's order; ``plain``:
+        their numbers are all floats and ints (:func:`~sma_hil.log.schema.non_plain_count`
+        counted none). Their log times go to :meth:`span` apart."""
         items = by_topic[ENCODER]
         if items:
-            self.encoder(seqs([it[2] for it in items]), numbers([(it[4],) for it in items])[:, 0])
+            _, _, seq, _, theta, _ = zip(*items, strict=True)
+            self.encoder(seqs(seq), numbers(theta, plain))
         items = by_topic[COMMAND]
         if items:
-            self.command(seqs([it[2] for it in items]), numbers([(it[5],) for it in items])[:, 0])
+            _, _, seq, _, _, reference = zip(*items, strict=True)
+            self.command(seqs(seq), numbers(reference, plain))
         items = by_topic[EKF]
         if items:
-            snap = numbers([it[3] for it in items])
-            self.ekf(seqs([it[2] for it in items]), snap[:, :4], snap[:, 9])
+            _, _, seq, snapshots = zip(*items, strict=True)
+            snap = list(zip(*snapshots, strict=True))
+            self.ekf(seqs(seq), np.column_stack([numbers(snap[k], plain) for k in range(4)]),
+                     numbers(snap[9], plain))
         items = by_topic[TRUTH]
         if items:
-            self.truth(seqs([it[2] for it in items]), numbers([it[3:7] for it in items]))
+            _, _, seq, *states, _, _ = zip(*items, strict=True)
+            self.truth(seqs(seq), np.column_stack([numbers(c, plain) for c in states]))
         items = by_topic[TIMING]
         if items:
-            self.timing(numbers([(it[3],) for it in items])[:, 0],
-                        sum(1 for it in items if it[5]))
+            _, _, _, latency, _, missed = zip(*items, strict=True)
+            self.timing(numbers(latency, plain), sum(map(bool, missed)))
         items = by_topic[FRAME]
         if items:
-            rx = sum(1 for it in items if it[4] == "rx")
+            rx = [it[4] for it in items].count("rx")
             self.frames(rx, len(items) - rx)
         for it in by_topic[EVENT]:
             self.event(operator.index(it[1]), it[3], it[4])

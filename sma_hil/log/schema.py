@@ -136,12 +136,26 @@ def _is_number(v: Any) -> bool:
 _PLAIN_NUMBERS = frozenset({float, int})
 
 
+_non_plain = 0
+
+
+def non_plain_count() -> int:
+    """How many messages the encoders of this process have passed holding a number that is not
+    a plain float or int (None, a numpy scalar). The log holds each number as its text, which
+    for such a number may read back as another float than its own (numpy's float32, say): the
+    writer's figures take the numbers of a batch without any straight, and the others through
+    their text."""
+    return _non_plain
+
+
 def _check_numbers(values: tuple[Any, ...]) -> tuple[Any, ...]:
     """``values`` if each formats as a JSON number or null (a bool or a string would not)."""
+    global _non_plain
     if not _PLAIN_NUMBERS.issuperset(map(type, values)):
         for v in values:
             if not _is_number(v):
                 raise TypeError(f"not a number: {v!r}")
+        _non_plain += 1
     return values
 
 

@@ -25,6 +25,7 @@ is lost, and a batch cut off mid-write is counted).
 
 from __future__ import annotations
 
+import gc
 import json
 import operator
 import os
@@ -39,7 +40,16 @@ from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from .. import __version__
 from .pipe import FRAME_HEADER, UNSENDABLE
-from .schema import ENCODERS, EVENT, METADATA_NAME, TOPIC_NAMES, TOPICS, encode_event, schema_of
+from .schema import (
+    ENCODERS,
+    EVENT,
+    METADATA_NAME,
+    TOPIC_NAMES,
+    TOPICS,
+    encode_event,
+    non_plain_count,
+    schema_of,
+)
 
 if TYPE_CHECKING:
     from .figures import Figures
@@ -47,6 +57,7 @@ if TYPE_CHECKING:
 _READ_BYTES = 1 << 20
 _TIME_LIMIT = 1 << 64          # MCAP times are unsigned 64-bit
 _REPORT_ERROR_CHARS = 1000     # keeps a report line under PIPE_BUF: written whole or not at all
+_FIGURES_BATCH = 16384         # hand-offs given to the figures at once: numpy's calls spread thin
 
 
 def _media_type(name: str) -> str:
@@ -115,10 +126,15 @@ class FileWriter:
         self.fh: Any = None
         self.writer: Writer | None = None
         self.figures: Figures | None = None
+        self.kept: list[list[tuple]] = [[] for _ in TOPIC_NAMES]   # written, not yet figured
+        self.kept_n = 0
+        self.kept_plain = True          # no number of theirs is other than a float or an int
+        self._keep: list[Any] | None = None
 
     def keep_figures(self) -> None:
-        """From now on, keep the file's review figures as batches are written. (numpy is
-        imported here, after the recorder has its answer: the start does not wait for it.)"""
+        """From now on, keep the file's review figures as batches are written: the hand-offs
+        written go to a :class:`~sma_hil.log.figures.Figures` every ``_FIGURES_BATCH``. (numpy
+        is imported here, after the recorder has its answer: the start does not wait for it.)"""
         spec = self.spec
         try:
             from .figures import PENDING, Figures, gate_of
@@ -128,6 +144,8 @@ class FileWriter:
                                    can_frames=spec["can_frames"], pending=PENDING)
         except Exception as exc:  # the file is written whatever becomes of the figures
             self._lose_figures(exc)
+            return
+        self._keep = [k.append for k in self.kept]
 
     def open(self) -> str | None:
         """Open the file and write its head; the OS's reason (strerror) when that fails."""
@@ -184,8 +202,8 @@ class FileWriter:
     def _write(self, items: Any) -> None:
         add = self.writer.add_message
         encoders, channels, written = ENCODERS, self.channel_ids, self.written
-        kept: list[list[tuple]] = [[] for _ in TOPIC_NAMES]
-        keep = [k.append for k in kept]
+        keep = self._keep
+        non_plain = non_plain_count()
         first = last = None
         for item in items:
             code = item[0]
@@ -203,7 +221,8 @@ class FileWriter:
                 continue
             add(channels[code], t, data, t, written[code] & 0xFFFFFFFF)
             written[code] += 1
-            keep[code](item)
+            if keep is not None:
+                keep[code](item)
             if last is None:
                 first = last = t
             elif t > last:
@@ -214,17 +233,28 @@ class FileWriter:
             return
         if last > self.last_time_ns:
             self.last_time_ns = last
-        figures = self.figures
-        if figures is not None:
-            try:
-                figures.add_hand_offs(kept)
-                figures.span(first, last)
-            except Exception as exc:  # e.g. an int too large for a float: the figures go
-                self._lose_figures(exc)
+        if self.figures is not None:
+            self.figures.span(first, last)
+            self.kept_n += len(items)
+            self.kept_plain = self.kept_plain and non_plain_count() == non_plain
+            if self.kept_n >= _FIGURES_BATCH:
+                self._figure()
+
+    def _figure(self) -> None:
+        """Give the figures the hand-offs kept so far."""
+        try:
+            self.figures.add_hand_offs(self.kept, self.kept_plain)
+        except Exception as exc:  # e.g. an int too large for a float: the figures go
+            self._lose_figures(exc)
+        for k in self.kept:
+            k.clear()
+        self.kept_n = 0
+        self.kept_plain = True
 
     def _lose_figures(self, exc: Exception) -> None:
         """The figures cannot follow the file (the file itself is unaffected)."""
         self.figures = None
+        self._keep = None
         print(f"sma_hil.log.writer: review figures given up: {type(exc).__name__}: {exc}",
               file=sys.stderr)
 
@@ -253,7 +283,7 @@ class FileWriter:
         self.written[EVENT] += 1
         if self.figures is not None:
             self.figures.span(log_time_ns, log_time_ns)
-            self.figures.event(log_time_ns, kind, message)
+            self.kept[EVENT].append((EVENT, log_time_ns, level, kind, message))
 
     def flush(self) -> None:
         """Close the open chunk, flush and fsync."""
@@ -297,6 +327,9 @@ class FileWriter:
     def final_figures(self) -> dict[str, Any] | None:
         """The review figures of the finished file (None: it failed, or they were lost)."""
         if self.error is not None or self.figures is None:
+            return None
+        self._figure()
+        if self.figures is None:
             return None
         try:
             return self.figures.summary()
@@ -344,6 +377,7 @@ def main() -> int:
     if strerror:
         return 0
     writer.keep_figures()
+    gc.freeze()             # what setup made (the imports) is never scanned by the collector
     os.set_blocking(out, False)
     interval = spec["flush_interval_s"]
     next_flush = time.monotonic() + interval
