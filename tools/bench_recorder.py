@@ -11,17 +11,27 @@ Prints, each a median over repeats:
   hand-off costs there (p50, p99, max of the 7 calls: the batch writes are the spikes);
 - throughput: messages per second through the Recorder (start, hand-off, pipe, writer process,
   close) against a plain mcap writer loop doing the same JSON serialisation, side by side;
+- writer: messages per second through the writer's own loop (unpickle, JSON, mcap, in this
+  process: no pipe, no scheduling), with and without the review figures it keeps
+  (:class:`sma_hil.log.figures.Figures`), interleaved, and the figures' final summary;
+- end of run: a --run-s lockstep ``sma-hil run`` (the embedded rig, the coupled EKF):
+  ``Recorder.close()`` (the writer finishes the file and passes its figures back) against
+  ``read_log`` + ``summarize`` of the file, what the run's summary cost before the writer
+  kept the figures; the two are checked equal;
 - review: ``read_log`` + ``summarize`` (and the plot) of a generated --minutes long 1 kHz log,
   in messages/s and cycles/s. Targets: hand-off under 5 us; a 10-minute log under 60 s.
 
-    python tools/bench_recorder.py [--minutes M] [--repeats R]
+    python tools/bench_recorder.py [--minutes M] [--repeats R] [--run-s S] [--only SECTION ...]
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
+import io
 import json
 import math
+import pickle
 import statistics
 import sys
 import tempfile
@@ -31,10 +41,21 @@ from pathlib import Path
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
-from sma_hil import config
-from sma_hil.log import reader, review
+from sma_hil import config, session
+from sma_hil.log import pipe, reader, review, writer
 from sma_hil.log.recorder import Recorder
-from sma_hil.log.schema import TOPICS, encode_message, schema_of
+from sma_hil.log.schema import (
+    COMMAND,
+    EKF,
+    ENCODER,
+    FRAME,
+    TIMING,
+    TOPIC_NAMES,
+    TOPICS,
+    TRUTH,
+    encode_message,
+    schema_of,
+)
 
 CONFIG_TOML = config.dumps(config.Config())
 MESSAGES_PER_CYCLE = 7
@@ -60,8 +81,21 @@ def _hand_over(rec: Recorder, cycles: list[tuple]) -> None:
         rec.ekf(t, k, (th, om, sig, temp, 1e-7, 1e-3, 4.0, 2.0, 1e-4, nis))
         rec.command(t, k, v * v / 144.0, v)
         rec.frame(t, 0x201, tx, "tx")
-        rec.truth(t, k, th, om, sig, temp, 0.5, 0.03)
+        rec.truth(t, k, th - 1e-4 * nis, om, sig, temp, 0.5, 0.03)
         rec.timing(t, k, lat, 1000.0, lat > 900.0)
+
+
+def _tuples(cycles: list[tuple]) -> list[tuple]:
+    """The hand-off tuples of :func:`_hand_over`, as the recorder passes them to its writer."""
+    rx, tx = b"\x01\x02\x03\x04\x05\x06\x07\x08", b"\x10\x20\x30\x40"
+    out = []
+    for t, k, th, om, sig, temp, v, lat, nis in cycles:
+        out += [(FRAME, t, 0x101, rx, "rx"), (ENCODER, t, k, int(th * 1273.2), th, k * 1000),
+                (EKF, t, k, (th, om, sig, temp, 1e-7, 1e-3, 4.0, 2.0, 1e-4, nis)),
+                (COMMAND, t, k, v * v / 144.0, v, math.nan), (FRAME, t, 0x201, tx, "tx"),
+                (TRUTH, t, k, th - 1e-4 * nis, om, sig, temp, 0.5, 0.03),
+                (TIMING, t, k, lat, 1000.0, lat > 900.0)]
+    return out
 
 
 def _plain_writer(path: Path, cycles: list[tuple], chunk_size: int) -> None:
@@ -86,7 +120,8 @@ def _plain_writer(path: Path, cycles: list[tuple], chunk_size: int) -> None:
                                                          1e-4, nis)), t, k)
             add(c, t, encode_message("/rig/command", k, v * v / 144.0, v, math.nan), t, k)
             add(f, t, encode_message("/can/frames", 0x201, tx, "tx"), t, k)
-            add(tr, t, encode_message("/plant/truth", k, th, om, sig, temp, 0.5, 0.03), t, k)
+            add(tr, t, encode_message("/plant/truth", k, th - 1e-4 * nis, om, sig, temp, 0.5,
+                                      0.03), t, k)
             add(ti, t, encode_message("/loop/timing", k, lat, 1000.0, lat > 900.0), t, k)
         w.finish()
 
@@ -157,65 +192,176 @@ def bench_throughput(tmp: Path, repeats: int, n: int = 30000) -> tuple[list[floa
     return rec_rates, plain_rates
 
 
+def bench_writer(tmp: Path, repeats: int, n: int = 30000) -> tuple[dict[bool, list[float]],
+                                                                   list[float]]:
+    """messages/s through the writer's loop without and with its figures (interleaved, the
+    order swapped each repeat), and the seconds of the figures' final summary."""
+    items = _tuples(_cycles(n))
+    batch = 256                     # the recorder's batch: a frame per 256 hand-offs
+    frames = [(pickle.dumps((items[a:a + batch], (0,) * len(TOPIC_NAMES), 0,
+                             a + batch >= len(items)), pipe.PICKLE_PROTOCOL),
+               len(items[a:a + batch])) for a in range(0, len(items), batch)]
+    n_items = len(items)
+    del items
+    gc.collect()
+    gc.freeze()             # as in the writer's process: the collector scans only new objects
+    rates: dict[bool, list[float]] = {False: [], True: []}
+    summary_s = []
+    try:
+        for r in range(repeats):
+            for keep in (False, True) if r % 2 else (True, False):
+                w = writer.FileWriter({"path": str(tmp / f"writer{r}{keep}.mcap"),
+                                       "config_toml": CONFIG_TOML, "bus": "bench",
+                                       "attachments": {}, "chunk_size_bytes": 262144,
+                                       "flush_interval_s": 1.0, "can_frames": True})
+                assert w.open() is None
+                if keep:
+                    w.keep_figures()
+                t0 = time.perf_counter()
+                for payload, count in frames:
+                    w.batch(payload, count)
+                w.finish(None)
+                rates[keep].append(n_items / (time.perf_counter() - t0))
+                if keep:
+                    t0 = time.perf_counter()
+                    figures = w.final_figures()
+                    summary_s.append(time.perf_counter() - t0)
+                    assert figures is not None and figures["cycles"] == n
+    finally:
+        gc.unfreeze()
+    return rates, summary_s
+
+
+def bench_end_of_run(tmp: Path, repeats: int, seconds: float) -> tuple[list[float],
+                                                                       list[float], int, int]:
+    """A lockstep run's ``Recorder.close()`` and ``read_log`` + ``summarize`` of its log, s;
+    and the log's messages and bytes."""
+    close_s, review_s = [], []
+    cfg = config.Config()
+    for r in range(repeats):
+        opts = session.RunOptions(lockstep=True, duration_s=seconds, live=False,
+                                  log=str(tmp / f"end{r}.mcap"))
+        with session.Run(cfg, opts, out=io.StringIO()) as run:
+            rec = run.recorder
+            close = rec.close
+            took: list[float] = []
+
+            def timed_close(*args, close=close, took=took):
+                t0 = time.perf_counter()
+                stats = close(*args)
+                took.append(time.perf_counter() - t0)
+                return stats
+
+            rec.close = timed_close             # this instance's close(), as execute() calls it
+            outcome = run.execute()
+        close_s.append(took[0])
+        t0 = time.perf_counter()
+        log = reader.read_log(outcome.log_path)
+        summary = review.summarize(log)
+        review_s.append(time.perf_counter() - t0)
+        assert rec.figures == summary, "the writer's figures are not the file's"
+    return close_s, review_s, log.messages, outcome.log_path.stat().st_size
+
+
+def _section_handoff(tmp: Path, args: argparse.Namespace) -> None:
+    idle, running = bench_handoff(tmp, args.repeats)
+    print(f"hand-off, us per call ({MESSAGES_PER_CYCLE} calls a cycle, {args.repeats} x "
+          "20000 cycles; target < 5 us)")
+    print(f"  not started:    median {statistics.median(idle):.3f}  max {max(idle):.3f}")
+    print(f"  writer running: median {statistics.median(running):.3f}  "
+          f"max {max(running):.3f}")
+
+
+def _section_jitter(tmp: Path, args: argparse.Namespace) -> None:
+    print(f"1 kHz loop wake-up lateness, us ({args.jitter_s:g} s each; hand-off included)")
+    for switch in (sys.getswitchinterval(), 0.0005):
+        for with_rec in (False, True):
+            late, cost = bench_jitter(tmp, args.jitter_s, with_rec, switch)
+            p50, p99, p999 = np.percentile(late, [50, 99, 99.9])
+            c50, c99 = np.percentile(cost, [50, 99])
+            print(f"  switch interval {switch * 1e3:.1f} ms, recorder "
+                  f"{'writing' if with_rec else 'absent '}: p50 {p50:6.1f}  p99 {p99:7.1f}"
+                  f"  p99.9 {p999:7.1f}  max {late.max():7.1f};  hand-off per cycle p50 "
+                  f"{c50:.1f}  p99 {c99:.1f}  max {cost.max():.1f}")
+
+
+def _section_throughput(tmp: Path, args: argparse.Namespace) -> None:
+    rec_rates, plain_rates = bench_throughput(tmp, max(3, args.repeats // 2 + 1))
+    rr, pr = statistics.median(rec_rates), statistics.median(plain_rates)
+    print(f"write throughput, messages/s ({len(rec_rates)} x 30000 cycles, side by side)")
+    print(f"  Recorder (pipe + writer process): median {rr:,.0f}")
+    print(f"  plain mcap writer loop:           median {pr:,.0f}")
+    print(f"  ratio Recorder / plain: {rr / pr:.2f}   (1 kHz needs "
+          f"{1000 * MESSAGES_PER_CYCLE:,} messages/s: headroom {rr / 7000:.0f}x)")
+
+
+def _section_writer(tmp: Path, args: argparse.Namespace) -> None:
+    repeats = max(3, args.repeats)
+    rates, summary_s = bench_writer(tmp, repeats)
+    without, with_ = statistics.median(rates[False]), statistics.median(rates[True])
+    print(f"writer loop, messages/s ({repeats} x 30000 cycles each way, interleaved)")
+    print(f"  without figures: median {without:,.0f}")
+    print(f"  with figures:    median {with_:,.0f}")
+    print(f"  ratio with / without: {with_ / without:.3f};  final summary: median "
+          f"{statistics.median(summary_s) * 1e3:.1f} ms")
+
+
+def _section_end_of_run(tmp: Path, args: argparse.Namespace) -> None:
+    repeats = 3
+    close_s, review_s, messages, size = bench_end_of_run(tmp, repeats, args.run_s)
+    c, r = statistics.median(close_s), statistics.median(review_s)
+    print(f"end of a {args.run_s:g} s lockstep run ({messages:,} messages, {size / 1e6:.0f} "
+          f"MB; medians of {repeats})")
+    print(f"  Recorder.close(), the file finished and its figures back: {c:.3f} s")
+    print(f"  read_log + summarize of the file (the summary before):     {r:.3f} s")
+    print(f"  end-of-run wait before (close, then read back) / after (close): "
+          f"{c + r:.2f} s / {c:.2f} s = {(c + r) / c:.1f}x")
+
+
+def _section_review(tmp: Path, args: argparse.Namespace) -> None:
+    cycles_n = int(args.minutes * 60 * 1000)
+    path = tmp / "long.mcap"
+    t0 = time.perf_counter()
+    with Recorder(path, config_toml=CONFIG_TOML, bus="bench", blocking=True) as rec:
+        for start in range(0, cycles_n, 50000):
+            _hand_over(rec, _cycles(min(50000, cycles_n - start), seed=start))
+    gen_s = time.perf_counter() - t0
+    messages = rec.stats.total_written
+    size_mb = path.stat().st_size / 1e6
+    print(f"review of a {args.minutes:g}-minute 1 kHz log: {cycles_n:,} cycles, "
+          f"{messages:,} messages, {size_mb:.0f} MB (recorded in {gen_s:.1f} s, "
+          f"{messages / gen_s:,.0f} messages/s)")
+    t0 = time.perf_counter()
+    log = reader.read_log(path)
+    figures = review.summarize(log)
+    review_s = time.perf_counter() - t0
+    assert figures["cycles"] == cycles_n and log.messages == messages
+    assert rec.figures == figures, "the writer's figures are not the file's"
+    print(f"  read_log + summarize: {review_s:.1f} s  ({messages / review_s:,.0f} "
+          f"messages/s, {cycles_n / review_s:,.0f} cycles/s; target < 60 s)")
+    from sma_hil.log.plot import plot
+
+    t0 = time.perf_counter()
+    plot(log, figures, tmp / "long.png")
+    print(f"  plot: {time.perf_counter() - t0:.1f} s")
+    assert math.isfinite(figures["latency_us"]["p50"])
+
+
 def main() -> None:
+    sections = {"handoff": _section_handoff, "jitter": _section_jitter,
+                "throughput": _section_throughput, "writer": _section_writer,
+                "end-of-run": _section_end_of_run, "review": _section_review}
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=10.0, help="length of the review log")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--jitter-s", type=float, default=3.0, help="seconds per jitter run")
+    ap.add_argument("--run-s", type=float, default=60.0, help="length of the end-of-run run")
+    ap.add_argument("--only", nargs="+", choices=list(sections), default=list(sections),
+                    help="the sections to run")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as d:
-        tmp = Path(d)
-        idle, running = bench_handoff(tmp, args.repeats)
-        print(f"hand-off, us per call ({MESSAGES_PER_CYCLE} calls a cycle, {args.repeats} x "
-              "20000 cycles; target < 5 us)")
-        print(f"  not started:    median {statistics.median(idle):.3f}  max {max(idle):.3f}")
-        print(f"  writer running: median {statistics.median(running):.3f}  "
-              f"max {max(running):.3f}")
-
-        print(f"1 kHz loop wake-up lateness, us ({args.jitter_s:g} s each; hand-off included)")
-        for switch in (sys.getswitchinterval(), 0.0005):
-            for with_rec in (False, True):
-                late, cost = bench_jitter(tmp, args.jitter_s, with_rec, switch)
-                p50, p99, p999 = np.percentile(late, [50, 99, 99.9])
-                c50, c99 = np.percentile(cost, [50, 99])
-                print(f"  switch interval {switch * 1e3:.1f} ms, recorder "
-                      f"{'writing' if with_rec else 'absent '}: p50 {p50:6.1f}  p99 {p99:7.1f}"
-                      f"  p99.9 {p999:7.1f}  max {late.max():7.1f};  hand-off per cycle p50 "
-                      f"{c50:.1f}  p99 {c99:.1f}  max {cost.max():.1f}")
-
-        rec_rates, plain_rates = bench_throughput(tmp, max(3, args.repeats // 2 + 1))
-        rr, pr = statistics.median(rec_rates), statistics.median(plain_rates)
-        print(f"write throughput, messages/s ({len(rec_rates)} x 30000 cycles, side by side)")
-        print(f"  Recorder (pipe + writer process): median {rr:,.0f}")
-        print(f"  plain mcap writer loop:           median {pr:,.0f}")
-        print(f"  ratio Recorder / plain: {rr / pr:.2f}   (1 kHz needs "
-              f"{1000 * MESSAGES_PER_CYCLE:,} messages/s: headroom {rr / 7000:.0f}x)")
-
-        cycles_n = int(args.minutes * 60 * 1000)
-        path = tmp / "long.mcap"
-        t0 = time.perf_counter()
-        with Recorder(path, config_toml=CONFIG_TOML, bus="bench", blocking=True) as rec:
-            for start in range(0, cycles_n, 50000):
-                _hand_over(rec, _cycles(min(50000, cycles_n - start), seed=start))
-        gen_s = time.perf_counter() - t0
-        messages = rec.stats.total_written
-        size_mb = path.stat().st_size / 1e6
-        print(f"review of a {args.minutes:g}-minute 1 kHz log: {cycles_n:,} cycles, "
-              f"{messages:,} messages, {size_mb:.0f} MB (recorded in {gen_s:.1f} s, "
-              f"{messages / gen_s:,.0f} messages/s)")
-        t0 = time.perf_counter()
-        log = reader.read_log(path)
-        figures = review.summarize(log)
-        review_s = time.perf_counter() - t0
-        assert figures["cycles"] == cycles_n and log.messages == messages
-        print(f"  read_log + summarize: {review_s:.1f} s  ({messages / review_s:,.0f} "
-              f"messages/s, {cycles_n / review_s:,.0f} cycles/s; target < 60 s)")
-        from sma_hil.log.plot import plot
-
-        t0 = time.perf_counter()
-        plot(log, figures, tmp / "long.png")
-        print(f"  plot: {time.perf_counter() - t0:.1f} s")
-        assert math.isfinite(figures["latency_us"]["p50"])
+        for name in args.only:
+            sections[name](Path(d), args)
 
 
 if __name__ == "__main__":
