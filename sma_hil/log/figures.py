@@ -26,11 +26,11 @@ counters.
 from __future__ import annotations
 
 import math
-import operator
 import tomllib
 from array import array
 from collections import Counter
 from collections.abc import Callable, Sequence
+from operator import index, itemgetter, truth
 from statistics import NormalDist
 from typing import Any
 
@@ -67,26 +67,35 @@ def _as_read(v: Any) -> float | None:
     return None if v is None else float(str(v))
 
 
-def numbers(values: Sequence[Any], plain: bool = False) -> np.ndarray:
+def numbers(values: Sequence[Any]) -> np.ndarray:
     """A numeric hand-off field of several messages as the log reads it back, float64 with NaN
     for null: the writer formats each number with "%s" and writes null for None and for a
-    non-finite value. Floats, ints and None convert straight (all of them with ``plain``: no
-    type is looked at); any other type (numpy's float32, say) through its text, as in the
-    file."""
-    if not plain and not _READ_AS_IS.issuperset(map(type, values)):
+    non-finite value. Floats, ints and None convert straight; any other type (numpy's
+    float32, say) through its text, as in the file."""
+    if not _READ_AS_IS.issuperset(map(type, values)):
         values = [_as_read(v) for v in values]
     out = np.array(values, dtype=float)
     out[np.isinf(out)] = np.nan
     return out
 
 
-def seqs(values: Sequence[Any]) -> np.ndarray:
-    """A ``seq`` hand-off field of several messages as the log reads it back: the integer "%d"
-    writes (its ``int``: a float is truncated), read as a JSON number (float64), then as
+def field(rows: Sequence[Sequence[Any]], k: int, plain: bool = False) -> np.ndarray:
+    """Numeric field ``k`` of each row (hand-off tuples, snapshots) as the log reads it back
+    (:func:`numbers`); ``plain``: every value is a float or an int, so none is looked at."""
+    if not plain:
+        return numbers(list(map(itemgetter(k), rows)))
+    out = np.fromiter(map(itemgetter(k), rows), float, len(rows))
+    out[np.isinf(out)] = np.nan
+    return out
+
+
+def seqs(rows: Sequence[Sequence[Any]], k: int = 2) -> np.ndarray:
+    """The ``seq`` field ``k`` of each hand-off tuple as the log reads it back: the integer
+    "%d" writes (its ``int``: a float is truncated), read as a JSON number (float64), then as
     int64."""
-    out = np.array(values, dtype=float)
+    out = np.fromiter(map(itemgetter(k), rows), float, len(rows))
     if not np.array_equal(out, np.trunc(out)):
-        out = np.array([int(v) for v in values], dtype=float)
+        out = np.array([int(it[k]) for it in rows], dtype=float)
     return out.astype(np.int64)
 
 
@@ -331,32 +340,28 @@ class Figures:
         counted none). Their log times go to :meth:`span` apart."""
         items = by_topic[ENCODER]
         if items:
-            _, _, seq, _, theta, _ = zip(*items, strict=True)
-            self.encoder(seqs(seq), numbers(theta, plain))
+            self.encoder(seqs(items), field(items, 4, plain))
         items = by_topic[COMMAND]
         if items:
-            _, _, seq, _, _, reference = zip(*items, strict=True)
-            self.command(seqs(seq), numbers(reference, plain))
+            self.command(seqs(items), field(items, 5, plain))
         items = by_topic[EKF]
         if items:
-            _, _, seq, snapshots = zip(*items, strict=True)
-            snap = list(zip(*snapshots, strict=True))
-            self.ekf(seqs(seq), np.column_stack([numbers(snap[k], plain) for k in range(4)]),
-                     numbers(snap[9], plain))
+            snap = list(map(itemgetter(3), items))
+            self.ekf(seqs(items), np.column_stack([field(snap, k, plain) for k in range(4)]),
+                     field(snap, 9, plain))
         items = by_topic[TRUTH]
         if items:
-            _, _, seq, *states, _, _ = zip(*items, strict=True)
-            self.truth(seqs(seq), np.column_stack([numbers(c, plain) for c in states]))
+            self.truth(seqs(items),
+                       np.column_stack([field(items, 3 + k, plain) for k in range(4)]))
         items = by_topic[TIMING]
         if items:
-            _, _, _, latency, _, missed = zip(*items, strict=True)
-            self.timing(numbers(latency, plain), sum(map(bool, missed)))
+            self.timing(field(items, 3, plain), sum(map(truth, map(itemgetter(5), items))))
         items = by_topic[FRAME]
         if items:
-            rx = [it[4] for it in items].count("rx")
+            rx = list(map(itemgetter(4), items)).count("rx")
             self.frames(rx, len(items) - rx)
         for it in by_topic[EVENT]:
-            self.event(operator.index(it[1]), it[3], it[4])
+            self.event(index(it[1]), it[3], it[4])
 
     # -- the summary -------------------------------------------------------------------------
 
