@@ -199,7 +199,7 @@ class _Join:
         self._top[side] = top = int(seq[-1])
         keep = np.ones(len(seq), bool)
         held_seq, held_val = self._seq[other], self._val[other]
-        if held_seq is not None:
+        if held_seq is not None and held_val is not None:
             if self._repeats[side]:
                 i, j = _lookup(held_seq, seq)
                 new, old = j, i

@@ -290,6 +290,8 @@ class _Pipe:
     def _write_pending(self) -> bool:
         """Write what the pipe takes of the pending frame; True when it is all written."""
         pending = self._pending
+        if pending is None:
+            return True
         n = os.write(self.fd, pending)
         if n < len(pending):
             self._pending = pending[n:]
@@ -456,16 +458,20 @@ class _WriterProcess:
         return self._proc is not None and self._proc.poll() is None
 
     def kill(self) -> None:
-        if self.running():
-            self._proc.kill()
+        proc = self._proc
+        if proc is not None and proc.poll() is None:
+            proc.kill()
 
     def wait(self, deadline: float) -> int:
         """Its exit code, killing it if it has not exited by the monotonic time ``deadline``."""
+        proc = self._proc
+        if proc is None:
+            raise RuntimeError("the writer process was never started")
         try:
-            return self._proc.wait(max(0.0, deadline - _monotonic()))
+            return proc.wait(max(0.0, deadline - _monotonic()))
         except subprocess.TimeoutExpired:
-            self._proc.kill()
-            return self._proc.wait()
+            proc.kill()
+            return proc.wait()
 
     def stderr_tail(self) -> str:
         """The last line it wrote to its stderr."""
@@ -515,8 +521,8 @@ class Recorder(_HandOff):
         self._close_lock = threading.Lock()  # one close at a time
         self._flusher: threading.Thread | None = None
         self._stop_flusher = threading.Event()
-        self._pipe: _Pipe | None = None
-        self._writer: _WriterProcess | None = None
+        self._writer = _WriterProcess()
+        self._pipe = _Pipe(-1)                # closed until start
         self._lost = 0                       # messages not passed on: the writer had ended
         self._gone: str | None = None        # why writing to the writer failed
         self._error: str | None = None       # the final word, at close
@@ -581,7 +587,7 @@ class Recorder(_HandOff):
         a start that fails leaves the recorder closed."""
         if self._state is not RecorderState.NEW:
             raise RuntimeError("Recorder.start() called after start or close")
-        writer = self._writer = _WriterProcess()
+        writer = self._writer
         try:
             self._pipe = _Pipe(writer.spawn())
             self._pipe.spec(self._spec)
@@ -616,8 +622,7 @@ class Recorder(_HandOff):
 
     def _abandon(self) -> None:
         """After a failed start: stop the writer process and release everything."""
-        if self._pipe is not None:
-            self._pipe.close()
+        self._pipe.close()
         writer = self._writer
         if writer.pid is not None:
             writer.kill()
@@ -703,16 +708,13 @@ class Recorder(_HandOff):
     @property
     def writer_pid(self) -> int | None:
         """The writer process's id (None before start)."""
-        return None if self._writer is None else self._writer.pid
+        return self._writer.pid
 
     @property
     def stats(self) -> RecorderStats:
         """Messages written per topic (as last reported by the writer: after each flush, and
         finally at close), dropped and invalid counts, writer error."""
         writer = self._writer
-        if writer is None:
-            return RecorderStats(written=dict.fromkeys(TOPIC_NAMES, 0),
-                                 dropped=sum(self._dropped), invalid=0, error=None)
         closed = self._state is RecorderState.CLOSED
         if not closed:
             writer.poll()
@@ -730,6 +732,6 @@ class Recorder(_HandOff):
         across batches, which the loop never writes): then review the file itself."""
         writer = self._writer
         if self._state is not RecorderState.CLOSED or self._error is not None or \
-                writer is None or writer.final is None:
+                writer.final is None:
             return None
         return writer.final.get("figures")

@@ -131,6 +131,13 @@ class FileWriter:
         self.kept_plain = True          # no number of theirs is other than a float or an int
         self._keep: list[Any] | None = None
 
+    @property
+    def mcap(self) -> Writer:
+        """The MCAP writer, once :meth:`open` has succeeded."""
+        if self.writer is None:
+            raise RuntimeError("the file is not open")
+        return self.writer
+
     def keep_figures(self) -> None:
         """From now on, keep the file's review figures as batches are written: the hand-offs
         written go to a :class:`~sma_hil.log.figures.Figures` every ``_FIGURES_BATCH``. (numpy
@@ -200,11 +207,11 @@ class FileWriter:
             self._fail(exc)
 
     def _write(self, items: Any) -> None:
-        add = self.writer.add_message
+        add = self.mcap.add_message
         encoders, channels, written = ENCODERS, self.channel_ids, self.written
         keep = self._keep
         non_plain = non_plain_count()
-        first = last = None
+        first = last = -1               # no message written yet (log times are >= 0)
         for item in items:
             code = item[0]
             try:
@@ -223,13 +230,13 @@ class FileWriter:
             written[code] += 1
             if keep is not None:
                 keep[code](item)
-            if last is None:
+            if last < 0:
                 first = last = t
             elif t > last:
                 last = t
             elif t < first:
                 first = t
-        if last is None:
+        if last < 0:
             return
         if last > self.last_time_ns:
             self.last_time_ns = last
@@ -242,6 +249,8 @@ class FileWriter:
 
     def _figure(self) -> None:
         """Give the figures the hand-offs kept so far."""
+        if self.figures is None:
+            return
         try:
             self.figures.add_hand_offs(self.kept, self.kept_plain)
         except Exception as exc:  # e.g. an int too large for a float: the figures go
@@ -278,7 +287,7 @@ class FileWriter:
 
     def _own_event(self, log_time_ns: int, level: str, kind: str, message: str) -> None:
         data = encode_event((EVENT, log_time_ns, level, kind, message))
-        self.writer.add_message(self.channel_ids[EVENT], log_time_ns, data, log_time_ns,
+        self.mcap.add_message(self.channel_ids[EVENT], log_time_ns, data, log_time_ns,
                                 self.written[EVENT] & 0xFFFFFFFF)
         self.written[EVENT] += 1
         if self.figures is not None:
@@ -289,7 +298,7 @@ class FileWriter:
         """Close the open chunk, flush and fsync."""
         if self.error is None:
             try:
-                self.writer.flush()
+                self.mcap.flush()
                 self._sync()
             except Exception as exc:
                 self._fail(exc)
@@ -306,7 +315,7 @@ class FileWriter:
                         self.last_time_ns, "warning", "recorder_input_lost",
                         "the recording process ended without closing the recorder: the "
                         f"messages it had not yet passed on are lost{partial}")
-                self.writer.finish()
+                self.mcap.finish()
                 self._sync()
             except Exception as exc:
                 self._fail(exc)
