@@ -193,12 +193,18 @@ def test_the_runtime_killed_leaves_the_rig_to_its_watchdog(tmp_path):
     finds it in FAULT with fault_watchdog set, the PWM stage off, the wire cooling; the killed
     run's log is recoverable by review."""
     log = tmp_path / "run.mcap"
-    with emulate_process() as (rig, device):
-        run = host_process(device, log, "--profile", "constant:volts=8", "--duration", "60")
+    # Both timeouts at 0.5 s: a stall of this shared machine must not end the run before the
+    # kill (the rig's watchdog at its shipped 50 ms is timed in-process by test_reliability's
+    # bus-shut-down case; here the subject is that a separate firmware acts on its own).
+    patient = patient_timeouts(tmp_path)
+    with emulate_process("--config", patient) as (rig, device):
+        run = host_process(device, log, "--profile", "constant:volts=8", "--duration", "60",
+                           "--config", patient)
         wait_for_cycles(log, 2000, run)
         run.kill()
         run.wait(10)
         assert run.returncode == -signal.SIGKILL
+        time.sleep(0.6)                          # the rig's watchdog time, and a margin
         status, frames, temps = rig_state(device)
     state = {v: k for k, v in {"boot": 0, "idle": 1, "running": 2, "fault": 3}.items()}
     recovered = reader.read_log(log)
@@ -207,7 +213,7 @@ def test_the_runtime_killed_leaves_the_rig_to_its_watchdog(tmp_path):
     assert state[status["state"]] == "fault" and status["fault_watchdog"] == 1, why
     assert all(f["pwm_active"] == 0 and f["fault"] == 1 for f in frames)
     assert temps[-1] < temps[0], "the wire is still heated"
-    assert "rig_watchdog: no valid PWM_CMD for 50 ms: 0 V" in rig.err_text
+    assert "rig_watchdog: no valid PWM_CMD for 500 ms: 0 V" in rig.err_text
     assert "watchdog trips 1" in rig.err_text
     # The recorder's writer process outlives the killed run: it sees its input end, logs that
     # and finishes the file (a truncated file, were it killed too, is recovered by review:
