@@ -14,13 +14,14 @@ figures to the bit, however the messages were batched:
   batches come (:class:`_Join`), keeping only the messages that can still find a partner.
 
 A hand-off's values are taken as the file holds them: each number as the JSON text the
-writer formats and the reader parses back (:func:`numbers`, :func:`seqs`), so nothing is
-counted that the file does not hold or holds differently.
+writer formats and the reader parses back (:func:`numbers`, :func:`field`, :func:`seqs`), so
+nothing is counted that the file does not hold or holds differently.
 
 Memory of the run-long accumulator: 8 bytes a cycle for the latencies (1 h at 1 kHz: 29 MB,
 the price of exact percentiles), and at most ``pending`` messages per topic waiting for a
-partner (65536 in the writer: 2.6 MB for the estimates of a rig without truth); the rest is
-counters.
+partner (:data:`PENDING` in the writer: 2.6 MB for the estimates of a rig without truth);
+the rest is counters. (The writer also holds the hand-offs of its last 16384 messages until
+it gives them to the figures, a few MB.)
 """
 
 from __future__ import annotations
