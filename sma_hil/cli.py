@@ -124,7 +124,7 @@ def _cmd_review(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(figures, indent=2))
     else:
-        outputs.console().print(review.render(log, figures))
+        outputs.console().print(review.table(figures, Path(args.file).name))
     return 0
 
 

@@ -108,7 +108,7 @@ def test_a_runs_figures_equal_the_review_of_its_file(tmp_path, name):
     assert figures["nis"]["accepted"] > 0
     log = reader.read_log(outcome.log_path)
     assert _text(review.table(figures, outcome.log_path.name)) == \
-        _text(review.render(log, review.summarize(log)))
+        _text(review.table(review.summarize(log), log.path.name))
 
 
 def _text(table) -> str:

@@ -95,11 +95,6 @@ def _fmt(x: float | int | None, unit: str = "", spec: str = ".4g") -> str:
     return f"{text} {unit}".rstrip()
 
 
-def render(log: Log, figures: dict[str, Any]) -> Any:
-    """:func:`table` of ``log``'s figures, titled with its file name."""
-    return table(figures, log.path.name)
-
-
 def table(figures: dict[str, Any], name: str) -> Any:
     """The summary as a rich Table (the same figures as the JSON), titled with ``name`` (the
     log's file name); ``figures`` as :func:`summarize` or the recorder
