@@ -64,7 +64,7 @@ def test_importing_the_package_is_light():
 
 def test_simulate_is_the_model_run_over_the_profile():
     rows = sma_hil.simulate(CFG, profile="constant:volts=8", duration_s=0.5)
-    p, s = model.Params.from_config(CFG), None
+    p = model.Params.from_config(CFG)
     s = model.initial_state(p)
     for k in range(len(rows)):
         assert rows[k, 2] == s.theta_rad and rows[k, 5] == s.temp_C
@@ -91,7 +91,7 @@ def test_run_takes_a_file_options_and_a_stop(tmp_path):
 
 
 def test_bad_input_raises_one_clear_error(tmp_path):
-    with pytest.raises(sma_hil.InputError, match="unknown voltage profile|profile"):
+    with pytest.raises(sma_hil.InputError, match="unknown voltage profile 'nonsense'"):
         sma_hil.run(profile="nonsense:volts=1", log=tmp_path / "x.mcap", out=io.StringIO())
     with pytest.raises(TypeError, match="duration"):
         sma_hil.run(duration=3)                              # the name is duration_s

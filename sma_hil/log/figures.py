@@ -3,7 +3,8 @@
 :class:`Figures` takes a log's messages as columns, topic by topic, in one go or batch by
 batch, and gives the summary at the end (:meth:`Figures.summary`). Two producers feed it:
 :func:`sma_hil.log.review.summarize` with a whole file's columns at once, and the recorder's
-writer process with every batch it writes (:meth:`Figures.add_hand_offs`), so that a run's
+writer process with what it has written, every 16384 messages and at the end
+(:meth:`Figures.add_hand_offs`), so that a run's
 summary is ready when its file is closed, without reading the file back. Both give the same
 figures to the bit, however the messages were batched:
 

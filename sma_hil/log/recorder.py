@@ -14,8 +14,8 @@ Three parts, one class each, under :class:`Recorder`:
   :meth:`~Recorder.frame` and :meth:`~Recorder.event` only append (a received frame and a
   rejection come before the command; the emulator thread logs events) unless ``queue_size``
   messages are held. A small flusher thread passes on what has been held longer than
-  ``_HOLD_S`` (hand-offs that stopped, or come too slowly to fill a batch); it wakes every
-  ``_HOLD_S`` and mostly finds nothing to do;
+  ``_HOLD_S`` (or a quarter of ``flush_interval_s``, if shorter: hand-offs that stopped, or
+  come too slowly to fill a batch); it wakes that often and mostly finds nothing to do;
 - the transport (:class:`_Pipe`) pickles batches into frames (:mod:`sma_hil.log.pipe`) and
   writes them to a pipe read by the writer process (:mod:`sma_hil.log.writer`), which formats
   JSON and writes through the ``mcap`` library with its own interpreter on its own core: the
@@ -134,6 +134,11 @@ _CHILD = f"{__package__}.writer"
 _PACKAGE_PARENT = str(Path(__file__).resolve().parents[2])
 
 _monotonic = time.monotonic
+
+
+def _ended_early(exc: OSError) -> str:
+    """Why the recorder stopped: writing to the writer process failed with ``exc``."""
+    return f"the writer process ended early ({exc.strerror or exc})"
 
 
 class _HandOff:
@@ -568,7 +573,7 @@ class Recorder(_HandOff):
         """The pipe broke: the writer died. What is held or half-sent is lost (counted)."""
         self._lost += self._discard() + self._pipe.pending_messages
         self._pipe.close()
-        self._gone = f"the writer process ended early ({exc.strerror or exc})"
+        self._gone = _ended_early(exc)
         if self._state is RecorderState.RUNNING:
             self._state = RecorderState.FAILED
 
@@ -594,7 +599,7 @@ class Recorder(_HandOff):
             try:
                 self._pipe.write_all([], self._dropped, 0)
             except OSError as exc:
-                self._gone = f"the writer process ended early ({exc.strerror or exc})"
+                self._gone = _ended_early(exc)
             reply = writer.answer(_START_TIMEOUT_S) if self._gone is None else None
         except BaseException:
             self._abandon()

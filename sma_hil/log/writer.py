@@ -212,6 +212,7 @@ class FileWriter:
         keep = self._keep
         non_plain = non_plain_count()
         first = last = -1               # no message written yet (log times are >= 0)
+        kept = 0
         for item in items:
             code = item[0]
             try:
@@ -230,6 +231,7 @@ class FileWriter:
             written[code] += 1
             if keep is not None:
                 keep[code](item)
+                kept += 1
             if last < 0:
                 first = last = t
             elif t > last:
@@ -242,7 +244,7 @@ class FileWriter:
             self.last_time_ns = last
         if self.figures is not None:
             self.figures.span(first, last)
-            self.kept_n += len(items)
+            self.kept_n += kept
             self.kept_plain = self.kept_plain and non_plain_count() == non_plain
             if self.kept_n >= _FIGURES_BATCH:
                 self._figure()
@@ -286,13 +288,14 @@ class FileWriter:
                 f"(last: {self.invalid_last}); {self.invalid} in total")
 
     def _own_event(self, log_time_ns: int, level: str, kind: str, message: str) -> None:
-        data = encode_event((EVENT, log_time_ns, level, kind, message))
+        item = (EVENT, log_time_ns, level, kind, message)
+        data = encode_event(item)
         self.mcap.add_message(self.channel_ids[EVENT], log_time_ns, data, log_time_ns,
                                 self.written[EVENT] & 0xFFFFFFFF)
         self.written[EVENT] += 1
         if self.figures is not None:
             self.figures.span(log_time_ns, log_time_ns)
-            self.kept[EVENT].append((EVENT, log_time_ns, level, kind, message))
+            self.kept[EVENT].append(item)
 
     def flush(self) -> None:
         """Close the open chunk, flush and fsync."""
