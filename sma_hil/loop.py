@@ -193,7 +193,6 @@ class Loop:
         self._tx_counter = 0
         self._control_tx = 0
         self.last_seq = -1
-        self.volts = 0.0
         self.duty = 0.0
         self._offset_s = math.inf
         self._last_rx = 0.0
@@ -243,11 +242,11 @@ class Loop:
 
     def _command_frame(self, seq: int, volts: float) -> bytes:
         """The PWM_CMD payload answering ``seq`` at ``volts`` (already clamped), disabled once
-        tripped or stopping; it becomes the voltage in force for the next prediction."""
+        tripped or stopping; its duty is kept for the log."""
         duty = model.volts_to_duty(self.p, volts)
         enable = 1 if self.safety.tripped is None and not self._stopping else 0
         self._tx_counter = (self._tx_counter + 1) % self._cmd_range
-        self.volts, self.duty = volts, duty
+        self.duty = duty
         return self._cmd.encode({"duty": duty, "enable": enable, "answers_seq": seq},
                                 counter=self._tx_counter)
 

@@ -138,8 +138,8 @@ def run(sc: Scenario) -> Result:
         run_length = 0 if ok else run_length + 1
         longest = max(longest, run_length)
         snap = est.snapshot()
-        safety.check_estimate(snap[3], ok, True)
-        volts = safety.clamp(ctl.output(t, snap[0], snap[1]))
+        safety.check_estimate(snap[ekf.SNAP_TEMP], ok, True)
+        volts = safety.clamp(ctl.output(t, snap[ekf.SNAP_THETA], snap[ekf.SNAP_OMEGA]))
         truth[k] = (s.theta_rad, s.omega_rad_s, s.sigma_Pa / ekf.PA_PER_MPA, s.temp_C)
         estimate[k] = snap[:4]
         variance[k] = snap[4:8]

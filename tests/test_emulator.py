@@ -542,9 +542,6 @@ def test_rate_mismatch_across_processes_exits_2(cli, tmp_path):
 def test_an_extended_id_is_never_a_protocol_frame():
     """PROTOCOL.md: every frame of the protocol has a standard (11-bit) id; an extended frame
     with the id of PWM_CMD is unknown_id, not a command."""
-    from sma_hil.rig.buses import virtual_channel
-    from sma_hil.rig.emulator import Emulator
-
     bus = can.Bus(interface="virtual", channel=virtual_channel())
     rig = Emulator(CFG, bus, codec=CODEC)
     try:
@@ -553,6 +550,6 @@ def test_an_extended_id_is_never_a_protocol_frame():
         rig.handle(can.Message(arbitration_id=cmd.frame_id, data=data, is_extended_id=True))
         assert rig.stats.rejected == {"unknown_id": 1} and rig.stats.commands_applied == 0
         rig.handle(can.Message(arbitration_id=cmd.frame_id, data=data, is_extended_id=False))
-        assert rig.stats.rejected == {"unknown_id": 1}
+        assert rig.stats.rejected == {"unknown_id": 1} and rig.stats.commands_applied == 1
     finally:
         bus.shutdown()

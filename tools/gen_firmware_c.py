@@ -34,7 +34,7 @@ from cantools.database.can.c_source import camel_to_snake_case as snake
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tests"))
-from crc_reference import bitwise_crc8  # noqa: E402  (the one CRC reference, in tests/)
+from crc_reference import INIT, POLY, XOR_OUT, bitwise_crc8  # noqa: E402  (the one CRC reference, in tests/)
 
 PROTO = ROOT / "firmware_proto"
 DB_NAME = "sma_rig"
@@ -186,8 +186,8 @@ def vectors(db) -> dict:
                  "tools/gen_firmware_c.py: payloads packed by cantools, crc by a bitwise "
                  "CRC-8 SAE J1850. 'data' is the payload in hex, byte 0 first; 'values' are "
                  "the physical values of every signal of a valid frame.",
-        "crc": {"algorithm": "CRC-8 SAE J1850, AUTOSAR E2E profile 1", "poly": "0x1D",
-                "init": "0xFF", "xor_out": "0xFF",
+        "crc": {"algorithm": "CRC-8 SAE J1850, AUTOSAR E2E profile 1", "poly": f"0x{POLY:02X}",
+                "init": f"0x{INIT:02X}", "xor_out": f"0x{XOR_OUT:02X}",
                 "check_data": b"123456789".hex(), "check_crc": bitwise_crc8(b"123456789")},
         "data_ids": {m.name: data_id(m) for m in db.messages},
         "frames": frames,

@@ -51,7 +51,6 @@ class Emulator:
     def __init__(self, cfg: Config, bus: can.BusABC, *, codec: protocol.Codec | None = None,
                  lockstep: bool = False, faults: FaultSpec | None = None,
                  on_event: EventSink | None = None) -> None:
-        self.cfg = cfg
         self.bus = bus
         self.codec = codec or protocol.load()
         self.faults = FrameFaults(faults or FaultSpec(seed=cfg.emulator.seed))
@@ -123,11 +122,6 @@ class Emulator:
     def volts(self) -> float:
         """Effective voltage (V) the PWM stage delivers now."""
         return self.firmware.volts
-
-    @property
-    def watchdog_s(self) -> float:
-        """The firmware watchdog time (s, wall clock) in the current mode."""
-        return self.firmware.watchdog_s
 
     @property
     def truth_sink(self) -> TruthSink | None:

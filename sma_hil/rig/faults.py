@@ -197,14 +197,14 @@ class FrameFaults:
         """
         if not self.stuck(t_s):
             return False
-        if self.counts["stuck"] == 0 or not self.stuck(t_prev_s):
+        if not self.stuck(t_prev_s):
             self.counts["stuck"] += 1
         return True
 
     def count_sag(self, t_s: float, t_prev_s: float) -> None:
         """Count a supply sag window once, at its first sample (taken at rig time t_s, s; the
         previous sample at t_prev_s, as in :meth:`encoder_stuck`)."""
-        if self.sagging(t_s) and (self.counts["sag"] == 0 or not self.sagging(t_prev_s)):
+        if self.sagging(t_s) and not self.sagging(t_prev_s):
             self.counts["sag"] += 1
 
     def supply_V(self, t_s: float, nominal_V: float) -> float:

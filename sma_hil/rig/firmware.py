@@ -191,8 +191,7 @@ class Firmware:
             if self._control_counter.classify(counter) not in protocol.COUNTER_ACCEPTED:
                 self._reject("control_counter")
                 return
-            values = decoded.values
-            self._on_control(values, now_s)
+            self._on_control(decoded.values, now_s)
 
     def _on_command(self, values: dict[str, float | int], counter: int, now_s: float) -> None:
         if self.faults.drop_command():
