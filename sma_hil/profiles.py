@@ -14,6 +14,13 @@ Voltage profiles (effective volts, never below 0):
   signs and the effective voltage is |V(t)|.
 - ``csv:path=FILE``: columns ``t_s, voltage_V``, linear interpolation, 0 V outside the file's
   time span.
+- ``ident[:high=8.2,low=7.2,seed=0]``: the identification input of ``sma-hil identify``
+  (docs/IDENTIFY.md), 60 s: ``high`` volts for 16 s (a full heating transformation and the
+  heating transient), 0 V for 12 s (a full cooling transformation: the cooling transient, which
+  the convection alone drives), ``low`` volts for 16 s (the transformation at a second power,
+  which separates the heat balance from the transformation temperatures), 0 V after. A
+  ``seed`` other than 0 jitters each level by up to 0.15 V and each duration by up to 10 %
+  (repeated identifications on different realisations).
 
 Reference profiles (radians):
 
@@ -145,8 +152,42 @@ def voltage_profile(spec: str) -> Profile:
     if name == "csv":
         t, v = _read_table(spec, options, "voltage_V")
         return _interp(t, np.maximum(v, 0.0), 0.0)
+    if name == "ident":
+        return _ident(spec, options)
     raise ProfileError(f"profile: unknown voltage profile {name!r} "
-                       "(known: constant, switching-step, sinusoid, csv)")
+                       "(known: constant, switching-step, sinusoid, csv, ident)")
+
+
+#: The ident profile's segments: (duration in s, which level) with 0 for 0 V.
+IDENT_SEGMENTS = ((16.0, "high"), (12.0, "off"), (16.0, "low"), (16.0, "off"))
+
+
+def _ident(spec: str, options: dict[str, str]) -> Profile:
+    """The ``ident`` profile (module docstring): its segments' ends and levels, seeded."""
+    o = _numbers(spec, options, {"high": 8.2, "low": 7.2, "seed": 0.0})
+    if o["seed"] != int(o["seed"]) or o["seed"] < 0:
+        raise ProfileError(f"profile: {spec!r}: seed must be a whole number >= 0")
+    rng = np.random.default_rng(int(o["seed"])) if o["seed"] else None
+    ends: list[float] = []
+    levels: list[float] = []
+    t_end = 0.0
+    for duration_s, level in IDENT_SEGMENTS:
+        volts = 0.0 if level == "off" else max(o[level], 0.0)
+        if rng is not None:
+            duration_s *= float(rng.uniform(0.9, 1.1))
+            if volts:
+                volts = max(volts + float(rng.uniform(-0.15, 0.15)), 0.0)
+        t_end += duration_s
+        ends.append(t_end)
+        levels.append(volts)
+
+    def value(t_s: float) -> float:
+        if t_s < 0.0:
+            return 0.0
+        i = bisect.bisect_right(ends, t_s)
+        return levels[i] if i < len(levels) else 0.0
+
+    return value
 
 
 def reference_profile(spec: str, theta0_rad: float) -> Profile:
