@@ -128,6 +128,19 @@ def _cmd_review(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_export(args: argparse.Namespace) -> int:
+    from .log import export
+
+    return export.main(args.file, args.to, force=args.force)
+
+
+def _cmd_study(args: argparse.Namespace) -> int:
+    from . import study
+
+    return study.main(args.file, scheduler=args.scheduler, workers=args.workers,
+                      out_dir=args.out)
+
+
 def _add_bus_options(p: argparse.ArgumentParser, default: str) -> None:
     g = p.add_argument_group(f"bus (python-can conventions; default: {default})")
     g.add_argument("-i", "--interface", help="python-can interface (socketcan, slcan, ...)")
@@ -262,6 +275,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true",
                    help="overwrite an existing --out file (never the input)")
     p.set_defaults(func=_cmd_replay)
+
+    p = sub.add_parser("study", help="many runs from a study file, on Dask (resumable)")
+    p.add_argument("file", metavar="FILE.toml", help="the study file (see studies/)")
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                   help="a running Dask scheduler (default: a local cluster of processes)")
+    p.add_argument("--workers", type=int, metavar="N",
+                   help="worker processes of the local cluster (default: one per CPU)")
+    p.add_argument("--out", metavar="DIR",
+                   help="the table's directory, resumed if it holds one "
+                        "(default: runs/study-NAME)")
+    p.set_defaults(func=_cmd_study)
+
+    p = sub.add_parser("export", help="a run's log for other tools: CAN frames or signals")
+    p.add_argument("file", metavar="LOG.mcap", help="the log")
+    p.add_argument("--to", required=True, metavar="FILE",
+                   help="FILE.log (candump), .asc, .blf, .mf4: the CAN frames; "
+                        "FILE.csv, .parquet: the signals and events")
+    p.add_argument("--force", action="store_true",
+                   help="overwrite an existing --to file (never the input)")
+    p.set_defaults(func=_cmd_export)
     return parser
 
 

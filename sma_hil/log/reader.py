@@ -59,6 +59,22 @@ class Event:
     message: str
 
 
+@dataclass
+class Frames:
+    """The /can/frames messages, in file order: ``log_time_ns`` (int64), ``id`` (int64),
+    ``dlc`` (int64), ``data`` (the payloads, bytes each) and ``rx`` (bool: received by the
+    host; False: sent)."""
+
+    log_time_ns: np.ndarray
+    id: np.ndarray
+    dlc: np.ndarray
+    data: list[bytes]
+    rx: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.log_time_ns)
+
+
 @dataclass(frozen=True)
 class Recovery:
     """What was read from a truncated or damaged file: for a damaged one (its index intact)
@@ -104,6 +120,8 @@ class Log:
     start_ns: int
     end_ns: int
     recovery: Recovery | None = None
+    can: Frames | None = None
+    """The CAN frames themselves, when :func:`read_log` was asked to keep them."""
 
     @property
     def frames_recorded(self) -> bool:
@@ -158,8 +176,11 @@ def _names(topic: str) -> tuple[str, ...]:
 class _Reader:
     """Accumulates the records of one file."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, keep_frames: bool = False) -> None:
         self.path = path
+        self.keep_frames = keep_frames
+        self.frame_times: list[int] = []
+        self.frame_rows: list[dict] = []
         self.channels: dict[int, Channel] = {}
         self.metadata: dict[str, str] | None = None
         self.attachments: list[str] = []
@@ -223,9 +244,30 @@ class _Reader:
             n_rx = sum(1 for r in rows if r["dir"] == "rx")
             self.frames["rx"] += n_rx
             self.frames["tx"] += len(rows) - n_rx
+            if self.keep_frames:
+                self.frame_times.extend(times)
+                self.frame_rows.extend(rows)
         else:
             self.events.extend(Event(t, r["level"], r["kind"], r["message"])
                                for t, r in zip(times, rows, strict=True))
+
+
+    def can(self) -> Frames | None:
+        """The frames kept (None: not asked to keep them)."""
+        if not self.keep_frames:
+            return None
+        rows = self.frame_rows
+        try:
+            data = [bytes.fromhex(r["data_hex"]) for r in rows]
+            dlc = np.fromiter((r["dlc"] for r in rows), np.int64, len(rows))
+            ids = np.fromiter((r["id"] for r in rows), np.int64, len(rows))
+        except (ValueError, KeyError, TypeError, OverflowError) as exc:
+            raise InputError(f"{self.path}: a /can/frames message does not fit the log "
+                             f"contract ({type(exc).__name__}: {exc})") from None
+        if any(len(d) != n for d, n in zip(data, dlc.tolist(), strict=True)):
+            raise InputError(f"{self.path}: a /can/frames message's dlc is not its data's length")
+        return Frames(np.array(self.frame_times, dtype=np.int64), ids, dlc, data,
+                      np.fromiter((r["dir"] == "rx" for r in rows), bool, len(rows)))
 
 
 def _why(exc: BaseException) -> str:
@@ -237,12 +279,13 @@ def _why(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
-def _read_by_index(path: Path, size: int, failure: Exception) -> tuple[_Reader, Recovery]:
+def _read_by_index(path: Path, size: int, failure: Exception,
+                   keep_frames: bool) -> tuple[_Reader, Recovery]:
     """Read a finished file chunk by chunk through its summary's index, past the chunks that
     do not read (a flipped bit, a zeroed block: their CRC or compression fails); the
     statistics say how many messages they held. A file whose index does not read either is
     corrupt (one line)."""
-    acc = _Reader(path)
+    acc = _Reader(path, keep_frames)
     lost = 0
     try:
         with path.open("rb") as fh:
@@ -279,9 +322,10 @@ def _read_by_index(path: Path, size: int, failure: Exception) -> tuple[_Reader, 
                          None if total is None else total - acc.messages)
 
 
-def read_log(path: str | Path, progress: bool = False) -> Log:
+def read_log(path: str | Path, progress: bool = False, keep_frames: bool = False) -> Log:
     """Read an sma-hil MCAP log; see the module docstring for what is an error.
-    ``progress``: a progress bar on stderr while reading (a terminal's)."""
+    ``progress``: a progress bar on stderr while reading (a terminal's); ``keep_frames``: keep
+    the CAN frames themselves (:attr:`Log.can`), not only their counts."""
     path = Path(path)
     try:
         fh = path.open("rb")
@@ -300,7 +344,7 @@ def read_log(path: str | Path, progress: bool = False) -> Log:
             fh.seek(size - len(MAGIC))
             complete = fh.read(len(MAGIC)) == MAGIC
         fh.seek(0)
-        acc = _Reader(path)
+        acc = _Reader(path, keep_frames)
         failure: Exception | None = None
         offset = 0
         records = StreamReader(fh, validate_crcs=True, emit_chunks=True,
@@ -323,7 +367,7 @@ def read_log(path: str | Path, progress: bool = False) -> Log:
     recovery = None
     if failure is not None and complete:
         # a damaged chunk in a finished file: its index says where every other chunk is
-        acc, recovery = _read_by_index(path, size, failure)
+        acc, recovery = _read_by_index(path, size, failure, keep_frames)
     elif failure is not None:
         reason = "no footer: the writer never finished" if offset == size else _why(failure)
         recovery = Recovery(acc.messages, acc.chunks, acc.start_ns or 0, acc.end_ns or 0,
@@ -345,4 +389,4 @@ def read_log(path: str | Path, progress: bool = False) -> Log:
     return Log(path=path, metadata=acc.metadata, attachments=acc.attachments,
                series={t: c.series() for t, c in acc.columns.items()}, frames=acc.frames,
                events=acc.events, messages=acc.messages, start_ns=acc.start_ns or 0,
-               end_ns=acc.end_ns or 0, recovery=recovery)
+               end_ns=acc.end_ns or 0, recovery=recovery, can=acc.can())
