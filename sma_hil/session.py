@@ -257,12 +257,10 @@ class Run:
             self.bus_text = (f"embedded emulated rig on {buses.describe(rig_bus)}"
                              if rig_bus is not None else buses.describe(host_bus))
         elif self.embedded:
-            channel = buses.virtual_channel()
-            rig_bus = can.Bus(interface="virtual", channel=channel)
+            host_bus, rig_bus = buses.pair()
             self._stack.callback(_shutdown, rig_bus)
-            host_bus = can.Bus(interface="virtual", channel=channel)
             self._stack.callback(_shutdown, host_bus)
-            self.bus_text = f"embedded emulated rig on virtual channel {channel}"
+            self.bus_text = f"embedded emulated rig on virtual channel {host_bus.channel}"
         else:
             host_bus = buses.open_selected(self.cfg.bus,
                                            self.codec.sent_by("RIG", "RIG_EMULATOR"))

@@ -1,8 +1,9 @@
 """Opening CAN buses the python-can way, and the embedded virtual bus.
 
-Every bus is a python-can :class:`can.BusABC`: SocketCAN for the rig and vcan, ``virtual`` for
-the in-process emulated rig, ``slcan`` over a serial port or the emulator's pseudo-terminal, and
-any other python-can interface. :func:`open_bus` takes python-can's conventions
+Every bus is a python-can :class:`can.BusABC`: SocketCAN for the rig and vcan, :class:`PairBus`
+(an in-process link) for the embedded emulated rig, ``virtual`` where several ends share a
+channel, ``slcan`` over a serial port or the emulator's pseudo-terminal, and any other
+python-can interface. :func:`open_bus` takes python-can's conventions
 (interface, channel, bitrate) and falls back to python-can's own configuration (environment,
 ``~/.canrc``); bad names become one-line :class:`InputError`.
 
@@ -21,9 +22,11 @@ import errno
 import os
 import select
 import termios
+import threading
 import time
 import uuid
 import weakref
+from collections import deque
 from collections.abc import Iterable
 
 import can
@@ -113,6 +116,78 @@ class Frame(can.Message):
                      data=bytearray(self.data), is_fd=self.is_fd, is_rx=self.is_rx,
                      bitrate_switch=self.bitrate_switch,
                      error_state_indicator=self.error_state_indicator)
+
+
+class PairBus(can.BusABC):
+    """One end of an in-process point-to-point CAN link: what one end sends, the other
+    receives, in order, and nothing else (the embedded rig and its host).
+
+    python-can's ``virtual`` bus serves any number of ends through a lock and a queue per
+    receiver and deep-copies every frame; a lockstep cycle spent about a fifth of its time
+    there. Here a send appends to the peer's deque (thread-safe, no lock) and wakes the peer
+    only when it is blocked in ``recv``. The frame itself is handed over, not copied: a sender
+    must not change a frame after sending it (the loop and the emulator send a fresh one each
+    time). Filters apply as on any python-can bus. Make the two ends with :func:`pair`.
+    """
+
+    def __init__(self, channel: str,
+                 can_filters: can.typechecking.CanFilters | None = None) -> None:
+        self.channel_info = f"virtual pair {channel}"
+        #: The link's name (both ends share it).
+        self.channel = channel
+        self._inbox: deque[can.Message] = deque()
+        self._wake = threading.Event()
+        self._waiting = False
+        self._peer: PairBus | None = None
+        super().__init__(channel=channel, can_filters=can_filters)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Hand ``msg`` to the other end, stamped with the wall clock (s) as python-can's
+        virtual bus does; dropped if that end is shut down (no receiver on the wire)."""
+        if self._is_shutdown:
+            raise can.CanOperationError("the bus is shut down")
+        peer = self._peer
+        if peer is None or peer._is_shutdown:
+            return
+        msg.timestamp = time.time()
+        msg.channel = self.channel
+        peer._inbox.append(msg)
+        if peer._waiting:
+            peer._wake.set()
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        inbox = self._inbox
+        while inbox:                            # filtered here, so recv(timeout=0) finds a
+            msg = inbox.popleft()               # match queued behind other frames
+            if self._filters is None or self._matches_filters(msg):
+                return msg, True
+        if self._is_shutdown:
+            raise can.CanOperationError("the bus is shut down")
+        if timeout == 0:
+            return None, False
+        self._wake.clear()
+        self._waiting = True
+        try:
+            if not inbox:
+                self._wake.wait(timeout)
+        finally:
+            self._waiting = False
+        return None, False                      # recv calls again while time is left
+
+    def shutdown(self) -> None:
+        """Close this end; a receiver blocked on it raises CanOperationError, as a recv on
+        any shut python-can bus does."""
+        super().shutdown()
+        self._wake.set()
+
+
+def pair(channel: str | None = None) -> tuple[PairBus, PairBus]:
+    """The two ends (host, rig) of a fresh :class:`PairBus` link named ``channel`` (a fresh
+    name when not given)."""
+    name = channel or virtual_channel()
+    host, rig = PairBus(name), PairBus(name)
+    host._peer, rig._peer = rig, host
+    return host, rig
 
 
 def _is_pty(path: str) -> bool:
