@@ -1,45 +1,36 @@
-"""Run a study file's estimation matrix and write its table and summary.
+"""Run a study file's estimation matrix on the study runner and write its table and summary.
 
-Every cell (input x truth x initial temperature error x seed x estimator) is one offline run of
-:func:`sma_hil.scenario.run`: the emulator's plant as truth, the estimator and controller with
-the shipped defaults. Rows stream into DIR/runs.csv as cells finish; a cell already in the
-table is not run again (an interrupted study resumes). Then DIR/summary.md tabulates, per cell,
-the mean over seeds of each filter's RMS errors, the coupled/paper temperature ratio against
-the claims (at most 1/3 with an initial error or a parameter mismatch; at most 0.5 degC above
-the paper's otherwise), the rejections, catch-ups and trips; and, for the consistency runs, the
-coupled filter's NEES (its four coordinates, and each logged state's term) and NIS against
-the two-sided 95 % chi-square bounds for that number of runs.
+Every cell (input x truth x initial temperature error x estimator x seed, and the consistency
+runs) is one offline run of :func:`sma_hil.scenario.run` on the study runner
+(:mod:`sma_hil.study`, the runner of ``sma-hil study``: a Dask LocalCluster or any scheduler;
+rows stream into DIR/table.csv, a cell already in the table is not run again). Then
+DIR/summary.md tabulates, per cell, the mean over seeds of each filter's RMS errors, the
+coupled/paper temperature ratio against the claims (at most 1/3 with an initial error or a
+parameter mismatch; at most 0.5 degC above the paper's otherwise), the rejections, catch-ups and
+trips; and, for the consistency runs, the coupled filter's NEES (its four coordinates, and each
+logged state's term) and NIS against the two-sided 95 % chi-square bounds for that number of
+runs (docs/estimation-matrix.md is this file for studies/estimation.toml).
 
-    python tools/estimation_matrix.py studies/estimation.toml --out DIR [--workers N]
-        [--seeds N] [--only INPUT,...] [--summary-only]
-
-A stand-in for ``sma-hil study`` (Dask), which will run the same cells.
+    python tools/estimation_matrix.py studies/estimation.toml --out DIR [--workers N |
+        --scheduler tcp://HOST:PORT] [--seeds N] [--only INPUT,...] [--summary-only]
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
 import math
-import os
 import sys
-import time
-import tomllib
 from collections import defaultdict
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from scipy.stats import chi2
 
-from sma_hil import config, outputs, scenario
+from sma_hil import outputs, scenario, study
+from sma_hil.errors import InputError
 
-KEY = ("kind", "input", "truth", "temp_error_C", "estimator", "seed")
-FIGURES = ("rms_theta_rad", "rms_omega_rad_s", "rms_sigma_MPa", "rms_temp_C", "nees_mean",
-           "nees_median", "nees_theta_rad", "nees_omega_rad_s", "nees_sigma_MPa", "nees_temp_C",
-           "nis_mean", "rejected", "longest_rejected_run", "catch_ups", "trip", "rms_tracking_rad")
-
+MATRIX, CONSISTENCY = "matrix", "consistency"
 
 INTRO = """the shipped defaults; truth is the emulator's plant and its encoder. Figures are
 means over the seeds of each cell. `ratio` is the coupled filter's temperature RMS over the
@@ -49,93 +40,30 @@ exact cells with no initial error. `rej` / `catch-ups` / `trips` count the coupl
 gated samples, its catch-ups and safety trips over all seeds."""
 
 
-def load_study(path: Path) -> dict[str, Any]:
-    """The study file, with profile paths made relative to it."""
-    study = tomllib.loads(path.read_text(encoding="utf-8"))
-    for spec in study["inputs"].values():
-        for key in ("profile", "reference"):
-            if spec.get(key, "").startswith("csv:path="):
-                spec[key] = f"csv:path={path.parent / spec[key][len('csv:path='):]}"
-    return study
-
-
-def cells(study: dict[str, Any], seeds: int | None, only: set[str] | None) -> list[dict]:
-    """Every run the study asks for, as plain dicts (picklable, one row key each)."""
-    s = study["study"]
-    n_seeds = seeds or s["seeds"]
-    out = []
-    for name in study["inputs"]:
-        if only and name not in only:
-            continue
-        for truth in study["truths"]:
-            for err in study["initial_errors"]["temp_C"]:
-                for kind in s["estimators"]:
-                    out.extend({"kind": "matrix", "input": name, "truth": truth,
-                                "temp_error_C": float(err), "estimator": kind, "seed": seed}
-                               for seed in range(n_seeds))
-        c = study.get("consistency")
-        if c:
-            for truth in c["truths"]:
-                out.extend({"kind": "consistency", "input": name, "truth": truth,
-                            "temp_error_C": 0.0, "estimator": "coupled", "seed": seed}
-                           for seed in range(seeds or c["seeds"]))
-    return out
-
-
-def run_cell(study: dict[str, Any], cell: dict) -> dict:
-    """One run; returns the cell's key and figures."""
-    spec = dict(study["inputs"][cell["input"]])
-    duration = float(spec.pop("duration_s"))
-    base = config.Config().replace(loop={"rate_Hz": study["study"]["rate_Hz"]})
-    cfg = base.replace(estimator={"x0_error_temp_C": cell["temp_error_C"]})
-    truth_cfg = None
-    disturbed = False
-    if cell["kind"] == "matrix":
-        changes = study["truths"][cell["truth"]]
-        truth_cfg = base.replace(**changes) if changes else None
-    else:
-        disturbed = cell["truth"] == "disturbed"
-    result = scenario.run(scenario.Scenario(cfg=cfg, duration_s=duration, truth_cfg=truth_cfg,
-                                            estimator=cell["estimator"], seed=cell["seed"],
-                                            disturbed=disturbed, **spec))
-    return {**cell, **result.figures()}
-
-
-def _key(row: dict) -> tuple:
-    return tuple(str(row[k]) if k != "temp_error_C" else str(float(row[k])) for k in KEY)
-
-
-def read_table(path: Path) -> list[dict]:
-    """The rows already in the table (none if there is no table)."""
-    if not path.exists():
-        return []
-    with path.open(newline="", encoding="utf-8") as fh:
-        return list(csv.DictReader(fh))
-
-
 def _mean(rows: list[dict], field: str) -> float:
     return float(np.mean([float(r[field]) for r in rows]))
 
 
-def summarise(study: dict[str, Any], rows: list[dict], seconds: float) -> str:
-    """The markdown summary of a finished table."""
+def summarise(data: dict[str, Any], rows: list[dict], seconds: float) -> str:
+    """The markdown summary of the table's rows (``data``: the study file's TOML)."""
     groups: dict[tuple, list[dict]] = defaultdict(list)
     for r in rows:
-        groups[(r["kind"], r["input"], r["truth"], float(r["temp_error_C"]),
+        groups[(r["matrix"], r["input"], r["truth"], float(r["temp_error_C"]),
                 r["estimator"])].append(r)
+    matrix = data["matrix"][MATRIX]
     took = f" (the last invocation: {seconds / 60:.0f} min)" if seconds else ""
     intro = (f"{len(rows)} runs of `tools/estimation_matrix.py`{took}; "
              + " ".join(INTRO.split()))
-    lines = [f"# Estimation matrix: {study['study']['name']}", "", intro, "",
+    lines = [f"# Estimation matrix: {data['study']['name']}", "", intro, "",
              "| input | truth | T0 error | seeds | T RMS paper | T RMS coupled | ratio | claim "
              "| sigma RMS paper / coupled (MPa) | theta RMS paper / coupled (mrad) | rej | "
              "catch-ups | trips |", "|" + "---|" * 13]
     failures = missing = 0
-    for name in study["inputs"]:
-        for truth in study["truths"]:
-            for err in study["initial_errors"]["temp_C"]:
-                p = groups.get(("matrix", name, truth, float(err), "paper"), [])
-                c = groups.get(("matrix", name, truth, float(err), "coupled"), [])
+    for name in data["inputs"]:
+        for truth in matrix["truths"]:
+            for err in matrix["temp_error_C"]:
+                p = groups.get((MATRIX, name, truth, float(err), "paper"), [])
+                c = groups.get((MATRIX, name, truth, float(err), "coupled"), [])
                 if not p or not c:
                     missing += 1
                     continue
@@ -158,7 +86,7 @@ def summarise(study: dict[str, Any], rows: list[dict], seconds: float) -> str:
         lines.append(f"Cells not in the table yet: {missing} (the study was interrupted; running "
                      "it again with the same --out fills them).")
     lines.append("")
-    consistency = [k for k in groups if k[0] == "consistency"]
+    consistency = [k for k in groups if k[0] == CONSISTENCY]
     if consistency:
         lines += ["## Consistency", "",
                   "The coupled filter in the exact-model cells with no initial error. NEES is "
@@ -172,7 +100,7 @@ def summarise(study: dict[str, Any], rows: list[dict], seconds: float) -> str:
                   "filter's error budget and draws the filter's initial error from P0.", "",
                   "| input | truth | runs | NEES mean | median | bounds | terms theta / omega / "
                   "sigma / T | NIS mean |", "|" + "---|" * 8]
-        for key in sorted(consistency, key=lambda k: (list(study["inputs"]).index(k[1]), k[2])):
+        for key in sorted(consistency, key=lambda k: (list(data["inputs"]).index(k[1]), k[2])):
             rs = groups[key]
             n = len(rs)
             lo, hi = chi2.ppf([0.025, 0.975], 4 * n) / n
@@ -184,62 +112,53 @@ def summarise(study: dict[str, Any], rows: list[dict], seconds: float) -> str:
     return "\n".join(lines)
 
 
+def restrict(data: dict[str, Any], seeds: int | None, only: set[str] | None) -> None:
+    """The study file's TOML with ``seeds`` seeds per cell and only the inputs ``only``."""
+    for spec in data["matrix"].values():
+        if seeds:
+            spec["seeds"] = seeds
+        if only:
+            spec["inputs"] = [name for name in data["inputs"] if name in only]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("study", type=Path)
     ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    where = ap.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=int, help="local cluster size (default: the CPUs)")
+    where.add_argument("--scheduler", help="a Dask scheduler's address, tcp://HOST:PORT")
     ap.add_argument("--seeds", type=int, help="seeds per cell instead of the study's")
     ap.add_argument("--only", help="only these inputs (comma-separated names)")
     ap.add_argument("--summary-only", action="store_true",
                     help="write DIR/summary.md from the table as it is, running nothing")
     args = ap.parse_args()
     try:
-        study = load_study(args.study)
-    except (OSError, tomllib.TOMLDecodeError, KeyError) as exc:
-        print(f"estimation_matrix: cannot read {args.study}: {exc}", file=sys.stderr)
+        data = study.read(args.study)
+        restrict(data, args.seeds, set(args.only.split(",")) if args.only else None)
+        cells = study.parse(data, args.study)
+        if {MATRIX, CONSISTENCY} - set(cells.matrices):
+            raise InputError(f"{args.study}: needs [matrix.{MATRIX}] and [matrix.{CONSISTENCY}]")
+        if args.summary_only:
+            rows = study.read_rows(cells, args.out)
+            (args.out / study.SUMMARY_MD).write_text(summarise(data, rows, 0.0),
+                                                     encoding="utf-8")
+            print(f"wrote {args.out / study.SUMMARY_MD} from {len(rows)} runs")
+            return 0
+        with outputs.raise_on_signals():
+            outcome = study.execute(
+                cells, args.out, scheduler=args.scheduler, workers=args.workers, plot=False,
+                summarise=lambda s, rows, o: summarise(data, rows, o.elapsed_s))
+    except InputError as exc:
+        print(f"estimation_matrix: {exc}", file=sys.stderr)
         return 2
-    args.out.mkdir(parents=True, exist_ok=True)
-    table = args.out / "runs.csv"
-    done = read_table(table)
-    if args.summary_only:
-        (args.out / "summary.md").write_text(summarise(study, done, 0.0), encoding="utf-8")
-        print(f"wrote {args.out / 'summary.md'} from {len(done)} runs in {table}")
-        return 0
-    have = {_key(r) for r in done}
-    todo = [c for c in cells(study, args.seeds, set(args.only.split(",")) if args.only else None)
-            if _key(c) not in have]
-    print(f"{len(done)} runs in {table}, {len(todo)} to go on {args.workers} workers",
-          flush=True)
-    started = time.perf_counter()
-    new_file = not table.exists()
-    with table.open("a", newline="", encoding="utf-8") as fh, \
-            ProcessPoolExecutor(args.workers) as pool:
-        writer = csv.DictWriter(fh, fieldnames=[*KEY, *FIGURES])
-        if new_file:
-            writer.writeheader()
-        futures = {pool.submit(run_cell, study, c): c for c in todo}
-        with outputs.progress(len(futures), "cells") as progress:
-            for i, fut in enumerate(as_completed(futures), 1):
-                try:
-                    row = fut.result()
-                except Exception as exc:
-                    pool.shutdown(cancel_futures=True)
-                    print(f"estimation_matrix: cell {futures[fut]} failed: {exc!r}",
-                          file=sys.stderr)
-                    return 1
-                writer.writerow({k: row[k] for k in (*KEY, *FIGURES)})
-                fh.flush()
-                done.append({k: str(row[k]) for k in (*KEY, *FIGURES)})
-                progress(i)
-                if not sys.stderr.isatty() and (i % 50 == 0 or i == len(futures)):
-                    print(f"  {i}/{len(futures)} in {time.perf_counter() - started:.0f} s",
-                          flush=True)
-    elapsed = time.perf_counter() - started
-    summary = args.out / "summary.md"
-    summary.write_text(summarise(study, done, elapsed), encoding="utf-8")
-    print(f"wrote {table} and {summary}")
-    return 0
+    except outputs.Interrupted as exc:
+        print(f"estimation_matrix: interrupted by {exc}", file=sys.stderr)
+        return 128 + exc.signum
+    print(f"ran {outcome.ran} cells in {outcome.elapsed_s:.0f} s ({outcome.retried} re-run "
+          f"after their worker died, {len(outcome.failed)} failed); wrote "
+          f"{args.out / study.TABLE} and {args.out / study.SUMMARY_MD}")
+    return outcome.exit_code
 
 
 if __name__ == "__main__":
