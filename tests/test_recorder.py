@@ -9,6 +9,7 @@ import os
 import signal
 import threading
 import time
+from pathlib import Path
 
 import jsonschema
 import numpy as np
@@ -22,9 +23,11 @@ from sma_hil import config
 from sma_hil.errors import InputError
 from sma_hil.log import reader
 from sma_hil.log.recorder import Recorder, RecorderState
-from sma_hil.log.schema import TOPICS, encode_message, schema_of
+from sma_hil.log.schema import LOG_TOPIC, TOPICS, encode_message, schema_of
 
 CONFIG_TOML = config.dumps(config.Config())
+#: Foxglove's published JSON schema of foxglove.Log (tests/data/foxglove/README.md).
+FOXGLOVE_LOG = json.loads((Path(__file__).parent / "data" / "foxglove" / "Log.json").read_text())
 DBC = b'VERSION "test"\n\nBO_ 256 ENCODER: 8 RIG\n'
 
 
@@ -72,7 +75,7 @@ def _expected_json(topic: str, args: tuple) -> dict:
 
 
 def _read_all(path) -> dict[str, list[tuple[int, dict]]]:
-    out: dict[str, list[tuple[int, dict]]] = {t: [] for t in TOPICS}
+    out: dict[str, list[tuple[int, dict]]] = {t: [] for t in (*TOPICS, LOG_TOPIC)}
     with open(path, "rb") as fh:
         for _schema, channel, message in NonSeekingReader(fh, validate_crcs=True).iter_messages(
                 log_time_order=False):
@@ -94,7 +97,7 @@ def test_recorded_file_holds_everything_handed_over(tmp_path):
         reader = make_reader(fh, validate_crcs=True)
         summary = reader.get_summary()
         topics = {c.topic: c for c in summary.channels.values()}
-        assert set(topics) == set(TOPICS)
+        assert set(topics) == {*TOPICS, LOG_TOPIC}     # the contract's and the events' twins
         for channel in topics.values():
             schema = summary.schemas[channel.schema_id]
             assert channel.message_encoding == "json"
@@ -103,7 +106,8 @@ def test_recorded_file_holds_everything_handed_over(tmp_path):
         assert summary.statistics.chunk_count > 3
         counts = {summary.channels[c].topic: n
                   for c, n in summary.statistics.channel_message_counts.items()}
-        assert counts == {t: len(rows) for t, rows in run.items()}
+        assert counts == {**{t: len(rows) for t, rows in run.items()},
+                          LOG_TOPIC: len(run["/events"])}
         (meta,) = list(reader.iter_metadata())
         assert meta.name == "sma_hil"
         assert meta.metadata["version"] == sma_hil.__version__
@@ -122,6 +126,54 @@ def test_recorded_file_holds_everything_handed_over(tmp_path):
             validator.validate(msg)
             assert log_time == args[0]
             assert msg == _expected_json(topic, args)
+
+
+def _foxglove_levels() -> dict[str, int]:
+    """Foxglove's LogLevel by name, from its published schema."""
+    return {o["title"]: o["const"] for o in FOXGLOVE_LOG["properties"]["level"]["oneOf"]}
+
+
+def test_every_event_has_a_foxglove_log_twin(tmp_path):
+    """/events/log holds each /events message (the recorder's and the writer's own) in
+    Foxglove's Log schema: valid against Foxglove's published JSON schema, at the same log
+    time, with the level as Foxglove's enum, the message, and the kind as the name."""
+    path = tmp_path / "events.mcap"
+    rng = np.random.default_rng(3)
+    levels = rng.choice(["info", "warning", "error"], 300)
+    times = 1_700_000_000_000_000_000 + np.sort(rng.integers(0, 10**12, 300))
+    times[5] = 7                                    # a time under a second: sec 0
+    with Recorder(path, config_toml=CONFIG_TOML, bus="virtual:test", chunk_size_bytes=4096,
+                  blocking=True) as rec:
+        for k, (t, level) in enumerate(zip(times.tolist(), levels.tolist(), strict=True)):
+            rec.event(t, level, f"kind_{k % 7}", f"event {k}: \"quoted\", \u00e9\nnext line")
+            rec.encoder(t, k, k, 0.0, k)
+        rec.event(int(times[-1]), "fatal", "x", "unknown level")   # the writer's own event
+    with open(path, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    (channel,) = [c for c in summary.channels.values() if c.topic == LOG_TOPIC]
+    schema = summary.schemas[channel.schema_id]
+    assert (schema.name, schema.encoding, channel.message_encoding) == (
+        "foxglove.Log", "jsonschema", "json")
+    registered = json.loads(schema.data)
+    jsonschema.Draft202012Validator.check_schema(registered)
+    published = jsonschema.Draft202012Validator(FOXGLOVE_LOG)
+    own = jsonschema.Draft202012Validator(registered)
+
+    got = _read_all(path)
+    events, twins = got["/events"], got[LOG_TOPIC]
+    assert len(events) == 301 and len(twins) == len(events)
+    assert events[-1][1]["kind"] == "invalid_message"
+    levels_by_name = _foxglove_levels()
+    for (t_event, event), (t_twin, twin) in zip(events, twins, strict=True):
+        published.validate(twin)
+        own.validate(twin)
+        assert t_twin == t_event
+        assert twin["timestamp"]["sec"] * 10**9 + twin["timestamp"]["nsec"] == t_event
+        assert twin["level"] == levels_by_name[event["level"].upper()]
+        assert (twin["message"], twin["name"]) == (event["message"], event["kind"])
+    # the reader and the review take /events alone: the twins count nowhere
+    log = reader.read_log(path)
+    assert len(log.events) == 301 and log.messages == 301 + 300
 
 
 def test_non_finite_numbers_are_null_and_valid(tmp_path):

@@ -19,6 +19,7 @@ from sma_hil import config, model, profiles
 from sma_hil.errors import InputError
 from sma_hil.log import reader, review
 from sma_hil.log.recorder import Recorder
+from sma_hil.log.schema import TOPICS
 
 STATES = ("theta_rad", "omega_rad_s", "sigma_MPa", "temp_C")
 
@@ -109,14 +110,18 @@ def test_cli_json_and_table_show_the_summary(cli, tmp_path):
 
 
 def _chunk_ends(path):
-    """(end offset, messages) of every chunk of a complete file, from its index."""
+    """(end offset, messages of the contract's topics: not the events' Foxglove twins) of
+    every chunk of a complete file, from its index."""
     with open(path, "rb") as fh:
         reader = make_reader(fh)
         out = []
-        for index in reader.get_summary().chunk_indexes:
+        summary = reader.get_summary()
+        contract = {c.id for c in summary.channels.values() if c.topic in TOPICS}
+        for index in summary.chunk_indexes:
             fh.seek(index.chunk_start_offset + 9)
             chunk = Chunk.read(ReadDataStream(fh))
-            n = sum(isinstance(r, Message) for r in breakup_chunk(chunk))
+            n = sum(isinstance(r, Message) and r.channel_id in contract
+                    for r in breakup_chunk(chunk))
             out.append((index.chunk_start_offset + index.chunk_length, n))
     return out
 

@@ -311,7 +311,9 @@ def _read_by_index(path: Path, size: int, failure: Exception,
                     lost += 1
                     continue
                 acc.record(chunk, inner)
-            total = summary.statistics.message_count if summary.statistics else None
+            total = None if summary.statistics is None else sum(
+                n for c, n in summary.statistics.channel_message_counts.items()
+                if c in summary.channels and summary.channels[c].topic in TOPICS)
     except InputError:
         raise
     except Exception as exc:

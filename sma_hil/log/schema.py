@@ -97,6 +97,46 @@ ENCODER, COMMAND, EKF, TRUTH, TIMING, FRAME, EVENT = range(len(TOPIC_NAMES))
 STATES = ("theta_rad", "omega_rad_s", "sigma_MPa", "temp_C")
 
 
+#: The events again, for Foxglove's Log panel (which reads only this schema): every message on
+#: ``/events`` has its twin here, at the same log time, written by the writer process.
+LOG_TOPIC = "/events/log"
+LOG_SCHEMA_NAME = "foxglove.Log"
+#: An event's level as Foxglove's LogLevel (0 UNKNOWN, 1 DEBUG, 2 INFO, 3 WARNING, 4 ERROR,
+#: 5 FATAL).
+FOXGLOVE_LEVELS = {"info": 2, "warning": 3, "error": 4}
+
+
+def log_schema() -> dict[str, Any]:
+    """The JSON schema (draft 2020-12) of :data:`LOG_TOPIC`'s messages: Foxglove's Log with
+    the event's kind as its ``name``, no source ``file`` (empty) and ``line`` 0."""
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema", "title": LOG_SCHEMA_NAME,
+        "description": "an sma-hil event as a Foxglove log message", "type": "object",
+        "properties": {
+            "timestamp": {"type": "object", "description": "the event's log time",
+                          "properties": {"sec": _int("seconds"),
+                                         "nsec": {**_int("nanoseconds"), "maximum": 999999999}},
+                          "required": ["sec", "nsec"], "additionalProperties": False},
+            "level": {"type": "integer", "enum": sorted(FOXGLOVE_LEVELS.values()),
+                      "description": "Foxglove's LogLevel: 2 info, 3 warning, 4 error"},
+            "message": {"type": "string"},
+            "name": {"type": "string", "description": "the event's kind"},
+            "file": {"type": "string", "description": "always empty"},
+            "line": {**_int("always 0"), "maximum": 0},
+        },
+        "required": ["timestamp", "level", "message", "name", "file", "line"],
+        "additionalProperties": False}
+
+
+def encode_log(log_time_ns: int, level: str, kind: str, message: str) -> bytes:
+    """The JSON bytes of the :data:`LOG_TOPIC` twin of an event (already checked by
+    :func:`encode_event`)."""
+    sec, nsec = divmod(log_time_ns, 1_000_000_000)
+    return json.dumps({"timestamp": {"sec": sec, "nsec": nsec},
+                       "level": FOXGLOVE_LEVELS[level], "message": message, "name": kind,
+                       "file": "", "line": 0}).encode()
+
+
 def schema_of(topic: str) -> dict[str, Any]:
     """The JSON schema (draft 2020-12) of ``topic``'s messages."""
     name, props = TOPICS[topic]

@@ -16,6 +16,9 @@ Started by :class:`sma_hil.log.recorder.Recorder` as ``python -P -m sma_hil.log.
   or the figures could not be followed). The final report is written blocking and may be of
   any length: the recorder reads it to the end of the pipe.
 
+Every event written on ``/events`` is written again on ``/events/log`` in Foxglove's Log schema
+(:data:`~sma_hil.log.schema.LOG_TOPIC`), so Foxglove's Log panel shows it.
+
 The writer closes the current chunk and flushes and fsyncs the file at least every flush
 interval. SIGINT and SIGTERM are ignored: it stops when its input ends, because the recorder
 closed it or because the recording process died, and finishes the file either way; in the
@@ -43,10 +46,14 @@ from .pipe import FRAME_HEADER, UNSENDABLE
 from .schema import (
     ENCODERS,
     EVENT,
+    LOG_SCHEMA_NAME,
+    LOG_TOPIC,
     METADATA_NAME,
     TOPIC_NAMES,
     TOPICS,
     encode_event,
+    encode_log,
+    log_schema,
     non_plain_count,
     schema_of,
 )
@@ -123,6 +130,8 @@ class FileWriter:
         self.error: str | None = None
         self.unwritten = 0
         self.channel_ids = [0] * n
+        self.log_channel_id = 0
+        self.log_written = 0            # the events' twins on LOG_TOPIC
         self.fh: Any = None
         self.writer: Writer | None = None
         self.figures: Figures | None = None
@@ -177,6 +186,9 @@ class FileWriter:
             schema_id = w.register_schema(TOPICS[topic][0], "jsonschema",
                                           json.dumps(schema_of(topic)).encode())
             self.channel_ids[code] = w.register_channel(topic, "json", schema_id)
+        schema_id = w.register_schema(LOG_SCHEMA_NAME, "jsonschema",
+                                      json.dumps(log_schema()).encode())
+        self.log_channel_id = w.register_channel(LOG_TOPIC, "json", schema_id)
         w.add_metadata(METADATA_NAME, {
             "version": __version__, "config": spec["config_toml"], "bus": spec["bus"],
             "can_frames": "true" if spec["can_frames"] else "false"})
@@ -229,6 +241,8 @@ class FileWriter:
                 continue
             add(channels[code], t, data, t, written[code] & 0xFFFFFFFF)
             written[code] += 1
+            if code == EVENT:
+                self._log_twin(t, item)
             if keep is not None:
                 keep[code](item)
                 kept += 1
@@ -287,12 +301,20 @@ class FileWriter:
                 f"{new_invalid} messages did not fit the log contract and were not written "
                 f"(last: {self.invalid_last}); {self.invalid} in total")
 
+    def _log_twin(self, log_time_ns: int, event: tuple) -> None:
+        """Write ``event``'s twin on :data:`LOG_TOPIC` (Foxglove's Log panel)."""
+        data = encode_log(log_time_ns, *event[2:5])
+        self.mcap.add_message(self.log_channel_id, log_time_ns, data, log_time_ns,
+                              self.log_written & 0xFFFFFFFF)
+        self.log_written += 1
+
     def _own_event(self, log_time_ns: int, level: str, kind: str, message: str) -> None:
         item = (EVENT, log_time_ns, level, kind, message)
         data = encode_event(item)
         self.mcap.add_message(self.channel_ids[EVENT], log_time_ns, data, log_time_ns,
                                 self.written[EVENT] & 0xFFFFFFFF)
         self.written[EVENT] += 1
+        self._log_twin(log_time_ns, item)
         if self.figures is not None:
             self.figures.span(log_time_ns, log_time_ns)
             self.kept[EVENT].append(item)
