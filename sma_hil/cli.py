@@ -141,6 +141,13 @@ def _cmd_study(args: argparse.Namespace) -> int:
                       out_dir=args.out)
 
 
+def _cmd_identify(args: argparse.Namespace) -> int:
+    from . import identify
+
+    return identify.main(args.logs, args.params, args.out, args.plot, args.json, args.force,
+                         starts=args.starts)
+
+
 def _add_bus_options(p: argparse.ArgumentParser, default: str) -> None:
     g = p.add_argument_group(f"bus (python-can conventions; default: {default})")
     g.add_argument("-i", "--interface", help="python-can interface (socketcan, slcan, ...)")
@@ -192,6 +199,7 @@ voltage profiles (--profile), effective volts:
   switching-step[:high=9,low=6,t_high=10,t_low=20]   high V until t_high s, low until t_low, 0 V
   sinusoid[:amplitude=10,omega=0.5,offset=0]         |offset + amplitude sin(omega t)|
   csv:path=FILE                                      columns t_s, voltage_V
+  ident[:high=8.2,low=7.2,seed=0]                    the identification input (60 s)
 """
 REFERENCES_HELP = """\
 angle references (--reference, with --controller pid), rad:
@@ -295,6 +303,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true",
                    help="overwrite an existing --to file (never the input)")
     p.set_defaults(func=_cmd_export)
+
+    p = sub.add_parser("identify", help="fit the plant's parameters to logs (docs/IDENTIFY.md)")
+    p.add_argument("logs", nargs="+", metavar="LOG.mcap", help="the logs (e.g. of --profile ident)")
+    p.add_argument("--params", metavar="NAME,...",
+                   help="the parameters to fit (default: h0,h2,A_s,A_f,M_s,M_f,k_s)")
+    p.add_argument("--out", metavar="FILE.toml",
+                   help="write the configuration with the fitted values (for run --config)")
+    p.add_argument("--plot", metavar="FILE.png", help="draw the encoder against the fit")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    p.add_argument("--starts", type=int, default=3, metavar="N",
+                   help="least-squares starts (default 3)")
+    p.add_argument("--force", action="store_true",
+                   help="overwrite existing --out / --plot files (never an input)")
+    p.set_defaults(func=_cmd_identify)
     return parser
 
 

@@ -1,0 +1,784 @@
+"""``sma-hil identify``: fit the plant's parameters to a rig's logs (docs/IDENTIFY.md).
+
+From each log it takes the commanded voltage per sample (/rig/command ``duty`` by ``seq``, at
+the resolution of the PWM_CMD frame that carried it, as effective volts; a sample without a
+command holds the one before, as the rig's PWM stage does) and the
+encoder's angle (/rig/encoder ``theta_rad`` by ``seq``). The plant model
+(:func:`sma_hil.model.step`, the emulator's own physics) is run from its initial state under
+those voltages, and :func:`scipy.optimize.least_squares` moves the chosen parameters, within
+bounds from physics, until the simulated angle matches the encoder's, from several starts.
+
+The fit runs the model with substeps of :data:`FIT_SUBSTEP_S` (1 ms) rather than the
+configuration's 0.5 ms: the arm's stiff mode is still integrated stably (its period is 4 ms)
+and the angle differs from the 0.5 ms model's by a fraction of an encoder count
+(docs/IDENTIFY.md gives the numbers), at half the cost.
+
+What it reports per parameter: the estimate, its standard error and 95 % interval from the
+Jacobian at the optimum with a covariance that allows for correlated residuals (the encoder's
+quantisation error is constant while the arm rests: a Bartlett-weighted sandwich over the
+residuals' correlation length), and a check of that interval against the model itself (the
+cost at the interval's ends along the profile direction against the linearisation's).
+Globally: the residual's RMS in counts against the quantisation's own (one count / sqrt(12)),
+the scaled Jacobian's singular values and the parameters' correlations, with a warning and the
+input that would separate them for every pair correlated beyond :data:`CORRELATION_WARN`.
+
+A log in which the wire never transforms carries nothing of the transformation temperatures,
+and the heat balance only through the thermal stress (a fraction of a count a degree): such a
+log is refused before any fit (:data:`EXIT_NOT_IDENTIFIABLE`), as is a fit whose interval for
+an asked parameter is wider than that parameter's plausible spread (:attr:`Parameter.spread`).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+from scipy import optimize, stats  # type: ignore[import-untyped]
+
+from . import __version__, config, model, outputs
+from .errors import InputError
+
+#: Exit code of a log (or logs) that cannot identify the asked parameters: nothing written.
+EXIT_NOT_IDENTIFIABLE = 5
+#: Integration substep of the fit's model (s); the emulator's is ``plant.max_substep_s``.
+FIT_SUBSTEP_S = 0.001
+#: |correlation| above which a pair is reported as not separately identified.
+CORRELATION_WARN = 0.95
+#: A heating transformation shows as the angle rising this fraction of the full stroke
+#: (eps_L l0 / r_p, about 1.34 rad) above its start; a cooling one as its falling back as much.
+STROKE_FRACTION = 0.05
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """A parameter the fit may move: its configuration key, unit, bounds from physics, the
+    scale the optimiser works in, how far a start may lie from the configured value (in
+    scales), the spread (its unit) beyond which an interval means "not identified", and what
+    excites it (for the warnings)."""
+
+    name: str
+    table: str
+    key: str
+    unit: str
+    lower: float
+    upper: float
+    scale: float
+    spread: float
+    excited_by: str
+    relative: bool = False
+
+    def spread_of(self, value: float) -> float:
+        """The plausible spread at ``value`` (relative ones scale with it)."""
+        return self.spread * abs(value) if self.relative else self.spread
+
+
+_HEAT = "a heating and a cooling transient"
+PARAMETERS: dict[str, Parameter] = {p.name: p for p in (
+    Parameter("h0", "heat", "h0_W_per_m2_C", "W/(m^2 degC)", 1.0, 200.0, 1.0, 0.3,
+              _HEAT + " (the cooling at 0 V is driven by the convection alone)", True),
+    Parameter("h2", "heat", "h2_W_per_m2_C3", "W/(m^2 degC^3)", 0.0, 0.02, 1e-4, 0.5,
+              "transients at two temperatures (the convection's T^2 term: ident's two heating "
+              "levels)", True),
+    Parameter("A_s", "wire", "A_s_C", "degC", -20.0, 150.0, 0.5, 5.0,
+              "heating into the transformation (at two powers, to tell it from the heat "
+              "balance)"),
+    Parameter("A_f", "wire", "A_f_C", "degC", -20.0, 160.0, 0.5, 5.0,
+              "heating through the whole transformation (at two powers)"),
+    Parameter("M_s", "wire", "M_s_C", "degC", -40.0, 150.0, 0.5, 5.0,
+              "cooling from above the transformation into it"),
+    Parameter("M_f", "wire", "M_f_C", "degC", -50.0, 140.0, 0.5, 5.0,
+              "cooling through the whole transformation"),
+    Parameter("k_s", "arm", "k_s_N_m_per_rad", "N m/rad", 1e-3, 1.0, 0.002, 0.3,
+              "the full stroke (the spring's torque across it moves the stress, and so the "
+              "effective temperatures)", True),
+    Parameter("T_inf", "heat", "T_inf_C", "degC", -20.0, 50.0, 0.5, 5.0,
+              "long cooling to the room's temperature"),
+    Parameter("C_A", "wire", "C_A_Pa_per_C", "Pa/degC", 1e6, 50e6, 0.2e6, 0.3,
+              "the transformation at two stresses (another bias load)", True),
+    Parameter("C_M", "wire", "C_M_Pa_per_C", "Pa/degC", 1e6, 50e6, 0.2e6, 0.3,
+              "the transformation at two stresses (another bias load)", True),
+    Parameter("eps_L", "wire", "eps_L", "-", 0.01, 0.1, 5e-4, 0.3,
+              "a full stroke", True),
+)}
+#: The default set (docs/IDENTIFY.md: what the angle alone identifies under ``ident``).
+DEFAULT_PARAMS = ("h0", "h2", "A_s", "A_f", "M_s", "M_f", "k_s")
+#: Pairs whose difference the fit moves instead of the second one (it must stay > 0).
+_WIDTHS = {"A_f": "A_s", "M_s": "M_f"}
+#: The smallest width of a transformation band the fit allows (degC).
+_MIN_WIDTH_C = 0.5
+#: How far from the configured value the extra starts lie, in scales (at most).
+_START_SPAN = 4.0
+#: Screening: candidate starts evaluated per full start.
+_SCREEN_PER_START = 4
+
+
+def parse_params(text: str | None) -> tuple[str, ...]:
+    """The parameter names of ``--params NAME,...`` (None: :data:`DEFAULT_PARAMS`)."""
+    if text is None:
+        return DEFAULT_PARAMS
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    if not names:
+        raise InputError("identify: --params names no parameter")
+    for n in names:
+        if n not in PARAMETERS:
+            raise InputError(f"identify: unknown parameter {n!r} (known: "
+                             f"{', '.join(PARAMETERS)})")
+    if len(set(names)) != len(names):
+        raise InputError("identify: --params names a parameter twice")
+    return names
+
+
+@dataclass
+class Record:
+    """One log's data for the fit: its configuration, sample time (s), the voltage applied
+    over each sample k -> k+1 (V), and the encoder's samples (seq, angle in rad)."""
+
+    path: Path
+    sha256: str
+    cfg: config.Config
+    dt_s: float
+    volts: np.ndarray
+    seq: np.ndarray
+    theta_rad: np.ndarray
+
+    @property
+    def rad_per_count(self) -> float:
+        """One encoder count (rad)."""
+        return 2.0 * math.pi / self.cfg.encoder.counts_per_rev
+
+    @property
+    def duration_s(self) -> float:
+        """From the first encoder sample to the last (s)."""
+        return float(self.seq[-1] - self.seq[0]) * self.dt_s
+
+
+def _applied_volts(cfg: config.Config, duty: np.ndarray) -> np.ndarray:
+    """The effective voltage the rig applies over each sample (V): the commanded duty as the
+    PWM_CMD frame carries it (the DBC's resolution), held where a sample has no command."""
+    from .rig import protocol
+
+    codec = protocol.load()["PWM_CMD"]
+    p = model.Params.from_config(cfg)
+    applied: dict[float, float] = {}
+    out = np.empty(len(duty))
+    held = 0.0
+    for k, d in enumerate(duty.tolist()):
+        if d == d:
+            if d not in applied:
+                frame = codec.decode(codec.encode({"duty": min(max(d, 0.0), 1.0), "enable": 1,
+                                                   "answers_seq": 0}))
+                assert not isinstance(frame, protocol.Rejected), "a frame we encoded"
+                applied[d] = model.duty_to_volts(p, float(frame.values["duty"]))
+            held = applied[d]
+        out[k] = held
+    return out
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def load_record(path: str | Path) -> Record:
+    """Read one log for the fit; :class:`InputError` (one line) for a file that is not an
+    sma-hil log, carries no configuration, or has no encoder sample or no command."""
+    from .log import reader
+
+    log = reader.read_log(path)
+    where = f"identify: {log.path}"
+    text = log.metadata.get("config")
+    if not text:
+        raise InputError(f"{where}: the log carries no configuration")
+    try:
+        cfg = config.loads(text, drop_retired=True)
+    except config.ConfigError as exc:
+        raise InputError(f"{where}: its configuration does not load: {exc}") from None
+    enc, cmd = log.series["/rig/encoder"], log.series["/rig/command"]
+    if len(enc) == 0:
+        raise InputError(f"{where}: no /rig/encoder samples: nothing to fit the angle to")
+    if len(cmd) == 0:
+        raise InputError(f"{where}: no /rig/command messages: the voltage is unknown")
+    seq = enc["seq"].astype(np.int64)
+    order = np.argsort(seq, kind="stable")
+    seq, theta = seq[order], enc["theta_rad"][order]
+    keep = np.concatenate(([True], np.diff(seq) > 0))
+    seq, theta = seq[keep], theta[keep]
+    if seq[0] < 0 or not np.all(np.isfinite(theta)):
+        raise InputError(f"{where}: /rig/encoder has negative seqs or non-finite angles")
+    n = int(seq[-1]) + 1
+    duty = np.full(n, np.nan)
+    for k, d in zip(cmd["seq"][::-1].tolist(), cmd["duty"][::-1].tolist(), strict=True):
+        if 0 <= k < n and math.isfinite(d):
+            duty[k] = d         # reversed: the first command of a seq wins, as on the rig
+    volts = _applied_volts(cfg, duty)
+    if log.recovery is not None:
+        print(f"sma-hil identify: warning: {log.path}: {log.recovery.describe()}",
+              file=sys.stderr)
+    return Record(log.path, _sha256(log.path), cfg, 1.0 / cfg.loop.rate_Hz, volts, seq, theta)
+
+
+@dataclass(frozen=True)
+class Excitation:
+    """What a log's angle shows of the transformations: the rise above its first sample and
+    the fall back from its highest (rad), against the full stroke eps_L l0 / r_p."""
+
+    rise_rad: float
+    fall_rad: float
+    full_stroke_rad: float
+
+    @property
+    def heated(self) -> bool:
+        """The wire transformed on heating (a rise of :data:`STROKE_FRACTION` of the stroke)."""
+        return self.rise_rad >= STROKE_FRACTION * self.full_stroke_rad
+
+    @property
+    def cooled(self) -> bool:
+        """It transformed back on cooling, after the rise."""
+        return self.heated and self.fall_rad >= STROKE_FRACTION * self.full_stroke_rad
+
+
+def excitation(rec: Record) -> Excitation:
+    """How far the log's angle shows each transformation (from the encoder alone)."""
+    th = rec.theta_rad
+    top = int(np.argmax(th))
+    stroke = rec.cfg.wire.eps_L * rec.cfg.wire.l0_m / rec.cfg.arm.r_p_m
+    return Excitation(float(th[top] - th[0]), float(th[top] - np.min(th[top:])), stroke)
+
+
+#: Parameters that need a heating transformation in the logs; the rest need a cooling one too.
+_NEED_HEATING = frozenset({"h0", "h2", "A_s", "A_f", "k_s", "C_A", "eps_L", "T_inf"})
+
+
+def check_excitation(records: Sequence[Record], names: Sequence[str]) -> str | None:
+    """Why the logs cannot identify ``names`` (None when they can): the wire must transform on
+    heating in at least one log, and back on cooling for the cooling transformation's."""
+    ex = [excitation(r) for r in records]
+    if not any(e.heated for e in ex):
+        rise = max(e.rise_rad for e in ex)
+        return (f"the wire never transformed: the angle rose at most {rise:.4f} rad "
+                f"({rise / records[0].rad_per_count:.0f} counts) above its start, where a "
+                f"transformation moves it up to {ex[0].full_stroke_rad:.2f} rad; the log "
+                "carries nothing of the transformation temperatures and the heat balance only "
+                "through the thermal stress. Log an input that heats the wire through its "
+                "transformation and lets it cool: the ident profile (docs/IDENTIFY.md)")
+    cooling = [n for n in names if n not in _NEED_HEATING]
+    if cooling and not any(e.cooled for e in ex):
+        return (f"the wire transformed on heating but never back on cooling, so "
+                f"{', '.join(cooling)} are not identified: log 0 V after the heating until the "
+                "arm is down again (the ident profile), or leave them out of --params")
+    return None
+
+
+def fit_params(cfg: config.Config, substep_s: float = FIT_SUBSTEP_S) -> config.Config:
+    """The configuration the fit's model runs: ``cfg`` with the fit's integration substep."""
+    return cfg.replace(plant={"max_substep_s": substep_s})
+
+
+def simulate_angles(p: model.Params, volts: np.ndarray, dt_s: float, seq: np.ndarray
+                    ) -> np.ndarray:
+    """The model's angle (rad) at samples ``seq`` from its initial state, ``volts[k]`` applied
+    over sample k -> k+1 (``dt_s`` seconds each)."""
+    n = int(seq[-1]) + 1
+    out = np.empty(n)
+    step = model.step
+    s = model.initial_state(p)
+    vs = volts.tolist()
+    for k in range(n):
+        out[k] = s.theta_rad
+        s = step(p, s, vs[k], dt_s)
+    return out[seq]
+
+
+class Problem:
+    """The least-squares problem: internal coordinates ``u`` (0 at the configured values, one
+    unit a parameter's scale; a band's end as its width from the other end when both are
+    fitted) to residuals in encoder counts over every log. The model integrates with substeps of
+    ``substep_s`` (None: each log's configuration's)."""
+
+    def __init__(self, records: Sequence[Record], names: Sequence[str],
+                 substep_s: float | None = None) -> None:
+        self.records = list(records)
+        self.names = tuple(names)
+        self.substep_s = substep_s
+        self.params = [PARAMETERS[n] for n in self.names]
+        base = self.records[0].cfg
+        self.nominal = np.array([float(getattr(getattr(base, p.table), p.key))
+                                 for p in self.params])
+        self.width_of = {i: self.names.index(_WIDTHS[n]) for i, n in enumerate(self.names)
+                         if _WIDTHS.get(n) in self.names}
+        # q = T z (+ nothing): physical values from the internal ones (z: values or widths)
+        t = np.eye(len(self.names))
+        for i, j in self.width_of.items():
+            t[i, j] = 1.0
+        self.T = t
+        self.z0 = np.linalg.solve(t, self.nominal)
+        self.scale = np.array([p.scale for p in self.params])
+        lo = np.array([p.lower for p in self.params])
+        hi = np.array([p.upper for p in self.params])
+        for i in self.width_of:
+            lo[i], hi[i] = _MIN_WIDTH_C, 80.0
+        self.z_lo, self.z_hi = lo, hi
+        self.evaluations = 0
+        self.samples = sum(len(r.seq) for r in self.records)
+
+    @property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The bounds in internal coordinates."""
+        return (self.z_lo - self.z0) / self.scale, (self.z_hi - self.z0) / self.scale
+
+    def values(self, u: np.ndarray) -> np.ndarray:
+        """Physical parameter values (their units) at internal ``u``."""
+        return self.T @ (self.z0 + self.scale * np.asarray(u))
+
+    def configs(self, u: np.ndarray) -> list[config.Config]:
+        """Each log's configuration with the parameters at ``u`` (InputError if invalid)."""
+        q = self.values(u)
+        out = []
+        for r in self.records:
+            groups: dict[str, dict[str, Any]] = {}
+            for p, v in zip(self.params, q.tolist(), strict=True):
+                groups.setdefault(p.table, {})[p.key] = v
+            out.append(r.cfg.replace(**groups))
+        return out
+
+    def angles(self, u: np.ndarray) -> list[np.ndarray]:
+        """The fit's model angle (rad) at each log's encoder samples, parameters at ``u``."""
+        self.evaluations += 1
+        sub = self.substep_s
+        return [simulate_angles(model.Params.from_config(c if sub is None else
+                                                         fit_params(c, sub)),
+                                r.volts, r.dt_s, r.seq)
+                for c, r in zip(self.configs(u), self.records, strict=True)]
+
+    def residuals(self, u: np.ndarray) -> np.ndarray:
+        """Model minus encoder, in counts, every log's samples in turn."""
+        return np.concatenate([(a - r.theta_rad) / r.rad_per_count
+                               for a, r in zip(self.angles(u), self.records, strict=True)])
+
+
+@dataclass
+class Start:
+    """One least-squares run: where it started (internal coordinates), where it ended, its
+    cost (half the sum of squared residuals, counts^2), evaluations and wall time (s)."""
+
+    u0: np.ndarray
+    u: np.ndarray
+    cost: float
+    evaluations: int
+    seconds: float
+    status: str
+
+
+@dataclass
+class Fit:
+    """The identification's result (units: each parameter's, residuals in counts)."""
+
+    names: tuple[str, ...]
+    nominal: np.ndarray
+    value: np.ndarray
+    std: np.ndarray
+    low: np.ndarray
+    high: np.ndarray
+    corr: np.ndarray
+    singular_values: np.ndarray
+    rms_counts: float
+    quantisation_rms_counts: float
+    samples: int
+    correlation_length_samples: int
+    profile_ratio: np.ndarray
+    starts: list[Start]
+    polish: Start | None
+    #: The Jacobian at the optimum (counts per internal unit), the residuals there (counts)
+    #: and d(parameters)/d(internal coordinates): what the intervals were computed from.
+    jacobian: np.ndarray
+    residuals: np.ndarray
+    dq_du: np.ndarray
+    warnings: list[str] = field(default_factory=list)
+    not_identified: list[str] = field(default_factory=list)
+
+    def figures(self) -> dict[str, Any]:
+        """Everything as plain JSON-able values (``--json``)."""
+        return {
+            "parameters": {n: {"unit": PARAMETERS[n].unit, "table": PARAMETERS[n].table,
+                               "key": PARAMETERS[n].key, "nominal": float(self.nominal[i]),
+                               "value": float(self.value[i]), "std": float(self.std[i]),
+                               "ci95": [float(self.low[i]), float(self.high[i])],
+                               "profile_ratio": [float(x) for x in self.profile_ratio[i]]}
+                           for i, n in enumerate(self.names)},
+            "correlation": [[float(x) for x in row] for row in self.corr],
+            "singular_values": [float(x) for x in self.singular_values],
+            "residual_rms_counts": self.rms_counts,
+            "quantisation_rms_counts": self.quantisation_rms_counts,
+            "samples": self.samples,
+            "correlation_length_samples": self.correlation_length_samples,
+            "starts": [{"u0": [float(x) for x in s.u0], "cost": s.cost,
+                        "evaluations": s.evaluations, "seconds": s.seconds,
+                        "status": s.status} for s in self.starts],
+            "polish": None if self.polish is None else {
+                "cost": self.polish.cost, "evaluations": self.polish.evaluations,
+                "seconds": self.polish.seconds},
+            "warnings": self.warnings, "not_identified": self.not_identified,
+        }
+
+
+def _start_points(problem: Problem, starts: int, seed: int) -> list[np.ndarray]:
+    """The configured values, then the best of a seeded Latin hypercube of candidates within
+    :data:`_START_SPAN` scales (inside the bounds), screened by one evaluation each."""
+    lo, hi = problem.bounds
+    k = len(problem.names)
+    points = [np.clip(np.zeros(k), lo, hi)]
+    if starts <= 1:
+        return points
+    rng = np.random.default_rng(seed)
+    m = (starts - 1) * _SCREEN_PER_START
+    cube = (np.argsort(rng.random((k, m)), axis=1).T + rng.random((m, k))) / m
+    span_lo, span_hi = np.maximum(lo, -_START_SPAN), np.minimum(hi, _START_SPAN)
+    candidates = span_lo + cube * (span_hi - span_lo)
+    costs = []
+    for c in candidates:
+        try:
+            r = problem.residuals(c)
+            costs.append(float(r @ r))
+        except InputError:            # an impossible combination (a band inverted): skip it
+            costs.append(math.inf)
+    best = np.argsort(costs)[:starts - 1]
+    return points + [candidates[i] for i in best if math.isfinite(costs[i])]
+
+
+def _correlation_length(r: np.ndarray) -> int:
+    """The residuals' correlation length in samples: the first lag at which their
+    autocorrelation falls below 0.05 (at least 1, at most a quarter of them)."""
+    x = r - r.mean()
+    n = len(x)
+    if n < 8 or not np.any(x):
+        return 1
+    f = np.fft.rfft(x, 2 * n)
+    acf = np.fft.irfft(f * np.conj(f))[:n]
+    acf /= acf[0]
+    below = np.flatnonzero(acf < 0.05)
+    return int(min(max(below[0] if below.size else n, 1), n // 4))
+
+
+def sandwich_covariance(jac: np.ndarray, r: np.ndarray, bandwidth: int) -> np.ndarray:
+    """Covariance of least-squares estimates with correlated residuals: (J'J)^-1 Omega
+    (J'J)^-1, Omega the Bartlett-weighted sum of the scores' autocovariances up to
+    ``bandwidth`` lags (Newey-West), computed by FFT."""
+    scores = jac * r[:, None]
+    n, k = scores.shape
+    size = 1 << int(math.ceil(math.log2(2 * n)))
+    f = np.fft.rfft(scores, size, axis=0)
+    omega = np.empty((k, k))
+    lags = np.arange(bandwidth + 1)
+    w = 1.0 - lags / (bandwidth + 1.0)
+    for i in range(k):
+        cross = np.fft.irfft(f[:, i:i + 1] * np.conj(f), size, axis=0)   # sum_t s_i(t+l) s_j(t)
+        pos = cross[:bandwidth + 1]
+        neg = cross[::-1][:bandwidth]            # lags -1 .. -bandwidth
+        omega[i] = w @ pos + w[1:] @ neg
+    omega = 0.5 * (omega + omega.T)
+    a_inv = np.linalg.pinv(jac.T @ jac)
+    return a_inv @ omega @ a_inv
+
+
+def fit(records: Sequence[Record], names: Sequence[str] = DEFAULT_PARAMS, *, starts: int = 3,
+        seed: int = 0, coarse_substep_s: float = FIT_SUBSTEP_S,
+        report: Callable[[str], None] | None = None) -> Fit:
+    """Identify ``names`` from ``records`` (:class:`Fit`); the logs' excitation is the
+    caller's to check first (:func:`check_excitation`). ``report`` hears progress lines.
+
+    The starts run the model at ``coarse_substep_s`` (when that is coarser than the logs'
+    own); the best is then polished, and its Jacobian and intervals taken, with the logs' own
+    model (their configuration's substep, the emulator's)."""
+    say = report or (lambda line: None)
+    exact = Problem(records, names, None)
+    own = min(r.cfg.plant.max_substep_s for r in records)
+    coarse = Problem(records, names, coarse_substep_s) if coarse_substep_s > own else exact
+    lo, hi = exact.bounds
+    runs: list[Start] = []
+    best: Any = None
+    for i, u0 in enumerate(_start_points(coarse, starts, seed)):
+        before, t0 = coarse.evaluations, time.perf_counter()
+        res = optimize.least_squares(coarse.residuals, u0, bounds=(lo, hi), method="trf",
+                                     x_scale=1.0, diff_step=1e-3, xtol=1e-5, ftol=1e-6,
+                                     max_nfev=100 * len(names))
+        runs.append(Start(u0, res.x, float(res.cost), coarse.evaluations - before,
+                          time.perf_counter() - t0, str(res.message)))
+        say(f"start {i + 1}: cost {res.cost:.6g} counts^2 after {runs[-1].evaluations} "
+            f"evaluations, {runs[-1].seconds:.1f} s")
+        if best is None or res.cost < best.cost:
+            best = res
+    if coarse is not exact:
+        before, t0 = exact.evaluations, time.perf_counter()
+        best = optimize.least_squares(exact.residuals, np.clip(best.x, lo, hi),
+                                      bounds=(lo, hi), method="trf", x_scale=1.0,
+                                      diff_step=1e-3, xtol=1e-6, ftol=1e-8,
+                                      max_nfev=50 * len(names))
+        polish = Start(runs[int(np.argmin([s.cost for s in runs]))].u, best.x,
+                       float(best.cost), exact.evaluations - before,
+                       time.perf_counter() - t0, "polish: " + str(best.message))
+        say(f"polished with the logs' own model: cost {best.cost:.6g} counts^2 after "
+            f"{polish.evaluations} evaluations, {polish.seconds:.1f} s")
+    else:
+        polish = None
+    u, r, jac = best.x, best.fun, np.asarray(best.jac)
+    bandwidth = _correlation_length(r)
+    cov_u = sandwich_covariance(jac, r, bandwidth)
+    tq = exact.T * exact.scale[None, :]          # dq/du
+    cov = tq @ cov_u @ tq.T
+    value = exact.values(u)
+    std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    zq = float(stats.norm.ppf(0.975))
+    safe = np.where(std > 0, std, 1.0)
+    corr = cov / np.outer(safe, safe)
+    unit = np.array([PARAMETERS[n].scale for n in names])
+    singular = np.linalg.svd(jac @ np.linalg.inv(tq) * unit[None, :], compute_uv=False)
+    ratio = _profile_check(exact, u, r, jac, cov_u, zq)
+    out = Fit(tuple(names), exact.nominal, value, std, value - zq * std, value + zq * std,
+              corr, singular, float(math.sqrt(np.mean(r * r))), 1.0 / math.sqrt(12.0),
+              exact.samples, bandwidth, ratio, runs, polish, jac, r, tq)
+    _judge(out, runs)
+    return out
+
+
+def _profile_check(problem: Problem, u: np.ndarray, r: np.ndarray, jac: np.ndarray,
+                   cov_u: np.ndarray, zq: float) -> np.ndarray:
+    """For each parameter, the model's own cost increase at the interval's two ends, along
+    the direction in which the others follow it (cov[:, i] / cov[i, i]), over the increase the
+    linearisation predicts: near 1 where the Jacobian's interval is the model's."""
+    lo, hi = problem.bounds
+    base = float(r @ r)
+    out = np.full((len(u), 2), math.nan)
+    for i in range(len(u)):
+        if not cov_u[i, i] > 0:
+            continue
+        d = cov_u[:, i] / math.sqrt(cov_u[i, i]) * zq
+        predicted = float((jac @ d) @ (jac @ d))
+        if not predicted > 0:
+            continue
+        for j, sign in enumerate((-1.0, 1.0)):
+            end = u + sign * d
+            if np.any(end < lo) or np.any(end > hi):
+                continue
+            try:
+                rr = problem.residuals(end)
+            except InputError:
+                continue
+            out[i, j] = (float(rr @ rr) - base) / predicted
+    return out
+
+
+def _judge(f: Fit, runs: list[Start]) -> None:
+    """The warnings: correlated pairs (and what separates them), residual against
+    quantisation, starts that ended elsewhere, intervals too wide to mean anything, and
+    intervals the model's own cost disagrees with."""
+    names = f.names
+    for i in range(len(names)):
+        for j in range(i + 1, len(names)):
+            c = f.corr[i, j]
+            if abs(c) > CORRELATION_WARN:
+                a, b = PARAMETERS[names[i]], PARAMETERS[names[j]]
+                f.warnings.append(
+                    f"{a.name} and {b.name} correlate at {c:+.3f}: this input does not tell "
+                    f"them apart; {a.name} is excited by {a.excited_by}, {b.name} by "
+                    f"{b.excited_by}: an input with more of either separates them")
+    if f.rms_counts > 2.0 * f.quantisation_rms_counts:
+        f.warnings.append(
+            f"the residual ({f.rms_counts:.3f} counts RMS) is "
+            f"{f.rms_counts / f.quantisation_rms_counts:.1f}x the encoder's quantisation: "
+            "the model does not explain the angle to its resolution (another parameter is "
+            "off, or the rig does something the model does not): the intervals "
+            "assume the model is right")
+    best = min(s.cost for s in runs)
+    for k, s in enumerate(runs):
+        if s.cost > best * 1.01 + 1.0:
+            f.warnings.append(f"start {k + 1} ended at a cost {s.cost / best:.3g}x the best's: "
+                              "the fit has other local minima; the best is reported")
+    for i, n in enumerate(names):
+        if not math.isfinite(f.std[i]) or 1.96 * f.std[i] > PARAMETERS[n].spread_of(f.value[i]):
+            f.not_identified.append(n)
+        ratio = f.profile_ratio[i]
+        if np.any(np.isfinite(ratio)) and np.nanmax(np.abs(ratio - 1.0)) > 0.5:
+            f.warnings.append(
+                f"{n}: the model's cost at the interval's ends is {np.nanmin(ratio):.2f}-"
+                f"{np.nanmax(ratio):.2f}x the linearisation's: the interval is approximate")
+
+
+def table(f: Fit) -> str:
+    """The fit as plain text (the command's output)."""
+    lines = [f"{'parameter':<10} {'configured':>12} {'fitted':>12} {'std':>10} "
+             f"{'95 % interval':>27}  unit"]
+    for i, n in enumerate(f.names):
+        lines.append(f"{n:<10} {f.nominal[i]:>12.6g} {f.value[i]:>12.6g} {f.std[i]:>10.3g} "
+                     f"[{f.low[i]:>12.6g}, {f.high[i]:>12.6g}]  {PARAMETERS[n].unit}")
+    lines.append(f"residual {f.rms_counts:.3f} counts RMS over {f.samples} samples (the "
+                 f"encoder's quantisation alone: {f.quantisation_rms_counts:.3f}); residual "
+                 f"correlation length {f.correlation_length_samples} samples")
+    lines.append("scaled Jacobian's singular values: "
+                 + ", ".join(f"{s:.3g}" for s in f.singular_values))
+    for k, s in enumerate(f.starts):
+        lines.append(f"start {k + 1}: cost {s.cost:.6g} counts^2, {s.evaluations} evaluations, "
+                     f"{s.seconds:.1f} s")
+    if f.polish is not None:
+        lines.append(f"polish (the logs' own model): cost {f.polish.cost:.6g} counts^2, "
+                     f"{f.polish.evaluations} evaluations, {f.polish.seconds:.1f} s")
+    lines.extend(f"warning: {w}" for w in f.warnings)
+    return "\n".join(lines)
+
+
+def config_text(f: Fit, records: Sequence[Record], when: _dt.datetime) -> str:
+    """The configuration file: the first log's configuration with the fitted values (its
+    [loop] input keys back to the defaults: they described the identification run), preceded
+    by a comment block of the fit's provenance."""
+    base = records[0].cfg
+    groups: dict[str, dict[str, Any]] = {}
+    for n, v in zip(f.names, f.value.tolist(), strict=True):
+        p = PARAMETERS[n]
+        groups.setdefault(p.table, {})[p.key] = v
+    d = config.Loop()
+    groups["loop"] = {"profile": d.profile, "controller": d.controller,
+                      "reference": d.reference, "duration_s": d.duration_s,
+                      "lockstep": d.lockstep}
+    cfg = base.replace(**groups)
+    head = [f"# sma-hil identify ({__version__}), {when.strftime('%Y-%m-%d %H:%M:%S UTC')}",
+            "# logs:"]
+    head += [f"#   {r.path.name}  sha256 {r.sha256}  {len(r.seq)} samples, "
+             f"{r.duration_s:.1f} s" for r in records]
+    head.append(f"# residual {f.rms_counts:.3f} counts RMS (quantisation alone "
+                f"{f.quantisation_rms_counts:.3f}); {len(f.starts)} starts, best cost "
+                f"{min(s.cost for s in f.starts):.6g} counts^2")
+    head.append("# fitted (95 % interval), the rest as the first log's configuration:")
+    for i, n in enumerate(f.names):
+        p = PARAMETERS[n]
+        head.append(f"#   {p.table}.{p.key} = {f.value[i]:.6g}  [{f.low[i]:.6g}, "
+                    f"{f.high[i]:.6g}]  (was {f.nominal[i]:.6g})")
+    head.extend(f"# warning: {w}" for w in f.warnings)
+    head.append("")
+    return "\n".join(head) + config.dumps(cfg)
+
+
+def plot(f: Fit, records: Sequence[Record], path: Path) -> None:
+    """The measured and fitted angle of each log and the residual in counts."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    problem = Problem(records, f.names)
+    u = np.linalg.solve(problem.T, f.value) - problem.z0
+    angles = problem.angles(u / problem.scale)
+    fig, axes = plt.subplots(2, len(records), figsize=(9 * len(records), 6), squeeze=False,
+                             sharex="col")
+    for k, (rec, a) in enumerate(zip(records, angles, strict=True)):
+        t = rec.seq * rec.dt_s
+        axes[0, k].plot(t, rec.theta_rad, lw=0.8, label="encoder")
+        axes[0, k].plot(t, a, lw=0.8, label="fitted model")
+        axes[0, k].set_ylabel("theta (rad)")
+        axes[0, k].set_title(rec.path.name)
+        axes[0, k].legend()
+        axes[1, k].plot(t, (a - rec.theta_rad) / rec.rad_per_count, lw=0.5)
+        axes[1, k].set_ylabel("model - encoder (counts)")
+        axes[1, k].set_xlabel("t (s)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def emulated_log(cfg: config.Config, truth: config.Config, path: str | Path, *,
+                 profile: str = "ident", duration_s: float = 60.0, force: bool = False,
+                 out: TextIO | None = None) -> Path:
+    """A lockstep run's log (``sma-hil run --lockstep --profile``) on an emulated rig whose
+    plant has ``truth``'s parameters while the run (its estimator, the log's configuration)
+    has ``cfg``'s: the emulator serves in a thread of its own on a virtual bus, as a separate
+    rig would, and sends its truth in its EMU_TRUTH frames. Returns the log's path."""
+    import threading
+
+    import can
+
+    from . import session
+    from .rig.buses import virtual_channel
+    from .rig.emulator import Emulator
+
+    channel = virtual_channel()
+    rig_bus = can.Bus(interface="virtual", channel=channel)
+    host_bus = can.Bus(interface="virtual", channel=channel)
+    stop = threading.Event()
+    rig = Emulator(truth.replace(loop={"rate_Hz": cfg.loop.rate_Hz}), rig_bus, lockstep=True)
+    thread = threading.Thread(target=rig.serve, args=(stop,), name="sma-hil-rig", daemon=True)
+    thread.start()
+    try:
+        opts = session.RunOptions(lockstep=True, profile=profile, duration_s=duration_s,
+                                  log=str(path), force=force, live=False)
+        with session.Run(cfg.replace(loop={"controller": "none"}), opts, host_bus=host_bus,
+                         out=out or sys.stderr) as run:
+            outcome = run.execute()
+    finally:
+        stop.set()
+        thread.join(5.0)
+        rig_bus.shutdown()
+    if outcome.exit_code != 0:
+        raise InputError(f"identify: the emulated run ended with exit code "
+                         f"{outcome.exit_code} ({outcome.reason})")
+    return outcome.log_path
+
+
+def main(logs: Sequence[str], params: str | None, out: str | None, plot_path: str | None,
+         as_json: bool, force: bool, starts: int = 3, stream: TextIO | None = None) -> int:
+    """``sma-hil identify``: bad input raises :class:`InputError` before any work; a log
+    without the excitation the parameters need returns :data:`EXIT_NOT_IDENTIFIABLE` with
+    one line on stderr and writes nothing."""
+    stream = stream or sys.stdout
+    names = parse_params(params)
+    if starts < 1:
+        raise InputError("identify: --starts must be at least 1")
+    outs = [outputs.check(p, opt, force=force, inputs=tuple(logs))
+            for p, opt in ((out, "--out"), (plot_path, "--plot")) if p]
+    if out and Path(out).suffix.lower() != ".toml":
+        raise InputError(f"identify: --out must end in .toml (got {out})")
+    if plot_path and Path(plot_path).suffix.lower() != ".png":
+        raise InputError(f"identify: --plot must end in .png (got {plot_path})")
+    for o in outs:
+        if not os.access(o.parent, os.W_OK):
+            raise InputError(f"identify: cannot write {o}: its directory is not writable")
+    records = [load_record(p) for p in logs]
+    why = check_excitation(records, names)
+    if why is not None:
+        print(f"sma-hil identify: not identifiable: {why}", file=sys.stderr)
+        return EXIT_NOT_IDENTIFIABLE
+    result = fit(records, names, starts=starts,
+                 report=lambda line: print(f"sma-hil identify: {line}", file=sys.stderr))
+    if as_json:
+        print(json.dumps(result.figures(), indent=2), file=stream)
+    else:
+        print(table(result), file=stream)
+    if result.not_identified:
+        print(f"sma-hil identify: not identifiable: the 95 % intervals of "
+              f"{', '.join(result.not_identified)} are wider than their plausible spread: "
+              "this log does not determine them; log the ident profile, or leave them out of "
+              "--params", file=sys.stderr)
+        return EXIT_NOT_IDENTIFIABLE
+    try:
+        if out:
+            text = config_text(result, records, _dt.datetime.now(_dt.UTC))
+            with outputs.atomic(outs[0]) as tmp:
+                tmp.write_text(text, encoding="utf-8")
+            print(f"sma-hil identify: wrote {out}", file=sys.stderr)
+        if plot_path:
+            with outputs.atomic(outs[-1]) as tmp:
+                plot(result, records, tmp)
+            print(f"sma-hil identify: wrote {plot_path}", file=sys.stderr)
+    except OSError as exc:
+        raise InputError(f"identify: cannot write: {exc}") from None
+    return 0
