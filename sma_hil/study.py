@@ -734,7 +734,7 @@ def plot_summary(study: Study, rows: list[dict[str, str]], path: Path) -> None:
     for ax, (mname, (_, group)) in zip(axes[:, 0], groups.items(), strict=True):
         labels = [" / ".join(k) or mname for k in group]
         data = [[_float(r[study.plot]) for r in g] or [math.nan] for g in group.values()]
-        ax.boxplot(data, vert=False, tick_labels=labels)
+        ax.boxplot(data, orientation="horizontal", tick_labels=labels)
         ax.set_title(mname, fontsize=9)
         ax.set_xlabel(study.plot, fontsize=8)
         ax.tick_params(labelsize=7)

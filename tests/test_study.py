@@ -1,0 +1,393 @@
+"""``sma-hil study`` (issue 16): a study's table is the same to the bit whether its cells run one
+after another in one process, on a real LocalCluster of worker processes, or on a real
+``dask scheduler`` with two ``dask worker`` processes on the loopback interface; a worker
+killed mid-study costs only its cells; an interrupted study (SIGINT) resumes with only the
+cells that are missing; a bad study file is one line and exit code 2."""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from harness import cli_command
+
+from sma_hil import cli, study
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: 20 cells of 0.6 s: open and closed loop, an exact, a warmer and a disturbed truth, both
+#: filters, an initial temperature error, two seeds.
+SMALL = """
+[study]
+name = "small"
+
+[inputs.step]
+profile = "switching-step"
+duration_s = 0.6
+
+[inputs.pid]
+controller = "pid"
+reference = "step:theta=0.1"
+duration_s = 0.6
+
+[truths.exact]
+[truths.warm]
+heat = { T_inf_C = 23.0 }
+[truths.disturbed]
+disturbed = true
+
+[matrix.m]
+truths = ["exact", "warm"]
+estimators = ["paper", "coupled"]
+temp_error_C = [0.0, 10.0]
+seeds = 2
+
+[matrix.c]
+truths = ["disturbed"]
+seeds = [3, 4]
+"""
+
+#: 16 cells of 3 s (about half a second each here): long enough to kill or interrupt midway.
+LONG = """
+[study]
+name = "long"
+
+[inputs.step]
+profile = "switching-step"
+duration_s = 3.0
+
+[matrix.m]
+temp_error_C = [0.0, 5.0, 10.0, 15.0]
+seeds = 4
+"""
+
+
+def _write(directory: Path, name: str, text: str) -> Path:
+    path = directory / f"{name}.toml"
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def _rows(out: Path) -> list[dict[str, str]]:
+    with (out / study.TABLE).open(newline="", encoding="utf-8") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _table(out: Path) -> dict[tuple[str, ...], dict[str, str]]:
+    """The table by cell key; every cell exactly once."""
+    rows = _rows(out)
+    table = {tuple(r[k] for k in study.KEY): r for r in rows}
+    assert len(table) == len(rows), "a cell is in the table twice"
+    return table
+
+
+@pytest.fixture(scope="module")
+def studies(tmp_path_factory) -> dict[str, tuple[Path, dict]]:
+    """Each study file and its table from a plain sequential run in this process."""
+    base = tmp_path_factory.mktemp("studies")
+    out = {}
+    for name, text in (("small", SMALL), ("long", LONG)):
+        path = _write(base, name, text)
+        s = study.load(path)
+        outcome = study.execute(s, base / f"{name}-sequential", sequential=True, plot=False)
+        assert outcome.ran == len(s.cells) and not outcome.failed
+        out[name] = (path, _table(base / f"{name}-sequential"))
+    return out
+
+
+def test_the_shipped_study_files_load_with_their_cells():
+    estimation = study.load(ROOT / "studies" / "estimation.toml")
+    # 8 inputs x 4 truths x 3 initial errors x 2 filters x 20 seeds, and 8 x 2 x 50 consistency
+    assert len(estimation.cells) == 8 * 4 * 3 * 2 * 20 + 8 * 2 * 50
+    consistency = study.load(ROOT / "studies" / "consistency.toml")
+    assert consistency.cells and {c.truth for c in consistency.cells} == {"deterministic",
+                                                                          "disturbed"}
+    assert "nees_mean" in consistency.summary
+
+
+def test_a_cell_is_the_same_to_the_bit_from_its_seed_and_differs_with_another(studies):
+    path, reference = studies["small"]
+    cells = study.load(path).cells
+    again = {tuple(r[k] for k in study.KEY): r for r in map(study.run_cell, cells[:4])}
+    assert all(reference[key] == row for key, row in again.items())
+    a, b = (reference[c.key()] for c in cells[:2])       # seeds 0 and 1 of one cell
+    assert a["seed"] != b["seed"] and a["rms_theta_rad"] != b["rms_theta_rad"]
+
+
+@pytest.mark.slow
+def test_a_local_cluster_gives_the_sequential_table_to_the_bit(studies, tmp_path):
+    path, reference = studies["small"]
+    s = study.load(path)
+    outcome = study.execute(s, tmp_path / "out", workers=2)
+    assert (outcome.ran, outcome.skipped, outcome.failed) == (len(s.cells), 0, [])
+    assert outcome.where.startswith("a local cluster of 2 worker processes")
+    assert _table(tmp_path / "out") == reference
+    summary = (tmp_path / "out" / study.SUMMARY_MD).read_text()
+    assert summary.count("\n| step |") + summary.count("\n| pid |") == 2 * 8 + 2
+    assert (tmp_path / "out" / study.SUMMARY_PNG).stat().st_size > 1000
+
+
+def test_the_summary_does_not_depend_on_the_order_cells_finished_in(studies, tmp_path):
+    path, reference = studies["small"]
+    s = study.load(path)
+    summaries = []
+    for name, rows in (("forward", list(reference.values())),
+                       ("backward", list(reference.values())[::-1])):
+        out = tmp_path / name
+        out.mkdir()
+        with study.Table(out / study.TABLE, s.columns) as table:
+            for row in rows:
+                table.append(row)
+        outcome = study.execute(s, out, sequential=True, plot=False)
+        assert outcome.ran == 0 and outcome.skipped == len(s.cells)
+        summaries.append((out / study.SUMMARY_MD).read_text())
+    assert summaries[0] == summaries[1]
+
+
+def test_a_torn_last_line_is_cut_and_its_cell_runs_again(studies, tmp_path):
+    path, reference = studies["small"]
+    s = study.load(path)
+    out = tmp_path / "out"
+    out.mkdir()
+    rows = list(reference.values())
+    with study.Table(out / study.TABLE, s.columns) as table:
+        for row in rows[:5]:
+            table.append(row)
+    with (out / study.TABLE).open("a", encoding="utf-8") as fh:
+        fh.write(",".join(rows[5][c] for c in s.columns)[:40])    # a machine died mid-write
+    outcome = study.execute(s, out, sequential=True, plot=False)
+    assert (outcome.skipped, outcome.ran) == (5, len(s.cells) - 5)
+    assert _table(out) == reference
+
+
+def _pyarrow_missing() -> bool:
+    try:
+        import pyarrow  # noqa: F401
+    except ImportError:
+        return True
+    return False
+
+
+@pytest.mark.skipif(_pyarrow_missing(), reason="pyarrow is not installed (Parquet is optional)")
+def test_the_parquet_table_holds_the_csv_rows(studies, tmp_path):
+    import pyarrow.parquet as pq
+
+    path, reference = studies["small"]
+    study.execute(study.load(path), tmp_path / "out", sequential=True, plot=False)
+    columns = pq.read_table(tmp_path / "out" / study.PARQUET).to_pydict()
+    rows = _rows(tmp_path / "out")
+    assert len(columns["seed"]) == len(rows)
+    assert [repr(v) for v in columns["rms_temp_C"]] == [r["rms_temp_C"] for r in rows]
+
+
+def test_a_lockstep_cell_runs_the_real_loop_and_repeats_to_the_bit(tmp_path):
+    path = _write(tmp_path, "lock", """
+[study]
+name = "lock"
+runner = "lockstep"
+[inputs.pid]
+controller = "pid"
+reference = "step:theta=0.1"
+duration_s = 0.5
+[matrix.faults]
+faults = ["drop=0.05"]
+seeds = [1]
+""")
+    (cell,) = study.load(path).cells
+    row = study.run_cell(cell)
+    assert row == study.run_cell(cell)
+    assert int(row["cycles"]) < 501          # 5 % of the encoder frames dropped
+    assert float(row["rms_theta_rad"]) < 1e-3 and row["trip"] == ""
+    assert not list(Path(tempfile.gettempdir()).glob("sma-hil-cell-*"))   # its log went
+
+
+# --- a real scheduler and workers on 127.0.0.1 ----------------------------------------------
+
+def _dask(*args: str) -> list[str]:
+    exe = shutil.which("dask", path=os.path.dirname(sys.executable))
+    return [exe, *args] if exe else [sys.executable, "-m", "dask", *args]
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    """SIGTERM to the process's group (a worker's nanny and its worker), SIGKILL if it stays."""
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, sig)
+        try:
+            proc.wait(timeout=10)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+
+
+@pytest.fixture
+def dask_cluster(tmp_path) -> Iterator[tuple[str, list[subprocess.Popen]]]:
+    """A ``dask scheduler`` and two ``dask worker`` processes (one thread each) on 127.0.0.1,
+    ports chosen by the system, no dashboards; yields the address and the workers."""
+    from distributed import Client
+
+    info = tmp_path / "scheduler.json"
+    log = (tmp_path / "dask.log").open("w")
+    procs: list[subprocess.Popen] = []
+    try:
+        procs.append(subprocess.Popen(
+            _dask("scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                  "--scheduler-file", str(info)),
+            stdout=log, stderr=log, start_new_session=True))
+        deadline = time.monotonic() + 60
+        while not info.exists() or not info.read_text().strip():
+            assert time.monotonic() < deadline, "the scheduler did not start"
+            assert procs[0].poll() is None, "the scheduler exited"
+            time.sleep(0.1)
+        address = json.loads(info.read_text())["address"]
+        assert address.startswith("tcp://127.0.0.1:")
+        for n in range(2):
+            procs.append(subprocess.Popen(
+                _dask("worker", "--scheduler-file", str(info), "--host", "127.0.0.1",
+                      "--nthreads", "1", "--no-dashboard", "--name", f"w{n}"),
+                stdout=log, stderr=log, start_new_session=True, cwd=tmp_path))
+        with Client(address, timeout="30s") as client:
+            client.wait_for_workers(2, timeout=60)
+        yield address, procs[1:]
+    finally:
+        for proc in reversed(procs):
+            _stop(proc)
+        log.close()
+
+
+def _report(text: str) -> tuple[int, int, int]:
+    """(ran, retried, failed) from the study's last report line."""
+    m = re.search(r"ran (\d+) cells .*; (\d+) re-run after their worker died; (\d+) failed",
+                  text)
+    assert m, text
+    ran, retried, failed = map(int, m.groups())
+    return ran, retried, failed
+
+
+@pytest.mark.slow
+def test_a_dask_scheduler_and_two_workers_give_the_same_table(studies, dask_cluster, tmp_path,
+                                                              cli):
+    address, _ = dask_cluster
+    path, reference = studies["small"]
+    done = cli("study", str(path), "--scheduler", address, "--out", str(tmp_path / "out"))
+    assert done.returncode == 0, done.stderr
+    assert f"to run on the scheduler {address} (2 workers now)" in done.stderr
+    assert _report(done.stdout) == (len(reference), 0, 0)
+    assert _table(tmp_path / "out") == reference
+
+
+@pytest.mark.slow
+def test_a_worker_killed_mid_study_costs_only_its_cells(studies, dask_cluster, tmp_path):
+    address, workers = dask_cluster
+    path, reference = studies["long"]
+    out = tmp_path / "out"
+    proc = subprocess.Popen([*cli_command(), "study", str(path), "--scheduler", address,
+                             "--out", str(out)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not (out / study.TABLE).exists() or len(_rows(out)) < 2:
+            assert time.monotonic() < deadline and proc.poll() is None, proc.communicate()
+            time.sleep(0.05)
+        os.killpg(workers[0].pid, signal.SIGKILL)        # the nanny and its worker
+        at_kill = len(_rows(out))
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        _stop(proc)
+    assert at_kill < len(reference), "the study ended before the kill"
+    assert proc.returncode == 0, stderr
+    ran, retried, failed = _report(stdout)
+    assert (ran, failed) == (len(reference), 0)
+    assert retried >= 1                       # the cell the killed worker was running
+    assert _table(out) == reference
+
+
+def _group_gone(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return True
+    return False
+
+
+@pytest.mark.slow
+def test_an_interrupted_study_resumes_with_only_the_missing_cells(studies, tmp_path, cli):
+    path, reference = studies["long"]
+    out = tmp_path / "out"
+    proc = subprocess.Popen([*cli_command(), "study", str(path), "--workers", "2",
+                             "--out", str(out)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not (out / study.TABLE).exists() or len(_rows(out)) < 3:
+            assert time.monotonic() < deadline and proc.poll() is None, proc.communicate()
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGINT)
+        _, stderr = proc.communicate(timeout=60)
+        deadline = time.monotonic() + 20
+        while not _group_gone(proc.pid):      # the local cluster's processes end with it
+            assert time.monotonic() < deadline, "the local cluster's processes outlived it"
+            time.sleep(0.1)
+    finally:
+        _stop(proc)
+    assert proc.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    assert stderr.rstrip().splitlines()[-1] == "sma-hil study: interrupted by SIGINT"
+    before = _rows(out)                       # a valid table: whole rows, each the reference's
+    assert 3 <= len(before) < len(reference)
+    first = _table(out)
+    assert all(reference[key] == row for key, row in first.items())
+
+    done = cli("study", str(path), "--workers", "2", "--out", str(out))
+    assert done.returncode == 0, done.stderr
+    assert f"{len(before)} already in" in done.stderr
+    assert _report(done.stdout) == (len(reference) - len(before), 0, 0)
+    assert _rows(out)[:len(before)] == before
+    assert _table(out) == reference
+
+
+BAD = {
+    "unknown key": ("[study]\nname = 'x'\ncolour = 'red'\n[inputs.a]\nprofile = 'switching-step'"
+                    "\nduration_s = 1.0\n[matrix.m]\n", "unknown key 'colour' in [study]"),
+    "unknown profile": ("[inputs.a]\nprofile = 'sawtooth'\nduration_s = 1.0\n[matrix.m]\n",
+                        "[inputs.a]: profile: unknown voltage profile 'sawtooth'"),
+    "no matrix": ("[inputs.a]\nprofile = 'switching-step'\nduration_s = 1.0\n",
+                  "the study has no [matrix.NAME] table"),
+    "empty matrix": ("[inputs.a]\nprofile = 'switching-step'\nduration_s = 1.0\n[matrix.m]\n"
+                     "estimators = []\n", "[matrix.m] is empty"),
+    "unknown truth key": ("[inputs.a]\nprofile = 'switching-step'\nduration_s = 1.0\n"
+                          "[truths.t]\nheat = { h_W = 3.0 }\n[matrix.m]\n", "[truths.t]: "),
+    "not TOML": ("[study\nname = ", "is not a TOML file"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_a_bad_study_file_is_one_line_and_exit_2(case, tmp_path, capsys):
+    text, message = BAD[case]
+    path = _write(tmp_path, "bad", text)
+    assert cli.main(["study", str(path), "--out", str(tmp_path / "out")]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    (line,) = captured.err.splitlines()
+    assert line.startswith(f"sma-hil study: {path}") and message in line, line
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_missing_study_file_is_one_line_and_exit_2_from_the_installed_command(tmp_path, cli):
+    done = cli("study", str(tmp_path / "nowhere.toml"))
+    assert done.returncode == 2 and done.stdout == ""
+    assert done.stderr.splitlines() == [
+        f"sma-hil study: cannot read the study file {tmp_path / 'nowhere.toml'}: "
+        "No such file or directory"]
