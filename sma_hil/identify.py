@@ -57,14 +57,19 @@ CORRELATION_WARN = 0.95
 #: A heating transformation shows as the angle rising this fraction of the full stroke
 #: (eps_L l0 / r_p, about 1.34 rad) above its start; a cooling one as its falling back as much.
 STROKE_FRACTION = 0.05
+#: The accuracy a temperature must be identified to (degC), and any other parameter (a
+#: fraction of its value): wider 95 % intervals are warned about.
+TOLERANCE_C = 0.5
+TOLERANCE_REL = 0.05
 
 
 @dataclass(frozen=True)
 class Parameter:
     """A parameter the fit may move: its configuration key, unit, bounds from physics, the
-    scale the optimiser works in, how far a start may lie from the configured value (in
-    scales), the spread (its unit) beyond which an interval means "not identified", and what
-    excites it (for the warnings)."""
+    scale the optimiser works in, the spread (its unit, or a fraction of its value where
+    ``relative``) beyond which a 95 % half-width means "not identified", and what excites it
+    (for the warnings). The accuracy an identification must reach to serve the filter is
+    :data:`TOLERANCE_C` for temperatures and :data:`TOLERANCE_REL` of the value otherwise."""
 
     name: str
     table: str
@@ -80,6 +85,10 @@ class Parameter:
     def spread_of(self, value: float) -> float:
         """The plausible spread at ``value`` (relative ones scale with it)."""
         return self.spread * abs(value) if self.relative else self.spread
+
+    def tolerance_of(self, value: float) -> float:
+        """The accuracy (its unit) that serves the filter, at ``value``."""
+        return TOLERANCE_C if self.unit == "degC" else TOLERANCE_REL * abs(value)
 
 
 _HEAT = "a heating and a cooling transient"
@@ -407,6 +416,7 @@ class Fit:
     residuals: np.ndarray
     dq_du: np.ndarray
     warnings: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
     not_identified: list[str] = field(default_factory=list)
 
     def figures(self) -> dict[str, Any]:
@@ -430,7 +440,8 @@ class Fit:
             "polish": None if self.polish is None else {
                 "cost": self.polish.cost, "evaluations": self.polish.evaluations,
                 "seconds": self.polish.seconds},
-            "warnings": self.warnings, "not_identified": self.not_identified,
+            "warnings": self.warnings, "notes": self.notes,
+            "not_identified": self.not_identified,
         }
 
 
@@ -458,7 +469,7 @@ def _start_points(problem: Problem, starts: int, seed: int) -> list[np.ndarray]:
     return points + [candidates[i] for i in best if math.isfinite(costs[i])]
 
 
-def _correlation_length(r: np.ndarray) -> int:
+def correlation_length(r: np.ndarray) -> int:
     """The residuals' correlation length in samples: the first lag at which their
     autocorrelation falls below 0.05 (at least 1, at most a quarter of them)."""
     x = r - r.mean()
@@ -534,12 +545,13 @@ def fit(records: Sequence[Record], names: Sequence[str] = DEFAULT_PARAMS, *, sta
     else:
         polish = None
     u, r, jac = best.x, best.fun, np.asarray(best.jac)
-    bandwidth = _correlation_length(r)
+    bandwidth = correlation_length(r)
     cov_u = sandwich_covariance(jac, r, bandwidth)
     tq = exact.T * exact.scale[None, :]          # dq/du
     cov = tq @ cov_u @ tq.T
     value = exact.values(u)
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    std[unseen(jac @ np.linalg.inv(tq))] = math.inf
     zq = float(stats.norm.ppf(0.975))
     safe = np.where(std > 0, std, 1.0)
     corr = cov / np.outer(safe, safe)
@@ -551,6 +563,20 @@ def fit(records: Sequence[Record], names: Sequence[str] = DEFAULT_PARAMS, *, sta
               exact.samples, bandwidth, ratio, runs, polish, jac, r, tq)
     _judge(out, runs)
     return out
+
+
+def unseen(jac_q: np.ndarray) -> np.ndarray:
+    """Which parameters the residuals do not see (a bool per column of ``jac_q``, the
+    Jacobian over the parameters): those with a component along its null space (singular
+    values at most 1e-9 of the largest). Their interval is infinite, where a covariance from
+    a pseudo-inverse would put 0."""
+    k = jac_q.shape[1]
+    _, sv, vt = np.linalg.svd(jac_q, full_matrices=True)
+    full = np.zeros(k)
+    full[:len(sv)] = sv
+    if not full.max() > 0:
+        return np.ones(k, dtype=bool)
+    return np.linalg.norm(vt[full <= 1e-9 * full.max()], axis=0) > 1e-3
 
 
 def _profile_check(problem: Problem, u: np.ndarray, r: np.ndarray, jac: np.ndarray,
@@ -581,19 +607,37 @@ def _profile_check(problem: Problem, u: np.ndarray, r: np.ndarray, jac: np.ndarr
 
 
 def _judge(f: Fit, runs: list[Start]) -> None:
-    """The warnings: correlated pairs (and what separates them), residual against
-    quantisation, starts that ended elsewhere, intervals too wide to mean anything, and
-    intervals the model's own cost disagrees with."""
+    """The verdicts: parameters not identified at all (an interval wider than their plausible
+    spread, or unseen), identified too loosely to serve the filter (beyond their tolerance),
+    and for those the correlated partners and the input that would separate them; residual
+    against quantisation; starts that ended elsewhere; intervals the model's own cost
+    disagrees with. Pairs correlated beyond :data:`CORRELATION_WARN` whose intervals are
+    within tolerance are noted, not warned about (this input separates them)."""
     names = f.names
+    loose = []
+    for i, n in enumerate(names):
+        p = PARAMETERS[n]
+        half = 1.96 * f.std[i]
+        if not math.isfinite(half) or half > p.spread_of(f.value[i]):
+            f.not_identified.append(n)
+        elif half > p.tolerance_of(f.value[i]):
+            loose.append(n)
+            f.warnings.append(f"{n} is identified only to +-{half:.3g} {p.unit} (95 %): "
+                              f"{n} is excited by {p.excited_by}")
     for i in range(len(names)):
         for j in range(i + 1, len(names)):
             c = f.corr[i, j]
-            if abs(c) > CORRELATION_WARN:
-                a, b = PARAMETERS[names[i]], PARAMETERS[names[j]]
+            if not abs(c) > CORRELATION_WARN:
+                continue
+            a, b = PARAMETERS[names[i]], PARAMETERS[names[j]]
+            if {a.name, b.name} & set(loose + f.not_identified):
                 f.warnings.append(
                     f"{a.name} and {b.name} correlate at {c:+.3f}: this input does not tell "
-                    f"them apart; {a.name} is excited by {a.excited_by}, {b.name} by "
-                    f"{b.excited_by}: an input with more of either separates them")
+                    f"them apart; an input with more of {a.excited_by} ({a.name}) or of "
+                    f"{b.excited_by} ({b.name}) separates them")
+            else:
+                f.notes.append(f"{a.name} and {b.name} correlate at {c:+.3f}, both within "
+                               "tolerance: this input separates them")
     if f.rms_counts > 2.0 * f.quantisation_rms_counts:
         f.warnings.append(
             f"the residual ({f.rms_counts:.3f} counts RMS) is "
@@ -607,8 +651,6 @@ def _judge(f: Fit, runs: list[Start]) -> None:
             f.warnings.append(f"start {k + 1} ended at a cost {s.cost / best:.3g}x the best's: "
                               "the fit has other local minima; the best is reported")
     for i, n in enumerate(names):
-        if not math.isfinite(f.std[i]) or 1.96 * f.std[i] > PARAMETERS[n].spread_of(f.value[i]):
-            f.not_identified.append(n)
         ratio = f.profile_ratio[i]
         if np.any(np.isfinite(ratio)) and np.nanmax(np.abs(ratio - 1.0)) > 0.5:
             f.warnings.append(
@@ -634,6 +676,7 @@ def table(f: Fit) -> str:
     if f.polish is not None:
         lines.append(f"polish (the logs' own model): cost {f.polish.cost:.6g} counts^2, "
                      f"{f.polish.evaluations} evaluations, {f.polish.seconds:.1f} s")
+    lines.extend(f"note: {w}" for w in f.notes)
     lines.extend(f"warning: {w}" for w in f.warnings)
     return "\n".join(lines)
 
@@ -664,6 +707,7 @@ def config_text(f: Fit, records: Sequence[Record], when: _dt.datetime) -> str:
         p = PARAMETERS[n]
         head.append(f"#   {p.table}.{p.key} = {f.value[i]:.6g}  [{f.low[i]:.6g}, "
                     f"{f.high[i]:.6g}]  (was {f.nominal[i]:.6g})")
+    head.extend(f"# note: {w}" for w in f.notes)
     head.extend(f"# warning: {w}" for w in f.warnings)
     head.append("")
     return "\n".join(head) + config.dumps(cfg)
@@ -734,6 +778,16 @@ def emulated_log(cfg: config.Config, truth: config.Config, path: str | Path, *,
     return outcome.log_path
 
 
+def _probe(path: Path) -> None:
+    """InputError now, before the fit, if a file cannot be created beside ``path``."""
+    probe = path.with_name(f".{path.stem}.probe-{os.getpid()}")
+    try:
+        probe.touch(exist_ok=False)
+        probe.unlink()
+    except OSError as exc:
+        raise InputError(f"identify: cannot write {path}: {exc.strerror or exc}") from None
+
+
 def main(logs: Sequence[str], params: str | None, out: str | None, plot_path: str | None,
          as_json: bool, force: bool, starts: int = 3, stream: TextIO | None = None) -> int:
     """``sma-hil identify``: bad input raises :class:`InputError` before any work; a log
@@ -750,15 +804,16 @@ def main(logs: Sequence[str], params: str | None, out: str | None, plot_path: st
     if plot_path and Path(plot_path).suffix.lower() != ".png":
         raise InputError(f"identify: --plot must end in .png (got {plot_path})")
     for o in outs:
-        if not os.access(o.parent, os.W_OK):
-            raise InputError(f"identify: cannot write {o}: its directory is not writable")
+        _probe(o)
     records = [load_record(p) for p in logs]
     why = check_excitation(records, names)
     if why is not None:
         print(f"sma-hil identify: not identifiable: {why}", file=sys.stderr)
         return EXIT_NOT_IDENTIFIABLE
+    show = sys.stderr.isatty()
     result = fit(records, names, starts=starts,
-                 report=lambda line: print(f"sma-hil identify: {line}", file=sys.stderr))
+                 report=lambda line: print(f"sma-hil identify: {line}", file=sys.stderr)
+                 if show else None)
     if as_json:
         print(json.dumps(result.figures(), indent=2), file=stream)
     else:

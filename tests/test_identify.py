@@ -1,0 +1,217 @@
+"""``sma-hil identify`` (issue 17) on real logs of the emulated rig whose plant has other
+parameters than the run's configuration (issue 17's perturbed truth), read, fitted and written
+by the command line's own entry point; the pieces checked against independent calculations."""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import io
+import json
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sma_hil import cli as entry
+from sma_hil import config, identify, model, profiles
+from sma_hil.log import review
+
+RATE_HZ = 200.0           # the loop's rate for these logs: the plant still steps 0.5 ms
+CFG = config.Config().replace(loop={"rate_Hz": RATE_HZ})
+PERTURBED = {"heat": {"h0_W_per_m2_C": 20.0 * 1.3, "h2_W_per_m2_C3": 1e-3 * 0.7},
+             "wire": {"A_s_C": 68.0 + 3.0, "M_s_C": 52.0 - 2.0},
+             "arm": {"k_s_N_m_per_rad": 0.04 * 0.9}}
+TRUTH = CFG.replace(**PERTURBED)
+
+
+def _value(cfg: config.Config, name: str) -> float:
+    p = identify.PARAMETERS[name]
+    return float(getattr(getattr(cfg, p.table), p.key))
+
+
+def _cli(capsys, *args: str) -> tuple[int, str, str]:
+    try:
+        code = entry.main(list(args))
+    except SystemExit as exc:          # argparse's own errors
+        code = int(exc.code or 0)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def _one_line(code: int, err: str, want_code: int, *words: str) -> None:
+    assert code == want_code, err
+    assert "Traceback" not in err
+    (line,) = err.strip().splitlines()
+    for w in words:
+        assert w in line, line
+
+
+@pytest.fixture(scope="module")
+def ident_log(tmp_path_factory) -> Path:
+    """60 s of the ident profile on the rig with the perturbed truth."""
+    path = tmp_path_factory.mktemp("ident") / "ident.mcap"
+    return identify.emulated_log(CFG, TRUTH, path, out=io.StringIO())
+
+
+@pytest.fixture(scope="module")
+def identified(ident_log, tmp_path_factory) -> tuple[dict, dict, Path]:
+    """``sma-hil identify LOG --out rig.toml --json --starts 1`` (the default parameters):
+    the file's fitted values with their intervals (from its provenance comment), the JSON
+    printed, and the file."""
+    out = tmp_path_factory.mktemp("out") / "rig.toml"
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        code = entry.main(["identify", str(ident_log), "--out", str(out), "--json",
+                           "--starts", "1"])
+    assert code == 0
+    fitted = {}
+    for m in re.finditer(r"^#   (\w+)\.(\w+) = (\S+)  \[(\S+), (\S+)\]", out.read_text(),
+                         re.M):
+        fitted[m.group(2)] = tuple(float(m.group(i)) for i in (3, 4, 5))
+    return fitted, json.loads(printed.getvalue()), out
+
+
+def test_the_fit_model_is_the_emulators_plant(ident_log):
+    """At the truth, the fit's simulation of the log's voltages gives every encoder count the
+    emulated rig logged (the model is the same physics, stepped the same way), and its coarse
+    1 ms substep stays within half a count of it."""
+    rec = identify.load_record(ident_log)
+    count = rec.rad_per_count
+    exact = identify.simulate_angles(model.Params.from_config(rec.cfg.replace(**PERTURBED)),
+                                     rec.volts, rec.dt_s, rec.seq)
+    assert np.array_equal(np.round(exact / count), np.round(rec.theta_rad / count))
+    coarse = identify.simulate_angles(
+        model.Params.from_config(identify.fit_params(rec.cfg.replace(**PERTURBED))),
+        rec.volts, rec.dt_s, rec.seq)
+    assert np.max(np.abs(coarse - exact)) < 0.5 * count
+    # the voltage over each sample is the command the rig applied, the profile's to the
+    # PWM_CMD's duty resolution (1/65535)
+    prof = profiles.voltage_profile("ident")
+    want = np.array([prof(k * rec.dt_s) for k in range(len(rec.volts) - 1)])
+    assert np.max(np.abs(rec.volts[:-1] - want)) < 12.0 * 1e-4
+
+
+def test_the_perturbed_truth_is_recovered_inside_its_intervals(identified):
+    fitted, printed, out = identified
+    for name in ("h0", "h2", "A_s", "M_s", "k_s", "A_f", "M_f"):
+        key = identify.PARAMETERS[name].key
+        value, low, high = fitted[key]
+        truth = _value(TRUTH, name)
+        assert low <= truth <= high, (name, truth, low, high)
+        if identify.PARAMETERS[name].unit == "degC":
+            assert abs(value - truth) < 0.5, (name, value, truth)
+        else:
+            assert abs(value - truth) < 0.05 * truth, (name, value, truth)
+    # the file is a configuration `sma-hil run --config` takes, with the fitted values, as
+    # --json printed them
+    cfg = config.load(out)
+    for name in identify.DEFAULT_PARAMS:
+        value = printed["parameters"][name]["value"]
+        assert _value(cfg, name) == value
+        assert fitted[identify.PARAMETERS[name].key][0] == pytest.approx(value, rel=1e-5)
+
+
+def test_the_file_names_its_logs_by_hash(identified, ident_log):
+    *_, out = identified
+    text = out.read_text()
+    digest = hashlib.sha256(ident_log.read_bytes()).hexdigest()
+    assert f"{ident_log.name}  sha256 {digest}" in text
+    residual = float(re.search(r"^# residual (\S+) counts RMS", text, re.M).group(1))
+    # the model explains the angle to the encoder's resolution: quantisation, 1/sqrt(12)
+    assert abs(residual - 1 / math.sqrt(12)) < 0.05
+
+
+def test_the_identified_file_serves_the_coupled_filter(identified, tmp_path):
+    """On an input the identification did not see, the coupled EKF on the identified file gets
+    a temperature RMS within 20 % of the same filter on the true parameters, and the paper's
+    parameters do worse."""
+    *_, out = identified
+    rms = {}
+    for label, cfg in (("identified", config.load(out).replace(loop={"rate_Hz": RATE_HZ})),
+                       ("true", TRUTH), ("paper", CFG)):
+        log = identify.emulated_log(cfg, TRUTH, tmp_path / f"{label}.mcap",
+                                    profile="switching-step", duration_s=30.0,
+                                    out=io.StringIO())
+        rms[label] = review.summary(log)["rms_error"]["temp_C"]
+    assert rms["identified"] <= 1.2 * rms["true"], rms
+    assert rms["paper"] > 1.2 * rms["true"], rms
+
+
+def test_a_log_where_the_wire_never_transforms_is_refused(capsys, tmp_path):
+    log = identify.emulated_log(CFG, TRUTH, tmp_path / "warm.mcap", profile="constant:volts=4",
+                                duration_s=20.0, out=io.StringIO())
+    code, out, err = _cli(capsys, "identify", str(log), "--out", str(tmp_path / "rig.toml"))
+    _one_line(code, err, identify.EXIT_NOT_IDENTIFIABLE, "not identifiable",
+              "never transformed", "ident profile")
+    assert out == "" and not (tmp_path / "rig.toml").exists()
+
+
+def test_a_log_that_never_cools_back_cannot_give_the_cooling_temperatures(capsys, tmp_path):
+    log = identify.emulated_log(CFG, TRUTH, tmp_path / "hot.mcap", profile="constant:volts=8",
+                                duration_s=20.0, out=io.StringIO())
+    code, _, err = _cli(capsys, "identify", str(log))
+    _one_line(code, err, identify.EXIT_NOT_IDENTIFIABLE, "M_s, M_f", "never back on cooling")
+
+
+def test_bad_input_is_one_line_and_exit_2(capsys, tmp_path, ident_log):
+    text = tmp_path / "notes.txt"
+    text.write_text("not a log\n")
+    _one_line(*_cli(capsys, "identify", str(text))[::2], 2, "not an MCAP file")
+    _one_line(*_cli(capsys, "identify", str(tmp_path / "missing.mcap"))[::2], 2,
+              "no such file")
+    sim = tmp_path / "sim.mcap"            # the plant alone: commands and truth, no encoder
+    assert entry.main(["simulate", "--duration", "0.5", "--out", str(sim)]) == 0
+    capsys.readouterr()
+    _one_line(*_cli(capsys, "identify", str(sim))[::2], 2, "no /rig/encoder samples")
+    _one_line(*_cli(capsys, "identify", str(ident_log), "--params", "h0,bogus")[::2], 2,
+              "unknown parameter 'bogus'")
+    _one_line(*_cli(capsys, "identify", str(ident_log), "--out", "/proc/rig.toml")[::2], 2,
+              "cannot write /proc/rig.toml")
+    _one_line(*_cli(capsys, "identify", str(ident_log), "--out",
+                    str(tmp_path / "no" / "rig.toml"))[::2], 2, "does not exist")
+    (tmp_path / "rig.toml").write_text("# mine\n")
+    _one_line(*_cli(capsys, "identify", str(ident_log), "--out",
+                    str(tmp_path / "rig.toml"))[::2], 2, "--force")
+    assert (tmp_path / "rig.toml").read_text() == "# mine\n"
+    _one_line(*_cli(capsys, "identify", str(ident_log), "--out", str(ident_log))[::2], 2,
+              "is the input file")
+
+
+def test_the_sandwich_covariance_against_a_direct_sum():
+    """The FFT's Bartlett-weighted sum of score autocovariances equals the textbook double
+    loop; with no lag it is White's (J'J)^-1 J' diag(r^2) J (J'J)^-1."""
+    rng = np.random.default_rng(4)
+    jac, r = rng.standard_normal((300, 3)), rng.standard_normal(300)
+    a_inv = np.linalg.inv(jac.T @ jac)
+    white = a_inv @ (jac.T * r * r) @ jac @ a_inv
+    assert np.allclose(identify.sandwich_covariance(jac, r, 0), white)
+    s = jac * r[:, None]
+    lag = 7
+    omega = s.T @ s
+    for k in range(1, lag + 1):
+        g = s[k:].T @ s[:-k]
+        omega += (1 - k / (lag + 1)) * (g + g.T)
+    assert np.allclose(identify.sandwich_covariance(jac, r, lag), a_inv @ omega @ a_inv)
+
+
+@pytest.mark.parametrize("scale", [0.7, 1.0, 1.3])
+def test_the_ident_profile_drives_both_transformations_within_the_limits(scale):
+    """Under the ident profile the plant, with its convection 30 % either way, transforms fully
+    on heating and back on cooling, within V_max and below T_max; a seeded realisation stays
+    within its jitter."""
+    cfg = config.Config()
+    plant = cfg.replace(heat={"h0_W_per_m2_C": 20.0 * scale})
+    prof = profiles.voltage_profile("ident")
+    rows = model.simulate(model.Params.from_config(plant), prof, 60.0, 0.01)
+    xi, temp = rows[:, 6], rows[:, 5]
+    first = rows[:, 0] < 28.0
+    assert xi[first].min() == 0.0 and xi[first][-1] == 1.0       # heated through, cooled back
+    assert temp.max() < cfg.safety.T_max_C - (4.0 if scale < 1 else 10.0)
+    assert max(rows[:, 1]) <= cfg.safety.V_max_V
+    jittered = profiles.voltage_profile("ident:seed=5")
+    levels = {round(jittered(t), 6) for t in np.arange(0.0, 70.0, 0.05)}
+    assert len(levels) == 3 and 0.0 in levels
+    assert all(abs(v - 8.2) <= 0.15 or abs(v - 7.2) <= 0.15 for v in levels - {0.0})
