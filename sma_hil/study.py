@@ -511,13 +511,14 @@ Summariser = Callable[[Study, list[dict[str, str]], Outcome], str]
 
 
 def execute(study: Study, out_dir: Path, *, scheduler: str | None = None,
-            workers: int | None = None, sequential: bool = False,
+            workers: int | None = None, sequential: bool = False, client: Any = None,
             summarise: Summariser | None = None, plot: bool = True,
             show_progress: bool | None = None, out: TextIO = sys.stderr) -> Outcome:
     """Run the study's cells that are not in ``out_dir``'s table yet and write the summary.
 
     On the scheduler at ``scheduler`` (``tcp://HOST:PORT``), else on a LocalCluster of
-    ``workers`` processes (default: one per CPU), or in this process one after the other with
+    ``workers`` processes (default: one per CPU), or on ``client`` (a distributed.Client the
+    caller holds, e.g. from :func:`connect`), or in this process one after the other with
     ``sequential``. ``summarise`` writes the markdown summary (default :func:`summary_md`).
     """
     out_dir.mkdir(exist_ok=True)
@@ -535,7 +536,11 @@ def execute(study: Study, out_dir: Path, *, scheduler: str | None = None,
                 for cell in todo:
                     _record(table, outcome, cell, run_cell, progress)
             else:
-                _run_dask(study, todo, table, outcome, progress, scheduler, workers, out)
+                with contextlib.nullcontext((client, "the given client")) if client is not None \
+                        else connect(scheduler, workers) as (dask_client, where):
+                    outcome.where = where
+                    print(_start_line(study, outcome, table.path), file=out, flush=True)
+                    _run_dask(study, todo, table, outcome, progress, dask_client)
     except outputs.Interrupted:
         print(f"study {study.name}: interrupted; {table.path} holds "
               f"{outcome.skipped + outcome.ran} of {outcome.cells} cells (run the study again "
@@ -571,7 +576,8 @@ def _record(table: Table, outcome: Outcome, cell: Cell, fn: Callable[[Cell], dic
 
 
 @contextlib.contextmanager
-def _client(scheduler: str | None, workers: int | None) -> Iterator[tuple[Any, str]]:
+def connect(scheduler: str | None = None, workers: int | None = None
+            ) -> Iterator[tuple[Any, str]]:
     """A dask.distributed client on the scheduler, or on a LocalCluster of processes on the
     loopback interface (no dashboard); and what it is, in words."""
     from distributed import Client, LocalCluster
@@ -593,41 +599,39 @@ def _client(scheduler: str | None, workers: int | None) -> Iterator[tuple[Any, s
 
 
 def _run_dask(study: Study, todo: list[Cell], table: Table, outcome: Outcome,
-              progress: Callable[[float], None], scheduler: str | None, workers: int | None,
-              out: TextIO) -> None:
+              progress: Callable[[float], None], client: Any) -> None:
+    """The cells on the client's cluster, a bounded number in flight (twice its threads)."""
     from distributed import as_completed
 
-    with _client(scheduler, workers) as (client, where):
-        outcome.where = where
-        print(_start_line(study, outcome, table.path), file=out, flush=True)
-        cells = iter(todo)
-        pending: dict[str, Cell] = {}
-        finished = as_completed()
-        window, checked = 0, -math.inf
+    cells = iter(todo)
+    pending: dict[str, Cell] = {}
+    finished = as_completed()
+    window, checked = 0, -math.inf
 
-        def refill() -> None:
-            nonlocal window, checked
-            now = time.monotonic()
-            if now - checked > 2.0:   # workers may join a scheduler while the study runs
-                threads = sum(client.nthreads().values())
-                window, checked = max(4, 2 * threads), now
-            while len(pending) < window:
-                cell = next(cells, None)
-                if cell is None:
-                    return
-                key = cell.task_key(study.name)
-                pending[key] = cell
-                finished.add(client.submit(run_cell, cell, key=key))
+    def refill() -> None:
+        nonlocal window, checked
+        now = time.monotonic()
+        if now - checked > 2.0:   # workers may join a scheduler while the study runs
+            threads = sum(client.nthreads().values())
+            window, checked = max(4, 2 * threads), now
+        while len(pending) < window:
+            cell = next(cells, None)
+            if cell is None:
+                return
+            key = cell.task_key(study.name)
+            pending[key] = cell
+            finished.add(client.submit(run_cell, cell, key=key))
 
-        refill()
-        for future in finished:
+    refill()
+    for batch in finished.batches():      # what finished since the last look, in one go
+        keys = [future.key for future in batch]
+        if outcome.retried is not None:
+            try:
+                outcome.retried += sum(client.run_on_scheduler(worker_deaths, keys).values())
+            except Exception:           # a scheduler that cannot run sma_hil's code
+                outcome.retried = None
+        for future in batch:
             cell = pending.pop(future.key)
-            if outcome.retried is not None:
-                try:
-                    deaths = client.run_on_scheduler(worker_deaths, [future.key])
-                    outcome.retried += deaths.get(future.key, 0)
-                except Exception:       # a scheduler that cannot run sma_hil's code
-                    outcome.retried = None
             if future.status == "finished":
                 table.append(future.result())
                 outcome.ran += 1
@@ -636,8 +640,8 @@ def _run_dask(study: Study, todo: list[Cell], table: Table, outcome: Outcome,
                 outcome.failed.append((cell, f"{type(exc).__name__}: {exc}" if exc
                                        else future.status))
             future.release()
-            progress(outcome.ran + len(outcome.failed))
-            refill()
+        progress(outcome.ran + len(outcome.failed))
+        refill()
 
 
 def read_rows(study: Study, out_dir: Path) -> list[dict[str, str]]:

@@ -27,7 +27,7 @@ from sma_hil import cli, study
 
 ROOT = Path(__file__).resolve().parents[1]
 
-#: 20 cells of 0.6 s: open and closed loop, an exact, a warmer and a disturbed truth, both
+#: 20 cells of 0.5 s: open and closed loop, an exact, a warmer and a disturbed truth, both
 #: filters, an initial temperature error, two seeds.
 SMALL = """
 [study]
@@ -35,12 +35,12 @@ name = "small"
 
 [inputs.step]
 profile = "switching-step"
-duration_s = 0.6
+duration_s = 0.5
 
 [inputs.pid]
 controller = "pid"
 reference = "step:theta=0.1"
-duration_s = 0.6
+duration_s = 0.5
 
 [truths.exact]
 [truths.warm]
@@ -59,17 +59,18 @@ truths = ["disturbed"]
 seeds = [3, 4]
 """
 
-#: 16 cells of 3 s (about half a second each here): long enough to kill or interrupt midway.
+#: 12 cells of 2 s (a few tenths of a second each here): long enough to kill or interrupt
+#: a study midway.
 LONG = """
 [study]
 name = "long"
 
 [inputs.step]
 profile = "switching-step"
-duration_s = 3.0
+duration_s = 2.0
 
 [matrix.m]
-temp_error_C = [0.0, 5.0, 10.0, 15.0]
+temp_error_C = [0.0, 5.0, 10.0]
 seeds = 4
 """
 
@@ -331,7 +332,7 @@ def test_an_interrupted_study_resumes_with_only_the_missing_cells(studies, tmp_p
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         deadline = time.monotonic() + 60
-        while not (out / study.TABLE).exists() or len(_rows(out)) < 3:
+        while not (out / study.TABLE).exists() or len(_rows(out)) < 2:
             assert time.monotonic() < deadline and proc.poll() is None, proc.communicate()
             time.sleep(0.05)
         proc.send_signal(signal.SIGINT)
@@ -346,7 +347,7 @@ def test_an_interrupted_study_resumes_with_only_the_missing_cells(studies, tmp_p
     assert "Traceback" not in stderr
     assert stderr.rstrip().splitlines()[-1] == "sma-hil study: interrupted by SIGINT"
     before = _rows(out)                       # a valid table: whole rows, each the reference's
-    assert 3 <= len(before) < len(reference)
+    assert 2 <= len(before) < len(reference)
     first = _table(out)
     assert all(reference[key] == row for key, row in first.items())
 

@@ -1,0 +1,110 @@
+"""Benchmark the study runner: cells per second on a LocalCluster of 1 and of 2 worker processes
+against a plain loop over the same cells in one process, and the parallel efficiency.
+
+The cells are 30 s runs (``--duration``) of the coupled filter on the switching-step input,
+one seed each (the estimation matrix's kind of cell). Each round times, side by side:
+
+- ``plain``: ``for cell in cells: study.run_cell(cell)`` in this process (no table, no Dask);
+- ``dask 1`` and ``dask 2``: :func:`sma_hil.study.execute` on a LocalCluster of 1 or 2 worker
+  processes as ``sma-hil study`` makes it (:func:`sma_hil.study.connect`), the table written;
+  the cluster is started and its workers have imported the model before the clock starts (the
+  start-up is printed on its own).
+
+Prints every round, then the medians of the rates and of the per-round ratios (speed-up over
+the plain loop; efficiency = speed-up / workers). The target is a speed-up of at least 1.7 with
+2 workers on a 2-core machine. The machine is shared: read the medians and the ratios.
+
+    python tools/bench_study.py [--cells 8] [--duration 30] [--rounds 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from sma_hil import study
+
+
+def _cells(n: int, duration_s: float) -> study.Study:
+    data = {"study": {"name": "bench", "figures": list(study.FIGURES["offline"])},
+            "inputs": {"step": {"profile": "switching-step", "duration_s": duration_s}},
+            "matrix": {"bench": {"estimators": ["coupled"], "seeds": n}}}
+    return study.parse(data, Path("bench.toml"))
+
+
+def _warm() -> None:
+    """On a worker: import what a cell needs, so the first cell does not pay for it."""
+    from sma_hil import ekf, model, scenario  # noqa: F401
+
+
+def plain(s: study.Study) -> float:
+    """Seconds for every cell, one after another, in this process."""
+    t0 = time.perf_counter()
+    for cell in s.cells:
+        study.run_cell(cell)
+    return time.perf_counter() - t0
+
+
+def on_cluster(s: study.Study, workers: int) -> tuple[float, float]:
+    """(seconds for every cell on a LocalCluster of ``workers``, its start-up in seconds)."""
+    t0 = time.perf_counter()
+    with study.connect(workers=workers) as (client, _), \
+            tempfile.TemporaryDirectory() as tmp:
+        client.run(_warm)
+        started = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        outcome = study.execute(s, Path(tmp), client=client, plot=False, show_progress=False,
+                                out=io.StringIO())
+        elapsed = time.perf_counter() - t1
+    assert outcome.ran == len(s.cells) and not outcome.failed
+    return elapsed, started
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cells", type=int, default=8, help="cells per mode (default 8)")
+    ap.add_argument("--duration", type=float, default=30.0, help="seconds per cell (30)")
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds (3)")
+    args = ap.parse_args()
+    s = _cells(args.cells, args.duration)
+    print(f"{args.cells} cells of {args.duration:g} s (coupled filter, switching-step), "
+          f"{args.rounds} interleaved rounds")
+    rates: dict[str, list[float]] = {"plain": [], "dask 1": [], "dask 2": []}
+    speedup: dict[str, list[float]] = {"dask 1": [], "dask 2": []}
+    starts: list[float] = []
+    for r in range(args.rounds):
+        t_plain = plain(s)
+        t1, st1 = on_cluster(s, 1)
+        t2, st2 = on_cluster(s, 2)
+        starts += [st1, st2]
+        n = len(s.cells)
+        rates["plain"].append(n / t_plain)
+        rates["dask 1"].append(n / t1)
+        rates["dask 2"].append(n / t2)
+        speedup["dask 1"].append(t_plain / t1)
+        speedup["dask 2"].append(t_plain / t2)
+        print(f"round {r + 1}: plain {t_plain:.1f} s, dask 1 worker {t1:.1f} s, 2 workers "
+              f"{t2:.1f} s (cluster start {st1:.1f} / {st2:.1f} s); speed-up "
+              f"{t_plain / t1:.2f} / {t_plain / t2:.2f}", flush=True)
+    print("\nmedians")
+    for mode, values in rates.items():
+        line = f"  {mode:<7} {statistics.median(values):.3f} cells/s"
+        if mode in speedup:
+            workers = int(mode.split()[1])
+            up = statistics.median(speedup[mode])
+            line += f"   speed-up {up:.2f}x   parallel efficiency {100 * up / workers:.0f} %"
+        print(line)
+    print(f"  cluster start-up (not in the rates) {statistics.median(starts):.1f} s")
+    target = statistics.median(speedup["dask 2"])
+    print(f"target: 2 workers >= 1.7x the plain loop: {'met' if target >= 1.7 else 'NOT met'} "
+          f"({target:.2f}x)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
