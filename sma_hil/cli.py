@@ -166,7 +166,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         interface=args.interface, channel=args.channel, bitrate=args.bitrate,
         profile=args.profile, reference=args.reference, duration_s=args.duration,
         rate_Hz=args.rate, estimator=args.estimator, lockstep=args.lockstep,
-        faults=args.faults, force=args.force, can_config=args.can_config)
+        faults=args.faults, force=args.force, can_config=args.can_config,
+        live_view=args.live_view)
     try:
         session.print_summary(outcome, sys.stdout)
         sys.stdout.flush()
@@ -216,6 +217,8 @@ faults (--faults key=value,...; rates per sample, seeded):
 
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser (also used by tests and the README's usage)."""
+    from .log.live import DEFAULT_ADDRESS
+
     parser = _Parser(prog="sma-hil", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"sma-hil {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -255,6 +258,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="faults for the embedded emulated rig (below)")
     p.add_argument("--force", action="store_true", help="overwrite an existing --log file")
     p.add_argument("-q", "--quiet", action="store_true", help="no live status line")
+    p.add_argument("--live", nargs="?", const=DEFAULT_ADDRESS, dest="live_view",
+                   metavar="HOST:PORT",
+                   help="serve the run over the Foxglove WebSocket protocol (default "
+                        f"{DEFAULT_ADDRESS}: this machine only; another host only when named)")
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("emulate", help="the emulated rig on a bus, until stopped",

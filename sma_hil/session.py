@@ -37,6 +37,7 @@ import can
 from . import __version__, config, ekf, outputs, rt
 from .control import Controller, OpenLoop, make_controller
 from .errors import InputError
+from .log.live import parse_address
 from .log.recorder import Recorder
 from .loop import CycleStats, Loop
 from .rig import buses, faults, protocol
@@ -65,6 +66,8 @@ class RunOptions:
     live: bool = True
     force: bool = False
     can_config: bool = False
+    live_view: str | None = None
+    """HOST:PORT to serve the run on over the Foxglove WebSocket protocol (None: not served)."""
 
 
 @dataclass
@@ -82,6 +85,14 @@ class RunOutcome:
     figures: dict[str, Any] | None = None
     """The log's review figures (:func:`sma_hil.log.review.summarize` of the file), kept by
     the recorder as it wrote; None when the log is incomplete."""
+
+
+def _served(address: tuple[str, int] | None) -> str:
+    """The banner's words for the live view at ``address`` (none: nothing)."""
+    if address is None:
+        return ""
+    host, port = address
+    return f"; live view ws://{f'[{host}]' if ':' in host else host}:{port}"
 
 
 def effective_config(cfg: config.Config, opts: RunOptions) -> config.Config:
@@ -276,12 +287,14 @@ class Run:
             raise InputError(f"run: cannot create the log directory {self.log_path.parent}: "
                              f"{exc.strerror}") from None
         dbc = (protocol.proto_dir() / protocol.DBC_NAME).read_bytes()
+        view = self.opts.live_view
         recorder = Recorder(self.log_path, config_toml=config.dumps(cfg), bus=self.bus_text,
                             attachments={protocol.DBC_NAME: dbc},
                             queue_size=cfg.log.queue_size,
                             chunk_size_bytes=cfg.log.chunk_size_bytes,
                             flush_interval_s=cfg.log.flush_interval_s,
-                            can_frames=cfg.log.can_frames, blocking=cfg.loop.lockstep)
+                            can_frames=cfg.log.can_frames, blocking=cfg.loop.lockstep,
+                            live=None if view is None else parse_address(view))
         self._stack.callback(recorder.close)
         recorder.start()
         rt.keep_off(recorder.writer_pid, self.cpu)
@@ -335,7 +348,8 @@ class Run:
         loop.connect()
         print(f"sma-hil run: {self.bus_text}; {self.input_text}; V_max "
               f"{cfg.safety.V_max_V:g} V; {loop.duration_s:g} s"
-              f"{' in lockstep' if lockstep else ''}; log {self.log_path}", file=out, flush=True)
+              f"{' in lockstep' if lockstep else ''}; log {self.log_path}"
+              f"{_served(recorder.live_address)}", file=out, flush=True)
         if self.above:
             print(f"sma-hil run: warning: {self.above}", file=out, flush=True)
             recorder.event(time.time_ns(), "warning", "input_above_V_max", self.above)

@@ -504,13 +504,16 @@ class Recorder(_HandOff):
     ``chunk_size_bytes`` is the uncompressed size at which a chunk is closed;
     ``flush_interval_s`` the longest time a chunk stays open (the most a crash of the writer
     process can lose); ``can_frames`` False ignores :meth:`frame`; ``blocking`` True waits for
-    the writer instead of dropping (offline and lockstep producers).
+    the writer instead of dropping (offline and lockstep producers); ``live`` (host, port)
+    serves the run over the Foxglove WebSocket protocol from the writer process as it writes
+    (:mod:`sma_hil.log.live`; port 0: a free one, :attr:`live_address` says which).
     """
 
     def __init__(self, path: str | Path, *, config_toml: str, bus: str,
                  attachments: Mapping[str, bytes] = _NO_ATTACHMENTS, queue_size: int = 65536,
                  chunk_size_bytes: int = 262144, flush_interval_s: float = 1.0,
-                 can_frames: bool = True, blocking: bool = False) -> None:
+                 can_frames: bool = True, blocking: bool = False,
+                 live: tuple[str, int] | None = None) -> None:
         if queue_size < 1 or chunk_size_bytes < 1 or not flush_interval_s > 0:
             raise ValueError("queue_size, chunk_size_bytes and flush_interval_s must be > 0")
         super().__init__(queue_size, can_frames)
@@ -518,7 +521,10 @@ class Recorder(_HandOff):
         self._spec = {"path": os.path.abspath(self.path), "config_toml": config_toml,
                       "bus": bus, "attachments": {k: bytes(v) for k, v in attachments.items()},
                       "chunk_size_bytes": chunk_size_bytes, "flush_interval_s": flush_interval_s,
-                      "can_frames": can_frames}
+                      "can_frames": can_frames, "live": live}
+        self._live = live
+        self.live_address: tuple[str, int] | None = None
+        """Where the live view listens (host, port), once started; None without one."""
         self._hold_s = min(_HOLD_S, flush_interval_s / 4)
         self._blocking = blocking
         self._state = RecorderState.NEW
@@ -604,12 +610,16 @@ class Recorder(_HandOff):
         except BaseException:
             self._abandon()
             raise
-        if reply is None or "strerror" in reply:
+        if reply is None or "strerror" in reply or "live_error" in reply:
             why = self._start_failure(reply)
             self._abandon()
+            if reply is not None and "live_error" in reply:
+                raise InputError(reply["live_error"])
             if reply is not None:
                 raise InputError(f"cannot write {self.path}: {reply['strerror']}")
             raise RuntimeError(f"the recorder's writer process did not start: {why}")
+        if self._live is not None and reply.get("live_port") is not None:
+            self.live_address = (self._live[0], reply["live_port"])
         os.set_blocking(self._pipe.fd, self._blocking)
         self._send_by = _monotonic() + self._hold_s
         self._state = RecorderState.RUNNING

@@ -4,10 +4,12 @@ Started by :class:`sma_hil.log.recorder.Recorder` as ``python -P -m sma_hil.log.
 
 - stdin: frames of :data:`~sma_hil.log.pipe.FRAME_HEADER` (payload bytes, message count) and a
   pickle. The first is the file's specification (path, configuration TOML, bus, attachments,
-  chunk size, flush interval, whether CAN frames are recorded); each later one a batch
-  ``(messages, dropped per topic so far, latest dropped log time, final)``.
-- stdout: JSON lines. The answer to the specification (``{"started": true}``, or
-  ``{"strerror": ...}`` when the file cannot be written), a progress report after every flush
+  chunk size, flush interval, whether CAN frames are recorded, the live view's (host, port) or
+  None); each later one a batch ``(messages, dropped per topic so far, latest dropped log
+  time, final)``.
+- stdout: JSON lines. The answer to the specification (``{"started": true, "live_port": ...}``
+  (the live view's port, or null), ``{"strerror": ...}`` when the file cannot be written or
+  ``{"live_error": ...}`` when the live view cannot listen), a progress report after every flush
   (``written`` per topic, ``invalid``, ``error``; each under PIPE_BUF, so written whole or
   skipped while nobody reads them), and the final report (``"final": true``) once the summary
   and index are written, with the file's review figures (``figures``: what
@@ -15,6 +17,9 @@ Started by :class:`sma_hil.log.recorder.Recorder` as ``python -P -m sma_hil.log.
   :class:`~sma_hil.log.figures.Figures` as the batches are written; null when the file failed
   or the figures could not be followed). The final report is written blocking and may be of
   any length: the recorder reads it to the end of the pipe.
+
+With a live view (:mod:`sma_hil.log.live`) every message written to the file is served too, as
+each batch is written.
 
 Every event written on ``/events`` is written again on ``/events/log`` in Foxglove's Log schema
 (:data:`~sma_hil.log.schema.LOG_TOPIC`), so Foxglove's Log panel shows it.
@@ -42,6 +47,8 @@ from typing import TYPE_CHECKING, Any
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from .. import __version__
+from ..errors import InputError
+from .live import LOG_CODE
 from .pipe import FRAME_HEADER, UNSENDABLE
 from .schema import (
     ENCODERS,
@@ -60,6 +67,7 @@ from .schema import (
 
 if TYPE_CHECKING:
     from .figures import Figures
+    from .live import LiveView
 
 _READ_BYTES = 1 << 20
 _TIME_LIMIT = 1 << 64          # MCAP times are unsigned 64-bit
@@ -139,6 +147,8 @@ class FileWriter:
         self.kept_n = 0
         self.kept_plain = True          # no number of theirs is other than a float or an int
         self._keep: list[Any] | None = None
+        self.live: LiveView | None = None
+        self.live_out: list[tuple[int, int, bytes]] = []   # written, not yet served live
 
     @property
     def mcap(self) -> Writer:
@@ -217,11 +227,13 @@ class FileWriter:
             self._report_losses()
         except Exception as exc:  # a full disk, ...: reported through the stats' error
             self._fail(exc)
+        self._serve()
 
     def _write(self, items: Any) -> None:
         add = self.mcap.add_message
         encoders, channels, written = ENCODERS, self.channel_ids, self.written
         keep = self._keep
+        serve = None if self.live is None else self.live_out.append
         non_plain = non_plain_count()
         first = last = -1               # no message written yet (log times are >= 0)
         kept = 0
@@ -241,6 +253,8 @@ class FileWriter:
                 continue
             add(channels[code], t, data, t, written[code] & 0xFFFFFFFF)
             written[code] += 1
+            if serve is not None:
+                serve((code, t, data))
             if code == EVENT:
                 self._log_twin(t, item)
             if keep is not None:
@@ -276,6 +290,38 @@ class FileWriter:
         self.kept_n = 0
         self.kept_plain = True
 
+    def start_live(self) -> str | None:
+        """Start the live view the specification asks for (``live``: (host, port), or None);
+        the reason when it cannot listen there."""
+        address = self.spec.get("live")
+        if address is None:
+            return None
+        from . import live
+
+        try:
+            self.live = live.start(address)
+        except InputError as exc:
+            return str(exc)
+        return None
+
+    def _serve(self) -> None:
+        """Send what was written since the last call to the live view's clients."""
+        if self.live is None or not self.live_out:
+            return
+        try:
+            self.live.publish(self.live_out)
+        except Exception as exc:  # the file is written whatever becomes of the view
+            print(f"sma_hil.log.writer: live view given up: {type(exc).__name__}: {exc}",
+                  file=sys.stderr)
+            self.stop_live()
+        self.live_out.clear()
+
+    def stop_live(self) -> None:
+        """Stop the live view, if one runs."""
+        if self.live is not None:
+            view, self.live = self.live, None
+            view.close()
+
     def _lose_figures(self, exc: Exception) -> None:
         """The figures cannot follow the file (the file itself is unaffected)."""
         self.figures = None
@@ -307,6 +353,8 @@ class FileWriter:
         self.mcap.add_message(self.log_channel_id, log_time_ns, data, log_time_ns,
                               self.log_written & 0xFFFFFFFF)
         self.log_written += 1
+        if self.live is not None:
+            self.live_out.append((LOG_CODE, log_time_ns, data))
 
     def _own_event(self, log_time_ns: int, level: str, kind: str, message: str) -> None:
         item = (EVENT, log_time_ns, level, kind, message)
@@ -314,6 +362,8 @@ class FileWriter:
         self.mcap.add_message(self.channel_ids[EVENT], log_time_ns, data, log_time_ns,
                                 self.written[EVENT] & 0xFFFFFFFF)
         self.written[EVENT] += 1
+        if self.live is not None:
+            self.live_out.append((EVENT, log_time_ns, data))
         self._log_twin(log_time_ns, item)
         if self.figures is not None:
             self.figures.span(log_time_ns, log_time_ns)
@@ -344,6 +394,8 @@ class FileWriter:
                 self._sync()
             except Exception as exc:
                 self._fail(exc)
+        self._serve()
+        self.stop_live()
         if self.fh is not None:
             self.fh.close()
 
@@ -406,10 +458,17 @@ def main() -> int:
         frames = inp.frames()
     spec = pickle.loads(frames.pop(0)[0])
     writer = FileWriter(spec)
-    strerror = writer.open()
-    _report(out, {"strerror": strerror} if strerror else {"started": True}, wait=True)
-    if strerror:
+    live_error = writer.start_live()        # before the file: a view that fails writes none
+    if live_error:
+        _report(out, {"live_error": live_error}, wait=True)
         return 0
+    strerror = writer.open()
+    if strerror:
+        writer.stop_live()
+        _report(out, {"strerror": strerror}, wait=True)
+        return 0
+    _report(out, {"started": True,
+                  "live_port": None if writer.live is None else writer.live.port}, wait=True)
     writer.keep_figures()
     gc.freeze()             # what setup made (the imports) is never scanned by the collector
     os.set_blocking(out, False)

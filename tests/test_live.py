@@ -1,0 +1,213 @@
+"""``sma-hil run --live``: a real WebSocket client speaking the Foxglove protocol (the
+``websockets`` package) on 127.0.0.1 during a lockstep run; what it receives against the run's
+own log; where the server listens; bad addresses.
+
+foxglove-sdk's server speaks the protocol under the subprotocol name ``foxglove.sdk.v1`` (the
+same messages as the older ``foxglove.websocket.v1``, which it no longer accepts): the client
+offers both, as Foxglove's app does, and must get the first."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import re
+import socket
+import struct
+import subprocess
+from pathlib import Path
+
+import jsonschema
+import pytest
+import websockets
+from harness import cli_command
+from mcap.reader import make_reader
+
+from sma_hil import cli
+from sma_hil.log.live import DEFAULT_ADDRESS, parse_address
+from sma_hil.log.schema import LOG_SCHEMA_NAME, LOG_TOPIC, TOPICS
+
+SUBPROTOCOL = "foxglove.sdk.v1"
+OLD_SUBPROTOCOL = "foxglove.websocket.v1"
+MESSAGE_DATA = 0x01              # the protocol's binary opcode of a message
+BANNER = re.compile(r"live view ws://([\d.]+):(\d+)")
+
+
+def _start_run(tmp_path: Path, live: str, duration_s: float) -> tuple[subprocess.Popen, str]:
+    """``sma-hil run --lockstep --live ...`` as a subprocess, up to its banner (returned)."""
+    proc = subprocess.Popen(
+        [*cli_command(), "run", "--lockstep", "--duration", str(duration_s), "-q",
+         "--log", str(tmp_path / "run.mcap"), "--live", *([live] if live else [])],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stderr is not None
+    for line in proc.stderr:
+        if line.startswith("sma-hil run: ") and "; log " in line:
+            return proc, line
+    proc.wait(30)
+    pytest.fail(f"no banner; exit code {proc.returncode}")
+
+
+async def _watch(port: int) -> tuple[list[dict], dict[int, list[tuple[int, bytes]]]]:
+    """Connect, subscribe to every advertised channel and take messages until the server
+    goes away (the run ended): the channels and, per channel id, (log time, payload)."""
+    channels: list[dict] = []
+    got: dict[int, list[tuple[int, bytes]]] = {}
+    subscribed: dict[int, int] = {}            # subscription id -> channel id
+    async with websockets.connect(f"ws://127.0.0.1:{port}", max_size=None,
+                                  subprotocols=[SUBPROTOCOL, OLD_SUBPROTOCOL]) as ws:
+        assert ws.subprotocol == SUBPROTOCOL
+        try:
+            async for frame in ws:
+                if isinstance(frame, str):
+                    op = json.loads(frame)
+                    if op["op"] == "advertise":
+                        new = [c for c in op["channels"] if c["id"] not in subscribed.values()]
+                        channels.extend(new)
+                        subs = [{"id": len(subscribed) + i, "channelId": c["id"]}
+                                for i, c in enumerate(new)]
+                        subscribed.update({s["id"]: s["channelId"] for s in subs})
+                        await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                    continue
+                assert frame[0] == MESSAGE_DATA
+                sub_id, log_time = struct.unpack_from("<IQ", frame, 1)
+                got.setdefault(subscribed[sub_id], []).append((log_time, bytes(frame[13:])))
+        except websockets.ConnectionClosed:
+            pass
+    return channels, got
+
+
+def _file_messages(path: Path) -> dict[str, list[tuple[int, dict]]]:
+    out: dict[str, list[tuple[int, dict]]] = {}
+    with path.open("rb") as fh:
+        for _s, channel, m in make_reader(fh).iter_messages(log_time_order=False):
+            out.setdefault(channel.topic, []).append((m.log_time, json.loads(m.data)))
+    return out
+
+
+@pytest.mark.slow
+def test_a_client_receives_the_channels_schemas_and_messages_of_a_run(tmp_path):
+    proc, banner = _start_run(tmp_path, "127.0.0.1:0", 20.0)
+    try:
+        host, port = BANNER.search(banner).groups()
+        assert host == "127.0.0.1"
+        channels, got = asyncio.run(asyncio.wait_for(_watch(int(port)), 120))
+    finally:
+        out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, out + err
+
+    by_topic = {c["topic"]: c for c in channels}
+    assert set(by_topic) == {*TOPICS, LOG_TOPIC}      # the log's topics, twins included
+    file = _file_messages(tmp_path / "run.mcap")
+    with (tmp_path / "run.mcap").open("rb") as fh:
+        summary = make_reader(fh).get_summary()
+    file_schemas = {c.topic: summary.schemas[c.schema_id] for c in summary.channels.values()}
+    for topic, channel in by_topic.items():
+        # the same schema as the file's, and the messages decode and validate against it
+        assert channel["encoding"] == "json" and channel["schemaEncoding"] == "jsonschema"
+        assert channel["schemaName"] == file_schemas[topic].name
+        assert json.loads(channel["schema"]) == json.loads(file_schemas[topic].data)
+        validator = jsonschema.Draft202012Validator(json.loads(channel["schema"]))
+        received = [(t, json.loads(data)) for t, data in got.get(channel["id"], [])]
+        for _t, message in received:
+            validator.validate(message)
+        # what came is what the file holds: a run of its messages, in order, at their times
+        if received:
+            start = file[topic].index(received[0])
+            assert file[topic][start:start + len(received)] == received
+    assert by_topic[LOG_TOPIC]["schemaName"] == LOG_SCHEMA_NAME
+    for topic in ("/rig/encoder", "/rig/command", "/ekf/state", "/plant/truth",
+                  "/loop/timing", "/can/frames"):
+        assert len(got.get(by_topic[topic]["id"], [])) > 1000, topic
+    kinds = [json.loads(d)["kind"] for _t, d in got[by_topic["/events"]["id"]]]
+    names = [json.loads(d)["name"] for _t, d in got[by_topic[LOG_TOPIC]["id"]]]
+    assert "stop" in kinds and names == kinds          # each event and its Foxglove twin
+
+
+def _listening(pid: int) -> list[tuple[str, int]]:
+    """The TCP sockets process ``pid`` listens on: (address, port) each."""
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        target = fd.readlink().as_posix() if fd.is_symlink() else ""
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    out = []
+    for table, size in (("tcp", 4), ("tcp6", 16)):
+        for row in Path(f"/proc/net/{table}").read_text().splitlines()[1:]:
+            cols = row.split()
+            local, state, inode = cols[1], cols[3], cols[9]
+            if state == "0A" and inode in inodes:              # LISTEN
+                addr_hex, port_hex = local.split(":")
+                raw = bytes.fromhex(addr_hex)
+                if size == 4:
+                    addr = socket.inet_ntop(socket.AF_INET, raw[::-1])
+                else:
+                    addr = socket.inet_ntop(socket.AF_INET6, b"".join(
+                        raw[i:i + 4][::-1] for i in range(0, 16, 4)))
+                out.append((addr, int(port_hex, 16)))
+    return out
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        out.extend(int(p) for p in (task / "children").read_text().split())
+    return out
+
+
+@pytest.mark.slow
+def test_by_default_it_listens_on_loopback_only(tmp_path):
+    assert parse_address(DEFAULT_ADDRESS) == ("127.0.0.1", 8765)
+    assert cli.build_parser().parse_args(["run", "--live"]).live_view == DEFAULT_ADDRESS
+    assert cli.build_parser().parse_args(["run"]).live_view is None
+    proc, banner = _start_run(tmp_path, "", 20.0)
+    try:
+        assert "live view ws://127.0.0.1:8765" in banner
+        sockets = [s for pid in (proc.pid, *_children(proc.pid)) for s in _listening(pid)]
+    finally:
+        proc.communicate(timeout=120)
+    assert proc.returncode == 0
+    assert sockets == [("127.0.0.1", 8765)]            # one server, on loopback alone
+
+
+def test_a_run_without_live_listens_nowhere(tmp_path):
+    proc = subprocess.Popen([*cli_command(), "run", "--lockstep", "--duration", "20", "-q",
+                             "--log", str(tmp_path / "run.mcap")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stderr is not None
+        assert "; log " in proc.stderr.readline()
+        assert [s for pid in (proc.pid, *_children(proc.pid)) for s in _listening(pid)] == []
+    finally:
+        proc.communicate(timeout=120)
+    assert proc.returncode == 0
+
+
+@pytest.mark.parametrize("address, needle", [
+    ("127.0.0.1:x", "the port is not a number"), ("127.0.0.1:70000", "0-65535"),
+    ("::1", "[ADDR]:PORT"), ("[::1", "not HOST:PORT")])
+def test_a_bad_address_is_one_line_and_exit_2(tmp_path, capsys, address, needle):
+    log = tmp_path / "run.mcap"
+    assert cli.main(["run", "--lockstep", "--duration", "1", "-q", "--log", str(log),
+                     "--live", address]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and needle in err, err
+    assert not log.exists()
+
+
+def test_an_address_in_use_is_one_line_and_exit_2(tmp_path, capsys):
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        log = tmp_path / "run.mcap"
+        assert cli.main(["run", "--lockstep", "--duration", "1", "-q", "--log", str(log),
+                         "--live", f"127.0.0.1:{port}"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"cannot listen on 127.0.0.1:{port}" in err, err
+    assert not log.exists()                            # no log: nothing was run
+
+
+def test_addresses_parse():
+    assert parse_address("0.0.0.0:9000") == ("0.0.0.0", 9000)
+    assert parse_address(":9000") == ("127.0.0.1", 9000)
+    assert parse_address("192.168.1.5") == ("192.168.1.5", 8765)
+    assert parse_address("[::1]:9001") == ("::1", 9001)
