@@ -211,3 +211,45 @@ def test_addresses_parse():
     assert parse_address(":9000") == ("127.0.0.1", 9000)
     assert parse_address("192.168.1.5") == ("192.168.1.5", 8765)
     assert parse_address("[::1]:9001") == ("::1", 9001)
+
+
+LAYOUT = Path(__file__).parents[1] / "docs" / "foxglove-layout.json"
+
+
+def test_the_shipped_layout_plots_what_the_log_holds():
+    """Every plotted path of docs/foxglove-layout.json is a field of a log topic or of its
+    two-sigma script's output (whose inputs and the fields it reads are the log's), the Log
+    panel shows /events/log, and every panel of the mosaic is configured."""
+    layout = json.loads(LAYOUT.read_text())
+    (node,) = layout["userNodes"].values()
+    source = node["sourceCode"]
+    output = re.search(r'export const output = "([^"]+)"', source).group(1)
+    inputs = json.loads(re.search(r"export const inputs = (\[[^\]]*\])", source).group(1))
+    assert inputs == ["/ekf/state"]
+    read = set(re.findall(r"\bm\.(\w+)", source))
+    assert read and read <= set(TOPICS["/ekf/state"][1])
+    returned = set(re.findall(r"(\w+): m\.", source))
+    band_type = re.search(r"type Band = \{([^}]*)\}", source).group(1)
+    assert returned == set(re.findall(r"(\w+): number", band_type))  # what its type says
+
+    fields = {topic: set(props) for topic, (_name, props) in TOPICS.items()}
+    fields[output] = returned
+    plotted = set()
+    for panel_id, panel in layout["configById"].items():
+        if panel_id.startswith("Plot!"):
+            for p in panel["paths"]:
+                topic, _, field = p["value"].partition(".")
+                assert field in fields[topic], p["value"]
+                plotted.add(p["value"])
+        else:
+            assert panel_id.startswith("RosOut!") and panel["topicToRender"] == LOG_TOPIC
+    for state in ("theta_rad", "sigma_MPa", "temp_C"):
+        assert {f"/ekf/state.{state}", f"/plant/truth.{state}"} <= plotted
+    assert {"/rig/command.voltage_V", "/loop/timing.latency_us"} <= plotted
+    assert len([p for p in plotted if p.startswith(output)]) == 6     # 3 bands, 2 edges each
+
+    def leaves(tree):
+        return [tree] if isinstance(tree, str) else leaves(tree["first"]) + leaves(
+            tree["second"])
+
+    assert sorted(leaves(layout["layout"])) == sorted(layout["configById"])
