@@ -253,10 +253,14 @@ def _parse(data: dict[str, Any], source: Path) -> Study:
         raise InputError(f"[study] runner {runner!r} is unknown (known: {', '.join(RUNNERS)})")
     rate = head.get("rate_Hz")
     base_dir = source.parent
+    if not isinstance(head.get("config", ""), str):
+        raise InputError("[study] config must be the path of a configuration file")
     base = config.load(base_dir / head["config"]) if "config" in head else Config()
     if rate is not None:
         base = _replace(base, {"loop": {"rate_Hz": rate}}, "[study] rate_Hz")
     figures = tuple(head.get("figures", FIGURES[runner]))
+    if not figures:
+        raise InputError("[study] figures is empty: a cell would compute nothing")
     for fig in figures:
         if fig not in FIGURES[runner]:
             raise InputError(f"[study] figures: unknown figure {fig!r} for the {runner} runner "
@@ -285,6 +289,8 @@ def _parse(data: dict[str, Any], source: Path) -> Study:
                 spec[item] = _relative(str(spec[item]), base_dir)
         if spec.get("controller", "none") == "pid" and "profile" in spec:
             raise InputError(f"{where}: a pid input takes a reference, not a profile")
+        if spec.get("controller", "none") != "pid" and "reference" in spec:
+            raise InputError(f"{where}: a reference is for controller = \"pid\"")
         try:
             make_controller(base, dt, profile=spec.get("profile") or None,
                             controller=spec.get("controller", "none"),
@@ -295,6 +301,8 @@ def _parse(data: dict[str, Any], source: Path) -> Study:
     configs = _table(data, "configs", "[configs]") or {"default": {}}
     setups = {}
     for key, changes in configs.items():
+        if not isinstance(changes, dict):
+            raise InputError(f"[configs.{key}] must be a table")
         setups[key] = _replace(base, changes, f"[configs.{key}]") if changes else base
     truth_changes: dict[str, tuple[dict[str, Any], bool]] = {}
     for key, changes in truths.items():

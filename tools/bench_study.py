@@ -12,7 +12,8 @@ one seed each (the estimation matrix's kind of cell). Each round times, side by 
 
 Prints every round, then the medians of the rates and of the per-round ratios (speed-up over
 the plain loop; efficiency = speed-up / workers). The target is a speed-up of at least 1.7 with
-2 workers on a 2-core machine. The machine is shared: read the medians and the ratios.
+2 workers on a 2-core machine. The machine is shared: read the medians and the ratios, and the
+load average each round prints (with other work on both cores, 2 workers cannot get 2 cores).
 
     python tools/bench_study.py [--cells 8] [--duration 30] [--rounds 3]
 """
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import io
+import os
 import statistics
 import sys
 import tempfile
@@ -90,7 +92,8 @@ def main() -> int:
         speedup["dask 2"].append(t_plain / t2)
         print(f"round {r + 1}: plain {t_plain:.1f} s, dask 1 worker {t1:.1f} s, 2 workers "
               f"{t2:.1f} s (cluster start {st1:.1f} / {st2:.1f} s); speed-up "
-              f"{t_plain / t1:.2f} / {t_plain / t2:.2f}", flush=True)
+              f"{t_plain / t1:.2f} / {t_plain / t2:.2f}; load average "
+              f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs", flush=True)
     print("\nmedians")
     for mode, values in rates.items():
         line = f"  {mode:<7} {statistics.median(values):.3f} cells/s"
