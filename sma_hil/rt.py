@@ -101,16 +101,22 @@ def pinned(cpu: int | None) -> Iterator[None]:
 
 
 def keep_off(pid: int | None, cpu: int | None) -> None:
-    """Let process ``pid`` run on any of its CPUs but ``cpu`` (nothing when it has no other,
-    either is None or the process is gone)."""
+    """Let process ``pid``, every thread of it (the threads it started already, a server's
+    say, keep their own CPUs otherwise), run on any of its CPUs but ``cpu`` (nothing when it
+    has no other, either is None or the process is gone)."""
     if pid is None or cpu is None:
         return
     try:
-        others = os.sched_getaffinity(pid) - {cpu}
-        if others:
-            os.sched_setaffinity(pid, others)
-    except (ProcessLookupError, PermissionError):
-        pass
+        threads = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    except OSError:                 # gone, or no /proc: the process's main thread alone
+        threads = [pid]
+    for tid in threads:
+        try:
+            others = os.sched_getaffinity(tid) - {cpu}
+            if others:
+                os.sched_setaffinity(tid, others)
+        except (ProcessLookupError, PermissionError):
+            pass
 
 
 @contextmanager

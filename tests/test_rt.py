@@ -80,6 +80,24 @@ def test_keep_off_moves_a_process_off_the_cpu():
 
 
 @needs_two
+def test_keep_off_moves_the_threads_a_process_started_already():
+    """The recorder's writer starts the live view's server threads before it is moved."""
+    child = subprocess.Popen(
+        [sys.executable, "-c", "import threading, time; [threading.Thread(target=time.sleep, "
+         "args=(30,), daemon=True).start() for _ in range(3)]; print(flush=True); "
+         "time.sleep(30)"], stdout=subprocess.PIPE)
+    try:
+        assert child.stdout is not None and child.stdout.readline() == b"\n"
+        threads = [int(t) for t in os.listdir(f"/proc/{child.pid}/task")]
+        assert len(threads) == 4
+        rt.keep_off(child.pid, CPUS[-1])
+        assert [_allowed(child.pid, t) for t in threads] == [set(CPUS) - {CPUS[-1]}] * 4
+    finally:
+        child.kill()
+        child.wait()
+
+
+@needs_two
 def test_a_real_run_puts_its_cycle_and_its_log_writer_on_different_cpus(tmp_path):
     """`sma-hil run` in real time: its main thread (the cycle) on loop.cpu alone and under
     SCHED_FIFO where permitted, the recorder's writer process on the other CPUs under normal

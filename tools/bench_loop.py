@@ -14,11 +14,18 @@ cyclictest's 1 kHz wake-ups (tools/bench_floor.py), and the loop's misses as a m
 Then lockstep: simulated seconds per wall second for the whole stack with logging (embedded
 rig: the whole `sma-hil run --lockstep` process from its banner to its exit, summary included,
 the median of three runs, beside the plant model step's cost measured just before as a
-reference of the machine's speed, which drifts; and the SLCAN process). Every run is assembled
-by :class:`sma_hil.session.Run`, as the command line's.
+reference of the machine's speed, which drifts; and the SLCAN process). Then the live view
+(``sma-hil run --live``) side by side: real-time in-process runs of --live-seconds without it,
+serving with no client, and serving a slow client (a websockets client in its own process that
+subscribes to every channel and takes a message every 10 ms, a 70th of what a run sends), the
+three interleaved --live-repeats times (encoder timeout and rig watchdog 0.5 s: a loaded
+machine's stall must not end a run early): latency percentiles and misses, medians, and each
+against the run without. Every run is assembled by :class:`sma_hil.session.Run`, as the command
+line's.
 
     python tools/bench_loop.py [--seconds S] [--lockstep-seconds S] [--no-pin] [--no-fifo]
-                               [--no-floor]
+                               [--no-floor] [--live-seconds S] [--live-repeats N]
+                               [--only realtime|lockstep|live ...]
 """
 
 from __future__ import annotations
@@ -168,6 +175,73 @@ def lockstep(cfg: config.Config, tmp: Path, repeats: int = 3) -> None:
           f"{sim / wall:.1f}x real time")
 
 
+#: A slow Foxglove client: subscribes to every channel, then takes a message every argv[2] s.
+SLOW_CLIENT = """
+import asyncio, json, sys
+import websockets
+
+async def main(port, delay_s):
+    async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"],
+                                  max_size=None, max_queue=1) as ws:
+        async for frame in ws:
+            if isinstance(frame, str):
+                op = json.loads(frame)
+                if op["op"] == "advertise":
+                    subs = [{"id": c["id"], "channelId": c["id"]} for c in op["channels"]]
+                    await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                    print("subscribed", flush=True)
+            else:
+                await asyncio.sleep(delay_s)
+
+asyncio.run(main(int(sys.argv[1]), float(sys.argv[2])))
+"""
+LIVE_MODES = ("without --live", "--live, no client", "--live, slow client")
+
+
+def _live_run(cfg: config.Config, tmp: Path, mode: str) -> tuple[np.ndarray, int, int, str]:
+    """One real-time in-process run in ``mode`` (:data:`LIVE_MODES`): its latency p50, p99 and
+    p99.9 (us), deadline misses, cycles and how it ended."""
+    opts = session.RunOptions(log=str(tmp / "live.mcap"), live=False, force=True,
+                              live_view=None if mode == LIVE_MODES[0] else "127.0.0.1:0")
+    gc.collect()
+    client = None
+    with session.Run(cfg, opts, out=io.StringIO()) as run:
+        try:
+            if mode == LIVE_MODES[2]:
+                address = run.recorder.live_address
+                assert address is not None
+                client = subprocess.Popen([sys.executable, "-c", SLOW_CLIENT, str(address[1]),
+                                           "0.01"], stdout=subprocess.PIPE, text=True)
+                rt.keep_off(client.pid, run.cpu)    # as the writer: off the cycle's CPU
+                if client.stdout is None or client.stdout.readline().strip() != "subscribed":
+                    raise SystemExit("bench_loop: the slow client did not subscribe")
+            run.loop.stage_log = []
+            outcome = run.execute()
+        finally:
+            if client is not None:
+                client.kill()
+                client.wait()
+    log = np.array(run.loop.stage_log)
+    lat = (log[:, 4] - log[:, 0]) * 1e6
+    return np.percentile(lat, [50, 99, 99.9]), run.loop.stats.deadline_misses, \
+        run.loop.stats.cycles, outcome.reason
+
+
+def live_side_by_side(cfg: config.Config, tmp: Path, repeats: int) -> None:
+    got: dict[str, list[tuple[np.ndarray, int, int, str]]] = {m: [] for m in LIVE_MODES}
+    for r in range(repeats):
+        for mode in LIVE_MODES if r % 2 == 0 else LIVE_MODES[::-1]:
+            got[mode].append(_live_run(cfg, tmp, mode))
+    base = np.median([g[0] for g in got[LIVE_MODES[0]]], axis=0)
+    for mode, runs in got.items():
+        p = np.median([g[0] for g in runs], axis=0)
+        runs_text = ", ".join(f"{g[1]}/{g[2]}{'' if g[3] == 'completed' else ' ' + g[3]}"
+                              for g in runs)
+        print(f"  {mode:20s}: latency p50 {p[0]:6.1f}  p99 {p[1]:6.1f}  p99.9 {p[2]:7.1f} us "
+              f"({p[0] / base[0]:.2f} / {p[1] / base[1]:.2f} / {p[2] / base[2]:.2f}x without); "
+              f"misses/cycles {runs_text}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0, help="real-time run length")
@@ -177,6 +251,11 @@ def main() -> None:
     ap.add_argument("--no-fifo", action="store_true",
                     help="normal scheduling for the real-time runs (loop.rt_priority 0)")
     ap.add_argument("--no-floor", action="store_true", help="skip the cyclictest floor")
+    ap.add_argument("--live-seconds", type=float, default=15.0,
+                    help="length of each run of the live view's comparison")
+    ap.add_argument("--live-repeats", type=int, default=3)
+    ap.add_argument("--only", nargs="+", choices=("realtime", "lockstep", "live"),
+                    default=("realtime", "lockstep", "live"), help="the parts to run")
     args = ap.parse_args()
     base = config.Config()
     if args.no_pin:
@@ -185,16 +264,27 @@ def main() -> None:
         base = base.replace(loop={"rt_priority": 0})
     cpu = rt.cycle_cpu(base.loop.cpu) if base.loop.pin_cpu else None
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = base.replace(loop={"duration_s": args.seconds})
-        print(f"real time at {cfg.loop.rate_Hz:g} Hz for {args.seconds:g} s, "
-              f"{cfg.loop.profile}, {cfg.estimator.kind} EKF, logging, loop "
-              f"{'unpinned' if cpu is None else f'on CPU {cpu}, log writer off it'}; "
-              f"targets: p99 latency < {0.1e6 / cfg.loop.rate_Hz:.0f} us, misses < 0.1 %")
-        floor_pct = None if args.no_floor else machine_floor(args.seconds)
-        realtime_in_process(cfg, Path(tmp), floor_pct)
-        realtime_own_process(cfg, Path(tmp), floor_pct)
-        print(f"lockstep, {args.lockstep_seconds:g} s simulated (target >= 10x real time)")
-        lockstep(base.replace(loop={"duration_s": args.lockstep_seconds}), Path(tmp))
+        placement = 'unpinned' if cpu is None else f'on CPU {cpu}, log writer off it'
+        if "realtime" in args.only:
+            cfg = base.replace(loop={"duration_s": args.seconds})
+            print(f"real time at {cfg.loop.rate_Hz:g} Hz for {args.seconds:g} s, "
+                  f"{cfg.loop.profile}, {cfg.estimator.kind} EKF, logging, loop {placement}; "
+                  f"targets: p99 latency < {0.1e6 / cfg.loop.rate_Hz:.0f} us, misses < 0.1 %")
+            floor_pct = None if args.no_floor else machine_floor(args.seconds)
+            realtime_in_process(cfg, Path(tmp), floor_pct)
+            realtime_own_process(cfg, Path(tmp), floor_pct)
+        if "lockstep" in args.only:
+            print(f"lockstep, {args.lockstep_seconds:g} s simulated (target >= 10x real time)")
+            lockstep(base.replace(loop={"duration_s": args.lockstep_seconds}), Path(tmp))
+        if "live" in args.only:
+            print(f"live view, real time in-process, {args.live_seconds:g} s each, loop "
+                  f"{placement}; {args.live_repeats} rounds interleaved, medians")
+            # the timing is the subject, not the timeouts: a loaded machine's stall must not
+            # end a run early (the shipped 50 ms are for a bench machine)
+            live_side_by_side(base.replace(loop={"duration_s": args.live_seconds},
+                                           safety={"encoder_timeout_s": 0.5},
+                                           emulator={"watchdog_s": 0.5}), Path(tmp),
+                              args.live_repeats)
 
 
 if __name__ == "__main__":
