@@ -222,7 +222,7 @@ def _dask(*args: str) -> list[str]:
 
 
 def _stop(proc: subprocess.Popen) -> None:
-    """SIGTERM to the process's group (a worker's nanny and its worker), SIGKILL if it stays."""
+    """SIGTERM to the process's group, SIGKILL if it stays."""
     for sig in (signal.SIGTERM, signal.SIGKILL):
         with contextlib.suppress(ProcessLookupError):
             os.killpg(proc.pid, sig)
@@ -235,8 +235,9 @@ def _stop(proc: subprocess.Popen) -> None:
 
 @pytest.fixture
 def dask_cluster(tmp_path) -> Iterator[tuple[str, list[subprocess.Popen]]]:
-    """A ``dask scheduler`` and two ``dask worker`` processes (one thread each) on 127.0.0.1,
-    ports chosen by the system, no dashboards; yields the address and the workers."""
+    """A ``dask scheduler`` and two ``dask worker`` processes (one thread each, no nanny: a
+    killed worker stays dead) on 127.0.0.1, ports chosen by the system, no dashboards; yields
+    the address and the workers."""
     from distributed import Client
 
     info = tmp_path / "scheduler.json"
@@ -257,7 +258,7 @@ def dask_cluster(tmp_path) -> Iterator[tuple[str, list[subprocess.Popen]]]:
         for n in range(2):
             procs.append(subprocess.Popen(
                 _dask("worker", "--scheduler-file", str(info), "--host", "127.0.0.1",
-                      "--nthreads", "1", "--no-dashboard", "--name", f"w{n}"),
+                      "--nthreads", "1", "--no-nanny", "--no-dashboard", "--name", f"w{n}"),
                 stdout=log, stderr=log, start_new_session=True, cwd=tmp_path))
         with Client(address, timeout="30s") as client:
             client.wait_for_workers(2, timeout=60)
@@ -302,7 +303,7 @@ def test_a_worker_killed_mid_study_costs_only_its_cells(studies, dask_cluster, t
         while not (out / study.TABLE).exists() or len(_rows(out)) < 2:
             assert time.monotonic() < deadline and proc.poll() is None, proc.communicate()
             time.sleep(0.05)
-        os.killpg(workers[0].pid, signal.SIGKILL)        # the nanny and its worker
+        os.killpg(workers[0].pid, signal.SIGKILL)
         at_kill = len(_rows(out))
         stdout, stderr = proc.communicate(timeout=120)
     finally:
@@ -351,7 +352,7 @@ def test_an_interrupted_study_resumes_with_only_the_missing_cells(studies, tmp_p
     first = _table(out)
     assert all(reference[key] == row for key, row in first.items())
 
-    done = cli("study", str(path), "--workers", "2", "--out", str(out))
+    done = cli("study", str(path), "--workers", "1", "--out", str(out))
     assert done.returncode == 0, done.stderr
     assert f"{len(before)} already in" in done.stderr
     assert _report(done.stdout) == (len(reference) - len(before), 0, 0)
@@ -392,3 +393,32 @@ def test_a_missing_study_file_is_one_line_and_exit_2_from_the_installed_command(
     assert done.stderr.splitlines() == [
         f"sma-hil study: cannot read the study file {tmp_path / 'nowhere.toml'}: "
         "No such file or directory"]
+
+
+def test_a_failing_cell_is_named_and_run_again_next_time(tmp_path):
+    """A cell whose csv profile went away after the study was checked fails alone: exit code
+    1, the other cells in the table; with the file back, running again runs only it."""
+    profile = tmp_path / "volts.csv"
+    profile.write_text("t_s,voltage_V\n0,7\n1,7\n", encoding="utf-8")
+    path = _write(tmp_path, "csv", """
+[inputs.csv]
+profile = "csv:path=volts.csv"
+duration_s = 0.3
+[inputs.step]
+profile = "switching-step"
+duration_s = 0.3
+[matrix.m]
+seeds = 2
+""")
+    s = study.load(path)
+    profile.rename(tmp_path / "gone.csv")
+    outcome = study.execute(s, tmp_path / "out", sequential=True, plot=False)
+    assert outcome.exit_code == 1 and outcome.ran == 2
+    assert sorted(c.input for c, _ in outcome.failed) == ["csv", "csv"]
+    assert all("cannot read" in why for _, why in outcome.failed)
+    assert {r["input"] for r in _rows(tmp_path / "out")} == {"step"}
+    assert "- failed: m / csv / " in (tmp_path / "out" / study.SUMMARY_MD).read_text()
+    (tmp_path / "gone.csv").rename(profile)
+    again = study.execute(s, tmp_path / "out", sequential=True, plot=False)
+    assert (again.exit_code, again.skipped, again.ran) == (0, 2, 2)
+    assert len(_table(tmp_path / "out")) == 4
