@@ -177,37 +177,30 @@ def _write_mf4(path: Path, frames: Frames) -> None:
 
 @dataclass
 class _Block:
-    """One topic's rows of the table: its log times and its columns' values (lists)."""
+    """One topic's rows of the table: its log times and its columns' values (numpy arrays for
+    the numeric topics, NaN where the log holds null; lists of strings for the events)."""
 
     topic: str
     times: np.ndarray
-    columns: dict[str, list[Any]]
+    columns: dict[str, np.ndarray | list[str]]
 
 
 def _blocks(log: Log) -> list[_Block]:
     out = []
     for topic in SIGNAL_TOPICS:
-        series = log.series[topic]
-        cols: dict[str, list[Any]] = {}
-        for name, column in zip(columns_of(topic), _values(topic, series.fields), strict=True):
-            cols[name] = column
-        out.append(_Block(topic, series.log_time_ns, cols))
+        fields = log.series[topic].fields
+        parts: list[np.ndarray] = []
+        for name in TOPICS[topic][1]:
+            col = fields[name]
+            parts.extend([col[:, i] for i in range(4)] if name == "var" else [col])
+        out.append(_Block(topic, log.series[topic].log_time_ns,
+                          dict(zip(columns_of(topic), parts, strict=True))))
     ev = log.events
+    columns: dict[str, np.ndarray | list[str]] = {
+        f"{EVENT_TOPIC}/{f}": [getattr(e, f) for e in ev] for f in EVENT_FIELDS}
     out.append(_Block(EVENT_TOPIC, np.array([e.log_time_ns for e in ev], dtype=np.int64),
-                      {f"{EVENT_TOPIC}/{f}": [getattr(e, f) for e in ev] for f in EVENT_FIELDS}))
+                      columns))
     return out
-
-
-def _values(topic: str, fields: dict[str, np.ndarray]) -> Iterator[list[Any]]:
-    """The columns of ``topic`` as lists (a float's NaN, the log's null, as None)."""
-    for name in TOPICS[topic][1]:
-        col = fields[name]
-        parts = [col[:, i] for i in range(4)] if name == "var" else [col]
-        for part in parts:
-            values = part.tolist()
-            if part.dtype.kind == "f":
-                values = [None if v != v else v for v in values]
-            yield values
 
 
 def _order(blocks: list[_Block]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -219,12 +212,12 @@ def _order(blocks: list[_Block]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return times[order], block[order], index[order]
 
 
-def _csv_cell(v: Any) -> Any:
-    if v is None:
-        return ""
-    if type(v) is float:
-        return repr(v)
-    return v
+def _csv_cells(column: np.ndarray | list[str]) -> list[Any]:
+    """A column's CSV cells: a float as its shortest round-trip text, NaN (null) empty."""
+    values = column.tolist() if isinstance(column, np.ndarray) else column
+    if isinstance(column, np.ndarray) and column.dtype.kind == "f":
+        return ["" if v != v else repr(v) for v in values]
+    return values
 
 
 def _write_csv(path: Path, log: Log) -> int:
@@ -237,7 +230,7 @@ def _write_csv(path: Path, log: Log) -> int:
         row: list[Any] = [""] * width
         row[2] = b.topic
         positions = [cols.index(c) for c in b.columns]
-        cells = [[_csv_cell(v) for v in c] for c in b.columns.values()]
+        cells = [_csv_cells(c) for c in b.columns.values()]
         templates.append((row, positions, cells))
     start = log.start_ns
     try:
@@ -269,11 +262,21 @@ def _write_parquet(path: Path, log: Log) -> int:
         "topic": pa.array([blocks[i].topic for i in block.tolist()]).dictionary_encode()}
     for bi, b in enumerate(blocks):
         rows = np.flatnonzero(block == bi)
+        picks = index[rows]
+        absent = np.ones(n, dtype=bool)
+        absent[rows] = False
         for name, values in b.columns.items():
-            full: list[Any] = [None] * n
-            for r, k in zip(rows.tolist(), index[rows].tolist(), strict=True):
-                full[r] = values[k]
-            arrays[name] = pa.array(full, _arrow_type(b.topic, name))
+            kind = _arrow_type(b.topic, name)
+            if isinstance(values, np.ndarray):
+                full = np.zeros(n, dtype=values.dtype)
+                full[rows] = values[picks]
+                mask = absent | np.isnan(full) if values.dtype.kind == "f" else absent
+                arrays[name] = pa.array(full, kind, mask=mask)
+            else:
+                cells: list[str | None] = [None] * n
+                for r, k in zip(rows.tolist(), picks.tolist(), strict=True):
+                    cells[r] = values[k]
+                arrays[name] = pa.array(cells, kind)
     table = pa.table(arrays)
     try:
         pq.write_table(table, path)
