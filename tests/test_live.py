@@ -85,7 +85,7 @@ def _file_messages(path: Path) -> dict[str, list[tuple[int, dict]]]:
 
 @pytest.mark.slow
 def test_a_client_receives_the_channels_schemas_and_messages_of_a_run(tmp_path):
-    proc, banner = _start_run(tmp_path, "127.0.0.1:0", 20.0)
+    proc, banner = _start_run(tmp_path, "127.0.0.1:0", 10.0)
     try:
         host, port = BANNER.search(banner).groups()
         assert host == "127.0.0.1"
@@ -158,7 +158,7 @@ def test_by_default_it_listens_on_loopback_only(tmp_path):
     assert parse_address(DEFAULT_ADDRESS) == ("127.0.0.1", 8765)
     assert cli.build_parser().parse_args(["run", "--live"]).live_view == DEFAULT_ADDRESS
     assert cli.build_parser().parse_args(["run"]).live_view is None
-    proc, banner = _start_run(tmp_path, "", 20.0)
+    proc, banner = _start_run(tmp_path, "", 10.0)
     try:
         assert "live view ws://127.0.0.1:8765" in banner
         sockets = [s for pid in (proc.pid, *_children(proc.pid)) for s in _listening(pid)]
@@ -169,7 +169,7 @@ def test_by_default_it_listens_on_loopback_only(tmp_path):
 
 
 def test_a_run_without_live_listens_nowhere(tmp_path):
-    proc = subprocess.Popen([*cli_command(), "run", "--lockstep", "--duration", "20", "-q",
+    proc = subprocess.Popen([*cli_command(), "run", "--lockstep", "--duration", "10", "-q",
                              "--log", str(tmp_path / "run.mcap")],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
