@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import fcntl
 import hashlib
 import importlib
 import importlib.util
@@ -444,7 +445,7 @@ class Table:
     """DIR/table.csv: a header, then one line per finished cell, appended whole (each line in
     one write with SIGINT and SIGTERM held off), so an interrupt leaves every row complete. A
     last line without its newline (a machine that died mid-write) is cut off when the table is
-    opened again, and its cell runs again."""
+    read again, and its cell runs again. Rows are appended inside ``with table:``."""
 
     def __init__(self, path: Path, columns: Sequence[str]) -> None:
         self.path = path
@@ -470,9 +471,16 @@ class Table:
         return list(reader)
 
     def __enter__(self) -> Table:
-        new = not self.path.exists() or self.path.stat().st_size == 0
+        """Open the table to append, the only writer (a second study on the same directory is
+        refused), its header written if it is new."""
         self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
-        if new:
+        try:
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(self._fd)
+            raise InputError(f"{self.path} is being written by another study: wait for it, or "
+                             "give another --out") from None
+        if os.fstat(self._fd).st_size == 0:
             self._write(self.columns)
         return self
 
@@ -531,24 +539,27 @@ def execute(study: Study, out_dir: Path, *, scheduler: str | None = None,
     """
     out_dir.mkdir(exist_ok=True)
     table = Table(out_dir / TABLE, study.columns)
-    done = {tuple(r[k] for k in KEY) for r in table.read()}
-    todo = [c for c in study.cells if c.key() not in done]
-    outcome = Outcome(cells=len(study.cells), skipped=len(study.cells) - len(todo))
+    outcome = Outcome(cells=len(study.cells), skipped=0)
     started = time.perf_counter()
     try:
-        with table, outputs.progress(len(todo), f"study {study.name}",
-                                     show=show_progress) as progress:
-            if sequential:
-                outcome.where = "this process, one cell after another"
-                print(_start_line(study, outcome, table.path), file=out, flush=True)
-                for cell in todo:
-                    _record(table, outcome, cell, run_cell, progress)
-            else:
-                with contextlib.nullcontext((client, "the given client")) if client is not None \
-                        else connect(scheduler, workers) as (dask_client, where):
-                    outcome.where = where
+        with table:
+            done = {tuple(r[k] for k in KEY) for r in table.read()}
+            todo = [c for c in study.cells if c.key() not in done]
+            outcome.skipped = len(study.cells) - len(todo)
+            with outputs.progress(len(todo), f"study {study.name}",
+                                  show=show_progress) as progress:
+                if sequential:
+                    outcome.where = "this process, one cell after another"
                     print(_start_line(study, outcome, table.path), file=out, flush=True)
-                    _run_dask(study, todo, table, outcome, progress, dask_client)
+                    for cell in todo:
+                        _record(table, outcome, cell, run_cell, progress)
+                else:
+                    with contextlib.nullcontext((client, "the given client")) \
+                            if client is not None else connect(scheduler, workers) \
+                            as (dask_client, where):
+                        outcome.where = where
+                        print(_start_line(study, outcome, table.path), file=out, flush=True)
+                        _run_dask(study, todo, table, outcome, progress, dask_client)
     except outputs.Interrupted:
         print(f"study {study.name}: interrupted; {table.path} holds "
               f"{outcome.skipped + outcome.ran} of {outcome.cells} cells (run the study again "

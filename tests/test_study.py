@@ -422,3 +422,15 @@ seeds = 2
     again = study.execute(s, tmp_path / "out", sequential=True, plot=False)
     assert (again.exit_code, again.skipped, again.ran) == (0, 2, 2)
     assert len(_table(tmp_path / "out")) == 4
+
+
+def test_a_second_study_on_the_same_directory_is_refused(studies, tmp_path, capsys):
+    path, _ = studies["small"]
+    out = tmp_path / "out"
+    out.mkdir()
+    with study.Table(out / study.TABLE, study.load(path).columns):   # a study writing there
+        assert cli.main(["study", str(path), "--out", str(out)]) == 2
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line == (f"sma-hil study: {out / study.TABLE} is being written by another study: "
+                    "wait for it, or give another --out")
+    assert len((out / study.TABLE).read_text().splitlines()) == 1      # the header alone
