@@ -145,7 +145,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     from . import identify
 
     return identify.main(args.logs, args.params, args.out, args.plot, args.json, args.force,
-                         starts=args.starts)
+                         starts=args.starts, jobs=args.jobs)
 
 
 def _add_bus_options(p: argparse.ArgumentParser, default: str) -> None:
@@ -321,6 +321,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.add_argument("--starts", type=int, default=3, metavar="N",
                    help="least-squares starts (default 3)")
+    p.add_argument("--jobs", type=int, metavar="N",
+                   help="worker processes for the finite differences (default: one per CPU)")
     p.add_argument("--force", action="store_true",
                    help="overwrite existing --out / --plot files (never an input)")
     p.set_defaults(func=_cmd_identify)

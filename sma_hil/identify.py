@@ -30,14 +30,17 @@ an asked parameter is wider than that parameter's plausible spread (:attr:`Param
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import hashlib
 import json
 import math
+import multiprocessing
 import os
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Executor, ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -129,6 +132,10 @@ _MIN_WIDTH_C = 0.5
 _START_SPAN = 4.0
 #: Screening: candidate starts evaluated per full start.
 _SCREEN_PER_START = 4
+#: The starts' tolerance on the step (scaled units): the polish takes it from there.
+COARSE_XTOL = 1e-3
+#: Finite-difference step of the Jacobian (scaled units).
+DIFF_STEP = 1e-3
 
 
 def parse_params(text: str | None) -> tuple[str, ...]:
@@ -342,6 +349,13 @@ class Problem:
         self.z_lo, self.z_hi = lo, hi
         self.evaluations = 0
         self.samples = sum(len(r.seq) for r in self.records)
+        self._last: tuple[np.ndarray, np.ndarray] | None = None
+        self.pool: Executor | None = None
+        self.key = ""
+
+    def __getstate__(self) -> dict[str, Any]:
+        """What a worker process needs: not the pool, nor the last evaluation."""
+        return {**self.__dict__, "pool": None, "_last": None}
 
     @property
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -374,8 +388,66 @@ class Problem:
 
     def residuals(self, u: np.ndarray) -> np.ndarray:
         """Model minus encoder, in counts, every log's samples in turn."""
-        return np.concatenate([(a - r.theta_rad) / r.rad_per_count
-                               for a, r in zip(self.angles(u), self.records, strict=True)])
+        out = np.concatenate([(a - r.theta_rad) / r.rad_per_count
+                              for a, r in zip(self.angles(u), self.records, strict=True)])
+        self._last = (np.array(u, dtype=float), out)
+        return out
+
+    def many(self, points: Sequence[np.ndarray]) -> list[np.ndarray]:
+        """:meth:`residuals` at each of ``points``, in the pool's processes when there is
+        one (:meth:`parallel`)."""
+        if self.pool is None or len(points) < 2:
+            return [self.residuals(u) for u in points]
+        self.evaluations += len(points)
+        return list(self.pool.map(_pooled_residuals, [(self.key, u) for u in points]))
+
+    def jacobian(self, u: np.ndarray) -> np.ndarray:
+        """Forward differences of :meth:`residuals` at ``u`` (counts per internal unit),
+        steps of :data:`DIFF_STEP` (times |u| beyond 1), backwards at an upper bound."""
+        last = self._last
+        r = last[1] if last is not None and np.array_equal(last[0], u) else self.residuals(u)
+        _, hi = self.bounds
+        steps = DIFF_STEP * np.maximum(1.0, np.abs(u))
+        steps = np.where(u + steps > hi, -steps, steps)
+        points = [u + h * e for h, e in zip(steps.tolist(), np.eye(len(u)), strict=True)]
+        cols = self.many(points)
+        self._last = (np.array(u, dtype=float), r)
+        return np.column_stack([(c - r) / h for c, h in zip(cols, steps.tolist(), strict=True)])
+
+
+#: The problems a pool's worker process holds, by key (set by its initializer).
+_WORKER_PROBLEMS: dict[str, Problem] = {}
+
+
+def _init_worker(problems: dict[str, Problem]) -> None:
+    _WORKER_PROBLEMS.update(problems)
+
+
+def _pooled_residuals(task: tuple[str, np.ndarray]) -> np.ndarray:
+    key, u = task
+    return _WORKER_PROBLEMS[key].residuals(u)
+
+
+@contextlib.contextmanager
+def parallel(problems: dict[str, Problem], jobs: int) -> Iterator[None]:
+    """Within the block, ``problems`` evaluate their finite differences and checks in
+    ``jobs`` worker processes (1: in this one)."""
+    if jobs <= 1:
+        yield
+        return
+    # fork: the workers inherit the problems (and a script that calls fit() needs no
+    # __main__ guard); elsewhere the platform's default
+    methods = multiprocessing.get_all_start_methods()
+    ctx = multiprocessing.get_context("fork") if "fork" in methods else None
+    with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_init_worker,
+                             initargs=(problems,)) as pool:
+        for key, pr in problems.items():
+            pr.pool, pr.key = pool, key
+        try:
+            yield
+        finally:
+            for pr in problems.values():
+                pr.pool = None
 
 
 @dataclass
@@ -458,13 +530,16 @@ def _start_points(problem: Problem, starts: int, seed: int) -> list[np.ndarray]:
     cube = (np.argsort(rng.random((k, m)), axis=1).T + rng.random((m, k))) / m
     span_lo, span_hi = np.maximum(lo, -_START_SPAN), np.minimum(hi, _START_SPAN)
     candidates = span_lo + cube * (span_hi - span_lo)
-    costs = []
-    for c in candidates:
-        try:
-            r = problem.residuals(c)
-            costs.append(float(r @ r))
-        except InputError:            # an impossible combination (a band inverted): skip it
-            costs.append(math.inf)
+    try:
+        costs = [float(r @ r) for r in problem.many(list(candidates))]
+    except InputError:                # an impossible combination (a band inverted): skip it
+        costs = []
+        for c in candidates:
+            try:
+                r = problem.residuals(c)
+                costs.append(float(r @ r))
+            except InputError:
+                costs.append(math.inf)
     best = np.argsort(costs)[:starts - 1]
     return points + [candidates[i] for i in best if math.isfinite(costs[i])]
 
@@ -505,26 +580,33 @@ def sandwich_covariance(jac: np.ndarray, r: np.ndarray, bandwidth: int) -> np.nd
 
 
 def fit(records: Sequence[Record], names: Sequence[str] = DEFAULT_PARAMS, *, starts: int = 3,
-        seed: int = 0, coarse_substep_s: float = FIT_SUBSTEP_S,
+        seed: int = 0, coarse_substep_s: float = FIT_SUBSTEP_S, jobs: int = 1,
         report: Callable[[str], None] | None = None) -> Fit:
     """Identify ``names`` from ``records`` (:class:`Fit`); the logs' excitation is the
     caller's to check first (:func:`check_excitation`). ``report`` hears progress lines.
 
     The starts run the model at ``coarse_substep_s`` (when that is coarser than the logs'
     own); the best is then polished, and its Jacobian and intervals taken, with the logs' own
-    model (their configuration's substep, the emulator's)."""
-    say = report or (lambda line: None)
+    model (their configuration's substep, the emulator's). ``jobs`` worker processes evaluate
+    the finite differences (the result does not depend on it)."""
     exact = Problem(records, names, None)
     own = min(r.cfg.plant.max_substep_s for r in records)
     coarse = Problem(records, names, coarse_substep_s) if coarse_substep_s > own else exact
+    with parallel({"exact": exact, "coarse": coarse}, jobs):
+        return _fit(exact, coarse, starts, seed, report or (lambda line: None))
+
+
+def _fit(exact: Problem, coarse: Problem, starts: int, seed: int,
+         say: Callable[[str], None]) -> Fit:
+    names = exact.names
     lo, hi = exact.bounds
     runs: list[Start] = []
     best: Any = None
     for i, u0 in enumerate(_start_points(coarse, starts, seed)):
         before, t0 = coarse.evaluations, time.perf_counter()
-        res = optimize.least_squares(coarse.residuals, u0, bounds=(lo, hi), method="trf",
-                                     x_scale=1.0, diff_step=1e-3, xtol=1e-5, ftol=1e-6,
-                                     max_nfev=100 * len(names))
+        res = optimize.least_squares(coarse.residuals, u0, jac=coarse.jacobian,
+                                     bounds=(lo, hi), method="trf", x_scale=1.0,
+                                     xtol=COARSE_XTOL, ftol=1e-6, max_nfev=12 * len(names))
         runs.append(Start(u0, res.x, float(res.cost), coarse.evaluations - before,
                           time.perf_counter() - t0, str(res.message)))
         say(f"start {i + 1}: cost {res.cost:.6g} counts^2 after {runs[-1].evaluations} "
@@ -534,9 +616,9 @@ def fit(records: Sequence[Record], names: Sequence[str] = DEFAULT_PARAMS, *, sta
     if coarse is not exact:
         before, t0 = exact.evaluations, time.perf_counter()
         best = optimize.least_squares(exact.residuals, np.clip(best.x, lo, hi),
-                                      bounds=(lo, hi), method="trf", x_scale=1.0,
-                                      diff_step=1e-3, xtol=1e-6, ftol=1e-8,
-                                      max_nfev=50 * len(names))
+                                      jac=exact.jacobian, bounds=(lo, hi), method="trf",
+                                      x_scale=1.0, xtol=1e-6, ftol=1e-8,
+                                      max_nfev=6 * len(names))
         polish = Start(runs[int(np.argmin([s.cost for s in runs]))].u, best.x,
                        float(best.cost), exact.evaluations - before,
                        time.perf_counter() - t0, "polish: " + str(best.message))
@@ -587,22 +669,24 @@ def _profile_check(problem: Problem, u: np.ndarray, r: np.ndarray, jac: np.ndarr
     lo, hi = problem.bounds
     base = float(r @ r)
     out = np.full((len(u), 2), math.nan)
+    where, points, predicted = [], [], []
     for i in range(len(u)):
         if not cov_u[i, i] > 0:
             continue
         d = cov_u[:, i] / math.sqrt(cov_u[i, i]) * zq
-        predicted = float((jac @ d) @ (jac @ d))
-        if not predicted > 0:
-            continue
+        change = float((jac @ d) @ (jac @ d))
         for j, sign in enumerate((-1.0, 1.0)):
             end = u + sign * d
-            if np.any(end < lo) or np.any(end > hi):
-                continue
-            try:
-                rr = problem.residuals(end)
-            except InputError:
-                continue
-            out[i, j] = (float(rr @ rr) - base) / predicted
+            if change > 0 and np.all(end >= lo) and np.all(end <= hi):
+                where.append((i, j))
+                points.append(end)
+                predicted.append(change)
+    try:
+        ends = problem.many(points)
+    except InputError:                  # an end past a physical limit (a band inverted)
+        return out
+    for (i, j), rr, change in zip(where, ends, predicted, strict=True):
+        out[i, j] = (float(rr @ rr) - base) / change
     return out
 
 
@@ -741,12 +825,14 @@ def plot(f: Fit, records: Sequence[Record], path: Path) -> None:
 
 
 def emulated_log(cfg: config.Config, truth: config.Config, path: str | Path, *,
-                 profile: str = "ident", duration_s: float = 60.0, force: bool = False,
+                 profile: str = "ident", reference: str | None = None,
+                 duration_s: float = 60.0, force: bool = False,
                  out: TextIO | None = None) -> Path:
-    """A lockstep run's log (``sma-hil run --lockstep --profile``) on an emulated rig whose
-    plant has ``truth``'s parameters while the run (its estimator, the log's configuration)
-    has ``cfg``'s: the emulator serves in a thread of its own on a virtual bus, as a separate
-    rig would, and sends its truth in its EMU_TRUTH frames. Returns the log's path."""
+    """A lockstep run's log (``sma-hil run --lockstep --profile P``, or with a ``reference``
+    ``--controller pid --reference R``) on an emulated rig whose plant has ``truth``'s
+    parameters while the run (its estimator, the log's configuration) has ``cfg``'s: the
+    emulator serves in a thread of its own on a virtual bus, as a separate rig would, and
+    sends its truth in its EMU_TRUTH frames. Returns the log's path."""
     import threading
 
     import can
@@ -759,14 +845,20 @@ def emulated_log(cfg: config.Config, truth: config.Config, path: str | Path, *,
     rig_bus = can.Bus(interface="virtual", channel=channel)
     host_bus = can.Bus(interface="virtual", channel=channel)
     stop = threading.Event()
-    rig = Emulator(truth.replace(loop={"rate_Hz": cfg.loop.rate_Hz}), rig_bus, lockstep=True)
+    # the rig's liveness watchdog at 30 s of wall-clock time: a machine loaded by other work
+    # must not end the log (in lockstep it guards liveness only; PROTOCOL.md)
+    rig = Emulator(truth.replace(loop={"rate_Hz": cfg.loop.rate_Hz},
+                                 emulator={"watchdog_s": 30.0}), rig_bus, lockstep=True)
     thread = threading.Thread(target=rig.serve, args=(stop,), name="sma-hil-rig", daemon=True)
     thread.start()
     try:
-        opts = session.RunOptions(lockstep=True, profile=profile, duration_s=duration_s,
-                                  log=str(path), force=force, live=False)
-        with session.Run(cfg.replace(loop={"controller": "none"}), opts, host_bus=host_bus,
-                         out=out or sys.stderr) as run:
+        opts = session.RunOptions(lockstep=True, duration_s=duration_s, log=str(path),
+                                  force=force, live=False)
+        if reference is None:
+            opts.profile, opts.controller = profile, "none"
+        else:
+            opts.reference, opts.controller = reference, "pid"
+        with session.Run(cfg, opts, host_bus=host_bus, out=out or sys.stderr) as run:
             outcome = run.execute()
     finally:
         stop.set()
@@ -789,14 +881,20 @@ def _probe(path: Path) -> None:
 
 
 def main(logs: Sequence[str], params: str | None, out: str | None, plot_path: str | None,
-         as_json: bool, force: bool, starts: int = 3, stream: TextIO | None = None) -> int:
+         as_json: bool, force: bool, starts: int = 3, jobs: int | None = None,
+         stream: TextIO | None = None) -> int:
     """``sma-hil identify``: bad input raises :class:`InputError` before any work; a log
     without the excitation the parameters need returns :data:`EXIT_NOT_IDENTIFIABLE` with
-    one line on stderr and writes nothing."""
+    one line on stderr and writes nothing. ``jobs`` (None: one per CPU this process may use)
+    worker processes evaluate the finite differences."""
     stream = stream or sys.stdout
     names = parse_params(params)
     if starts < 1:
         raise InputError("identify: --starts must be at least 1")
+    if jobs is None:
+        jobs = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
+    if jobs < 1:
+        raise InputError("identify: --jobs must be at least 1")
     outs = [outputs.check(p, opt, force=force, inputs=tuple(logs))
             for p, opt in ((out, "--out"), (plot_path, "--plot")) if p]
     if out and Path(out).suffix.lower() != ".toml":
@@ -811,7 +909,7 @@ def main(logs: Sequence[str], params: str | None, out: str | None, plot_path: st
         print(f"sma-hil identify: not identifiable: {why}", file=sys.stderr)
         return EXIT_NOT_IDENTIFIABLE
     show = sys.stderr.isatty()
-    result = fit(records, names, starts=starts,
+    result = fit(records, names, starts=starts, jobs=min(jobs, len(names)),
                  report=lambda line: print(f"sma-hil identify: {line}", file=sys.stderr)
                  if show else None)
     if as_json:

@@ -58,14 +58,15 @@ def ident_log(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def identified(ident_log, tmp_path_factory) -> tuple[dict, dict, Path]:
-    """``sma-hil identify LOG --out rig.toml --json --starts 1`` (the default parameters):
+    """``sma-hil identify LOG --out rig.toml --json --starts 1 --jobs 2`` (the default
+    parameters):
     the file's fitted values with their intervals (from its provenance comment), the JSON
     printed, and the file."""
     out = tmp_path_factory.mktemp("out") / "rig.toml"
     printed = io.StringIO()
     with contextlib.redirect_stdout(printed):
         code = entry.main(["identify", str(ident_log), "--out", str(out), "--json",
-                           "--starts", "1"])
+                           "--starts", "1", "--jobs", "2"])
     assert code == 0
     fitted = {}
     for m in re.finditer(r"^#   (\w+)\.(\w+) = (\S+)  \[(\S+), (\S+)\]", out.read_text(),
