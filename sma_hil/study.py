@@ -744,7 +744,8 @@ def summary_md(study: Study, rows: list[dict[str, str]], outcome: Outcome) -> st
 
 def plot_summary(study: Study, rows: list[dict[str, str]], path: Path) -> None:
     """summary.png: per matrix, the study's ``plot`` figure over the seeds of each line (box
-    plots, one per combination of the values that vary)."""
+    plots, one per combination of the values that vary; a log scale when they span more than
+    a factor of 100)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -755,9 +756,12 @@ def plot_summary(study: Study, rows: list[dict[str, str]], path: Path) -> None:
                              figsize=(9, 1.2 + sum(0.28 * max(len(g), 1)
                                                    for _, g in groups.values())))
     for ax, (mname, (_, group)) in zip(axes[:, 0], groups.items(), strict=True):
-        labels = [" / ".join(k) or mname for k in group]
-        data = [[_float(r[study.plot]) for r in g] or [math.nan] for g in group.values()]
+        labels = [" / ".join(k) or mname for k in group][::-1]     # the first line on top
+        data = [[_float(r[study.plot]) for r in g] or [math.nan] for g in group.values()][::-1]
         ax.boxplot(data, orientation="horizontal", tick_labels=labels)
+        values = [v for d in data for v in d if math.isfinite(v)]
+        if values and min(values) > 0 and max(values) > 100 * min(values):
+            ax.set_xscale("log")
         ax.set_title(mname, fontsize=9)
         ax.set_xlabel(study.plot, fontsize=8)
         ax.tick_params(labelsize=7)
