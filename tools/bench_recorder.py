@@ -19,7 +19,13 @@ Prints, each a median over repeats:
   ``read_log`` + ``summarize`` of the file, what the run's summary cost before the writer
   kept the figures; the two are checked equal;
 - review: ``read_log`` + ``summarize`` (and the plot) of a generated --minutes long 1 kHz log,
-  in messages/s and cycles/s. Targets: hand-off under 5 us; a 10-minute log under 60 s.
+  in messages/s and cycles/s. Targets: hand-off under 5 us; a 10-minute log under 60 s;
+- compression: the messages of a --run-s lockstep run's log written again with the mcap
+  library at each chunk size and compression (zstd, lz4, none): the file's size, the writer's
+  cost (add_message and finish, us a message: what the choice changes of the writer's ~11 us,
+  the JSON being the same bytes each way) and the review's (``read_log`` + ``summarize``, s),
+  both in this process's CPU time (the machine is shared: wall time counts the others' work);
+  medians over --repeats, the files written and read interleaved.
 
     python tools/bench_recorder.py [--minutes M] [--repeats R] [--run-s S] [--only SECTION ...]
 """
@@ -39,6 +45,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 from sma_hil import config, session
@@ -347,10 +354,85 @@ def _section_review(tmp: Path, args: argparse.Namespace) -> None:
     assert math.isfinite(figures["latency_us"]["p50"])
 
 
+CHUNK_SIZES = (65536, 262144, 1 << 20, 4 << 20)
+COMPRESSIONS = (CompressionType.ZSTD, CompressionType.LZ4, CompressionType.NONE)
+
+
+def _rewrite(source: Path, dest: Path, records: list[tuple[int, int, bytes]],
+             chunk_size: int, compression: CompressionType) -> float:
+    """Write ``records`` ((channel id, log time, data), the file's order) with ``source``'s
+    schemas, channels and metadata into ``dest``; the seconds the messages and finish took."""
+    with source.open("rb") as fh:
+        rd = make_reader(fh)
+        summary = rd.get_summary()
+        metadata = list(rd.iter_metadata())
+    assert summary is not None
+    with dest.open("wb") as out:
+        w = Writer(out, chunk_size=chunk_size, compression=compression, enable_data_crcs=True)
+        w.start()
+        ids = {}
+        for channel in summary.channels.values():
+            schema = summary.schemas[channel.schema_id]
+            ids[channel.id] = w.register_channel(
+                channel.topic, channel.message_encoding,
+                w.register_schema(schema.name, schema.encoding, schema.data))
+        for m in metadata:
+            w.add_metadata(m.name, dict(m.metadata))
+        seq = [0] * (max(ids) + 1)
+        add = w.add_message
+        t0 = time.process_time()
+        for channel_id, t, data in records:
+            add(ids[channel_id], t, data, t, seq[channel_id])
+        w.finish()
+        return time.process_time() - t0
+
+
+def bench_compression(tmp: Path, repeats: int, seconds: float) -> tuple[
+        dict[tuple[int, str], dict[str, list[float]]], int]:
+    """Per (chunk size, compression): the file's bytes, write and review CPU s of each repeat;
+    and the messages of the run's log."""
+    log_path = tmp / "compression-run.mcap"
+    session.execute(config.Config(), session.RunOptions(lockstep=True, duration_s=seconds,
+                                                        live=False, log=str(log_path)))
+    with log_path.open("rb") as fh:
+        records = [(c.id, m.log_time, m.data)
+                   for _s, c, m in make_reader(fh).iter_messages(log_time_order=False)]
+    out: dict[tuple[int, str], dict[str, list[float]]] = {
+        (size, comp.name.lower()): {"bytes": [], "write_s": [], "review_s": []}
+        for size in CHUNK_SIZES for comp in COMPRESSIONS}
+    combos = [(size, comp) for size in CHUNK_SIZES for comp in COMPRESSIONS]
+    for r in range(repeats):
+        for size, comp in combos if r % 2 == 0 else combos[::-1]:
+            cell = out[(size, comp.name.lower())]
+            dest = tmp / f"c{size}{comp.name}.mcap"
+            cell["write_s"].append(_rewrite(log_path, dest, records, size, comp))
+            cell["bytes"].append(dest.stat().st_size)
+            t0 = time.process_time()
+            log = reader.read_log(dest)
+            review.summarize(log)
+            cell["review_s"].append(time.process_time() - t0)
+            dest.unlink()
+    return out, len(records)
+
+
+def _section_compression(tmp: Path, args: argparse.Namespace) -> None:
+    repeats = max(3, args.repeats)
+    cells, messages = bench_compression(tmp, repeats, args.run_s)
+    print(f"chunk size and compression: the messages of a {args.run_s:g} s lockstep run "
+          f"({messages:,}) written again ({repeats} repeats, medians)")
+    print("  chunk     compression    MB   MB/min  write CPU us/msg  review CPU s")
+    for (size, comp), cell in cells.items():
+        mb = statistics.median(cell["bytes"]) / 1e6
+        print(f"  {size // 1024:5d} kB  {comp:11s} {mb:6.1f}  {mb * 60 / args.run_s:6.1f}"
+              f"  {statistics.median(cell['write_s']) / messages * 1e6:16.2f}"
+              f"  {statistics.median(cell['review_s']):12.2f}")
+
+
 def main() -> None:
     sections = {"handoff": _section_handoff, "jitter": _section_jitter,
                 "throughput": _section_throughput, "writer": _section_writer,
-                "end-of-run": _section_end_of_run, "review": _section_review}
+                "end-of-run": _section_end_of_run, "review": _section_review,
+                "compression": _section_compression}
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=10.0, help="length of the review log")
     ap.add_argument("--repeats", type=int, default=5)
