@@ -653,7 +653,10 @@ def unseen(jac_q: np.ndarray) -> np.ndarray:
     values at most 1e-9 of the largest). Their interval is infinite, where a covariance from
     a pseudo-inverse would put 0."""
     k = jac_q.shape[1]
-    _, sv, vt = np.linalg.svd(jac_q, full_matrices=True)
+    _, sv, vt = np.linalg.svd(jac_q, full_matrices=False)
+    if vt.shape[0] < k:                  # fewer samples than parameters
+        vt = np.linalg.svd(np.vstack((jac_q, np.zeros((k - vt.shape[0], k)))))[2]
+        sv = np.concatenate((sv, np.zeros(k - len(sv))))
     full = np.zeros(k)
     full[:len(sv)] = sv
     if not full.max() > 0:

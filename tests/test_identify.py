@@ -216,3 +216,15 @@ def test_the_ident_profile_drives_both_transformations_within_the_limits(scale):
     levels = {round(jittered(t), 6) for t in np.arange(0.0, 70.0, 0.05)}
     assert len(levels) == 3 and 0.0 in levels
     assert all(abs(v - 8.2) <= 0.15 or abs(v - 7.2) <= 0.15 for v in levels - {0.0})
+
+
+def test_unseen_parameters_are_those_along_the_null_space():
+    """A parameter the residuals do not move, or two that move them only together, lie along
+    the Jacobian's null space (their interval is infinite); a full-rank Jacobian has none."""
+    rng = np.random.default_rng(2)
+    jac = rng.standard_normal((5000, 5))
+    assert not identify.unseen(jac).any()
+    jac[:, 3] = 0.0
+    assert identify.unseen(jac).tolist() == [False, False, False, True, False]
+    jac[:, 1] = -2.5 * jac[:, 0]
+    assert identify.unseen(jac).tolist() == [True, True, False, True, False]
