@@ -27,6 +27,10 @@ Prints, each a median over repeats:
   both in this process's CPU time (the machine is shared: wall time counts the others' work);
   medians over --repeats, the files written and read interleaved.
 
+- live: the writer's loop (as in "writer", figures kept) without a live view, with one that
+  no client watches, and with one that a client (its own process) takes every message from;
+  the writer process's CPU time a message (its server's threads included), interleaved.
+
     python tools/bench_recorder.py [--minutes M] [--repeats R] [--run-s S] [--only SECTION ...]
 """
 
@@ -39,6 +43,7 @@ import json
 import math
 import pickle
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -428,11 +433,59 @@ def _section_compression(tmp: Path, args: argparse.Namespace) -> None:
               f"  {statistics.median(cell['review_s']):12.2f}")
 
 
+LIVE_MODES = ("no live view", "live, no client", "live, a client taking all")
+
+
+def bench_live(tmp: Path, repeats: int, n: int = 20000) -> dict[str, list[float]]:
+    """The writer's CPU us a message in each of :data:`LIVE_MODES`, interleaved."""
+    from bench_loop import SLOW_CLIENT
+
+    items = _tuples(_cycles(n))
+    frames = [(pickle.dumps((items[a:a + 256], (0,) * len(TOPIC_NAMES), 0,
+                             a + 256 >= len(items)), pipe.PICKLE_PROTOCOL),
+               len(items[a:a + 256])) for a in range(0, len(items), 256)]
+    out: dict[str, list[float]] = {m: [] for m in LIVE_MODES}
+    for r in range(repeats):
+        for mode in LIVE_MODES if r % 2 == 0 else LIVE_MODES[::-1]:
+            w = writer.FileWriter({"path": str(tmp / "live.mcap"), "config_toml": CONFIG_TOML,
+                                   "bus": "bench", "attachments": {}, "chunk_size_bytes": 262144,
+                                   "flush_interval_s": 1.0, "can_frames": True,
+                                   "live": None if mode == LIVE_MODES[0] else ("127.0.0.1", 0)})
+            assert w.start_live() is None and w.open() is None
+            w.keep_figures()
+            client = None
+            if mode == LIVE_MODES[2]:
+                assert w.live is not None
+                client = subprocess.Popen([sys.executable, "-c", SLOW_CLIENT, str(w.live.port),
+                                           "0"], stdout=subprocess.PIPE, text=True)
+                assert client.stdout is not None and client.stdout.readline() == "subscribed\n"
+            t0 = time.process_time()
+            for payload, count in frames:
+                w.batch(payload, count)
+            w.finish(None)
+            out[mode].append((time.process_time() - t0) / len(items) * 1e6)
+            if client is not None:
+                client.kill()
+                client.wait()
+    return out
+
+
+def _section_live(tmp: Path, args: argparse.Namespace) -> None:
+    repeats = max(3, args.repeats)
+    got = bench_live(tmp, repeats)
+    base = statistics.median(got[LIVE_MODES[0]])
+    print(f"the writer with a live view, CPU us a message ({repeats} x 20000 cycles each way, "
+          "interleaved; the server's threads included)")
+    for mode, values in got.items():
+        m = statistics.median(values)
+        print(f"  {mode:26s} median {m:6.2f}  ({m / base:.3f}x without)")
+
+
 def main() -> None:
     sections = {"handoff": _section_handoff, "jitter": _section_jitter,
                 "throughput": _section_throughput, "writer": _section_writer,
                 "end-of-run": _section_end_of_run, "review": _section_review,
-                "compression": _section_compression}
+                "compression": _section_compression, "live": _section_live}
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=10.0, help="length of the review log")
     ap.add_argument("--repeats", type=int, default=5)
