@@ -11,7 +11,9 @@ one seed each (the estimation matrix's kind of cell). Each round times, side by 
   start-up is printed on its own).
 
 Prints every round, then the medians of the rates and of the per-round ratios (speed-up over
-the plain loop; efficiency = speed-up / workers). The target is a speed-up of at least 1.7 with
+the plain loop; efficiency = speed-up / workers), and the CPU seconds a cell took in each mode
+(this process's for the plain loop, the workers' for Dask), which the machine's other load
+does not change the way it changes the wall clock. The target is a speed-up of at least 1.7 with
 2 workers on a 2-core machine. The machine is shared: read the medians and the ratios, and the
 load average each round prints (with other work on both cores, 2 workers cannot get 2 cores).
 
@@ -44,27 +46,35 @@ def _warm() -> None:
     from sma_hil import ekf, model, scenario  # noqa: F401
 
 
-def plain(s: study.Study) -> float:
-    """Seconds for every cell, one after another, in this process."""
-    t0 = time.perf_counter()
+def _cpu_s() -> float:
+    """On a worker: the CPU time its process has used, s."""
+    return time.process_time()
+
+
+def plain(s: study.Study) -> tuple[float, float]:
+    """(wall seconds, CPU seconds) for every cell, one after another, in this process."""
+    t0, c0 = time.perf_counter(), time.process_time()
     for cell in s.cells:
         study.run_cell(cell)
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, time.process_time() - c0
 
 
-def on_cluster(s: study.Study, workers: int) -> tuple[float, float]:
-    """(seconds for every cell on a LocalCluster of ``workers``, its start-up in seconds)."""
+def on_cluster(s: study.Study, workers: int) -> tuple[float, float, float]:
+    """(wall seconds for every cell on a LocalCluster of ``workers``, the CPU seconds its
+    workers spent on them, its start-up in seconds)."""
     t0 = time.perf_counter()
     with study.connect(workers=workers) as (client, _), \
             tempfile.TemporaryDirectory() as tmp:
         client.run(_warm)
         started = time.perf_counter() - t0
+        before = client.run(_cpu_s)
         t1 = time.perf_counter()
         outcome = study.execute(s, Path(tmp), client=client, plot=False, show_progress=False,
                                 out=io.StringIO())
         elapsed = time.perf_counter() - t1
+        cpu = sum(client.run(_cpu_s)[w] - before[w] for w in before)
     assert outcome.ran == len(s.cells) and not outcome.failed
-    return elapsed, started
+    return elapsed, cpu, started
 
 
 def main() -> int:
@@ -78,13 +88,16 @@ def main() -> int:
           f"{args.rounds} interleaved rounds")
     rates: dict[str, list[float]] = {"plain": [], "dask 1": [], "dask 2": []}
     speedup: dict[str, list[float]] = {"dask 1": [], "dask 2": []}
+    cpu: dict[str, list[float]] = {"plain": [], "dask 1": [], "dask 2": []}
     starts: list[float] = []
     for r in range(args.rounds):
-        t_plain = plain(s)
-        t1, st1 = on_cluster(s, 1)
-        t2, st2 = on_cluster(s, 2)
+        t_plain, c_plain = plain(s)
+        t1, c1, st1 = on_cluster(s, 1)
+        t2, c2, st2 = on_cluster(s, 2)
         starts += [st1, st2]
         n = len(s.cells)
+        for mode, c in (("plain", c_plain), ("dask 1", c1), ("dask 2", c2)):
+            cpu[mode].append(c / n)
         rates["plain"].append(n / t_plain)
         rates["dask 1"].append(n / t1)
         rates["dask 2"].append(n / t2)
@@ -96,13 +109,17 @@ def main() -> int:
               f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs", flush=True)
     print("\nmedians")
     for mode, values in rates.items():
-        line = f"  {mode:<7} {statistics.median(values):.3f} cells/s"
+        line = (f"  {mode:<7} {statistics.median(values):.3f} cells/s, "
+                f"{statistics.median(cpu[mode]):.2f} CPU s a cell")
         if mode in speedup:
             workers = int(mode.split()[1])
             up = statistics.median(speedup[mode])
             line += f"   speed-up {up:.2f}x   parallel efficiency {100 * up / workers:.0f} %"
         print(line)
     print(f"  cluster start-up (not in the rates) {statistics.median(starts):.1f} s")
+    print("  (CPU s a cell: the cells' own cost where they ran, the workers' processes for "
+          "dask; equal figures mean the runner adds nothing and a speed-up short of the "
+          "worker count is the CPUs the machine did not give)")
     target = statistics.median(speedup["dask 2"])
     print(f"target: 2 workers >= 1.7x the plain loop: {'met' if target >= 1.7 else 'NOT met'} "
           f"({target:.2f}x)")
