@@ -19,8 +19,9 @@ reference of the machine's speed, which drifts; and the SLCAN process). Then the
 serving with no client, and serving a slow client (a websockets client in its own process that
 subscribes to every channel and takes a message every 10 ms, a 70th of what a run sends), the
 three interleaved --live-repeats times (encoder timeout and rig watchdog 0.5 s: a loaded
-machine's stall must not end a run early): latency percentiles and misses, medians, and each
-against the run without. Every run is assembled by :class:`sma_hil.session.Run`, as the command
+machine's stall must not end a run early): latency percentiles, the cycle's own work (frame
+received to recorder hand-off done) and its hand-off, misses; medians, and each against the
+run without. Every run is assembled by :class:`sma_hil.session.Run`, as the command
 line's.
 
     python tools/bench_loop.py [--seconds S] [--lockstep-seconds S] [--no-pin] [--no-fifo]
@@ -200,7 +201,8 @@ LIVE_MODES = ("without --live", "--live, no client", "--live, slow client")
 
 def _live_run(cfg: config.Config, tmp: Path, mode: str) -> tuple[np.ndarray, int, int, str]:
     """One real-time in-process run in ``mode`` (:data:`LIVE_MODES`): its latency p50, p99 and
-    p99.9 (us), deadline misses, cycles and how it ended."""
+    p99.9, the median of the cycle's whole work (frame received to recorder hand-off done) and
+    of its hand-off (us); deadline misses, cycles and how it ended."""
     opts = session.RunOptions(log=str(tmp / "live.mcap"), live=False, force=True,
                               live_view=None if mode == LIVE_MODES[0] else "127.0.0.1:0")
     gc.collect()
@@ -223,8 +225,10 @@ def _live_run(cfg: config.Config, tmp: Path, mode: str) -> tuple[np.ndarray, int
                 client.wait()
     log = np.array(run.loop.stage_log)
     lat = (log[:, 4] - log[:, 0]) * 1e6
-    return np.percentile(lat, [50, 99, 99.9]), run.loop.stats.deadline_misses, \
-        run.loop.stats.cycles, outcome.reason
+    work = np.median(log[:, -1] - log[:, 0]) * 1e6          # received to handed off
+    hand_off = np.median(log[:, -1] - log[:, -2]) * 1e6
+    return np.array([*np.percentile(lat, [50, 99, 99.9]), work, hand_off]), \
+        run.loop.stats.deadline_misses, run.loop.stats.cycles, outcome.reason
 
 
 def live_side_by_side(cfg: config.Config, tmp: Path, repeats: int) -> None:
@@ -239,7 +243,8 @@ def live_side_by_side(cfg: config.Config, tmp: Path, repeats: int) -> None:
                               for g in runs)
         print(f"  {mode:20s}: latency p50 {p[0]:6.1f}  p99 {p[1]:6.1f}  p99.9 {p[2]:7.1f} us "
               f"({p[0] / base[0]:.2f} / {p[1] / base[1]:.2f} / {p[2] / base[2]:.2f}x without); "
-              f"misses/cycles {runs_text}")
+              f"cycle's work p50 {p[3]:.1f} us, its hand-off {p[4]:.2f} us "
+              f"({p[3] / base[3]:.2f} / {p[4] / base[4]:.2f}x); misses/cycles {runs_text}")
 
 
 def main() -> None:
