@@ -8,10 +8,14 @@ from __future__ import annotations
 import csv
 import json
 import math
+import signal
+import subprocess
+import time
 
 import can
 import numpy as np
 import pytest
+from harness import cli_command
 from mcap.reader import make_reader
 
 from sma_hil import cli, config, session
@@ -265,3 +269,32 @@ def test_a_log_without_frames_has_nothing_to_export(tmp_path, capsys):
     _one_line_error(capsys, ["export", str(log), "--to", str(tmp_path / "x.blf")],
                     "did not record its CAN frames")
     assert cli.main(["export", str(log), "--to", str(tmp_path / "x.csv")]) == 0
+
+
+@pytest.mark.slow
+def test_an_interrupted_export_leaves_no_file(tmp_path):
+    """SIGINT while the table is being written: one line, exit 130, neither the output nor its
+    partial file left (and an existing output kept as it was)."""
+    log = tmp_path / "long.mcap"
+    with Recorder(log, config_toml=config.dumps(config.Config()), bus="virtual:test",
+                  blocking=True) as rec:
+        for k in range(30000):
+            t = 10**18 + k * 10**6
+            rec.encoder(t, k, k, 0.001 * k, k)
+            rec.command(t, k, 0.5, 7.0)
+            rec.ekf(t, k, (0.1, 0.2, 100.0, 40.0, 1e-4, 1e-3, 4.0, 1.0, 0.0, 0.5))
+            rec.timing(t, k, 80.0, 1000.0, False)
+    out = tmp_path / "signals.csv"
+    out.write_text("the old table\n")
+    proc = subprocess.Popen([*cli_command(), "export", str(log), "--to", str(out), "--force"],
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not list(tmp_path.glob(".signals.partial-*")) and proc.poll() is None:
+        assert time.monotonic() < deadline
+        time.sleep(0.001)
+    proc.send_signal(signal.SIGINT)
+    _out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert err == "sma-hil export: interrupted by SIGINT\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["long.mcap", "signals.csv"]
+    assert out.read_text() == "the old table\n"
