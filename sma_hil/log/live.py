@@ -92,5 +92,8 @@ def start(address: Any) -> LiveView:
     host, port = address
     try:
         return LiveView(host, port)
+    except ImportError as exc:
+        raise InputError(f"live view: foxglove-sdk does not import ({exc}): pip install "
+                         "foxglove-sdk") from None
     except (OSError, RuntimeError) as exc:
         raise InputError(f"live view: cannot listen on {host}:{port}: {exc}") from None
