@@ -597,8 +597,9 @@ def _record(table: Table, outcome: Outcome, cell: Cell, fn: Callable[[Cell], dic
 @contextlib.contextmanager
 def connect(scheduler: str | None = None, workers: int | None = None
             ) -> Iterator[tuple[Any, str]]:
-    """A dask.distributed client on the scheduler, or on a LocalCluster of processes on the
-    loopback interface (no dashboard); and what it is, in words."""
+    """A dask.distributed client on the scheduler, or on a LocalCluster of single-thread
+    processes on the loopback interface (no dashboard, no worker profiler); and what it is, in
+    words."""
     from distributed import Client, LocalCluster
 
     if scheduler is not None:
@@ -610,9 +611,13 @@ def connect(scheduler: str | None = None, workers: int | None = None
             n = len(client.scheduler_info()["workers"])
             yield client, f"the scheduler {scheduler} ({n} workers now)"
         return
+    import dask
+
     n = workers or os.cpu_count() or 1
-    with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      dashboard_address=None, silence_logs=logging.ERROR) as cluster, \
+    # no dashboard, so no reader of the workers' statistical profiler (a few % of a cell)
+    with dask.config.set({"distributed.worker.profile.enabled": False}), \
+            LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                         dashboard_address=None, silence_logs=logging.ERROR) as cluster, \
             Client(cluster) as client:
         yield client, f"a local cluster of {n} worker process{'es' if n > 1 else ''}"
 
