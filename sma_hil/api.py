@@ -48,8 +48,9 @@ def run(cfg: config.Config | str | Path | None = None, *,
     ``cfg`` is a :class:`~sma_hil.config.Config`, a TOML file's path or None (the defaults).
     ``options`` are the command line's, by their names in :class:`~sma_hil.session.RunOptions`:
     ``profile``, ``reference``, ``duration_s``, ``rate_Hz``, ``estimator``, ``lockstep``,
-    ``faults``, ``force``, ``live`` (the status line on a terminal ``out``; off by default), and
-    for a real bus ``interface``, ``channel``, ``bitrate`` (or ``can_config``).
+    ``faults``, ``force``, ``live`` (the status line on a terminal ``out``; off by default),
+    ``live_view`` (``"HOST:PORT"``: the run served over the Foxglove WebSocket protocol, as
+    ``--live``), and for a real bus ``interface``, ``channel``, ``bitrate`` (or ``can_config``).
     ``stop`` ends the run early when set (from another thread); SIGINT and SIGTERM do too.
     The banner and any warning go to ``out``.
     """
