@@ -138,8 +138,8 @@ class Study:
 
 def text(value: Any) -> str:
     """A value as the table holds it: floats by repr (they read back to the same bits)."""
-    if isinstance(value, float):
-        return repr(value)
+    if isinstance(value, float):        # numpy's float64 too, whose own repr names its type
+        return repr(float(value))
     return str(value)
 
 

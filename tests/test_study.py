@@ -434,3 +434,14 @@ def test_a_second_study_on_the_same_directory_is_refused(studies, tmp_path, caps
     assert line == (f"sma-hil study: {out / study.TABLE} is being written by another study: "
                     "wait for it, or give another --out")
     assert len((out / study.TABLE).read_text().splitlines()) == 1      # the header alone
+
+
+def test_the_table_writes_floats_that_read_back_to_the_same_bits():
+    import numpy as np
+
+    for value in (0.1, 1 / 3, 2.0 ** -1074, -0.0, np.float64(np.pi), float("nan")):
+        written = study.text(value)
+        assert "np." not in written
+        back = float(written)
+        assert back == value or (back != back and value != value)
+        assert np.signbit(back) == np.signbit(value)
