@@ -724,7 +724,7 @@ def summary_md(study: Study, rows: list[dict[str, str]], outcome: Outcome) -> st
             head.append("NEES 95 % bounds")
         lines += [f"## {mname}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         for values, group in groups.items():
-            cols = [*values, str(len(group))]
+            cols = [*(v or "-" for v in values), str(len(group))]
             for fig in study.summary:
                 if fig == "trip":
                     cols.append(str(sum(1 for r in group if r["trip"])))
@@ -761,7 +761,7 @@ def plot_summary(study: Study, rows: list[dict[str, str]], path: Path) -> None:
                              figsize=(9, 1.2 + sum(0.28 * max(len(g), 1)
                                                    for _, g in groups.values())))
     for ax, (mname, (_, group)) in zip(axes[:, 0], groups.items(), strict=True):
-        labels = [" / ".join(k) or mname for k in group][::-1]     # the first line on top
+        labels = [" / ".join(v or "-" for v in k) or mname for k in group][::-1]   # top down
         data = [[_float(r[study.plot]) for r in g] or [math.nan] for g in group.values()][::-1]
         ax.boxplot(data, orientation="horizontal", tick_labels=labels)
         values = [v for d in data for v in d if math.isfinite(v)]

@@ -116,6 +116,9 @@ def test_the_shipped_study_files_load_with_their_cells():
     assert consistency.cells and {c.truth for c in consistency.cells} == {"deterministic",
                                                                           "disturbed"}
     assert "nees_mean" in consistency.summary
+    faults = study.load(ROOT / "studies" / "faults.toml")
+    assert {c.runner for c in faults.cells} == {"lockstep"} and "" in {c.faults for c in
+                                                                       faults.cells}
 
 
 def test_a_cell_is_the_same_to_the_bit_from_its_seed_and_differs_with_another(studies):
