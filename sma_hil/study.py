@@ -546,8 +546,9 @@ def execute(study: Study, out_dir: Path, *, scheduler: str | None = None,
             done = {tuple(r[k] for k in KEY) for r in table.read()}
             todo = [c for c in study.cells if c.key() not in done]
             outcome.skipped = len(study.cells) - len(todo)
-            with outputs.progress(len(todo), f"study {study.name}",
-                                  show=show_progress) as progress:
+            bar = sys.stderr.isatty() if show_progress is None else show_progress
+            with outputs.progress(len(todo), f"study {study.name}", show=bar) as shown:
+                progress = shown if bar else _tenths(len(todo), started, out)
                 if sequential:
                     outcome.where = "this process, one cell after another"
                     print(_start_line(study, outcome, table.path), file=out, flush=True)
@@ -575,6 +576,21 @@ def execute(study: Study, out_dir: Path, *, scheduler: str | None = None,
     if importlib.util.find_spec("pyarrow") is not None:
         write_parquet(table.path, out_dir / PARQUET)
     return outcome
+
+
+def _tenths(total: int, started: float, out: TextIO) -> Callable[[float], None]:
+    """Progress without a bar (not on a terminal): a line at each tenth of the cells."""
+    step = max(1, math.ceil(total / 10))
+    last = 0.0
+
+    def report(done: float) -> None:
+        nonlocal last
+        if done // step > last // step or (done == total and last < total):
+            print(f"  {done:.0f} of {total} cells in {time.perf_counter() - started:.0f} s",
+                  file=out, flush=True)
+        last = done
+
+    return report
 
 
 def _start_line(study: Study, outcome: Outcome, path: Path) -> str:
