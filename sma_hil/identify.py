@@ -415,6 +415,35 @@ class Problem:
         return np.column_stack([(c - r) / h for c, h in zip(cols, steps.tolist(), strict=True)])
 
 
+#: A start has reached the best one's minimum when its cost is within this fraction of the
+#: best's and its every coordinate within :data:`SAME_MINIMUM_SCALES` scales of the best's.
+REACHED_COST = 1e-3
+SAME_MINIMUM_SCALES = 1.0
+
+
+class _Reached(Exception):
+    """A start got to the best start's minimum (:func:`_until_reached`)."""
+
+    def __init__(self, u: np.ndarray, cost: float) -> None:
+        super().__init__("reached")
+        self.u, self.cost = u, cost
+
+
+def _until_reached(problem: Problem, best: Any) -> Callable[[np.ndarray], np.ndarray]:
+    """:meth:`Problem.residuals` that ends a further start (raising :class:`_Reached`) once it
+    evaluates a point of the best start's minimum: it would only refine what the best holds."""
+    target = best.cost * (1.0 + REACHED_COST)
+
+    def fun(u: np.ndarray) -> np.ndarray:
+        r = problem.residuals(u)
+        cost = 0.5 * float(r @ r)
+        if cost <= target and np.max(np.abs(u - best.x)) <= SAME_MINIMUM_SCALES:
+            raise _Reached(np.array(u, dtype=float), cost)
+        return r
+
+    return fun
+
+
 #: The problems a pool's worker process holds, by key (set by its initializer).
 _WORKER_PROBLEMS: dict[str, Problem] = {}
 
@@ -604,22 +633,28 @@ def _fit(exact: Problem, coarse: Problem, starts: int, seed: int,
     best: Any = None
     for i, u0 in enumerate(_start_points(coarse, starts, seed)):
         before, t0 = coarse.evaluations, time.perf_counter()
-        res = optimize.least_squares(coarse.residuals, u0, jac=coarse.jacobian,
-                                     bounds=(lo, hi), method="trf", x_scale=1.0,
-                                     xtol=COARSE_XTOL, ftol=1e-6, max_nfev=12 * len(names))
-        runs.append(Start(u0, res.x, float(res.cost), coarse.evaluations - before,
-                          time.perf_counter() - t0, str(res.message)))
+        fun = coarse.residuals if best is None else _until_reached(coarse, best)
+        try:
+            res = optimize.least_squares(fun, u0, jac=coarse.jacobian, bounds=(lo, hi),
+                                         method="trf", x_scale=1.0, xtol=COARSE_XTOL,
+                                         ftol=1e-6, max_nfev=12 * len(names))
+            u_end, cost, status = res.x, float(res.cost), str(res.message)
+        except _Reached as stop:
+            u_end, cost, status = stop.u, stop.cost, "reached the best start's minimum"
+            res = None
+        runs.append(Start(u0, u_end, cost, coarse.evaluations - before,
+                          time.perf_counter() - t0, status))
         say(f"start {i + 1}: cost {res.cost:.6g} counts^2 after {runs[-1].evaluations} "
             f"evaluations, {runs[-1].seconds:.1f} s")
-        if best is None or res.cost < best.cost:
+        if res is not None and (best is None or res.cost < best.cost):
             best = res
     if coarse is not exact:
         before, t0 = exact.evaluations, time.perf_counter()
-        best = optimize.least_squares(exact.residuals, np.clip(best.x, lo, hi),
-                                      jac=exact.jacobian, bounds=(lo, hi), method="trf",
-                                      x_scale=1.0, xtol=1e-6, ftol=1e-8,
-                                      max_nfev=6 * len(names))
-        polish = Start(runs[int(np.argmin([s.cost for s in runs]))].u, best.x,
+        u_coarse = np.clip(best.x, lo, hi)
+        best = optimize.least_squares(exact.residuals, u_coarse, jac=exact.jacobian,
+                                      bounds=(lo, hi), method="trf", x_scale=1.0, xtol=1e-6,
+                                      ftol=1e-8, max_nfev=6 * len(names))
+        polish = Start(u_coarse, best.x,
                        float(best.cost), exact.evaluations - before,
                        time.perf_counter() - t0, "polish: " + str(best.message))
         say(f"polished with the logs' own model: cost {best.cost:.6g} counts^2 after "
@@ -633,12 +668,13 @@ def _fit(exact: Problem, coarse: Problem, starts: int, seed: int,
     cov = tq @ cov_u @ tq.T
     value = exact.values(u)
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    std[unseen(jac @ np.linalg.inv(tq))] = math.inf
+    unit = np.array([PARAMETERS[n].scale for n in names])
+    jac_scaled = jac @ np.linalg.inv(tq) * unit[None, :]     # counts per parameter scale
+    std[unseen(jac_scaled)] = math.inf
     zq = float(stats.norm.ppf(0.975))
     safe = np.where(std > 0, std, 1.0)
     corr = cov / np.outer(safe, safe)
-    unit = np.array([PARAMETERS[n].scale for n in names])
-    singular = np.linalg.svd(jac @ np.linalg.inv(tq) * unit[None, :], compute_uv=False)
+    singular = np.linalg.svd(jac_scaled, compute_uv=False)
     ratio = _profile_check(exact, u, r, jac, cov_u, zq)
     out = Fit(tuple(names), exact.nominal, value, std, value - zq * std, value + zq * std,
               corr, singular, float(math.sqrt(np.mean(r * r))), 1.0 / math.sqrt(12.0),
@@ -649,9 +685,9 @@ def _fit(exact: Problem, coarse: Problem, starts: int, seed: int,
 
 def unseen(jac_q: np.ndarray) -> np.ndarray:
     """Which parameters the residuals do not see (a bool per column of ``jac_q``, the
-    Jacobian over the parameters): those with a component along its null space (singular
-    values at most 1e-9 of the largest). Their interval is infinite, where a covariance from
-    a pseudo-inverse would put 0."""
+    Jacobian over the parameters, each in its scale): those with a component along its null
+    space (singular values at most 1e-9 of the largest). Their interval is infinite, where a
+    covariance from a pseudo-inverse would put 0."""
     k = jac_q.shape[1]
     _, sv, vt = np.linalg.svd(jac_q, full_matrices=False)
     if vt.shape[0] < k:                  # fewer samples than parameters
@@ -732,11 +768,14 @@ def _judge(f: Fit, runs: list[Start]) -> None:
             "the model does not explain the angle to its resolution (another parameter is "
             "off, or the rig does something the model does not): the intervals "
             "assume the model is right")
-    best = min(s.cost for s in runs)
+    best = min(runs, key=lambda s: s.cost)
     for k, s in enumerate(runs):
-        if s.cost > best * 1.01 + 1.0:
-            f.warnings.append(f"start {k + 1} ended at a cost {s.cost / best:.3g}x the best's: "
-                              "the fit has other local minima; the best is reported")
+        if s.cost > best.cost * 1.01 + 1.0:
+            f.warnings.append(f"start {k + 1} ended at a cost {s.cost / best.cost:.3g}x the "
+                              "best's: the fit has other local minima; the best is reported")
+        elif np.max(np.abs(s.u - best.u)) > SAME_MINIMUM_SCALES:
+            f.warnings.append(f"start {k + 1} ended at another point of about the best's cost: "
+                              "the logs do not single out one set of parameters")
     for i, n in enumerate(names):
         ratio = f.profile_ratio[i]
         if np.any(np.isfinite(ratio)) and np.nanmax(np.abs(ratio - 1.0)) > 0.5:

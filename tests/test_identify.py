@@ -58,15 +58,16 @@ def ident_log(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def identified(ident_log, tmp_path_factory) -> tuple[dict, dict, Path]:
-    """``sma-hil identify LOG --out rig.toml --json --starts 1 --jobs 2`` (the default
-    parameters):
+    """``sma-hil identify LOG --out rig.toml --json --starts 1 --jobs 2 --plot rig.png`` (the
+    default parameters):
     the file's fitted values with their intervals (from its provenance comment), the JSON
     printed, and the file."""
     out = tmp_path_factory.mktemp("out") / "rig.toml"
     printed = io.StringIO()
     with contextlib.redirect_stdout(printed):
         code = entry.main(["identify", str(ident_log), "--out", str(out), "--json",
-                           "--starts", "1", "--jobs", "2"])
+                           "--starts", "1", "--jobs", "2", "--plot",
+                           str(out.with_suffix(".png"))])
     assert code == 0
     fitted = {}
     for m in re.finditer(r"^#   (\w+)\.(\w+) = (\S+)  \[(\S+), (\S+)\]", out.read_text(),
@@ -106,6 +107,7 @@ def test_the_perturbed_truth_is_recovered_inside_its_intervals(identified):
             assert abs(value - truth) < 0.5, (name, value, truth)
         else:
             assert abs(value - truth) < 0.05 * truth, (name, value, truth)
+    assert out.with_suffix(".png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # the file is a configuration `sma-hil run --config` takes, with the fitted values, as
     # --json printed them
     cfg = config.load(out)

@@ -2,12 +2,13 @@
 
 Logs the ident profile (60 s, lockstep, the loop's 1 kHz) on the emulated rig with issue 17's
 perturbed truth, then identifies the default parameters from it with the shipped settings
-(``--starts 3``), ``--repeats`` times. Prints, per repetition, each start's evaluations, time
-and time per evaluation, the polish's, the whole fit's wall time; then the medians, and the
+(``--starts 3``, ``--jobs`` one per CPU), ``--repeats`` times. Prints, per repetition, each
+start's evaluations, time and time per evaluation, the polish's, the whole fit's wall time;
+then the medians, and the
 cost of one model evaluation of the log (the fit's 1 ms substep and the log's own 0.5 ms,
 median of five). The machine is shared: medians, and the load average is printed beside them.
 
-    tools/bench_identify.py [--repeats 3] [--starts 3] [--log FILE.mcap]
+    tools/bench_identify.py [--repeats 3] [--starts 3] [--jobs N] [--log FILE.mcap]
 """
 
 from __future__ import annotations
@@ -43,6 +44,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--starts", type=int, default=3)
+    ap.add_argument("--jobs", type=int, default=len(os.sched_getaffinity(0)),
+                    help="worker processes (default, as sma-hil identify's: one per CPU)")
     ap.add_argument("--log", type=Path, help="an existing log (default: make one)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
@@ -58,10 +61,11 @@ def main() -> int:
               f"{model_seconds(rec, identify.FIT_SUBSTEP_S):.3f} s at the fit's 1 ms substep, "
               f"{model_seconds(rec, None):.3f} s at the log's own "
               f"{rec.cfg.plant.max_substep_s * 1e3:g} ms (load {os.getloadavg()[0]:.1f})")
+        print(f"{args.starts} starts, {args.jobs} jobs")
         totals, polish = [], []
         for k in range(args.repeats):
             t0 = time.perf_counter()
-            f = identify.fit([rec], starts=args.starts)
+            f = identify.fit([rec], starts=args.starts, jobs=args.jobs)
             total = time.perf_counter() - t0
             totals.append(total)
             for i, s in enumerate(f.starts):

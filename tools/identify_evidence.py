@@ -47,9 +47,10 @@ def evidence(rec: identify.Record, names: tuple[str, ...], truth: config.Config)
     std = np.sqrt(np.diag(cov))
     safe = np.where(std > 0, std, 1.0)
     corr = cov / np.outer(safe, safe)
-    std[identify.unseen(jac @ np.linalg.inv(tq))] = math.inf
     unit = np.array([identify.PARAMETERS[n].scale for n in names])
-    sv = np.linalg.svd(jac @ np.linalg.inv(tq) * unit[None, :], compute_uv=False)
+    scaled = jac @ np.linalg.inv(tq) * unit[None, :]
+    std[identify.unseen(scaled)] = math.inf
+    sv = np.linalg.svd(scaled, compute_uv=False)
     lines = [f"residual at the truth {math.sqrt(np.mean(r * r)):.3f} counts RMS; singular "
              "values " + ", ".join(f"{s:.3g}" for s in sv)]
     lines.append("| parameter | truth | 95 % half-width | tolerance | identified |")
