@@ -644,7 +644,7 @@ def _fit(exact: Problem, coarse: Problem, starts: int, seed: int,
             res = None
         runs.append(Start(u0, u_end, cost, coarse.evaluations - before,
                           time.perf_counter() - t0, status))
-        say(f"start {i + 1}: cost {res.cost:.6g} counts^2 after {runs[-1].evaluations} "
+        say(f"start {i + 1}: cost {cost:.6g} counts^2 after {runs[-1].evaluations} "
             f"evaluations, {runs[-1].seconds:.1f} s")
         if res is not None and (best is None or res.cost < best.cost):
             best = res

@@ -159,6 +159,21 @@ def test_a_log_that_never_cools_back_cannot_give_the_cooling_temperatures(capsys
     _one_line(code, err, identify.EXIT_NOT_IDENTIFIABLE, "M_s, M_f", "never back on cooling")
 
 
+def test_heating_alone_identifies_h0_and_A_s_from_three_starts(tmp_path):
+    """Where only h0 and A_s differ from the configuration, a heating log identifies both; the
+    further starts end as they reach the first one's minimum."""
+    truth = CFG.replace(heat=PERTURBED["heat"] | {"h2_W_per_m2_C3": 1e-3},
+                        wire={"A_s_C": 71.0})
+    log = identify.emulated_log(CFG, truth, tmp_path / "hot.mcap", profile="constant:volts=8",
+                                duration_s=20.0, out=io.StringIO())
+    fit = identify.fit([identify.load_record(log)], ("h0", "A_s"), starts=3)
+    for i, name in enumerate(("h0", "A_s")):
+        assert fit.low[i] <= _value(truth, name) <= fit.high[i]
+    assert [s.status for s in fit.starts[1:]] == ["reached the best start's minimum"] * 2
+    assert all(s.cost <= fit.starts[0].cost * 1.001 for s in fit.starts)
+    assert all(s.evaluations < fit.starts[0].evaluations for s in fit.starts[1:])
+
+
 def test_bad_input_is_one_line_and_exit_2(capsys, tmp_path, ident_log):
     text = tmp_path / "notes.txt"
     text.write_text("not a log\n")
