@@ -145,7 +145,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     from . import identify
 
     return identify.main(args.logs, args.params, args.out, args.plot, args.json, args.force,
-                         starts=args.starts, jobs=args.jobs)
+                         starts=args.starts, jobs=args.jobs, scheduler=args.scheduler)
 
 
 def _add_bus_options(p: argparse.ArgumentParser, default: str) -> None:
@@ -323,6 +323,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="least-squares starts (default 3)")
     p.add_argument("--jobs", type=int, metavar="N",
                    help="worker processes for the finite differences (default: one per CPU)")
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                   help="evaluate on a running Dask scheduler's workers instead (as study's)")
     p.add_argument("--force", action="store_true",
                    help="overwrite existing --out / --plot files (never an input)")
     p.set_defaults(func=_cmd_identify)

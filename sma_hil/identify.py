@@ -40,7 +40,7 @@ import os
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import Executor, ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -350,12 +350,13 @@ class Problem:
         self.evaluations = 0
         self.samples = sum(len(r.seq) for r in self.records)
         self._last: tuple[np.ndarray, np.ndarray] | None = None
-        self.pool: Executor | None = None
+        #: Evaluates residuals of the problem ``key`` at points elsewhere (:func:`parallel`).
+        self.spread: Callable[[str, list[np.ndarray]], list[np.ndarray]] | None = None
         self.key = ""
 
     def __getstate__(self) -> dict[str, Any]:
-        """What a worker process needs: not the pool, nor the last evaluation."""
-        return {**self.__dict__, "pool": None, "_last": None}
+        """What a worker process needs: not the spreading, nor the last evaluation."""
+        return {**self.__dict__, "spread": None, "_last": None}
 
     @property
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -395,11 +396,11 @@ class Problem:
 
     def many(self, points: Sequence[np.ndarray]) -> list[np.ndarray]:
         """:meth:`residuals` at each of ``points``, in the pool's processes when there is
-        one (:meth:`parallel`)."""
-        if self.pool is None or len(points) < 2:
+        one (:func:`parallel`)."""
+        if self.spread is None or len(points) < 2:
             return [self.residuals(u) for u in points]
         self.evaluations += len(points)
-        return list(self.pool.map(_pooled_residuals, [(self.key, u) for u in points]))
+        return self.spread(self.key, list(points))
 
     def jacobian(self, u: np.ndarray) -> np.ndarray:
         """Forward differences of :meth:`residuals` at ``u`` (counts per internal unit),
@@ -457,12 +458,33 @@ def _pooled_residuals(task: tuple[str, np.ndarray]) -> np.ndarray:
     return _WORKER_PROBLEMS[key].residuals(u)
 
 
+def _residuals_on(problem: Problem, u: np.ndarray) -> np.ndarray:
+    return problem.residuals(u)
+
+
 @contextlib.contextmanager
-def parallel(problems: dict[str, Problem], jobs: int) -> Iterator[None]:
-    """Within the block, ``problems`` evaluate their finite differences and checks in
-    ``jobs`` worker processes (1: in this one)."""
+def parallel(problems: dict[str, Problem], jobs: int,
+             scheduler: str | None = None) -> Iterator[str]:
+    """Within the block, ``problems`` evaluate their finite differences, screening and checks
+    in ``jobs`` local worker processes (1: in this one), or on the workers of the
+    dask.distributed ``scheduler`` (the study runner's, :func:`sma_hil.study.connect`), each
+    holding the problems once. Yields where, in words."""
+    if scheduler is not None:
+        from . import study
+
+        with study.connect(scheduler) as (client, what):
+            held = client.scatter(problems, broadcast=True)
+
+            def on_cluster(key: str, points: list[np.ndarray]) -> list[np.ndarray]:
+                futures = client.map(_residuals_on, [held[key]] * len(points), points,
+                                     pure=False)
+                return list(client.gather(futures))
+
+            with _spread(problems, on_cluster):
+                yield what
+        return
     if jobs <= 1:
-        yield
+        yield "this process"
         return
     # fork: the workers inherit the problems (and a script that calls fit() needs no
     # __main__ guard); elsewhere the platform's default
@@ -470,13 +492,24 @@ def parallel(problems: dict[str, Problem], jobs: int) -> Iterator[None]:
     ctx = multiprocessing.get_context("fork") if "fork" in methods else None
     with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_init_worker,
                              initargs=(problems,)) as pool:
-        for key, pr in problems.items():
-            pr.pool, pr.key = pool, key
-        try:
-            yield
-        finally:
-            for pr in problems.values():
-                pr.pool = None
+
+        def on_pool(key: str, points: list[np.ndarray]) -> list[np.ndarray]:
+            return list(pool.map(_pooled_residuals, [(key, u) for u in points]))
+
+        with _spread(problems, on_pool):
+            yield f"{jobs} local worker processes"
+
+
+@contextlib.contextmanager
+def _spread(problems: dict[str, Problem],
+            evaluate: Callable[[str, list[np.ndarray]], list[np.ndarray]]) -> Iterator[None]:
+    for key, pr in problems.items():
+        pr.spread, pr.key = evaluate, key
+    try:
+        yield
+    finally:
+        for pr in problems.values():
+            pr.spread = None
 
 
 @dataclass
@@ -610,19 +643,22 @@ def sandwich_covariance(jac: np.ndarray, r: np.ndarray, bandwidth: int) -> np.nd
 
 def fit(records: Sequence[Record], names: Sequence[str] = DEFAULT_PARAMS, *, starts: int = 3,
         seed: int = 0, coarse_substep_s: float = FIT_SUBSTEP_S, jobs: int = 1,
-        report: Callable[[str], None] | None = None) -> Fit:
+        scheduler: str | None = None, report: Callable[[str], None] | None = None) -> Fit:
     """Identify ``names`` from ``records`` (:class:`Fit`); the logs' excitation is the
     caller's to check first (:func:`check_excitation`). ``report`` hears progress lines.
 
     The starts run the model at ``coarse_substep_s`` (when that is coarser than the logs'
     own); the best is then polished, and its Jacobian and intervals taken, with the logs' own
-    model (their configuration's substep, the emulator's). ``jobs`` worker processes evaluate
-    the finite differences (the result does not depend on it)."""
+    model (their configuration's substep, the emulator's). ``jobs`` worker processes, or the
+    workers of a dask.distributed ``scheduler``, evaluate the finite differences (the result
+    does not depend on where)."""
     exact = Problem(records, names, None)
     own = min(r.cfg.plant.max_substep_s for r in records)
     coarse = Problem(records, names, coarse_substep_s) if coarse_substep_s > own else exact
-    with parallel({"exact": exact, "coarse": coarse}, jobs):
-        return _fit(exact, coarse, starts, seed, report or (lambda line: None))
+    say = report or (lambda line: None)
+    with parallel({"exact": exact, "coarse": coarse}, jobs, scheduler) as where:
+        say(f"evaluating in {where}")
+        return _fit(exact, coarse, starts, seed, say)
 
 
 def _fit(exact: Problem, coarse: Problem, starts: int, seed: int,
@@ -924,11 +960,11 @@ def _probe(path: Path) -> None:
 
 def main(logs: Sequence[str], params: str | None, out: str | None, plot_path: str | None,
          as_json: bool, force: bool, starts: int = 3, jobs: int | None = None,
-         stream: TextIO | None = None) -> int:
+         scheduler: str | None = None, stream: TextIO | None = None) -> int:
     """``sma-hil identify``: bad input raises :class:`InputError` before any work; a log
     without the excitation the parameters need returns :data:`EXIT_NOT_IDENTIFIABLE` with
     one line on stderr and writes nothing. ``jobs`` (None: one per CPU this process may use)
-    worker processes evaluate the finite differences."""
+    worker processes evaluate the finite differences, or the workers of ``scheduler``."""
     stream = stream or sys.stdout
     names = parse_params(params)
     if starts < 1:
@@ -951,7 +987,7 @@ def main(logs: Sequence[str], params: str | None, out: str | None, plot_path: st
         print(f"sma-hil identify: not identifiable: {why}", file=sys.stderr)
         return EXIT_NOT_IDENTIFIABLE
     show = sys.stderr.isatty()
-    result = fit(records, names, starts=starts, jobs=min(jobs, len(names)),
+    result = fit(records, names, starts=starts, jobs=min(jobs, len(names)), scheduler=scheduler,
                  report=lambda line: print(f"sma-hil identify: {line}", file=sys.stderr)
                  if show else None)
     if as_json:

@@ -159,14 +159,22 @@ def test_a_log_that_never_cools_back_cannot_give_the_cooling_temperatures(capsys
     _one_line(code, err, identify.EXIT_NOT_IDENTIFIABLE, "M_s, M_f", "never back on cooling")
 
 
-def test_heating_alone_identifies_h0_and_A_s_from_three_starts(tmp_path):
+HEATING_TRUTH = CFG.replace(heat=PERTURBED["heat"] | {"h2_W_per_m2_C3": 1e-3},
+                            wire={"A_s_C": 71.0})
+
+
+@pytest.fixture(scope="module")
+def heating_log(tmp_path_factory) -> Path:
+    """20 s at 8 V on a rig whose h0 and A_s alone differ from the configuration's."""
+    return identify.emulated_log(CFG, HEATING_TRUTH, tmp_path_factory.mktemp("hot") / "h.mcap",
+                                 profile="constant:volts=8", duration_s=20.0, out=io.StringIO())
+
+
+def test_heating_alone_identifies_h0_and_A_s_from_three_starts(heating_log):
     """Where only h0 and A_s differ from the configuration, a heating log identifies both; the
     further starts end as they reach the first one's minimum."""
-    truth = CFG.replace(heat=PERTURBED["heat"] | {"h2_W_per_m2_C3": 1e-3},
-                        wire={"A_s_C": 71.0})
-    log = identify.emulated_log(CFG, truth, tmp_path / "hot.mcap", profile="constant:volts=8",
-                                duration_s=20.0, out=io.StringIO())
-    fit = identify.fit([identify.load_record(log)], ("h0", "A_s"), starts=3)
+    truth = HEATING_TRUTH
+    fit = identify.fit([identify.load_record(heating_log)], ("h0", "A_s"), starts=3)
     for i, name in enumerate(("h0", "A_s")):
         assert fit.low[i] <= _value(truth, name) <= fit.high[i]
     assert [s.status for s in fit.starts[1:]] == ["reached the best start's minimum"] * 2
@@ -245,3 +253,18 @@ def test_unseen_parameters_are_those_along_the_null_space():
     assert identify.unseen(jac).tolist() == [False, False, False, True, False]
     jac[:, 1] = -2.5 * jac[:, 0]
     assert identify.unseen(jac).tolist() == [True, True, False, True, False]
+
+
+def test_the_fit_on_a_dask_scheduler_is_the_fit_here(heating_log):
+    """--scheduler: the evaluations on a dask.distributed cluster's worker process give the
+    same fit, to the bit, as in this process."""
+    from distributed import LocalCluster
+
+    rec = identify.load_record(heating_log)
+    here = identify.fit([rec], ("h0", "A_s"), starts=1)
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None) as cluster:
+        there = identify.fit([rec], ("h0", "A_s"), starts=1,
+                             scheduler=cluster.scheduler_address)
+    assert np.array_equal(here.value, there.value) and np.array_equal(here.std, there.std)
+    assert there.starts[0].evaluations == here.starts[0].evaluations
