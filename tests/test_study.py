@@ -293,19 +293,27 @@ def test_a_dask_scheduler_and_two_workers_give_the_same_table(studies, dask_clus
     assert _table(tmp_path / "out") == reference
 
 
+def _study_with_rows(path: Path, out: Path, *args: str) -> subprocess.Popen:
+    """``sma-hil study`` started in its own session, once its table holds two rows."""
+    proc = subprocess.Popen([*cli_command(), "study", str(path), *args, "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    deadline = time.monotonic() + 60
+    while not (out / study.TABLE).exists() or len(_rows(out)) < 2:
+        if time.monotonic() >= deadline or proc.poll() is not None:
+            _stop(proc)
+            pytest.fail(f"no two rows in 60 s: {proc.stderr.read() if proc.stderr else ''}")
+        time.sleep(0.05)
+    return proc
+
+
 @pytest.mark.slow
 def test_a_worker_killed_mid_study_costs_only_its_cells(studies, dask_cluster, tmp_path):
     address, workers = dask_cluster
     path, reference = studies["long"]
     out = tmp_path / "out"
-    proc = subprocess.Popen([*cli_command(), "study", str(path), "--scheduler", address,
-                             "--out", str(out)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    proc = _study_with_rows(path, out, "--scheduler", address)
     try:
-        deadline = time.monotonic() + 60
-        while not (out / study.TABLE).exists() or len(_rows(out)) < 2:
-            assert time.monotonic() < deadline and proc.poll() is None, proc.communicate()
-            time.sleep(0.05)
         os.killpg(workers[0].pid, signal.SIGKILL)
         at_kill = len(_rows(out))
         stdout, stderr = proc.communicate(timeout=120)
@@ -331,14 +339,8 @@ def _group_gone(pgid: int) -> bool:
 def test_an_interrupted_study_resumes_with_only_the_missing_cells(studies, tmp_path, cli):
     path, reference = studies["long"]
     out = tmp_path / "out"
-    proc = subprocess.Popen([*cli_command(), "study", str(path), "--workers", "2",
-                             "--out", str(out)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    proc = _study_with_rows(path, out, "--workers", "2")
     try:
-        deadline = time.monotonic() + 60
-        while not (out / study.TABLE).exists() or len(_rows(out)) < 2:
-            assert time.monotonic() < deadline and proc.poll() is None, proc.communicate()
-            time.sleep(0.05)
         proc.send_signal(signal.SIGINT)
         _, stderr = proc.communicate(timeout=60)
         deadline = time.monotonic() + 20
