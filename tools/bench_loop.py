@@ -2,7 +2,7 @@
 
 Real time at the configured rate (1 kHz) for --seconds (60 by default), the default profile and
 the coupled EKF, with the recorder writing its log, in two set-ups: the emulator in-process on
-a virtual bus (pumped in the loop's thread, as `sma-hil run` does), and the emulator in its own
+the embedded pair bus (pumped in the loop's thread, as `sma-hil run` does), and the emulator in its own
 process over the SLCAN pseudo-terminal. Both run as `sma-hil run` does: the loop pinned to one
 CPU with the log writer off it (unless --no-pin; the emulator process is left to the scheduler:
 on two CPUs there is none to spare for it) and under SCHED_FIFO where permitted (unless
@@ -95,7 +95,7 @@ def _bench_run(cfg: config.Config, opts: session.RunOptions, floor_pct: float | 
 
 def realtime_in_process(cfg: config.Config, tmp: Path, floor_pct: float | None) -> None:
     _bench_run(cfg, session.RunOptions(log=str(tmp / "rt.mcap"), live=False), floor_pct,
-               "in-process (virtual bus, pumped rig)")
+               "in-process (pair bus, pumped rig)")
 
 
 def _slcan_emulator(*args: str) -> tuple[subprocess.Popen, str]:
