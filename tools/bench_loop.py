@@ -2,10 +2,10 @@
 
 Real time at the configured rate (1 kHz) for --seconds (60 by default), the default profile and
 the coupled EKF, with the recorder writing its log, in two set-ups: the emulator in-process on
-the embedded pair bus (pumped in the loop's thread, as `sma-hil run` does), and the emulator in its own
-process over the SLCAN pseudo-terminal. Both run as `sma-hil run` does: the loop pinned to one
-CPU with the log writer off it (unless --no-pin; the emulator process is left to the scheduler:
-on two CPUs there is none to spare for it) and under SCHED_FIFO where permitted (unless
+the embedded pair bus (pumped in the loop's thread, as `sma-hil run` does), and the emulator in
+its own process over the SLCAN pseudo-terminal. Both run as `sma-hil run` does: the loop pinned
+to one CPU with the log writer off it (unless --no-pin; the emulator process is left to the
+scheduler: on two CPUs there is none to spare for it) and under SCHED_FIFO where permitted (unless
 --no-fifo). For each: latency from frame received to command sent (p50, p99, p99.9, max),
 deadline misses, and the per-stage split (decode, estimator correction, control and safety,
 encode and send, then after the send the estimator's prediction and the recorder hand-off),
