@@ -215,6 +215,7 @@ def test_addresses_parse():
     assert parse_address(":9000") == ("127.0.0.1", 9000)
     assert parse_address("192.168.1.5") == ("192.168.1.5", 8765)
     assert parse_address("[::1]:9001") == ("::1", 9001)
+    assert parse_address("9000") == ("127.0.0.1", 9000)     # digits alone: a port, not a host
 
 
 LAYOUT = Path(__file__).parents[1] / "docs" / "foxglove-layout.json"

@@ -233,19 +233,16 @@ def _write_csv(path: Path, log: Log) -> int:
         cells = [_csv_cells(c) for c in b.columns.values()]
         templates.append((row, positions, cells))
     start = log.start_ns
-    try:
-        with path.open("w", newline="", encoding="utf-8") as fh:
-            writer = csv.writer(fh, lineterminator="\n")
-            writer.writerow(cols)
-            for t, bi, k in zip(times.tolist(), block.tolist(), index.tolist(), strict=True):
-                row, positions, cells = templates[bi]
-                row[0] = t
-                row[1] = repr((t - start) / 1e9)
-                for p, c in zip(positions, cells, strict=True):
-                    row[p] = c[k]
-                writer.writerow(row)
-    except OSError as exc:
-        raise InputError(f"cannot write {path}: {exc.strerror}") from None
+    with path.open("w", newline="", encoding="utf-8") as fh:
+        writer = csv.writer(fh, lineterminator="\n")
+        writer.writerow(cols)
+        for t, bi, k in zip(times.tolist(), block.tolist(), index.tolist(), strict=True):
+            row, positions, cells = templates[bi]
+            row[0] = t
+            row[1] = repr((t - start) / 1e9)
+            for p, c in zip(positions, cells, strict=True):
+                row[p] = c[k]
+            writer.writerow(row)
     return len(times)
 
 
@@ -277,11 +274,7 @@ def _write_parquet(path: Path, log: Log) -> int:
                 for r, k in zip(rows.tolist(), picks.tolist(), strict=True):
                     cells[r] = values[k]
                 arrays[name] = pa.array(cells, kind)
-    table = pa.table(arrays)
-    try:
-        pq.write_table(table, path)
-    except OSError as exc:
-        raise InputError(f"cannot write {path}: {exc}") from None
+    pq.write_table(pa.table(arrays), path)
     return n
 
 

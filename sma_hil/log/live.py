@@ -29,10 +29,13 @@ BACKLOG_MESSAGES = 10000
 
 
 def parse_address(text: str) -> tuple[str, int]:
-    """``HOST:PORT``, ``HOST`` or ``:PORT`` (``[ADDR]:PORT`` for IPv6) as (host, port), the
-    default host and port standing in for what is not given; :class:`InputError` if bad."""
+    """``HOST:PORT``, ``HOST``, ``:PORT`` or ``PORT`` (digits alone) (``[ADDR]:PORT`` for IPv6)
+    as (host, port), the default host and port standing in for what is not given;
+    :class:`InputError` if bad."""
     host, port_text = text, ""
-    if text.startswith("["):
+    if text.isdigit():
+        host, port_text = "", text
+    elif text.startswith("["):
         addr, bracket, rest = text[1:].partition("]")
         if not bracket or (rest and not rest.startswith(":")):
             raise InputError(f"--live {text}: not HOST:PORT")
@@ -59,18 +62,18 @@ class LiveView:
         import foxglove
 
         self._context = foxglove.Context()
+        schemas = [(TOPICS[t][0], schema_of(t)) for t in TOPIC_NAMES]
+        schemas.append((LOG_SCHEMA_NAME, log_schema()))
+        self._channels = [      # before the server: a failure here leaves nothing listening
+            foxglove.Channel(topic, message_encoding="json", context=self._context,
+                             schema=foxglove.Schema(name=name, encoding="jsonschema",
+                                                    data=json.dumps(schema).encode()))
+            for topic, (name, schema) in zip((*TOPIC_NAMES, LOG_TOPIC), schemas, strict=True)]
         self._server = foxglove.start_server(
             name="sma-hil", host=host, port=port, context=self._context,
             message_backlog_size=BACKLOG_MESSAGES)
         self.host = host
         self.port = self._server.port
-        schemas = [(TOPICS[t][0], schema_of(t)) for t in TOPIC_NAMES]
-        schemas.append((LOG_SCHEMA_NAME, log_schema()))
-        self._channels = [
-            foxglove.Channel(topic, message_encoding="json", context=self._context,
-                             schema=foxglove.Schema(name=name, encoding="jsonschema",
-                                                    data=json.dumps(schema).encode()))
-            for topic, (name, schema) in zip((*TOPIC_NAMES, LOG_TOPIC), schemas, strict=True)]
 
     def publish(self, messages: Iterable[tuple[int, int, bytes]]) -> None:
         """Send ``messages`` ((topic code, log time ns, JSON bytes); :data:`LOG_CODE` for the

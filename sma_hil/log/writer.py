@@ -317,10 +317,15 @@ class FileWriter:
         self.live_out.clear()
 
     def stop_live(self) -> None:
-        """Stop the live view, if one runs."""
+        """Stop the live view, if one runs (a view that fails to stop is left: the file is
+        written whatever becomes of it)."""
         if self.live is not None:
             view, self.live = self.live, None
-            view.close()
+            try:
+                view.close()
+            except Exception as exc:
+                print(f"sma_hil.log.writer: live view did not stop cleanly: "
+                      f"{type(exc).__name__}: {exc}", file=sys.stderr)
 
     def _lose_figures(self, exc: Exception) -> None:
         """The figures cannot follow the file (the file itself is unaffected)."""

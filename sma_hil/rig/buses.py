@@ -167,8 +167,8 @@ class PairBus(can.BusABC):
             return None, False
         self._wake.clear()
         self._waiting = True
-        try:
-            if not inbox:
+        try:        # both again after the clear: a send or a shutdown may have come between
+            if not inbox and not self._is_shutdown:
                 self._wake.wait(timeout)
         finally:
             self._waiting = False
