@@ -37,6 +37,7 @@ import json
 import math
 import multiprocessing
 import os
+import signal
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -450,6 +451,10 @@ _WORKER_PROBLEMS: dict[str, Problem] = {}
 
 
 def _init_worker(problems: dict[str, Problem]) -> None:
+    # Ctrl-C is the parent's to handle (it ends the pool); a worker forked inside the CLI's
+    # raising handlers would otherwise die with a traceback of its own
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     _WORKER_PROBLEMS.update(problems)
 
 

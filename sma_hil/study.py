@@ -253,7 +253,7 @@ def _parse(data: dict[str, Any], source: Path) -> Study:
     if runner not in RUNNERS:
         raise InputError(f"[study] runner {runner!r} is unknown (known: {', '.join(RUNNERS)})")
     rate = head.get("rate_Hz")
-    base_dir = source.parent
+    base_dir = source.parent.resolve()   # absolute: a worker may run in another directory
     if not isinstance(head.get("config", ""), str):
         raise InputError("[study] config must be the path of a configuration file")
     base = config.load(base_dir / head["config"]) if "config" in head else Config()
@@ -809,12 +809,16 @@ def main(file: str, *, scheduler: str | None = None, workers: int | None = None,
     if workers is not None and workers < 1:
         raise InputError(f"--workers must be at least 1 (got {workers})")
     target = Path(out_dir) if out_dir else Path("runs") / f"study-{study.name}"
-    if not target.parent.is_dir():
-        if out_dir:
-            raise InputError(f"--out {target}: the directory {target.parent} does not exist")
-        target.parent.mkdir(parents=True)
+    if not target.parent.is_dir() and out_dir:
+        raise InputError(f"--out {target}: the directory {target.parent} does not exist")
     if target.exists() and not target.is_dir():
         raise InputError(f"--out {target} is not a directory")
+    try:
+        target.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"--out {target}: cannot create it: {exc.strerror or exc}") from None
+    if not os.access(target, os.W_OK | os.X_OK):
+        raise InputError(f"--out {target}: the directory is not writable")
     outcome = execute(study, target, scheduler=scheduler, workers=workers)
     rate = outcome.ran / outcome.elapsed_s if outcome.elapsed_s > 0 else 0.0
     retried = "not known" if outcome.retried is None else str(outcome.retried)
