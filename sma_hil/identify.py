@@ -912,41 +912,19 @@ def emulated_log(cfg: config.Config, truth: config.Config, path: str | Path, *,
                  duration_s: float = 60.0, force: bool = False,
                  out: TextIO | None = None) -> Path:
     """A lockstep run's log (``sma-hil run --lockstep --profile P``, or with a ``reference``
-    ``--controller pid --reference R``) on an emulated rig whose plant has ``truth``'s
-    parameters while the run (its estimator, the log's configuration) has ``cfg``'s: the
-    emulator serves in a thread of its own on a virtual bus, as a separate rig would, and
-    sends its truth in its EMU_TRUTH frames. Returns the log's path."""
-    import threading
-
-    import can
-
+    ``--controller pid --reference R``) on the embedded emulated rig, whose plant has
+    ``truth``'s parameters while the run (its estimator, the log's configuration) has
+    ``cfg``'s (:class:`sma_hil.session.Run`'s ``rig_cfg``). Returns the log's path."""
     from . import session
-    from .rig.buses import virtual_channel
-    from .rig.emulator import Emulator
 
-    channel = virtual_channel()
-    rig_bus = can.Bus(interface="virtual", channel=channel)
-    host_bus = can.Bus(interface="virtual", channel=channel)
-    stop = threading.Event()
-    # the rig's liveness watchdog at 30 s of wall-clock time: a machine loaded by other work
-    # must not end the log (in lockstep it guards liveness only; PROTOCOL.md)
-    rig = Emulator(truth.replace(loop={"rate_Hz": cfg.loop.rate_Hz},
-                                 emulator={"watchdog_s": 30.0}), rig_bus, lockstep=True)
-    thread = threading.Thread(target=rig.serve, args=(stop,), name="sma-hil-rig", daemon=True)
-    thread.start()
-    try:
-        opts = session.RunOptions(lockstep=True, duration_s=duration_s, log=str(path),
-                                  force=force, live=False)
-        if reference is None:
-            opts.profile, opts.controller = profile, "none"
-        else:
-            opts.reference, opts.controller = reference, "pid"
-        with session.Run(cfg, opts, host_bus=host_bus, out=out or sys.stderr) as run:
-            outcome = run.execute()
-    finally:
-        stop.set()
-        thread.join(5.0)
-        rig_bus.shutdown()
+    opts = session.RunOptions(lockstep=True, duration_s=duration_s, log=str(path),
+                              force=force, live=False)
+    if reference is None:
+        opts.profile, opts.controller = profile, "none"
+    else:
+        opts.reference, opts.controller = reference, "pid"
+    with session.Run(cfg, opts, rig_cfg=truth, out=out or sys.stderr) as run:
+        outcome = run.execute()
     if outcome.exit_code != 0:
         raise InputError(f"identify: the emulated run ended with exit code "
                          f"{outcome.exit_code} ({outcome.reason})")

@@ -28,7 +28,7 @@ import sys
 import threading
 import time
 from contextlib import ExitStack, nullcontext
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -206,15 +206,18 @@ class Run:
     ``host_bus`` is a bus the caller opened for the host (the run owns it from then on: it is
     shut down at exit, or when the assembly fails); with ``rig_bus`` too, the embedded emulator
     runs on that one, pumped in the loop's thread. ``controller`` replaces the configuration's
-    controller (any :class:`~sma_hil.control.Controller`).
+    controller (any :class:`~sma_hil.control.Controller`). ``rig_cfg`` is the embedded
+    emulator's own configuration (its plant is the truth: a rig whose wire differs from the
+    estimator's figures), the run's ``[loop]`` table taken over; by default the run's.
     """
 
     def __init__(self, cfg: config.Config, opts: RunOptions | None = None, *,
                  controller: Controller | None = None, host_bus: can.BusABC | None = None,
                  rig_bus: can.BusABC | None = None, stop: threading.Event | None = None,
-                 out: TextIO = sys.stderr) -> None:
+                 out: TextIO = sys.stderr, rig_cfg: config.Config | None = None) -> None:
         self.opts = opts or RunOptions()
         self.cfg = effective_config(cfg, self.opts)
+        self.rig_cfg = self.cfg if rig_cfg is None else replace(rig_cfg, loop=self.cfg.loop)
         self.stop = stop or threading.Event()
         self.out = out
         self._given = (host_bus, rig_bus)
@@ -312,7 +315,8 @@ class Run:
             self.recorder = recorder = self._open_recorder()
             lockstep = self.cfg.loop.lockstep
             if rig_bus is not None:
-                self.emulator = Emulator(self.cfg, rig_bus, codec=self.codec, lockstep=lockstep,
+                self.emulator = Emulator(self.rig_cfg, rig_bus, codec=self.codec,
+                                         lockstep=lockstep,
                                          faults=self.fault_spec, on_event=self._rig_event)
             self.loop = Loop(self.cfg, host_bus, estimator=self.estimator,
                              controller=self.controller, recorder=recorder, codec=self.codec,

@@ -9,10 +9,10 @@ import signal
 
 import can
 import pytest
-from harness import CFG, assert_safe
-from logs import read_topics
+from harness import CFG, assert_safe, wire_commands
+from logs import metadata, read_topics
 
-from sma_hil import session
+from sma_hil import model, session
 from sma_hil.errors import InputError
 from sma_hil.rig.buses import virtual_channel
 
@@ -111,3 +111,30 @@ def test_the_printed_summary_is_the_review_table(tmp_path, cli):
     assert ran.returncode == 0 and reviewed.returncode == 0, ran.stderr + reviewed.stderr
     table = reviewed.stdout.strip()
     assert table and table in ran.stdout
+
+
+def test_the_embedded_rig_runs_its_own_plant_when_given_one(tmp_path):
+    """``rig_cfg``: the embedded rig's plant is another wire's (the truth) while the run, its
+    estimator and its log's configuration keep theirs. The logged truth is the rig's plant
+    stepped under the commands the wire carried, not the run's; the estimator's prediction
+    (the run's plant) drifts from it."""
+    truth = CFG.replace(heat={"h0_W_per_m2_C": CFG.heat.h0_W_per_m2_C * 1.3},
+                        wire={"A_s_C": CFG.wire.A_s_C + 3.0})
+    opts = session.RunOptions(log=str(tmp_path / "run.mcap"), lockstep=True, duration_s=3.0,
+                              live=False, profile="constant:volts=9")
+    with session.Run(CFG, opts, rig_cfg=truth, out=io.StringIO()) as run:
+        outcome = run.execute()
+    assert outcome.exit_code == 0, outcome.reason
+    topics = read_topics(outcome.log_path)
+    rig = model.Params.from_config(truth)
+    volts = {c["answers_seq"]: model.duty_to_volts(rig, c["duty"]) if c["enable"] else 0.0
+             for c in wire_commands(topics)}
+    logged = [(m["seq"], m["temp_C"]) for m in topics["/plant/truth"]]
+    for cfg, equal in ((truth, True), (CFG, False)):
+        p = model.Params.from_config(cfg)
+        s, replayed = model.initial_state(p), []
+        for seq, _ in logged:
+            replayed.append((seq, s.temp_C))
+            s = model.step(p, s, volts[seq], 1.0 / CFG.loop.rate_Hz)
+        assert (replayed == logged) is equal
+    assert "h0_W_per_m2_C = 20.0" in metadata(outcome.log_path)["sma_hil"]["config"]

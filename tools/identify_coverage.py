@@ -23,7 +23,6 @@ from pathlib import Path
 import numpy as np
 
 from sma_hil import config, identify
-from sma_hil.errors import InputError
 
 #: The perturbed truth of issue 17, as configuration changes.
 PERTURBED = {"heat": {"h0_W_per_m2_C": 20.0 * 1.3, "h2_W_per_m2_C3": 1e-3 * 0.7},
@@ -43,13 +42,8 @@ def one(seed: int, out: Path, starts: int) -> None:
     truth = cfg.replace(**PERTURBED)
     log = out / f"seed-{seed}.mcap"
     t0 = time.perf_counter()
-    try:
-        identify.emulated_log(cfg, truth, log, profile=f"ident:seed={seed}", force=True,
-                              out=io.StringIO())
-    except InputError as exc:       # the machine stalled the lockstep run past 1 s: again
-        print(f"seed {seed}: {exc}; logging again", flush=True)
-        identify.emulated_log(cfg, truth, log, profile=f"ident:seed={seed}", force=True,
-                              out=io.StringIO())
+    identify.emulated_log(cfg, truth, log, profile=f"ident:seed={seed}", force=True,
+                          out=io.StringIO())
     t_log = time.perf_counter() - t0
     rec = identify.load_record(log)
     t0 = time.perf_counter()
