@@ -314,9 +314,9 @@ def _parse(data: dict[str, Any], source: Path) -> Study:
         disturbed = changes.pop("disturbed", False)
         if not isinstance(disturbed, bool):
             raise InputError(f"{where}: disturbed must be true or false")
-        if runner == "lockstep" and (changes or disturbed):
-            raise InputError(f"{where}: a lockstep cell's rig runs on the cell's own "
-                             "configuration; truth changes need runner = \"offline\"")
+        if runner == "lockstep" and disturbed:
+            raise InputError(f"{where}: a disturbed truth (process noise) is the offline "
+                             "runner's; a lockstep cell's rig is the emulator's plant")
         _replace(base, changes, where)
         truth_changes[key] = (changes, disturbed)
 
@@ -410,17 +410,19 @@ def _none_nan(value: float | None) -> float:
 
 
 def _run_lockstep(cell: Cell) -> dict[str, Any]:
-    """The cell as ``sma-hil run --lockstep`` on the embedded rig: its log in a temporary
-    directory (deleted with it), its figures the recorder's (the log's review figures)."""
+    """The cell as ``sma-hil run --lockstep`` on the embedded rig (its plant the cell's truth:
+    ``Run``'s ``rig_cfg``): its log in a temporary directory (deleted with it), its figures the
+    recorder's (the log's review figures)."""
     from .session import Run, RunOptions
 
     cfg = cell.cfg.replace(loop={"pin_cpu": False}, emulator={"seed": cell.seed})
+    rig = None if cell.truth_cfg is None else cell.truth_cfg.replace(emulator={"seed": cell.seed})
     with tempfile.TemporaryDirectory(prefix="sma-hil-cell-") as tmp:
         opts = RunOptions(profile=cell.profile or None, controller=cell.controller,
                           reference=cell.reference or None, duration_s=cell.duration_s,
                           estimator=cell.estimator, lockstep=True, faults=cell.faults,
                           log=str(Path(tmp) / "cell.mcap"), live=False)
-        with Run(cfg, opts, out=io.StringIO()) as assembled:
+        with Run(cfg, opts, out=io.StringIO(), rig_cfg=rig) as assembled:
             outcome = assembled.execute()
     figs = outcome.figures
     if figs is None:

@@ -24,6 +24,7 @@ import pytest
 from harness import cli_command
 
 from sma_hil import cli, study
+from sma_hil.errors import InputError
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -215,6 +216,32 @@ seeds = [1]
     assert int(row["cycles"]) < 501          # 5 % of the encoder frames dropped
     assert float(row["rms_theta_rad"]) < 1e-3 and row["trip"] == ""
     assert not list(Path(tempfile.gettempdir()).glob("sma-hil-cell-*"))   # its log went
+
+
+def test_a_lockstep_cell_runs_its_truth_on_the_embedded_rig(tmp_path):
+    """A truth change reaches the emulated rig of a lockstep cell: the estimator on the shipped
+    figures then meets a convection 30 % off (a larger temperature error than on the exact
+    truth), the same to the bit when run again; a disturbed truth is the offline runner's."""
+    body = """
+[study]
+name = "lockt"
+runner = "lockstep"
+[inputs.step]
+profile = "switching-step"
+duration_s = 3.0
+[truths.exact]
+[truths.h0]
+heat = { h0_W_per_m2_C = 26.0 }
+[matrix.m]
+truths = ["exact", "h0"]
+"""
+    cells = study.load(_write(tmp_path, "lockt", body)).cells
+    rows = {c.truth: study.run_cell(c) for c in cells}
+    assert rows["h0"] == study.run_cell(next(c for c in cells if c.truth == "h0"))
+    assert float(rows["h0"]["rms_temp_C"]) > float(rows["exact"]["rms_temp_C"])
+    bad = _write(tmp_path, "lockd", body + "[truths.noisy]\ndisturbed = true\n")
+    with pytest.raises(InputError, match="disturbed truth"):
+        study.load(bad)
 
 
 # --- a real scheduler and workers on 127.0.0.1 ----------------------------------------------
