@@ -197,7 +197,18 @@ def test_the_parquet_table_holds_the_csv_rows(studies, tmp_path):
     assert [repr(v) for v in columns["rms_temp_C"]] == [r["rms_temp_C"] for r in rows]
 
 
-def test_a_lockstep_cell_runs_the_real_loop_and_repeats_to_the_bit(tmp_path):
+def test_a_lockstep_cell_runs_the_real_loop_and_repeats_to_the_bit(tmp_path, monkeypatch):
+    own = tmp_path / "tmp"          # this test's temporary directory, not the machine's
+    own.mkdir()
+    made: list[Path] = []
+    mkdtemp = tempfile.mkdtemp
+
+    def spy(*args, **kwargs) -> str:
+        made.append(Path(mkdtemp(*args, **kwargs)))
+        return str(made[-1])
+
+    monkeypatch.setattr(tempfile, "tempdir", str(own))
+    monkeypatch.setattr(tempfile, "mkdtemp", spy)
     path = _write(tmp_path, "lock", """
 [study]
 name = "lock"
@@ -215,7 +226,9 @@ seeds = [1]
     assert row == study.run_cell(cell)
     assert int(row["cycles"]) < 501          # 5 % of the encoder frames dropped
     assert float(row["rms_theta_rad"]) < 1e-3 and row["trip"] == ""
-    assert not list(Path(tempfile.gettempdir()).glob("sma-hil-cell-*"))   # its log went
+    logs = [d for d in made if d.name.startswith("sma-hil-cell-")]
+    assert len(logs) == 2 and all(d.parent == own for d in logs)   # one per run, made here
+    assert not any(d.exists() for d in logs)                       # and gone with the cell
 
 
 def test_a_lockstep_cell_runs_its_truth_on_the_embedded_rig(tmp_path):
