@@ -141,8 +141,12 @@ def main() -> int:
             raise InputError(f"{args.study}: needs [matrix.{MATRIX}] and [matrix.{CONSISTENCY}]")
         if args.summary_only:
             rows = study.read_rows(cells, args.out)
-            (args.out / study.SUMMARY_MD).write_text(summarise(data, rows, 0.0),
-                                                     encoding="utf-8")
+            try:
+                with outputs.atomic(args.out / study.SUMMARY_MD) as tmp:
+                    tmp.write_text(summarise(data, rows, 0.0), encoding="utf-8")
+            except OSError as exc:
+                raise InputError(f"cannot write {args.out / study.SUMMARY_MD}: "
+                                 f"{exc.strerror or exc}") from None
             print(f"wrote {args.out / study.SUMMARY_MD} from {len(rows)} runs")
             return 0
         with outputs.raise_on_signals():
