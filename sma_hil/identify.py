@@ -703,25 +703,60 @@ def _fit(exact: Problem, coarse: Problem, starts: int, seed: int,
     else:
         polish = None
     u, r, jac = best.x, best.fun, np.asarray(best.jac)
-    bandwidth = correlation_length(r)
-    cov_u = sandwich_covariance(jac, r, bandwidth)
-    tq = exact.T * exact.scale[None, :]          # dq/du
-    cov = tq @ cov_u @ tq.T
+    c = covariance(exact, jac, r)
     value = exact.values(u)
-    std = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    unit = np.array([PARAMETERS[n].scale for n in names])
-    jac_scaled = jac @ np.linalg.inv(tq) * unit[None, :]     # counts per parameter scale
-    std[unseen(jac_scaled)] = math.inf
     zq = float(stats.norm.ppf(0.975))
-    safe = np.where(std > 0, std, 1.0)
-    corr = cov / np.outer(safe, safe)
-    singular = np.linalg.svd(jac_scaled, compute_uv=False)
-    ratio = _profile_check(exact, u, r, jac, cov_u, zq)
-    out = Fit(tuple(names), exact.nominal, value, std, value - zq * std, value + zq * std,
-              corr, singular, float(math.sqrt(np.mean(r * r))), 1.0 / math.sqrt(12.0),
-              exact.samples, bandwidth, ratio, runs, polish, jac, r, tq)
+    ratio = _profile_check(exact, u, r, jac, c.cov_u, zq)
+    out = Fit(tuple(names), exact.nominal, value, c.std, value - zq * c.std,
+              value + zq * c.std, c.corr, c.singular_values, float(math.sqrt(np.mean(r * r))),
+              1.0 / math.sqrt(12.0), exact.samples, c.bandwidth, ratio, runs, polish, jac, r,
+              c.dq_du)
     _judge(out, runs)
     return out
+
+
+@dataclass(frozen=True)
+class Covariance:
+    """The fit's uncertainty at a point (:func:`covariance`)."""
+
+    #: The residuals' correlation length, the sandwich's bandwidth (samples).
+    bandwidth: int
+    #: Covariance of the internal coordinates (internal units^2).
+    cov_u: np.ndarray
+    #: d(parameters)/d(internal coordinates) (each parameter's unit per internal unit).
+    dq_du: np.ndarray
+    #: Covariance of the parameters (products of their units).
+    cov: np.ndarray
+    #: Standard errors (each parameter's unit; infinite for a parameter the residuals do not
+    #: see, :func:`unseen`).
+    std: np.ndarray
+    #: Correlations (dimensionless; 0 with an unseen parameter).
+    corr: np.ndarray
+    #: The Jacobian over the parameters, each in its scale (counts per scale).
+    jac_scaled: np.ndarray
+    #: Its singular values (counts per scale).
+    singular_values: np.ndarray
+
+
+def covariance(problem: Problem, jac: np.ndarray, r: np.ndarray) -> Covariance:
+    """The parameters' covariance, standard errors, correlations and scaled Jacobian from the
+    Jacobian ``jac`` of the residuals (counts per internal unit of ``problem``) and the
+    residuals ``r`` (counts) at a point: the sandwich (:func:`sandwich_covariance`) over the
+    residuals' correlation length (:func:`correlation_length`), carried to the parameters'
+    units through ``problem``'s parametrisation (a band's width to its end). What
+    :func:`fit` reports at its optimum."""
+    bandwidth = correlation_length(r)
+    cov_u = sandwich_covariance(jac, r, bandwidth)
+    tq = problem.T * problem.scale[None, :]
+    cov = tq @ cov_u @ tq.T
+    std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    unit = np.array([p.scale for p in problem.params])
+    jac_scaled = jac @ np.linalg.inv(tq) * unit[None, :]
+    std[unseen(jac_scaled)] = math.inf
+    safe = np.where(std > 0, std, 1.0)
+    corr = cov / np.outer(safe, safe)
+    return Covariance(bandwidth, cov_u, tq, cov, std, corr, jac_scaled,
+                      np.linalg.svd(jac_scaled, compute_uv=False))
 
 
 def unseen(jac_q: np.ndarray) -> np.ndarray:

@@ -174,9 +174,13 @@ def test_heating_alone_identifies_h0_and_A_s_from_three_starts(heating_log):
     """Where only h0 and A_s differ from the configuration, a heating log identifies both; the
     further starts end as they reach the first one's minimum."""
     truth = HEATING_TRUTH
-    fit = identify.fit([identify.load_record(heating_log)], ("h0", "A_s"), starts=3)
+    rec = identify.load_record(heating_log)
+    fit = identify.fit([rec], ("h0", "A_s"), starts=3)
     for i, name in enumerate(("h0", "A_s")):
         assert fit.low[i] <= _value(truth, name) <= fit.high[i]
+    # the intervals are identify.covariance's (tools/identify_evidence.py's) at the optimum
+    c = identify.covariance(identify.Problem([rec], ("h0", "A_s")), fit.jacobian, fit.residuals)
+    assert np.array_equal(c.std, fit.std) and np.array_equal(c.corr, fit.corr)
     assert [s.status for s in fit.starts[1:]] == ["reached the best start's minimum"] * 2
     assert all(s.cost <= fit.starts[0].cost * 1.001 for s in fit.starts)
     assert all(s.evaluations < fit.starts[0].evaluations for s in fit.starts[1:])

@@ -41,16 +41,8 @@ def evidence(rec: identify.Record, names: tuple[str, ...], truth: config.Config)
     h = 1e-3
     jac = np.column_stack([(problem.residuals(u + h * e) - r) / h
                            for e in np.eye(len(names))])
-    tq = problem.T * problem.scale[None, :]
-    cov_u = identify.sandwich_covariance(jac, r, identify.correlation_length(r))
-    cov = tq @ cov_u @ tq.T
-    std = np.sqrt(np.diag(cov))
-    safe = np.where(std > 0, std, 1.0)
-    corr = cov / np.outer(safe, safe)
-    unit = np.array([identify.PARAMETERS[n].scale for n in names])
-    scaled = jac @ np.linalg.inv(tq) * unit[None, :]
-    std[identify.unseen(scaled)] = math.inf
-    sv = np.linalg.svd(scaled, compute_uv=False)
+    c = identify.covariance(problem, jac, r)
+    std, corr, sv = c.std, c.corr, c.singular_values
     lines = [f"residual at the truth {math.sqrt(np.mean(r * r)):.3f} counts RMS; singular "
              "values " + ", ".join(f"{s:.3g}" for s in sv)]
     lines.append("| parameter | truth | 95 % half-width | tolerance | identified |")
