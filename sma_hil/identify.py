@@ -127,6 +127,8 @@ PARAMETERS: dict[str, Parameter] = {p.name: p for p in (
 DEFAULT_PARAMS = ("h0", "h2", "A_s", "A_f", "M_s", "M_f", "k_s")
 #: Pairs whose difference the fit moves instead of the second one (it must stay > 0).
 _WIDTHS = {"A_f": "A_s", "M_s": "M_f"}
+#: Each band's ends, (lower, upper): the upper must stay above the lower.
+_BANDS = (("A_s", "A_f"), ("M_f", "M_s"))
 #: The smallest width of a transformation band the fit allows (degC).
 _MIN_WIDTH_C = 0.5
 #: How far from the configured value the extra starts lie, in scales (at most).
@@ -322,8 +324,10 @@ def simulate_angles(p: model.Params, volts: np.ndarray, dt_s: float, seq: np.nda
 class Problem:
     """The least-squares problem: internal coordinates ``u`` (0 at the configured values, one
     unit a parameter's scale; a band's end as its width from the other end when both are
-    fitted) to residuals in encoder counts over every log. The model integrates with substeps of
-    ``substep_s`` (None: each log's configuration's)."""
+    fitted) to residuals in encoder counts over every log. A band's end fitted without its
+    partner is bounded by the partner's configured value in every log (:data:`_MIN_WIDTH_C`
+    inside it), so neither way can the fit reach an inverted band. The model integrates with
+    substeps of ``substep_s`` (None: each log's configuration's)."""
 
     def __init__(self, records: Sequence[Record], names: Sequence[str],
                  substep_s: float | None = None) -> None:
@@ -347,6 +351,19 @@ class Problem:
         hi = np.array([p.upper for p in self.params])
         for i in self.width_of:
             lo[i], hi[i] = _MIN_WIDTH_C, 80.0
+        #: A band's end fitted alone: its index, its fixed partner, and which bound that sets
+        #: (0 lower, 1 upper).
+        self.held_by: dict[int, tuple[str, int]] = {}
+        for low_end, high_end in _BANDS:
+            fixed = [self._configured(n) for n in (low_end, high_end)]
+            if low_end in self.names and high_end not in self.names:
+                i = self.names.index(low_end)
+                hi[i] = min(hi[i], min(fixed[1]) - _MIN_WIDTH_C)
+                self.held_by[i] = (high_end, 1)
+            elif high_end in self.names and low_end not in self.names:
+                i = self.names.index(high_end)
+                lo[i] = max(lo[i], max(fixed[0]) + _MIN_WIDTH_C)
+                self.held_by[i] = (low_end, 0)
         self.z_lo, self.z_hi = lo, hi
         self.evaluations = 0
         self.samples = sum(len(r.seq) for r in self.records)
@@ -354,6 +371,11 @@ class Problem:
         #: Evaluates residuals of the problem ``key`` at points elsewhere (:func:`parallel`).
         self.spread: Callable[[str, list[np.ndarray]], list[np.ndarray]] | None = None
         self.key = ""
+
+    def _configured(self, name: str) -> list[float]:
+        """The parameter's configured value in each log (its unit)."""
+        p = PARAMETERS[name]
+        return [float(getattr(getattr(r.cfg, p.table), p.key)) for r in self.records]
 
     def __getstate__(self) -> dict[str, Any]:
         """What a worker process needs: not the spreading, nor the last evaluation."""
@@ -712,6 +734,13 @@ def _fit(exact: Problem, coarse: Problem, starts: int, seed: int,
               1.0 / math.sqrt(12.0), exact.samples, c.bandwidth, ratio, runs, polish, jac, r,
               c.dq_du)
     _judge(out, runs)
+    for i, (partner, side) in exact.held_by.items():
+        if math.isclose(u[i], exact.bounds[side][i], abs_tol=1e-6):
+            p = PARAMETERS[names[i]]
+            out.warnings.append(
+                f"{p.name} ended at its band's limit, {value[i]:.6g} {p.unit} ({_MIN_WIDTH_C} "
+                f"degC from {partner}, which is not fitted): the logs put it beyond "
+                f"{partner}'s configured value; fit {partner} with it")
     return out
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import io
+import itertools
 import json
 import math
 import re
@@ -184,6 +185,42 @@ def test_heating_alone_identifies_h0_and_A_s_from_three_starts(heating_log):
     assert [s.status for s in fit.starts[1:]] == ["reached the best start's minimum"] * 2
     assert all(s.cost <= fit.starts[0].cost * 1.001 for s in fit.starts)
     assert all(s.evaluations < fit.starts[0].evaluations for s in fit.starts[1:])
+
+
+#: A heating band 12 and 10 degC above the configuration's (A_s 80, A_f 88 against 68, 78).
+HIGH_BAND_TRUTH = CFG.replace(wire={"A_s_C": 80.0, "A_f_C": 88.0})
+
+
+@pytest.fixture(scope="module")
+def high_band_log(tmp_path_factory) -> Path:
+    """10 s at 8 V on a rig whose heating band lies above the configuration's."""
+    return identify.emulated_log(CFG, HIGH_BAND_TRUTH,
+                                 tmp_path_factory.mktemp("band") / "band.mcap",
+                                 profile="constant:volts=8", duration_s=10.0, out=io.StringIO())
+
+
+def test_a_band_end_fitted_alone_cannot_cross_its_fixed_partner(capsys, high_band_log):
+    """A_s fitted with A_f fixed, on a log whose A_s lies beyond the configured A_f: the fit
+    stops at the band's limit and says so (it stepped past A_f and ended with exit 2)."""
+    code, out, err = _cli(capsys, "identify", str(high_band_log), "--params", "A_s",
+                          "--starts", "1", "--jobs", "1")
+    assert code != 2 and "Traceback" not in err, err
+    fitted = float(re.search(r"^A_s +\S+ +(\S+)", out, re.M).group(1))
+    assert fitted < _value(CFG, "A_f")
+    assert "warning: A_s ended at its band's limit" in out and "fit A_f with it" in out
+
+
+@pytest.mark.parametrize("name", ["A_s", "A_f", "M_s", "M_f"])
+def test_every_point_within_a_lone_band_ends_bounds_is_a_valid_band(name):
+    """The bounds of a band's end fitted without its partner keep the band ordered in every log
+    (the logs' configured partners differ: the tightest holds)."""
+    cfgs = [CFG, CFG.replace(wire={"A_s_C": 60.0, "A_f_C": 74.0, "M_s_C": 56.0,
+                                   "M_f_C": 40.0})]
+    recs = [identify.Record(Path(f"{k}.mcap"), "", c, 1 / RATE_HZ, np.zeros(2), np.arange(2),
+                            np.zeros(2)) for k, c in enumerate(cfgs)]
+    problem = identify.Problem(recs, ("h0", name))
+    for corner in itertools.product(*zip(*problem.bounds, strict=True)):
+        problem.configs(np.array(corner))          # ConfigError where the band is inverted
 
 
 def test_bad_input_is_one_line_and_exit_2(capsys, tmp_path, ident_log):
