@@ -273,6 +273,29 @@ def test_can_frames_off_ignores_frames(tmp_path):
     assert meta.metadata["can_frames"] == "false"
 
 
+def test_a_topic_without_messages_has_no_channel_and_reads_empty(tmp_path):
+    """A channel is written with its first message: a run with no truth and no frames (a real
+    rig's, frames off) has neither channel, and the reader reads both as empty while the
+    topics that were handed over read back whole."""
+    path = tmp_path / "partial.mcap"
+    with Recorder(path, config_toml="", bus="none", can_frames=False) as rec:
+        for k in range(50):
+            rec.encoder(k * 1_000_000, k, 100 + k, 0.01 * k, 1000 * k)
+            rec.command(k * 1_000_000, k, 0.5, 6.0)
+        rec.event(0, "info", "start", "run started")
+    with open(path, "rb") as fh:
+        summary = make_reader(fh, validate_crcs=True).get_summary()
+    assert {c.topic for c in summary.channels.values()} == {
+        "/rig/encoder", "/rig/command", "/events", LOG_TOPIC}
+    log = reader.read_log(path)
+    assert list(log.series["/rig/encoder"]["counts"]) == [100 + k for k in range(50)]
+    assert list(log.series["/rig/command"]["seq"]) == list(range(50))
+    for topic in ("/ekf/state", "/plant/truth", "/loop/timing"):
+        series = log.series[topic]
+        assert len(series) == 0 and set(series.fields) == set(TOPICS[topic][1])
+    assert log.frames == {"rx": 0, "tx": 0} and [e.kind for e in log.events] == ["start"]
+
+
 def test_unwritable_path_is_one_line_input_error(tmp_path):
     rec = Recorder(tmp_path / "no" / "such" / "dir.mcap", config_toml="", bus="none")
     with pytest.raises(InputError) as info:

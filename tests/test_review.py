@@ -178,8 +178,6 @@ def _bad_files(tmp_path):
     (tmp_path / "corrupt.mcap").write_bytes(bytes(corrupt))
     (tmp_path / "head.mcap").write_bytes(data[:200])          # before the first chunk
     _foreign(tmp_path / "ros.mcap", metadata=False, topics=["/tf"])
-    _foreign(tmp_path / "partial.mcap", metadata=True, topics=["/rig/command"],
-             message=b'{"seq": 1, "duty": 0.25, "voltage_V": 6.0}')
     _foreign(tmp_path / "fields.mcap", metadata=True,
              topics=["/rig/encoder", "/rig/command", "/ekf/state", "/plant/truth",
                      "/loop/timing", "/can/frames", "/events"], message=b'{"seq": 1}')
@@ -190,7 +188,6 @@ def _bad_files(tmp_path):
             "corrupt": (tmp_path / "corrupt.mcap", "corrupt MCAP file"),   # index gone too
             "head": (tmp_path / "head.mcap", "nothing to review"),
             "foreign": (tmp_path / "ros.mcap", "not an sma-hil log"),
-            "missing topic": (tmp_path / "partial.mcap", "missing topics /rig/encoder"),
             "bad fields": (tmp_path / "fields.mcap", "does not fit the log contract")}
 
 

@@ -3,9 +3,10 @@
 :func:`read_log` reads every message, validating the CRC of every chunk and of the data
 section. A truncated file (a crashed or killed run: no footer) is read up to the last complete
 chunk; :attr:`Log.recovery` then says how much was recovered. A file that is not an MCAP file,
-not an sma-hil log (no ``sma_hil`` metadata record), misses one of the contract's topics (the
-recorder registers all seven in every file, with or without messages), or is corrupt inside a
-complete file, raises :class:`~sma_hil.errors.InputError` (one line).
+not an sma-hil log (no ``sma_hil`` metadata record), or is corrupt inside a complete file,
+raises :class:`~sma_hil.errors.InputError` (one line). A topic of the contract with no channel
+in the file is read as empty: the recorder writes a channel with its first message, so a real
+rig's log has no ``/plant/truth`` and one without CAN frames no ``/can/frames``.
 """
 
 from __future__ import annotations
@@ -380,11 +381,7 @@ def read_log(path: str | Path, progress: bool = False, keep_frames: bool = False
     if acc.metadata is None:
         raise InputError(f"{path}: not an sma-hil log (no '{METADATA_NAME}' metadata record)")
     present = {c.topic: c for c in acc.channels.values()}
-    missing = [t for t in TOPICS if t not in present]
-    if missing:
-        raise InputError(f"{path}: missing topic{'s' if len(missing) > 1 else ''} "
-                         f"{', '.join(missing)}")
-    for topic in TOPICS:
+    for topic in TOPICS.keys() & present.keys():
         if present[topic].message_encoding != "json":
             raise InputError(f"{path}: {topic} is encoded as "
                              f"{present[topic].message_encoding!r}, not json")

@@ -42,9 +42,11 @@ import select
 import signal
 import sys
 import time
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
-from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
+import foxglove
+from foxglove.mcap import MCAPCompression, MCAPWriteOptions, MCAPWriter
 
 from .. import __version__
 from ..errors import InputError
@@ -120,8 +122,42 @@ class _Input:
         return FRAME_HEADER.unpack_from(self.buf)[1]
 
 
+class _Sink:
+    """The file under foxglove-sdk's MCAP writer: unbuffered (the writer buffers), keeping the
+    first OSError of a write. The SDK's channels never raise: a write that fails while
+    messages are logged shows only here, its errno and strerror intact."""
+
+    def __init__(self, path: str) -> None:
+        self.fh = open(path, "wb", buffering=0)  # noqa: SIM115 (closed in close)
+        self.error: OSError | None = None
+
+    def write(self, data: bytes | bytearray) -> int:
+        try:
+            return self.fh.write(data) or 0     # None only for a non-blocking file
+        except OSError as exc:
+            if self.error is None:
+                self.error = exc
+            raise
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        return self.fh.seek(offset, whence)
+
+    def flush(self) -> None:
+        """Nothing is buffered here (:meth:`sync` puts the file on the disk)."""
+
+    def sync(self) -> None:
+        os.fsync(self.fh.fileno())
+
+    def close(self) -> None:
+        self.fh.close()
+
+
 class FileWriter:
-    """The MCAP file of one run, written from batches of hand-offs."""
+    """The MCAP file of one run, written from batches of hand-offs through foxglove-sdk's MCAP
+    writer (a message is one call into its Rust writer: a fifth of the Python ``mcap``
+    library's cost). A channel is written with its first message: a topic with no message
+    (the truth of a real rig, the frames when they are not recorded) has no channel in the
+    file."""
 
     def __init__(self, spec: dict[str, Any]) -> None:
         self.spec = spec
@@ -137,11 +173,12 @@ class FileWriter:
         self.final = False
         self.error: str | None = None
         self.unwritten = 0
-        self.channel_ids = [0] * n
-        self.log_channel_id = 0
+        self.sink: _Sink | None = None
+        self.writer: MCAPWriter | None = None
+        self.context: foxglove.Context | None = None
+        self.channels: list[foxglove.Channel] = []     # TOPIC_NAMES', then LOG_TOPIC's
+        self.logs: list[Callable[[bytes, int], None]] = []     # their log(data, log time ns)
         self.log_written = 0            # the events' twins on LOG_TOPIC
-        self.fh: Any = None
-        self.writer: Writer | None = None
         self.figures: Figures | None = None
         self.kept: list[list[tuple]] = [[] for _ in TOPIC_NAMES]   # written, not yet figured
         self.kept_n = 0
@@ -149,13 +186,6 @@ class FileWriter:
         self._keep: list[Any] | None = None
         self.live: LiveView | None = None
         self.live_out: list[tuple[int, int, bytes]] = []   # written, not yet served live
-
-    @property
-    def mcap(self) -> Writer:
-        """The MCAP writer, once :meth:`open` has succeeded."""
-        if self.writer is None:
-            raise RuntimeError("the file is not open")
-        return self.writer
 
     def keep_figures(self) -> None:
         """From now on, keep the file's review figures as batches are written: the hand-offs
@@ -176,37 +206,39 @@ class FileWriter:
     def open(self) -> str | None:
         """Open the file and write its head; the OS's reason (strerror) when that fails."""
         try:
-            self.fh = open(self.spec["path"], "wb")  # noqa: SIM115 (closed in finish)
-            self._write_head()
-        except OSError as exc:
-            if self.fh is not None:
-                try:
-                    self.fh.close()  # flushes the buffered head: may fail the same way
-                except OSError:
-                    pass
-            return exc.strerror or str(exc)
+            self.sink = _Sink(self.spec["path"])
+            self._write_head(self.sink)
+        except (OSError, RuntimeError) as exc:  # RuntimeError: the SDK's; the OS's in the sink
+            error: Exception = exc
+            if self.sink is not None:
+                error = self.sink.error or exc
+                self.sink.close()
+            return getattr(error, "strerror", None) or str(error)
         return None
 
-    def _write_head(self) -> None:
+    def _write_head(self, sink: _Sink) -> None:
         spec = self.spec
-        w = Writer(self.fh, chunk_size=spec["chunk_size_bytes"],
-                   compression=CompressionType.ZSTD, enable_data_crcs=True)
-        w.start(profile="", library=f"sma-hil/{__version__}; {LIBRARY_IDENTIFIER}")
-        for code, topic in enumerate(TOPIC_NAMES):
-            schema_id = w.register_schema(TOPICS[topic][0], "jsonschema",
-                                          json.dumps(schema_of(topic)).encode())
-            self.channel_ids[code] = w.register_channel(topic, "json", schema_id)
-        schema_id = w.register_schema(LOG_SCHEMA_NAME, "jsonschema",
-                                      json.dumps(log_schema()).encode())
-        self.log_channel_id = w.register_channel(LOG_TOPIC, "json", schema_id)
-        w.add_metadata(METADATA_NAME, {
+        self.context = context = foxglove.Context()   # kept: the channels log into it
+        self.writer = foxglove.open_mcap(sink, context=context, writer_options=(
+            MCAPWriteOptions(compression=MCAPCompression.Zstd,
+                             chunk_size=spec["chunk_size_bytes"], compression_threads=0,
+                             disable_seeking=True)))
+        schemas = [(TOPICS[t][0], schema_of(t)) for t in TOPIC_NAMES]
+        schemas.append((LOG_SCHEMA_NAME, log_schema()))
+        self.channels = [
+            foxglove.Channel(topic, message_encoding="json", context=context,
+                             schema=foxglove.Schema(name=name, encoding="jsonschema",
+                                                    data=json.dumps(schema).encode()))
+            for topic, (name, schema) in zip((*TOPIC_NAMES, LOG_TOPIC), schemas, strict=True)]
+        self.logs = [c.base.log for c in self.channels]
+        self.writer.write_metadata(METADATA_NAME, {
             "version": __version__, "config": spec["config_toml"], "bus": spec["bus"],
             "can_frames": "true" if spec["can_frames"] else "false"})
         now = time.time_ns()
         for name, data in spec["attachments"].items():
-            w.add_attachment(now, now, name, _media_type(name), data)
-        self.fh.flush()
-        self.writer = w
+            self.writer.attach(log_time=now, create_time=now, name=name,
+                               media_type=_media_type(name), data=data)
+        self.writer.flush()
 
     def batch(self, payload: bytes, count: int) -> None:
         """Write one batch of ``count`` messages (or count them, once the file has failed)."""
@@ -225,13 +257,13 @@ class FileWriter:
         try:
             self._write(items)
             self._report_losses()
-        except Exception as exc:  # a full disk, ...: reported through the stats' error
+        except Exception as exc:  # reported through the stats' error
             self._fail(exc)
+        self._check_sink()
         self._serve()
 
     def _write(self, items: Any) -> None:
-        add = self.mcap.add_message
-        encoders, channels, written = ENCODERS, self.channel_ids, self.written
+        encoders, logs, written = ENCODERS, self.logs, self.written
         keep = self._keep
         serve = None if self.live is None else self.live_out.append
         non_plain = non_plain_count()
@@ -251,7 +283,7 @@ class FileWriter:
                 self.invalid += 1
                 self.invalid_last = f"{TOPIC_NAMES[code]}: {exc}"
                 continue
-            add(channels[code], t, data, t, written[code] & 0xFFFFFFFF)
+            logs[code](data, t)
             written[code] += 1
             if serve is not None:
                 serve((code, t, data))
@@ -355,8 +387,7 @@ class FileWriter:
     def _log_twin(self, log_time_ns: int, event: tuple) -> None:
         """Write ``event``'s twin on :data:`LOG_TOPIC` (Foxglove's Log panel)."""
         data = encode_log(log_time_ns, *event[2:5])
-        self.mcap.add_message(self.log_channel_id, log_time_ns, data, log_time_ns,
-                              self.log_written & 0xFFFFFFFF)
+        self.logs[LOG_CODE](data, log_time_ns)
         self.log_written += 1
         if self.live is not None:
             self.live_out.append((LOG_CODE, log_time_ns, data))
@@ -364,8 +395,7 @@ class FileWriter:
     def _own_event(self, log_time_ns: int, level: str, kind: str, message: str) -> None:
         item = (EVENT, log_time_ns, level, kind, message)
         data = encode_event(item)
-        self.mcap.add_message(self.channel_ids[EVENT], log_time_ns, data, log_time_ns,
-                                self.written[EVENT] & 0xFFFFFFFF)
+        self.logs[EVENT](data, log_time_ns)
         self.written[EVENT] += 1
         if self.live is not None:
             self.live_out.append((EVENT, log_time_ns, data))
@@ -375,13 +405,14 @@ class FileWriter:
             self.kept[EVENT].append(item)
 
     def flush(self) -> None:
-        """Close the open chunk, flush and fsync."""
+        """Close the open chunk, write it and fsync."""
         if self.error is None:
             try:
-                self.mcap.flush()
+                self._mcap.flush()
                 self._sync()
             except Exception as exc:
                 self._fail(exc)
+            self._check_sink()
 
     def finish(self, cut_off: int | None) -> None:
         """Write the summary and index and close the file. Without the recorder's final batch
@@ -395,25 +426,42 @@ class FileWriter:
                         self.last_time_ns, "warning", "recorder_input_lost",
                         "the recording process ended without closing the recorder: the "
                         f"messages it had not yet passed on are lost{partial}")
-                self.mcap.finish()
+                self._mcap.close()
                 self._sync()
             except Exception as exc:
                 self._fail(exc)
+            self._check_sink()
         self._serve()
         self.stop_live()
-        if self.fh is not None:
-            self.fh.close()
+        if self.sink is not None:
+            self.sink.close()
+
+    @property
+    def _mcap(self) -> MCAPWriter:
+        if self.writer is None:
+            raise RuntimeError("the file is not open")
+        return self.writer
 
     def _sync(self) -> None:
-        self.fh.flush()
-        os.fsync(self.fh.fileno())
+        if self.sink is not None:
+            self.sink.sync()
+
+    def _check_sink(self) -> None:
+        """Fail on a write the SDK's writer could not make (its channels do not raise)."""
+        if self.error is None and self.sink is not None and self.sink.error is not None:
+            self._fail(self.sink.error)
 
     def _fail(self, exc: Exception) -> None:
+        if self.sink is not None and self.sink.error is not None:
+            exc = self.sink.error       # the OS's error, not the SDK's wrapping of it
         self.error = f"{type(exc).__name__}: {exc}"
-        try:
-            self.fh.close()
-        except OSError:
-            pass                    # the file is already failing; the first error is kept
+        writer, self.writer = self.writer, None
+        self.channels, self.logs = [], []
+        if writer is not None:
+            try:
+                writer.close()
+            except Exception:
+                pass                # the file is already failing; the first error is kept
 
     def final_figures(self) -> dict[str, Any] | None:
         """The review figures of the finished file (None: it failed, or they were lost)."""
