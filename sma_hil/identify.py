@@ -581,8 +581,10 @@ class Fit:
     not_identified: list[str] = field(default_factory=list)
 
     def figures(self) -> dict[str, Any]:
-        """Everything as plain JSON-able values (``--json``)."""
-        return {
+        """Everything as plain JSON values (``--json``): a non-finite number (an unseen
+        parameter's infinite std and interval ends, a profile ratio not computed) is None,
+        JSON's null, so that any strict JSON parser reads the output."""
+        return finite_or_none({
             "parameters": {n: {"unit": PARAMETERS[n].unit, "table": PARAMETERS[n].table,
                                "key": PARAMETERS[n].key, "nominal": float(self.nominal[i]),
                                "value": float(self.value[i]), "std": float(self.std[i]),
@@ -603,7 +605,18 @@ class Fit:
                 "seconds": self.polish.seconds},
             "warnings": self.warnings, "notes": self.notes,
             "not_identified": self.not_identified,
-        }
+        })
+
+
+def finite_or_none(value: Any) -> Any:
+    """``value`` (nested dicts, lists and numbers) with every non-finite float as None."""
+    if isinstance(value, dict):
+        return {k: finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [finite_or_none(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
 
 
 def _start_points(problem: Problem, starts: int, seed: int) -> list[np.ndarray]:
@@ -1038,7 +1051,7 @@ def main(logs: Sequence[str], params: str | None, out: str | None, plot_path: st
                  report=lambda line: print(f"sma-hil identify: {line}", file=sys.stderr)
                  if show else None)
     if as_json:
-        print(json.dumps(result.figures(), indent=2), file=stream)
+        print(json.dumps(result.figures(), indent=2, allow_nan=False), file=stream)
     else:
         print(table(result), file=stream)
     if result.not_identified:

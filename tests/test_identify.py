@@ -210,6 +210,24 @@ def test_a_band_end_fitted_alone_cannot_cross_its_fixed_partner(capsys, high_ban
     assert "warning: A_s ended at its band's limit" in out and "fit A_f with it" in out
 
 
+def _strict(text: str) -> object:
+    def refuse(name: str) -> None:
+        raise ValueError(f"not JSON: {name}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_json_is_strict_json_with_null_for_a_non_finite_number(capsys, high_band_log):
+    """--json on a fit whose interval's upper end lies beyond the parameter's bound (A_s at its
+    band's limit: no model cost there, a ratio not computed) prints null for it, never NaN."""
+    code, out, err = _cli(capsys, "identify", str(high_band_log), "--params", "A_s",
+                          "--starts", "1", "--jobs", "1", "--json")
+    assert code == 0, err
+    printed = _strict(out)
+    ratio = printed["parameters"]["A_s"]["profile_ratio"]
+    assert None in ratio and any(isinstance(x, float) for x in ratio)
+
+
 @pytest.mark.parametrize("name", ["A_s", "A_f", "M_s", "M_f"])
 def test_every_point_within_a_lone_band_ends_bounds_is_a_valid_band(name):
     """The bounds of a band's end fitted without its partner keep the band ordered in every log
