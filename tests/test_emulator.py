@@ -23,7 +23,7 @@ from sma_hil.rig import protocol
 from sma_hil.rig.buses import open_bus, virtual_channel
 from sma_hil.rig.emulator import Emulator
 from sma_hil.rig.faults import FrameFaults, parse
-from sma_hil.rig.firmware import Firmware
+from sma_hil.rig.firmware import Firmware, ObservedFirmware
 from sma_hil.rig.schedules import LockstepSchedule, RealTimeSchedule
 
 CFG = config.Config()
@@ -244,12 +244,16 @@ class ScheduledRig:
     Nothing here reads a clock: the real-time schedule is pumped at its own deadlines, the
     lockstep one at a standing time (so its liveness watchdog never passes)."""
 
-    def __init__(self, lockstep: bool, faults: str = "") -> None:
+    def __init__(self, lockstep: bool, faults: str = "", observer=None) -> None:
         self.sent: list[protocol.Decoded | protocol.Rejected] = []
         self.truth: list[tuple] = []
-        self.fw = fw = Firmware(CFG, CODEC, FrameFaults(parse(faults)),
-                                lambda frame_id, data: self.sent.append(
-                                    CODEC.decode(frame_id, data)))
+
+        def send(frame_id: int, data: bytes) -> None:
+            self.sent.append(CODEC.decode(frame_id, data))
+
+        self.fw = fw = (Firmware(CFG, CODEC, FrameFaults(parse(faults)), send)
+                        if observer is None else
+                        ObservedFirmware(CFG, CODEC, FrameFaults(parse(faults)), send, observer))
         fw.truth_sink = lambda k, s: self.truth.append((k, *s[:5]))
         ctl = CODEC["RIG_CONTROL"]
         fw.receive(ctl.frame_id, ctl.encode({
@@ -326,6 +330,57 @@ def test_lockstep_and_real_time_give_one_sample_sequence():
     assert min(v for kind, v in lockstep.fw.faults.counts.items() if kind != "cmd_drop") > 0
     encoder = [v for _, v in lockstep.frames("ENCODER") if v]
     assert any(v["fault"] for v in encoder) and any(v["pwm_active"] for v in encoder)
+
+
+class Heard:
+    """A rig observer (:class:`sma_hil.rig.firmware.RigObserver`) keeping what it hears."""
+
+    def __init__(self) -> None:
+        self.samples: list[tuple] = []
+        self.commands: list[tuple] = []
+        self.frames: list[tuple[bool, int, bytes]] = []
+
+    def sampled(self, k, counts, rig_time_us, truth) -> None:
+        self.samples.append((k, counts, rig_time_us, truth))
+
+    def applied(self, k, duty, enable, volts_V) -> None:
+        self.commands.append((k, duty, enable, volts_V))
+
+    def frame(self, sent, frame_id, data) -> None:
+        self.frames.append((sent, frame_id, data))
+
+
+@pytest.mark.parametrize("lockstep", [True, False])
+def test_an_observer_hears_what_the_rig_does_and_changes_nothing(lockstep):
+    """The observed firmware sends what the plain one sends, frame for frame, under every frame
+    and signal fault; its observer hears each sample (the counts its intact ENCODER frames
+    carry, the exact truth), each applied command (the sample it answers, its duty, the
+    voltage then delivered) and every frame in and out."""
+    def duty_of(seq: int) -> float:
+        return model.volts_to_duty(P, 9.0 if seq < 600 else 4.0)
+
+    heard = Heard()
+    plain = ScheduledRig(lockstep, SCHEDULE_FAULTS)
+    observed = ScheduledRig(lockstep, SCHEDULE_FAULTS, observer=heard)
+    for rig in (plain, observed):
+        rig.run(1000, duty_of)
+    assert observed.sent == plain.sent and observed.truth == plain.truth
+    assert observed.fw.stats == plain.fw.stats
+    assert [CODEC.decode(i, d) for sent, i, d in heard.frames if sent] == observed.sent
+    received = [CODEC.decode(i, d).message for sent, i, d in heard.frames if not sent]
+    assert received == ["RIG_CONTROL"] + ["PWM_CMD"] * (len(received) - 1)
+    assert [(k, *s[:5]) for k, _c, _t, s in heard.samples] == observed.truth
+    by_time = {t: c for _k, c, t, _s in heard.samples}
+    intact = [v for _, v in observed.frames("ENCODER") if v]
+    assert intact and all(by_time[v["rig_time_us"]] == v["counts"] for v in intact)
+    assert len(heard.commands) == observed.fw.stats.commands_applied > 900
+    assert [k for k, *_ in heard.commands] == sorted({k for k, *_ in heard.commands})
+    for k, duty, enable, _volts in heard.commands:
+        assert duty == _decoded(duty_of(k)) and enable
+    sag = observed.fw.faults.spec
+    steady = [v for k, _d, _e, v in heard.commands
+              if not sag.sag_at_s <= k * DT < sag.sag_at_s + sag.sag_for_s + 0.01]
+    assert {9.0, 4.0} <= {round(v, 3) for v in steady} <= {0.0, 9.0, 4.0}
 
 
 def test_the_real_time_schedule_keeps_absolute_deadlines_and_catches_up():

@@ -35,7 +35,7 @@ from ..config import Config
 from . import protocol
 from .buses import Frame
 from .faults import FaultSpec, FrameFaults
-from .firmware import EmulatorStats, EventSink, Firmware, TruthSink
+from .firmware import EmulatorStats, EventSink, Firmware, ObservedFirmware, RigObserver, TruthSink
 from .schedules import IdleSchedule, LockstepSchedule, RealTimeSchedule
 
 #: How long (s) a rig stopped dead (the stop_after fault) lets its caller wait between pumps.
@@ -46,17 +46,24 @@ class Emulator:
     """The emulated rig on ``bus``: :meth:`serve` runs it in a thread of its own until ``stop``
     is set; :meth:`pump` serves it from a caller's loop. ``lockstep`` forces lockstep whatever
     a start's mode says; ``faults`` (default: none, seeded by ``emulator.seed``) are injected;
-    ``on_event(level, kind, message)`` hears the firmware's events."""
+    ``on_event(level, kind, message)`` hears the firmware's events; ``observer`` (a
+    :class:`~.firmware.RigObserver`, e.g. a live view) hears its samples, applied commands and
+    frames, in the rig's thread (without one the firmware has no observer to ask about)."""
 
     def __init__(self, cfg: Config, bus: can.BusABC, *, codec: protocol.Codec | None = None,
                  lockstep: bool = False, faults: FaultSpec | None = None,
-                 on_event: EventSink | None = None) -> None:
+                 on_event: EventSink | None = None, observer: RigObserver | None = None) -> None:
         self.bus = bus
         self.codec = codec or protocol.load()
         self.faults = FrameFaults(faults or FaultSpec(seed=cfg.emulator.seed))
-        self.firmware = Firmware(cfg, self.codec, self.faults, self._send,
-                                 force_lockstep=lockstep, on_event=on_event,
-                                 on_start=self._start_stream)
+        if observer is None:
+            self.firmware = Firmware(cfg, self.codec, self.faults, self._send,
+                                     force_lockstep=lockstep, on_event=on_event,
+                                     on_start=self._start_stream)
+        else:
+            self.firmware = ObservedFirmware(cfg, self.codec, self.faults, self._send, observer,
+                                             force_lockstep=lockstep, on_event=on_event,
+                                             on_start=self._start_stream)
         self.stats: EmulatorStats = self.firmware.stats
         #: The firmware's state values by name (boot, idle, running, fault).
         self.STATE = self.firmware.STATE

@@ -11,6 +11,10 @@ It owns no clock and no schedule. The caller says when each frame arrived and wh
 is looked at (``now_s``: seconds on any one clock), and when sample k is taken (:meth:`sample`)
 and the plant advanced to k+1 (:meth:`advance`): :mod:`.schedules` decides that, in lockstep or
 in real time. Frames go out through ``send(frame_id, payload)``.
+
+:class:`ObservedFirmware` is the same firmware telling a :class:`RigObserver` what it does
+(samples, applied commands, every frame in and out): a live view of the rig. The plain
+:class:`Firmware` has no observer to ask about, so an unobserved rig pays nothing for it.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Protocol
 
 from .. import model
 from ..config import Config
@@ -30,6 +35,27 @@ EventSink = Callable[[str, str, str], None]
 Send = Callable[[int, bytes], None]
 #: Takes the truth at sample k off the bus: (k, the plant's state at the sample tick).
 TruthSink = Callable[[int, model.PlantState], None]
+
+
+
+class RigObserver(Protocol):
+    """Hears what the rig does, in the rig's own thread: each call must return at once (the
+    rig's schedule waits for it)."""
+
+    def sampled(self, k: int, counts: int, rig_time_us: int, truth: model.PlantState) -> None:
+        """Sample ``k`` was taken: the ENCODER values it encoded (``counts`` with the signal
+        faults in them, ``rig_time_us`` the rig's time in us; whether the frame fault
+        injection then sent, dropped or garbled the frame, :meth:`frame` says) and the
+        plant's true state at the sample's tick (SI, temperature in degC)."""
+
+    def applied(self, k: int, duty: float, enable: bool, volts_V: float) -> None:
+        """A valid PWM_CMD answering sample ``k`` was applied: its ``duty`` in [0, 1] and
+        ``enable``, and the effective voltage (V) the PWM stage delivers from now on (0 unless
+        RUNNING and enabled; a sagging supply's)."""
+
+    def frame(self, sent: bool, frame_id: int, data: bytes) -> None:
+        """A frame the rig put on the bus (``sent``) or received (before any check)."""
+
 
 #: The firmware's supply-low fault (V): set below SUPPLY_LOW_V, cleared above SUPPLY_OK_V.
 SUPPLY_LOW_V, SUPPLY_OK_V = 9.0, 9.5
@@ -306,3 +332,43 @@ class Firmware:
         if self.faults.spec.stop_after >= 0 and self.k >= self.faults.spec.stop_after:
             self.stopped_dead = True
             self._event("warning", "rig_stopped_dead", f"emulator stopped dead at sample {self.k}")
+
+
+class ObservedFirmware(Firmware):
+    """:class:`Firmware` telling ``observer`` each sample, each applied command and every
+    frame it sends and receives (the rest as :class:`Firmware`'s arguments)."""
+
+    def __init__(self, cfg: Config, codec: protocol.Codec, faults: FrameFaults, send: Send,
+                 observer: RigObserver, *, force_lockstep: bool = False,
+                 on_event: EventSink | None = None,
+                 on_start: Callable[[], None] | None = None) -> None:
+        self.observer = observer
+
+        def send_observed(frame_id: int, data: bytes) -> None:
+            send(frame_id, data)
+            observer.frame(True, frame_id, data)
+
+        super().__init__(cfg, codec, faults, send_observed, force_lockstep=force_lockstep,
+                         on_event=on_event, on_start=on_start)
+
+    def receive(self, frame_id: int, data: bytes, now_s: float,
+                is_extended_id: bool = False) -> None:
+        """As :meth:`Firmware.receive`, the frame told to the observer first."""
+        self.observer.frame(False, frame_id, data)
+        super().receive(frame_id, data, now_s, is_extended_id)
+
+    def sample(self) -> bool:
+        """As :meth:`Firmware.sample`, the sample then told to the observer."""
+        k, truth = self.k, self.plant
+        intact = super().sample()
+        v = self._enc_values
+        self.observer.sampled(k, int(v["counts"]), int(v["rig_time_us"]), truth)
+        return intact
+
+    def _on_command(self, values: dict[str, float | int], counter: int, now_s: float) -> None:
+        applied = self.stats.commands_applied
+        super()._on_command(values, counter, now_s)
+        if self.stats.commands_applied != applied and self.last_answered is not None:
+            # the sample answered: the latest at or before k with the frame's answers_seq
+            k = self.k - (self.k - self.last_answered) % self._seq_modulus
+            self.observer.applied(k, self.duty, self.enable, self.volts)
