@@ -180,10 +180,23 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
     from .rig import emulate
 
     cfg = _load_config(args)
-    return emulate.serve_forever(cfg, interface=args.interface, channel=args.channel,
-                                 bitrate=args.bitrate, slcan_pty=args.slcan_pty,
-                                 lockstep=args.lockstep, faults_spec=args.faults,
-                                 rate_Hz=args.rate, can_config=args.can_config)
+    options = {"interface": args.interface, "channel": args.channel, "bitrate": args.bitrate,
+               "slcan_pty": args.slcan_pty, "lockstep": args.lockstep,
+               "faults_spec": args.faults, "rate_Hz": args.rate, "can_config": args.can_config}
+    if args.live_view is None:
+        return emulate.serve_forever(cfg, **options)
+    from .log import live
+
+    if args.rate is not None:       # the view's rig is the one serve_forever configures
+        cfg = cfg.replace(loop={"rate_Hz": args.rate})
+    view = live.start_rig(live.parse_address(args.live_view), cfg)
+    try:
+        host = f"[{view.host}]" if ":" in view.host else view.host
+        print(f"sma-hil emulate: live view ws://{host}:{view.port}", file=sys.stderr,
+              flush=True)
+        return emulate.serve_forever(cfg, **options, observer=view, events=view.event)
+    finally:
+        view.close()
 
 
 def _write_csv(fh, rows) -> None:
@@ -273,6 +286,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lockstep", action="store_true", help="always run in lockstep")
     p.add_argument("--faults", metavar="SPEC", help="faults to inject (below)")
     p.add_argument("--rate", type=_positive_float, metavar="HZ", help="sample rate, 100-2000 Hz")
+    p.add_argument("--live", nargs="?", const=DEFAULT_ADDRESS, dest="live_view",
+                   metavar="HOST:PORT",
+                   help="serve the rig (its truth, samples, applied commands, frames, events) "
+                        f"over the Foxglove WebSocket protocol (default {DEFAULT_ADDRESS}: this "
+                        "machine only; another host only when named)")
     p.set_defaults(func=_cmd_emulate)
 
     p = sub.add_parser("review", help="summarise (and plot) a run's MCAP log")

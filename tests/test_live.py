@@ -11,9 +11,12 @@ from __future__ import annotations
 import asyncio
 import json
 import re
+import signal
 import socket
 import struct
 import subprocess
+import threading
+import time
 from pathlib import Path
 
 import jsonschema
@@ -23,8 +26,18 @@ from harness import cli_command, patient_timeouts
 from mcap.reader import make_reader
 
 from sma_hil import cli
-from sma_hil.log.live import DEFAULT_ADDRESS, parse_address
-from sma_hil.log.schema import LOG_SCHEMA_NAME, LOG_TOPIC, TOPICS
+from sma_hil.log.live import DEFAULT_ADDRESS, RIG_TOPICS, parse_address
+from sma_hil.log.schema import (
+    APPLIED_SCHEMA_NAME,
+    APPLIED_TOPIC,
+    LOG_SCHEMA_NAME,
+    LOG_TOPIC,
+    TOPICS,
+    applied_schema,
+    log_schema,
+    schema_of,
+)
+from sma_hil.rig import protocol
 
 SUBPROTOCOL = "foxglove.sdk.v1"
 OLD_SUBPROTOCOL = "foxglove.websocket.v1"
@@ -49,9 +62,11 @@ def _start_run(tmp_path: Path, live: str, duration_s: float) -> tuple[subprocess
     pytest.fail(f"no banner; exit code {proc.returncode}")
 
 
-async def _watch(port: int) -> tuple[list[dict], dict[int, list[tuple[int, bytes]]]]:
+async def _watch(port: int, ready: threading.Event | None = None,
+                 ) -> tuple[list[dict], dict[int, list[tuple[int, bytes]]]]:
     """Connect, subscribe to every advertised channel and take messages until the server
-    goes away (the run ended): the channels and, per channel id, (log time, payload)."""
+    goes away (the run ended): the channels and, per channel id, (log time, payload).
+    ``ready`` is set once the first subscription is sent."""
     channels: list[dict] = []
     got: dict[int, list[tuple[int, bytes]]] = {}
     subscribed: dict[int, int] = {}            # subscription id -> channel id
@@ -69,6 +84,8 @@ async def _watch(port: int) -> tuple[list[dict], dict[int, list[tuple[int, bytes
                                 for i, c in enumerate(new)]
                         subscribed.update({s["id"]: s["channelId"] for s in subs})
                         await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                        if ready is not None:
+                            ready.set()
                     continue
                 assert frame[0] == MESSAGE_DATA
                 sub_id, log_time = struct.unpack_from("<IQ", frame, 1)
@@ -258,3 +275,170 @@ def test_the_shipped_layout_plots_what_the_log_holds():
             tree["second"])
 
     assert sorted(leaves(layout["layout"])) == sorted(layout["configById"])
+
+
+# ---- sma-hil emulate --live: the emulated rig as its own process, served ------------------
+
+EMULATE_BANNER = re.compile(r"^sma-hil emulate: live view ws://([\d.]+):(\d+)$")
+
+
+def _start_emulate(*args: str) -> tuple[subprocess.Popen, str, str]:
+    """``sma-hil emulate --slcan-pty ARGS`` up to its pty's path: (process, device, the first
+    line of its stderr)."""
+    proc = subprocess.Popen([*cli_command(), "emulate", "--slcan-pty", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stdout is not None and proc.stderr is not None
+    line = proc.stdout.readline()
+    match = re.search(r"/dev/pts/\d+", line)
+    if match is None:
+        proc.kill()
+        pytest.fail(f"no pty path in {line!r}: {proc.communicate()[1]}")
+    return proc, match.group(0), proc.stderr.readline()
+
+
+def _refused(port: int) -> bool:
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", port)) != 0
+
+
+@pytest.mark.slow
+def test_emulate_serves_the_rig_it_runs_to_a_client(tmp_path):
+    """A real ``sma-hil emulate --slcan-pty --live 127.0.0.1:0`` process, a real ``sma-hil run
+    -i slcan`` heating the wire at 9 V against it, and a WebSocket client subscribed to the
+    rig's channels throughout: each channel's schema, every message valid against it, the
+    rig's encoder samples those the run logged, its exact truth heating up and matching the
+    run's (from the EMU_TRUTH frames), its applied commands 9 V, its frames in both
+    directions, its events twice; SIGINT then stops the rig and its server."""
+    t_start = time.time_ns()
+    emu, device, banner = _start_emulate("--live", "127.0.0.1:0")
+    try:
+        match = EMULATE_BANNER.match(banner.strip())
+        assert match, banner
+        host, port = match.group(1), int(match.group(2))
+        assert host == "127.0.0.1"
+        assert _listening(emu.pid) == [("127.0.0.1", port)]
+        ready, watched = threading.Event(), []
+        watcher = threading.Thread(target=lambda: watched.append(
+            asyncio.run(asyncio.wait_for(_watch(port, ready), 240))))
+        watcher.start()
+        assert ready.wait(30), "the client never subscribed"
+        time.sleep(0.2)                # the server has taken the subscription
+        run = subprocess.run(
+            [*cli_command(), "run", "-i", "slcan", "-c", device, "--lockstep", "--duration",
+             "3", "-q", "--profile", "constant:volts=9", "--log", str(tmp_path / "run.mcap")],
+            capture_output=True, text=True, timeout=180)
+        assert run.returncode == 0, run.stdout + run.stderr
+        emu.send_signal(signal.SIGINT)
+        out, err = emu.communicate(timeout=60)
+        watcher.join(60)
+    finally:
+        if emu.poll() is None:
+            emu.kill()
+            emu.communicate()
+    t_end = time.time_ns()
+    assert emu.returncode == 0 and "Traceback" not in err, err
+    assert "commands applied, watchdog trips 0" in err      # its statistics, at the end
+    assert _refused(port)                                  # the server stopped with the rig
+    ((channels, got),) = watched                           # the client saw the server go
+
+    by_topic = {c["topic"]: c for c in channels}
+    assert sorted(by_topic) == sorted(RIG_TOPICS)
+    expected = {t: (TOPICS[t][0], schema_of(t)) for t in RIG_TOPICS if t in TOPICS}
+    expected[APPLIED_TOPIC] = (APPLIED_SCHEMA_NAME, applied_schema())
+    expected[LOG_TOPIC] = (LOG_SCHEMA_NAME, log_schema())
+    received: dict[str, list[dict]] = {}
+    for topic, channel in by_topic.items():
+        assert channel["encoding"] == "json" and channel["schemaEncoding"] == "jsonschema"
+        assert (channel["schemaName"], json.loads(channel["schema"])) == expected[topic]
+        validator = jsonschema.Draft202012Validator(json.loads(channel["schema"]))
+        messages = got.get(channel["id"], [])
+        for t, _data in messages:                          # stamped by the wall clock
+            assert t_start <= t <= t_end
+        received[topic] = [json.loads(data) for _t, data in messages]
+        for message in received[topic]:
+            validator.validate(message)
+
+    file = {topic: [m for _t, m in ms] for topic, ms in _file_messages(tmp_path /
+                                                                        "run.mcap").items()}
+    # the samples the rig encoded are those the run took, to the bit (lockstep, no faults)
+    encoder = received["/rig/encoder"]
+    taken = {m["seq"]: m for m in file["/rig/encoder"]}
+    assert len(encoder) > 1000
+    assert all(taken[m["seq"]] == m for m in encoder if m["seq"] in taken)
+    assert len([m for m in encoder if m["seq"] in taken]) > 1000
+    # the truth is the rig's exact state: the wire heats from 20 degC under 9 V, and the run's
+    # truth (the EMU_TRUTH frames' rounded values) is the same state
+    truth = received["/plant/truth"]
+    assert len(truth) > 1000
+    assert truth[0] == {**truth[0], "seq": 0, "temp_C": 20.0}
+    temps = [m["temp_C"] for m in truth]
+    assert temps[-1] > temps[0] + 20 and temps == sorted(temps)
+    logged = {m["seq"]: m for m in file["/plant/truth"]}
+    for m in truth:
+        if m["seq"] in logged:
+            assert abs(m["temp_C"] - logged[m["seq"]]["temp_C"]) < 0.01
+            assert abs(m["theta_rad"] - logged[m["seq"]]["theta_rad"]) < 1e-5
+    # every command applied answered a sample the run commanded; 9 V, then the final 0 V
+    applied = received[APPLIED_TOPIC]
+    commanded = {m["seq"] for m in file["/rig/command"]}
+    assert len(applied) > 1000 and {m["seq"] for m in applied} <= commanded
+    assert all(abs(m["voltage_V"] - 9.0) < 0.01 and m["enable"] for m in applied[1:-1])
+    assert applied[-1] == {**applied[-1], "duty": 0.0, "enable": False, "voltage_V": 0.0}
+    # the frames both ways, read from the host's side
+    codec = protocol.load()
+    frames = received["/can/frames"]
+    rx = {f["id"] for f in frames if f["dir"] == "rx"}
+    tx = {f["id"] for f in frames if f["dir"] == "tx"}
+    assert {codec[n].frame_id for n in ("ENCODER", "EMU_TRUTH_A", "RIG_STATUS")} <= rx
+    assert {codec[n].frame_id for n in ("PWM_CMD", "RIG_CONTROL")} == tx
+    # the firmware's events, each with its Foxglove twin
+    kinds = [m["kind"] for m in received["/events"]]
+    assert kinds[:1] == ["rig_start"] and "rig_stop" in kinds
+    assert [m["name"] for m in received[LOG_TOPIC]] == kinds
+
+
+@pytest.mark.slow
+def test_emulate_live_listens_on_loopback_only_and_sigterm_stops_it():
+    assert cli.build_parser().parse_args(["emulate", "--live"]).live_view == DEFAULT_ADDRESS
+    assert cli.build_parser().parse_args(["emulate"]).live_view is None
+    emu, _device, banner = _start_emulate("--live", ":0")
+    try:
+        match = EMULATE_BANNER.match(banner.strip())
+        assert match and match.group(1) == "127.0.0.1", banner
+        port = int(match.group(2))
+        assert _listening(emu.pid) == [("127.0.0.1", port)]
+        emu.send_signal(signal.SIGTERM)
+        _out, err = emu.communicate(timeout=60)
+    finally:
+        if emu.poll() is None:
+            emu.kill()
+            emu.communicate()
+    assert emu.returncode == 0 and "Traceback" not in err, err
+    assert "0 samples" in err and _refused(port)
+
+
+@pytest.mark.slow
+def test_emulate_without_live_listens_nowhere():
+    emu, _device, _line = _start_emulate()
+    try:
+        assert _listening(emu.pid) == []
+    finally:
+        emu.send_signal(signal.SIGINT)
+        emu.communicate(timeout=60)
+    assert emu.returncode == 0
+
+
+@pytest.mark.parametrize("address, needle", [
+    ("127.0.0.1:x", "the port is not a number"), ("127.0.0.1:70000", "0-65535"),
+    ("::1", "[ADDR]:PORT"), ("busy", "cannot listen on 127.0.0.1:")])
+def test_emulate_with_a_bad_or_busy_address_is_one_line_and_exit_2(address, needle):
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        if address == "busy":
+            address = f"127.0.0.1:{taken.getsockname()[1]}"
+        proc = subprocess.run([*cli_command(), "emulate", "--slcan-pty",
+                               "--live", address], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.count("\n") == 1 and needle in proc.stderr, proc.stderr
+    assert proc.stdout == ""                      # no pty was opened

@@ -128,6 +128,36 @@ def log_schema() -> dict[str, Any]:
         "additionalProperties": False}
 
 
+#: What the emulated rig applied, for its own live view (``sma-hil emulate --live``): not a
+#: topic of the log. /rig/command is what the host commanded (with its controller's reference,
+#: which the rig never sees); this is each valid PWM_CMD the rig applied and the voltage its
+#: PWM stage then delivers.
+APPLIED_TOPIC = "/rig/applied"
+APPLIED_SCHEMA_NAME = "sma_hil.AppliedCommand"
+APPLIED_FIELDS: dict[str, dict[str, Any]] = {
+    "seq": _int("the encoder sample the command answers"),
+    "duty": _num("PWM duty in [0, 1], as received"),
+    "enable": {"type": "boolean", "description": "the command's enable, as received"},
+    "voltage_V": _num("effective voltage the PWM stage delivers from then on, V (0 unless "
+                      "running and enabled; with the supply as it is, a sag included)"),
+}
+
+
+_APPLIED_TEMPLATE = '{"seq":%d,"duty":%s,"enable":%s,"voltage_V":%s}'
+
+
+def applied_schema() -> dict[str, Any]:
+    """The JSON schema (draft 2020-12) of :data:`APPLIED_TOPIC`'s messages."""
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema",
+            "title": APPLIED_SCHEMA_NAME, "type": "object", "properties": APPLIED_FIELDS,
+            "required": list(APPLIED_FIELDS), "additionalProperties": False}
+
+
+def encode_applied(seq: int, duty: float, enable: bool, voltage_V: float) -> bytes:
+    """The JSON bytes of one :data:`APPLIED_TOPIC` message."""
+    return _json(_APPLIED_TEMPLATE % (seq, duty, "true" if enable else "false", voltage_V))
+
+
 def encode_log(log_time_ns: int, level: str, kind: str, message: str) -> bytes:
     """The JSON bytes of the :data:`LOG_TOPIC` twin of an event (already checked by
     :func:`encode_event`)."""

@@ -4,6 +4,10 @@ On a named bus (python-can conventions), or with ``--slcan-pty`` on a new pseudo
 speaks SLCAN, whose path it prints on stdout (``slcan-pty /dev/pts/N``) so that
 ``sma-hil run -i slcan -c /dev/pts/N`` talks to it across processes. It serves until SIGINT or
 SIGTERM, printing the firmware's events on stderr, then its statistics; exit code 0.
+
+``sma-hil emulate --live`` passes a live view (:class:`sma_hil.log.live.RigView`) as the
+emulator's observer and a second sink of its events: the command line wires the two, this
+package imports nothing of the log.
 """
 
 from __future__ import annotations
@@ -18,14 +22,19 @@ from ..config import Config
 from ..errors import InputError
 from . import buses, faults, protocol
 from .emulator import Emulator
+from .firmware import EventSink, RigObserver
 from .slcan import SlcanPtyBus
 
 
 def serve_forever(cfg: Config, *, interface: str | None = None, channel: str | None = None,
                   bitrate: int | None = None, slcan_pty: bool = False, lockstep: bool = False,
                   faults_spec: str | None = None, rate_Hz: float | None = None,
-                  can_config: bool = False, stop: threading.Event | None = None) -> int:
-    """Serve the emulated rig until stopped; returns the exit code."""
+                  can_config: bool = False, stop: threading.Event | None = None,
+                  observer: RigObserver | None = None,
+                  events: EventSink | None = None) -> int:
+    """Serve the emulated rig until stopped; returns the exit code. ``observer`` hears the
+    rig's samples, applied commands and frames, ``events`` its events too (both in the rig's
+    thread)."""
     if rate_Hz is not None:
         cfg = cfg.replace(loop={"rate_Hz": rate_Hz})
     if bitrate is not None:         # validated as `run` validates it
@@ -55,9 +64,12 @@ def serve_forever(cfg: Config, *, interface: str | None = None, channel: str | N
 
     def on_event(level: str, kind: str, message: str) -> None:
         print(f"sma-hil emulate: {level}: {kind}: {message}", file=sys.stderr, flush=True)
+        if events is not None:
+            events(level, kind, message)
 
     stop = stop or threading.Event()
-    emulator = Emulator(cfg, bus, codec=codec, lockstep=lockstep, faults=spec, on_event=on_event)
+    emulator = Emulator(cfg, bus, codec=codec, lockstep=lockstep, faults=spec, on_event=on_event,
+                        observer=observer)
     if spec.active:
         on_event("info", "faults", f"injecting {faults_spec or cfg.emulator.faults} "
                  f"(seed {spec.seed})")
