@@ -15,7 +15,16 @@ file and the figures per cell. Paths are relative to the study file.
 
 :func:`execute` runs the cells not yet in DIR/table.csv on a dask.distributed cluster (a
 LocalCluster of worker processes, or any scheduler's address) or in this process
-(``sequential``), and appends a row per cell as it finishes. Each cell is a pure function of
+(``sequential``), and appends a row per cell as it finishes. A row is keyed by its cell's
+names and the hash of the cell's whole specification (:attr:`Cell.spec_hash`, the table's
+``spec_hash`` column): a cell whose specification changed in the study file since its row was
+written runs again, one that did not change does not. The rows of cells no longer in the file
+(a changed cell's old row, a removed matrix's rows) stay in the table, the record of what ran,
+and are left out of the summary, which counts them as the start line does; editing the file
+back makes them the study's rows again without running anything. A table without the
+``spec_hash`` column (an older sma-hil's) is refused, one line: give another --out. The hash
+covers the specification, not sma-hil's code: after an upgrade that changes results, give a
+fresh --out. Each cell is a pure function of
 its parameters and seed, so its row is the same to the bit wherever it runs; a worker that dies
 costs only the cells it held (the scheduler runs them again; :class:`Outcome` counts them); a
 bounded number of cells is in flight, rows go to disk as they come, and a lockstep cell's log
@@ -28,10 +37,12 @@ from __future__ import annotations
 import contextlib
 import csv
 import fcntl
+import functools
 import hashlib
 import importlib
 import importlib.util
 import io
+import json
 import logging
 import math
 import os
@@ -54,9 +65,13 @@ from .rig import faults
 
 RUNNERS = ("offline", "lockstep")
 ESTIMATORS = ("paper", "coupled")
-#: A row's key: the columns that name its cell.
+#: The columns that name a row's cell.
 KEY = ("matrix", "input", "truth", "config", "estimator", "temp_error_C", "theta_error_rad",
        "omega_error_rad_s", "faults", "seed")
+#: The column of the hash of the cell's whole specification (:attr:`Cell.spec_hash`).
+SPEC = "spec_hash"
+#: A row's key: its cell's names and the hash of its specification.
+ROW_KEY = (*KEY, SPEC)
 #: The figures each runner computes per cell (a study's ``figures`` picks among them).
 FIGURES = {
     "offline": ("rms_theta_rad", "rms_omega_rad_s", "rms_sigma_MPa", "rms_temp_C", "nees_mean",
@@ -85,7 +100,8 @@ _ERRORS = {"temp_error_C": "x0_error_temp_C", "theta_error_rad": "x0_error_theta
 @dataclass(frozen=True)
 class Cell:
     """One run of a study: the names and values that key its row, and what it runs (all
-    plain data, sent to a worker as is)."""
+    plain data, sent to a worker as is). ``files_sha256`` is the SHA-256 of the csv files its
+    input reads (its profile's, its reference's; "" for none)."""
 
     matrix: str
     input: str
@@ -106,14 +122,49 @@ class Cell:
     truth_cfg: Config | None
     disturbed: bool
     figures: tuple[str, ...]
+    files_sha256: str
 
     def key(self) -> tuple[str, ...]:
-        """The row's key as the table writes it (:data:`KEY`)."""
+        """The cell's names as the table writes them (:data:`KEY`)."""
         return tuple(text(getattr(self, name)) for name in KEY)
+
+    def row_key(self) -> tuple[str, ...]:
+        """The row's key as the table writes it (:data:`ROW_KEY`): the names and the hash."""
+        return (*self.key(), self.spec_hash)
+
+    def spec(self) -> dict[str, Any]:
+        """Everything that decides the cell's row, as plain JSON values: the runner, the
+        input (a csv file by its content, not its path), the truth's and the run's whole
+        configurations (the study's base file and rate included), the estimator, initial
+        errors, faults, seed and figures."""
+        return {
+            "runner": self.runner,
+            "input": {"profile": _by_content(self.profile),
+                      "controller": self.controller,
+                      "reference": _by_content(self.reference),
+                      "duration_s": self.duration_s, "files_sha256": self.files_sha256},
+            "truth": None if self.truth_cfg is None else config.to_dict(self.truth_cfg),
+            "disturbed": self.disturbed,
+            "config": config.to_dict(self.cfg),
+            "estimator": self.estimator,
+            "initial_errors": [self.temp_error_C, self.theta_error_rad, self.omega_error_rad_s],
+            "faults": self.faults,
+            "seed": self.seed,
+            "figures": list(self.figures),
+        }
+
+    @functools.cached_property
+    def spec_hash(self) -> str:
+        """The first 16 hex digits of the SHA-256 of :meth:`spec` as canonical JSON (keys
+        sorted, no spaces, floats by their shortest repr): the same in every process and on
+        every machine, and another for any change to the cell's specification."""
+        canonical = json.dumps(self.spec(), sort_keys=True, separators=(",", ":"),
+                               allow_nan=False)
+        return hashlib.sha256(canonical.encode("utf-8")).hexdigest()[:16]
 
     def task_key(self, study: str) -> str:
         """A name for the cell's task on a scheduler, the same for the same cell."""
-        digest = hashlib.sha1("\x1f".join((study, *self.key())).encode()).hexdigest()[:16]
+        digest = hashlib.sha1("\x1f".join((study, *self.row_key())).encode()).hexdigest()[:16]
         return f"sma-hil-cell-{digest}"
 
 
@@ -132,8 +183,8 @@ class Study:
 
     @property
     def columns(self) -> tuple[str, ...]:
-        """The table's columns: the key, then the figures."""
-        return (*KEY, *self.figures)
+        """The table's columns: the row's key, then the figures."""
+        return (*ROW_KEY, *self.figures)
 
 
 def text(value: Any) -> str:
@@ -197,6 +248,33 @@ def _relative(spec: str, base: Path) -> str:
         path = Path(rest[len("path="):])
         return f"csv:path={path if path.is_absolute() else base / path}"
     return spec
+
+
+def _csv_path(spec: str) -> Path | None:
+    """The file of a ``csv:path=FILE`` profile or reference (None for any other)."""
+    name, _, rest = spec.partition(":")
+    return Path(rest[len("path="):]) if name == "csv" and rest.startswith("path=") else None
+
+
+def _by_content(spec: str) -> str:
+    """A profile or reference as the spec hash sees it: a csv file by its content (the
+    cell's ``files_sha256``), not by its absolute path, which differs from machine to
+    machine."""
+    return "csv" if _csv_path(spec) is not None else spec
+
+
+def _files_sha256(specs: Sequence[str], where: str) -> str:
+    """The SHA-256 of the csv files ``specs`` read, in turn ("" when none reads a file)."""
+    paths = [p for p in map(_csv_path, specs) if p is not None]
+    if not paths:
+        return ""
+    h = hashlib.sha256()
+    for path in paths:
+        try:
+            h.update(hashlib.sha256(path.read_bytes()).digest())
+        except OSError as exc:
+            raise InputError(f"{where}: cannot read {path}: {exc.strerror or exc}") from None
+    return h.hexdigest()
 
 
 def _replace(cfg: Config, changes: dict[str, Any], where: str) -> Config:
@@ -276,6 +354,7 @@ def _parse(data: dict[str, Any], source: Path) -> Study:
 
     dt = 1.0 / base.loop.rate_Hz
     inputs = _table(data, "inputs", "[inputs]")
+    files: dict[str, str] = {}
     for key, spec in inputs.items():
         where = f"[inputs.{key}]"
         if not isinstance(spec, dict):
@@ -298,6 +377,7 @@ def _parse(data: dict[str, Any], source: Path) -> Study:
                             reference=spec.get("reference") or None)
         except InputError as exc:
             raise InputError(f"{where}: {exc}") from None
+        files[key] = _files_sha256([spec.get("profile", ""), spec.get("reference", "")], where)
     truths = _table(data, "truths", "[truths]") or {"exact": {}}
     configs = _table(data, "configs", "[configs]") or {"default": {}}
     setups = {}
@@ -379,7 +459,8 @@ def _parse(data: dict[str, Any], source: Path) -> Study:
                                             controller=ispec.get("controller", "none"),
                                             reference=ispec.get("reference", ""),
                                             cfg=cfg, truth_cfg=truth_cfg, disturbed=disturbed,
-                                            figures=figures) for seed in seeds)
+                                            figures=figures, files_sha256=files[iname])
+                                            for seed in seeds)
         if len(cells) == before:
             raise InputError(f"{where} is empty: one of its lists names nothing")
     keys = [c.key() for c in cells]
@@ -390,9 +471,10 @@ def _parse(data: dict[str, Any], source: Path) -> Study:
 
 
 def run_cell(cell: Cell) -> dict[str, str]:
-    """Run one cell; its row as the table holds it (:data:`KEY` and the figures, as text)."""
+    """Run one cell; its row as the table holds it (:data:`ROW_KEY` and the figures, as
+    text)."""
     figures = _run_offline(cell) if cell.runner == "offline" else _run_lockstep(cell)
-    row = dict(zip(KEY, cell.key(), strict=True))
+    row = dict(zip(ROW_KEY, cell.row_key(), strict=True))
     row.update((name, text(figures[name])) for name in cell.figures)
     return row
 
@@ -467,7 +549,13 @@ class Table:
         if not data:
             return []
         reader = csv.DictReader(io.StringIO(data.decode("utf-8")))
-        if tuple(reader.fieldnames or ()) != self.columns:
+        header = tuple(reader.fieldnames or ())
+        if header != self.columns:
+            if SPEC not in header and set(KEY) <= set(header):
+                raise InputError(f"{self.path} is a table without the {SPEC} column (an older "
+                                 "sma-hil's): its rows cannot tell a changed cell from its old "
+                                 "self; give another --out, or remove the table to run every "
+                                 "cell again")
             raise InputError(f"{self.path} holds a table with other columns (another study's?): "
                              "give another --out")
         return list(reader)
@@ -513,6 +601,9 @@ class Outcome:
     cells: int
     skipped: int
     ran: int = 0
+    #: Rows in the table of cells not in the study as it is now (a changed cell's old row, a
+    #: removed cell's): kept in the table, left out of the summary.
+    stale: int = 0
     failed: list[tuple[Cell, str]] = field(default_factory=list)
     #: Cells run again because their worker died (None: the scheduler could not say).
     retried: int | None = 0
@@ -545,9 +636,10 @@ def execute(study: Study, out_dir: Path, *, scheduler: str | None = None,
     started = time.perf_counter()
     try:
         with table:
-            done = {tuple(r[k] for k in KEY) for r in table.read()}
-            todo = [c for c in study.cells if c.key() not in done]
+            done = {tuple(r[k] for k in ROW_KEY) for r in table.read()}
+            todo = [c for c in study.cells if c.row_key() not in done]
             outcome.skipped = len(study.cells) - len(todo)
+            outcome.stale = len(done - {c.row_key() for c in study.cells})
             bar = sys.stderr.isatty() if show_progress is None else show_progress
             with outputs.progress(len(todo), f"study {study.name}", show=bar) as shown:
                 progress = shown if bar else _tenths(len(todo), started, out)
@@ -596,8 +688,10 @@ def _tenths(total: int, started: float, out: TextIO) -> Callable[[float], None]:
 
 
 def _start_line(study: Study, outcome: Outcome, path: Path) -> str:
+    stale = (f"; {outcome.stale} rows of cells no longer in the study file (changed or removed) "
+             "stay in the table, left out of the summary" if outcome.stale else "")
     return (f"study {study.name}: {outcome.cells} cells, {outcome.skipped} already in {path}, "
-            f"{outcome.cells - outcome.skipped} to run on {outcome.where}")
+            f"{outcome.cells - outcome.skipped} to run on {outcome.where}{stale}")
 
 
 def _record(table: Table, outcome: Outcome, cell: Cell, fn: Callable[[Cell], dict[str, str]],
@@ -687,15 +781,16 @@ def _run_dask(study: Study, todo: list[Cell], table: Table, outcome: Outcome,
 
 
 def read_rows(study: Study, out_dir: Path) -> list[dict[str, str]]:
-    """The rows of the study's cells in ``out_dir``'s table, in the study's order."""
+    """The rows of the study's cells, as the study file specifies them now, in ``out_dir``'s
+    table, in the study's order."""
     return _rows_of(study, Table(out_dir / TABLE, study.columns).read())
 
 
 def _rows_of(study: Study, rows: list[dict[str, str]]) -> list[dict[str, str]]:
     """The table's rows of this study's cells, in the study's order (so the summary does not
     depend on the order the cells finished in)."""
-    by_key = {tuple(r[k] for k in KEY): r for r in rows}
-    return [by_key[c.key()] for c in study.cells if c.key() in by_key]
+    by_key = {tuple(r[k] for k in ROW_KEY): r for r in rows}
+    return [by_key[c.row_key()] for c in study.cells if c.row_key() in by_key]
 
 
 def _float(value: str) -> float:
@@ -758,6 +853,10 @@ def summary_md(study: Study, rows: list[dict[str, str]], outcome: Outcome) -> st
     if missing:
         lines += [f"Cells not in the table: {missing} (run the study again with the same --out "
                   "to fill them).", ""]
+    if outcome.stale:
+        lines += [f"Rows left out: {outcome.stale} of the table's rows are of cells no longer in "
+                  f"the study file (changed or removed since they ran; `{SPEC}` tells them "
+                  "apart).", ""]
     for cell, why in outcome.failed[:10]:
         lines.append(f"- failed: {' / '.join(cell.key())}: {why}")
     if outcome.failed:

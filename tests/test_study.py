@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import io
 import json
 import os
 import re
@@ -403,6 +404,168 @@ def test_an_interrupted_study_resumes_with_only_the_missing_cells(studies, tmp_p
     assert _report(done.stdout) == (len(reference) - len(before), 0, 0)
     assert _rows(out)[:len(before)] == before
     assert _table(out) == reference
+
+
+#: Three quick cells: two seeds of the exact truth, one of a warmer room (the {T_inf}).
+EDITED = """
+[study]
+name = "edited"
+[inputs.step]
+profile = "switching-step"
+duration_s = 0.3
+[truths.exact]
+[truths.warm]
+heat = {{ T_inf_C = {T_inf} }}
+[matrix.a]
+truths = ["exact"]
+estimators = ["paper"]
+seeds = 2
+[matrix.b]
+truths = ["warm"]
+estimators = ["paper"]
+"""
+
+
+def _by_truth(s: study.Study, out: Path) -> dict[tuple[str, str], dict[str, str]]:
+    return {(r["truth"], r["seed"]): r for r in study.read_rows(s, out)}
+
+
+def test_an_edited_cell_runs_again_and_only_it(tmp_path, monkeypatch):
+    """Resume matches a row by its cell's names and its spec's hash: an edited truth reruns
+    its cell alone (its row changes), an unchanged file runs nothing, and the rows of cells no
+    longer in the file stay in the table, left out of the summary (and are the study's again
+    when the file is edited back)."""
+    ran: list[tuple[str, ...]] = []
+    run_cell = study.run_cell
+
+    def counted(cell: study.Cell) -> dict[str, str]:
+        ran.append(cell.key())
+        return run_cell(cell)
+
+    monkeypatch.setattr(study, "run_cell", counted)
+    out = tmp_path / "out"
+
+    def invoke(text: str) -> tuple[study.Study, study.Outcome, list[tuple[str, ...]]]:
+        ran.clear()
+        s = study.load(_write(tmp_path, "edited", text))
+        outcome = study.execute(s, out, sequential=True, plot=False, out=io.StringIO())
+        assert outcome.ran == len(ran) and not outcome.failed
+        return s, outcome, list(ran)
+
+    s, first, cells = invoke(EDITED.format(T_inf=23.0))
+    assert len(cells) == 3
+    before = _by_truth(s, out)
+    s, again, cells = invoke(EDITED.format(T_inf=25.0))
+    assert [(c[2], c[-1]) for c in cells] == [("warm", "0")]
+    assert (again.skipped, again.stale) == (2, 1)
+    after = _by_truth(s, out)
+    assert after[("exact", "0")] == before[("exact", "0")]
+    assert after[("exact", "1")] == before[("exact", "1")]
+    assert after[("warm", "0")][study.SPEC] != before[("warm", "0")][study.SPEC]
+    assert after[("warm", "0")]["rms_temp_C"] != before[("warm", "0")]["rms_temp_C"]
+    assert len(_rows(out)) == 4                             # the old row stays in the table
+    summary = (out / study.SUMMARY_MD).read_text()
+    assert "Rows left out: 1 of the table's rows" in summary
+    line = summary.split("## b")[1].splitlines()[4]         # matrix b: its new row alone
+    assert line.startswith("| 1 | ") and f"| {float(after[('warm', '0')]['rms_temp_C']):.4g} |" \
+        in line
+    assert invoke(EDITED.format(T_inf=25.0))[2] == []       # unchanged: nothing runs
+    s, back, cells = invoke(EDITED.format(T_inf=23.0))      # edited back: the old row again
+    assert cells == [] and _by_truth(s, out) == before and back.stale == 1
+    s, removed, cells = invoke(EDITED.format(T_inf=23.0).split("[matrix.b]")[0])
+    assert cells == [] and removed.stale == 2 and len(study.read_rows(s, out)) == 2
+
+
+def _hashes(text: str, directory: Path) -> dict[tuple[str, ...], str]:
+    directory.mkdir(exist_ok=True)
+    return {c.key(): c.spec_hash for c in study.load(_write(directory, "spec", text)).cells}
+
+
+SPEC_BASE = """
+[study]
+rate_Hz = 500.0
+[inputs.step]
+profile = "switching-step"
+duration_s = 0.3
+[inputs.file]
+profile = "csv:path=volts.csv"
+duration_s = 0.3
+[truths.exact]
+[truths.warm]
+heat = { T_inf_C = 23.0 }
+[configs.default]
+[configs.soft]
+controller = { kp_V_per_rad = 10.0 }
+[matrix.m]
+truths = ["exact", "warm"]
+configs = ["default", "soft"]
+temp_error_C = [0.0, 5.0]
+seeds = 2
+"""
+
+#: An edit of the study file (old, new) and the cells whose spec it changes.
+SPEC_EDITS = {
+    "an input's duration": (('duration_s = 0.3\n[inputs.file]', 'duration_s = 0.4\n[inputs.file]'),
+                            lambda c: c.input == "step"),
+    "an input's profile": (('"switching-step"', '"sinusoid"'), lambda c: c.input == "step"),
+    "a truth's change": (("T_inf_C = 23.0", "T_inf_C = 24.0"), lambda c: c.truth == "warm"),
+    "a truth disturbed": (("[truths.exact]", "[truths.exact]\ndisturbed = true"),
+                          lambda c: c.truth == "exact"),
+    "a config's change": (("kp_V_per_rad = 10.0", "kp_V_per_rad = 11.0"),
+                          lambda c: c.config == "soft"),
+    "the study's rate": (("rate_Hz = 500.0", "rate_Hz = 400.0"), lambda c: True),
+    "the study's figures": (("rate_Hz = 500.0", 'rate_Hz = 500.0\nfigures = ["rms_temp_C"]'),
+                            lambda c: True),
+}
+
+
+@pytest.mark.parametrize("edit", sorted(SPEC_EDITS))
+def test_the_spec_hash_changes_with_exactly_the_cells_an_edit_changes(edit, tmp_path):
+    (old, new), changed = SPEC_EDITS[edit]
+    (tmp_path / "volts.csv").write_text("t_s,voltage_V\n0,7\n1,7\n", encoding="utf-8")
+    assert old in SPEC_BASE
+    before = _hashes(SPEC_BASE, tmp_path)
+    after = _hashes(SPEC_BASE.replace(old, new), tmp_path)
+    cells = study.load(tmp_path / "spec.toml").cells
+    assert before.keys() == after.keys() and len(set(before.values())) == len(before)
+    want = {c.key() for c in cells if changed(c)}
+    assert want and {k for k in before if before[k] != after[k]} == want
+
+
+def test_the_spec_hash_is_a_csv_files_content_not_its_path_nor_the_process(tmp_path):
+    """The same study in another directory (another machine's checkout) and another process
+    (another PYTHONHASHSEED) gives the same hashes; the csv file's content changes them."""
+    csv_text = "t_s,voltage_V\n0,7\n1,7\n"
+    for where in ("here", "there"):
+        (tmp_path / where).mkdir()
+        (tmp_path / where / "volts.csv").write_text(csv_text, encoding="utf-8")
+    here, there = _hashes(SPEC_BASE, tmp_path / "here"), _hashes(SPEC_BASE, tmp_path / "there")
+    assert here == there
+    code = ("import json, sys; from sma_hil import study; print(json.dumps("
+            "[[list(c.key()), c.spec_hash] for c in study.load(sys.argv[1]).cells]))")
+    done = subprocess.run([sys.executable, "-c", code, str(tmp_path / "there" / "spec.toml")],
+                          capture_output=True, text=True, check=True,
+                          env={**os.environ, "PYTHONHASHSEED": "12345"})
+    assert {tuple(k): h for k, h in json.loads(done.stdout)} == here
+    (tmp_path / "here" / "volts.csv").write_text(csv_text.replace(",7", ",6"), encoding="utf-8")
+    edited = _hashes(SPEC_BASE, tmp_path / "here")
+    assert {k for k in here if here[k] != edited[k]} == {k for k in here if k[1] == "file"}
+
+
+def test_a_table_without_the_spec_column_is_one_line_and_exit_2(tmp_path, capsys):
+    """An older sma-hil's table (no spec_hash column) cannot tell a changed cell: refused, the
+    table untouched."""
+    path = _write(tmp_path, "edited", EDITED.format(T_inf=23.0))
+    s = study.load(path)
+    out = tmp_path / "out"
+    out.mkdir()
+    old = [c for c in s.columns if c != study.SPEC]
+    (out / study.TABLE).write_text(",".join(old) + "\n", encoding="utf-8")
+    assert cli.main(["study", str(path), "--out", str(out)]) == 2
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith(f"sma-hil study: {out / study.TABLE} is a table without the "
+                           f"{study.SPEC} column") and "give another --out" in line
+    assert (out / study.TABLE).read_text() == ",".join(old) + "\n"
 
 
 BAD = {
