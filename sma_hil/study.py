@@ -562,8 +562,12 @@ class Table:
 
     def __enter__(self) -> Table:
         """Open the table to append, the only writer (a second study on the same directory is
-        refused), its header written if it is new."""
-        self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        refused), its header written if it is new; :class:`InputError` (one line) if it cannot
+        be opened."""
+        try:
+            self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        except OSError as exc:
+            raise InputError(f"cannot write {self.path}: {exc.strerror or exc}") from None
         try:
             fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:

@@ -595,6 +595,44 @@ def test_a_bad_study_file_is_one_line_and_exit_2(case, tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
+#: Bad options of a good study file ({tmp}: the test's directory) and the line's words.
+BAD_OPTIONS = {
+    "--workers 0": (["--workers", "0"], "--workers must be at least 1 (got 0)"),
+    "--workers with --scheduler": (["--workers", "2", "--scheduler", "tcp://127.0.0.1:1"],
+                                   "--workers sizes the local cluster"),
+    "--out in a missing directory": (["--out", "{tmp}/no/out"],
+                                     "the directory {tmp}/no does not exist"),
+    "--out a file": (["--out", "{tmp}/file"], "--out {tmp}/file is not a directory"),
+    "--out that cannot be made": (["--out", "/proc/sma-hil-study"], "cannot create it"),
+    "--out not writable": (["--out", "/proc/self"], "the directory is not writable"),
+    "--out where no table can be made": (["--out", "/proc"], "cannot write /proc/table.csv"),
+    "--out holding another study's table": (["--out", "{tmp}/other"],
+                                            "holds a table with other columns"),
+    "--scheduler without a port": (["--scheduler", "nonsense"],
+                                   "cannot reach the scheduler nonsense: "),
+    "--scheduler with a port not a number": (["--scheduler", "tcp://127.0.0.1:port"],
+                                             "cannot reach the scheduler tcp://127.0.0.1:port: "),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_OPTIONS))
+def test_bad_options_are_one_line_and_exit_2(case, tmp_path, capsys):
+    args, message = BAD_OPTIONS[case]
+    path = _write(tmp_path, "good", EDITED.format(T_inf=23.0))
+    (tmp_path / "file").write_text("", encoding="utf-8")
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / study.TABLE).write_text("a,b\n1,2\n", encoding="utf-8")
+    args = [a.format(tmp=tmp_path) for a in args]
+    if "--out" not in args:
+        args += ["--out", str(tmp_path / "out")]
+    assert cli.main(["study", str(path), *args]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == "" and "Traceback" not in captured.err
+    (line,) = captured.err.splitlines()
+    assert line.startswith("sma-hil study: ") and message.format(tmp=tmp_path) in line, line
+    assert (tmp_path / "other" / study.TABLE).read_text() == "a,b\n1,2\n"
+
+
 def test_a_missing_study_file_is_one_line_and_exit_2_from_the_installed_command(tmp_path, cli):
     done = cli("study", str(tmp_path / "nowhere.toml"))
     assert done.returncode == 2 and done.stdout == ""
