@@ -580,6 +580,13 @@ BAD = {
     "unknown truth key": ("[inputs.a]\nprofile = 'switching-step'\nduration_s = 1.0\n"
                           "[truths.t]\nheat = { h_W = 3.0 }\n[matrix.m]\n", "[truths.t]: "),
     "not TOML": ("[study\nname = ", "is not a TOML file"),
+    "unknown matrix key": ("[inputs.a]\nprofile = 'switching-step'\nduration_s = 1.0\n"
+                           "[matrix.m]\ncolour = 'red'\n", "unknown key 'colour' in [matrix.m]"),
+    "unknown estimator": ("[inputs.a]\nprofile = 'switching-step'\nduration_s = 1.0\n"
+                          "[matrix.m]\nestimators = ['kalman']\n",
+                          "[matrix.m]: unknown estimator 'kalman'"),
+    "unknown figure": ("[study]\nfigures = ['speed']\n[inputs.a]\nprofile = 'switching-step'\n"
+                       "duration_s = 1.0\n[matrix.m]\n", "unknown figure 'speed'"),
 }
 
 
@@ -612,6 +619,9 @@ BAD_OPTIONS = {
                                    "cannot reach the scheduler nonsense: "),
     "--scheduler with a port not a number": (["--scheduler", "tcp://127.0.0.1:port"],
                                              "cannot reach the scheduler tcp://127.0.0.1:port: "),
+    "--scheduler nobody listens at (10 s)": (["--scheduler", "tcp://127.0.0.1:1"],
+                                             "cannot reach the scheduler tcp://127.0.0.1:1: "
+                                             "Timed out trying to connect"),
 }
 
 
