@@ -419,10 +419,11 @@ class CoupledEKF(Estimator):
         g = self._dT_dh * rise
         p02, p12, p23, p25 = p02 + g * p04, p12 + g * p14, p23 + g * p34, p25 + g * p45
         p22, p24 = p22 + g * (2.0 * p24 + g * p44), p24 + g * p44
-        (f00, f01, f02, f03), (f10, f11, f12, f13), (f20, f21, f22, f23), \
-            (f30, f31, f32, f33) = F
+        # F's temperature row is diagonal and its offset row the identity's (the heat balance
+        # does not see the mechanics; the offset holds over the sample, then contracts by c):
+        # only the terms that are not zero are written out (the same floats as the full sums)
+        (f00, f01, f02, f03), (f10, f11, f12, f13), (_, _, f22, _), _ = F
         f22 += self._dT_dh * dh
-        f33 *= c
         # M = F P on the dynamic block (theta, omega, T, xi_offset), then M F^T
         m00 = f00 * p00 + f01 * p01 + f02 * p02 + f03 * p03
         m01 = f00 * p01 + f01 * p11 + f02 * p12 + f03 * p13
@@ -432,36 +433,29 @@ class CoupledEKF(Estimator):
         m11 = f10 * p01 + f11 * p11 + f12 * p12 + f13 * p13
         m12 = f10 * p02 + f11 * p12 + f12 * p22 + f13 * p23
         m13 = f10 * p03 + f11 * p13 + f12 * p23 + f13 * p33
-        m20 = f20 * p00 + f21 * p01 + f22 * p02 + f23 * p03
-        m21 = f20 * p01 + f21 * p11 + f22 * p12 + f23 * p13
-        m22 = f20 * p02 + f21 * p12 + f22 * p22 + f23 * p23
-        m23 = f20 * p03 + f21 * p13 + f22 * p23 + f23 * p33
-        m30 = f30 * p00 + f31 * p01 + f32 * p02 + f33 * p03
-        m31 = f30 * p01 + f31 * p11 + f32 * p12 + f33 * p13
-        m32 = f30 * p02 + f31 * p12 + f32 * p22 + f33 * p23
-        m33 = f30 * p03 + f31 * p13 + f32 * p23 + f33 * p33
+        m22, m23, m33 = f22 * p22, f22 * p23, c * p33
         q_th, q_om, q_T, q_h = self._q
-        v33 = m30 * f30 + m31 * f31 + m32 * f32 + m33 * f33 + self._q_xi * abs(s.xi - xi)
+        v33 = m33 * c + self._q_xi * abs(s.xi - xi)
         if c != 1.0 and v33 < self._off_floor:
             v33 = self._off_floor
         self._P = (m00 * f00 + m01 * f01 + m02 * f02 + m03 * f03 + q_th,
                    m00 * f10 + m01 * f11 + m02 * f12 + m03 * f13,
-                   m00 * f20 + m01 * f21 + m02 * f22 + m03 * f23,
-                   m00 * f30 + m01 * f31 + m02 * f32 + m03 * f33,
+                   m02 * f22,
+                   m03 * c,
                    f00 * p04 + f01 * p14 + f02 * p24 + f03 * p34,
                    phi * (f00 * p05 + f01 * p15 + f02 * p25 + f03 * p35),
                    m10 * f10 + m11 * f11 + m12 * f12 + m13 * f13 + q_om,
-                   m10 * f20 + m11 * f21 + m12 * f22 + m13 * f23,
-                   m10 * f30 + m11 * f31 + m12 * f32 + m13 * f33,
+                   m12 * f22,
+                   m13 * c,
                    f10 * p04 + f11 * p14 + f12 * p24 + f13 * p34,
                    phi * (f10 * p05 + f11 * p15 + f12 * p25 + f13 * p35),
-                   m20 * f20 + m21 * f21 + m22 * f22 + m23 * f23 + q_T,
-                   m20 * f30 + m21 * f31 + m22 * f32 + m23 * f33,
-                   f20 * p04 + f21 * p14 + f22 * p24 + f23 * p34,
-                   phi * (f20 * p05 + f21 * p15 + f22 * p25 + f23 * p35),
+                   m22 * f22 + q_T,
+                   m23 * c,
+                   f22 * p24,
+                   phi * (f22 * p25),
                    v33,
-                   f30 * p04 + f31 * p14 + f32 * p24 + f33 * p34,
-                   phi * (f30 * p05 + f31 * p15 + f32 * p25 + f33 * p35),
+                   c * p34,
+                   phi * (c * p35),
                    p44 + q_h, phi * p45,
                    phi * phi * p55 + (1.0 - phi * phi) * self._bias_var)
 

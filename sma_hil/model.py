@@ -384,18 +384,18 @@ Row4 = tuple[float, float, float, float]
 Matrix4 = tuple[Row4, Row4, Row4, Row4]
 
 
-def _matmul4(a: Matrix4, b: Matrix4) -> Matrix4:
-    """a @ b for 4x4 tuples, written out (plain floats beat numpy at this size)."""
-    (b00, b01, b02, b03), (b10, b11, b12, b13), (b20, b21, b22, b23), \
-        (b30, b31, b32, b33) = b
+def _chain(a: Matrix4, b: Matrix4) -> Matrix4:
+    """a @ b for two substep Jacobians (:func:`_substep_jacobian`), written out over their
+    structure: the temperature row is diagonal (the heat balance does not see the mechanics)
+    and the offset row is the identity's, so the product keeps both and its mechanical rows
+    need only the terms that are not zero (the same floats as the full product's sums)."""
+    (b00, b01, b02, b03), (b10, b11, b12, b13), (_, _, b22, _), _ = b
 
     def row(r0: float, r1: float, r2: float, r3: float) -> Row4:
-        return (r0 * b00 + r1 * b10 + r2 * b20 + r3 * b30,
-                r0 * b01 + r1 * b11 + r2 * b21 + r3 * b31,
-                r0 * b02 + r1 * b12 + r2 * b22 + r3 * b32,
-                r0 * b03 + r1 * b13 + r2 * b23 + r3 * b33)
+        return (r0 * b00 + r1 * b10, r0 * b01 + r1 * b11, r0 * b02 + r1 * b12 + r2 * b22,
+                r0 * b03 + r1 * b13 + r3)
 
-    return row(*a[0]), row(*a[1]), row(*a[2]), row(*a[3])
+    return row(*a[0]), row(*a[1]), (0.0, 0.0, a[2][2] * b22, 0.0), (0.0, 0.0, 0.0, 1.0)
 
 
 def _substep_jacobian(p: Params, s: PlantState, h_s: float,
@@ -424,7 +424,7 @@ def step_with_jacobian(p: Params, s: PlantState, volts: float, dt_s: float,
     jac = _substep_jacobian(p, s, h, tangent)
     s = substep(p, s, power, h, xi_offset)
     for _ in range(n - 1):
-        jac = _matmul4(_substep_jacobian(p, s, h, tangent), jac)
+        jac = _chain(_substep_jacobian(p, s, h, tangent), jac)
         s = substep(p, s, power, h, xi_offset)
     return s, jac
 
