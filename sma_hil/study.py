@@ -135,17 +135,18 @@ class Cell:
     def spec(self) -> dict[str, Any]:
         """Everything that decides the cell's row, as plain JSON values: the runner, the
         input (a csv file by its content, not its path), the truth's and the run's whole
-        configurations (the study's base file and rate included), the estimator, initial
-        errors, faults, seed and figures."""
+        configurations (the study's base file and rate included; each by the SHA-256 of its
+        canonical JSON, :func:`config_digest`), the estimator, initial errors, faults, seed and
+        figures."""
         return {
             "runner": self.runner,
             "input": {"profile": _by_content(self.profile),
                       "controller": self.controller,
                       "reference": _by_content(self.reference),
                       "duration_s": self.duration_s, "files_sha256": self.files_sha256},
-            "truth": None if self.truth_cfg is None else config.to_dict(self.truth_cfg),
+            "truth": None if self.truth_cfg is None else config_digest(self.truth_cfg),
             "disturbed": self.disturbed,
-            "config": config.to_dict(self.cfg),
+            "config": config_digest(self.cfg),
             "estimator": self.estimator,
             "initial_errors": [self.temp_error_C, self.theta_error_rad, self.omega_error_rad_s],
             "faults": self.faults,
@@ -155,12 +156,10 @@ class Cell:
 
     @functools.cached_property
     def spec_hash(self) -> str:
-        """The first 16 hex digits of the SHA-256 of :meth:`spec` as canonical JSON (keys
-        sorted, no spaces, floats by their shortest repr): the same in every process and on
-        every machine, and another for any change to the cell's specification."""
-        canonical = json.dumps(self.spec(), sort_keys=True, separators=(",", ":"),
-                               allow_nan=False)
-        return hashlib.sha256(canonical.encode("utf-8")).hexdigest()[:16]
+        """The first 16 hex digits of the SHA-256 of :meth:`spec` as canonical JSON
+        (:func:`canonical_json`): the same in every process and on every machine, and another
+        for any change to the cell's specification."""
+        return hashlib.sha256(canonical_json(self.spec())).hexdigest()[:16]
 
     def task_key(self, study: str) -> str:
         """A name for the cell's task on a scheduler, the same for the same cell."""
@@ -185,6 +184,20 @@ class Study:
     def columns(self) -> tuple[str, ...]:
         """The table's columns: the row's key, then the figures."""
         return (*ROW_KEY, *self.figures)
+
+
+def canonical_json(value: Any) -> bytes:
+    """``value`` as canonical JSON: keys sorted, no spaces, floats by their shortest repr
+    (which reads back to the same bits on any machine), UTF-8; non-finite numbers refused."""
+    return json.dumps(value, sort_keys=True, separators=(",", ":"), allow_nan=False,
+                      ensure_ascii=False).encode("utf-8")
+
+
+@functools.lru_cache(maxsize=1024)
+def config_digest(cfg: Config) -> str:
+    """The SHA-256 (hex) of a configuration's canonical JSON (every table of
+    ``sma-hil config --defaults``); cached, as a study's cells share a few configurations."""
+    return hashlib.sha256(canonical_json(config.to_dict(cfg))).hexdigest()
 
 
 def text(value: Any) -> str:
