@@ -275,7 +275,7 @@ class CoupledEKF(Estimator):
         self._catch_up_after = int(catch_up_after)
         self._run, self._run_side, self._run_first = 0, False, 0.0
         self._tangent: tuple[float, float, float] | None = None
-        self._s = self._rebuild(state, state.theta_rad, state.temp_C, 0.0)
+        self._s = self._rebuild(state, state.theta_rad, state.omega_rad_s, state.temp_C, 0.0)
         self._y: State6 = (self._s.theta_rad, state.omega_rad_s, self._s.temp_C, 0.0, 0.0,
                            0.0)
         a, b, c, d, e, f = (float(v) for v in p0)
@@ -323,10 +323,10 @@ class CoupledEKF(Estimator):
         return (0 < self._catch_up_after <= self._run
                 and self._run_first <= CATCH_UP_FIRST * self._gate)
 
-    def _rebuild(self, s: PlantState, theta_rad: float, temp_C: float,
+    def _rebuild(self, s: PlantState, theta_rad: float, omega_rad_s: float, temp_C: float,
                  off: float) -> PlantState:
-        """The plant state at (theta, T) with xi on the memory's branch shifted by ``off``,
-        the memory slid to it."""
+        """The plant state at (theta, omega, T) with xi on the memory's branch of ``s``
+        shifted by ``off``, the memory slid to it."""
         p = self._p
         mem = s.memory
         for _ in range(hysteresis.MAX_TURNS + 2):
@@ -336,7 +336,7 @@ class CoupledEKF(Estimator):
             if slid is mem:
                 break
             mem = slid
-        return PlantState(theta_rad, s.omega_rad_s, sigma, temp_C, xi, mem)
+        return PlantState(theta_rad, omega_rad_s, sigma, temp_C, xi, mem)
 
     def _stress_tangent(self) -> tuple[float, float, float]:
         """d(sigma)/d(theta, T, xi_offset) in Pa at the estimate (computed once per state)."""
@@ -502,7 +502,7 @@ class CoupledEKF(Estimator):
         self._run = 0
         self._y, self._P = y, P
         theta, omega, temp, off = y[:4]
-        self._s = self._rebuild(self._s._replace(omega_rad_s=omega), theta, temp, off)
+        self._s = self._rebuild(self._s, theta, omega, temp, off)
         self._tangent = None
         return True
 

@@ -76,7 +76,7 @@ def _predicted(est: ekf.CoupledEKF, y: np.ndarray, volts: float) -> np.ndarray:
     to y, the memory kept)."""
     e = copy.deepcopy(est)
     e._y = tuple(float(v) for v in y)
-    e._s = e._rebuild(e._s._replace(omega_rad_s=float(y[1])), y[0], y[2], y[3])
+    e._s = e._rebuild(e._s, y[0], float(y[1]), y[2], y[3])
     e._tangent = None
     e.predict(volts)
     return e.full_state()[0]

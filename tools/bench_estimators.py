@@ -123,8 +123,8 @@ class CoupledPeer(ExtendedKalmanFilter):
         self.predict(u=volts)
         self.update(z, lambda x: self.H, lambda x: self.H @ x)
         theta, omega, temp, off = self.x[:4, 0].tolist()
-        self.s = ekf.CoupledEKF._rebuild(self, self.s._replace(omega_rad_s=omega), theta,  # type: ignore[arg-type]
-                                         temp, off)
+        self.s = ekf.CoupledEKF._rebuild(self, self.s, theta, omega, temp,  # type: ignore[arg-type]
+                                         off)
 
 
 def _to_batch_start(est: ekf.Estimator, peer: PaperPeer | CoupledPeer | None,
