@@ -363,7 +363,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             command = args.command
             return args.func(args)
     except InputError as exc:
-        print(f"sma-hil {command}: {exc}", file=sys.stderr)
+        text = str(exc)     # the library names its command too: said once
+        print(f"sma-hil {command}: {text.removeprefix(f'{command}: ')}", file=sys.stderr)
         return 2
     except outputs.Interrupted as exc:
         print(f"sma-hil {command}: interrupted by {exc}", file=sys.stderr)

@@ -639,14 +639,16 @@ Summariser = Callable[[Study, list[dict[str, str]], Outcome], str]
 def execute(study: Study, out_dir: Path, *, scheduler: str | None = None,
             workers: int | None = None, sequential: bool = False, client: Any = None,
             summarise: Summariser | None = None, plot: bool = True,
-            show_progress: bool | None = None, out: TextIO = sys.stderr) -> Outcome:
+            show_progress: bool | None = None, out: TextIO | None = None) -> Outcome:
     """Run the study's cells that are not in ``out_dir``'s table yet and write the summary.
 
     On the scheduler at ``scheduler`` (``tcp://HOST:PORT``), else on a LocalCluster of
     ``workers`` processes (default: one per CPU), or on ``client`` (a distributed.Client the
     caller holds, e.g. from :func:`connect`), or in this process one after the other with
     ``sequential``. ``summarise`` writes the markdown summary (default :func:`summary_md`).
+    Progress lines go to ``out`` (None: sys.stderr as it is when called).
     """
+    out = sys.stderr if out is None else out
     out_dir.mkdir(exist_ok=True)
     table = Table(out_dir / TABLE, study.columns)
     outcome = Outcome(cells=len(study.cells), skipped=0)
@@ -919,8 +921,10 @@ def write_parquet(csv_path: Path, path: Path) -> None:
 
 
 def main(file: str, *, scheduler: str | None = None, workers: int | None = None,
-         out_dir: str | None = None, out: TextIO = sys.stdout) -> int:
-    """``sma-hil study``: run the study file and print what it did; returns the exit code."""
+         out_dir: str | None = None, out: TextIO | None = None) -> int:
+    """``sma-hil study``: run the study file and print what it did (to ``out``; None:
+    sys.stdout as it is when called); returns the exit code."""
+    out = sys.stdout if out is None else out
     study = load(file)
     if scheduler is not None and workers is not None:
         raise InputError("--workers sizes the local cluster; a --scheduler's workers are its own")

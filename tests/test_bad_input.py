@@ -10,6 +10,7 @@ script, without a process start each); a sample runs the installed console scrip
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -57,6 +58,7 @@ def assert_one_line(code: int, err: str, *words: str) -> None:
     assert code == 2, err
     assert "Traceback" not in err
     (line,) = err.strip().splitlines()
+    assert not re.match(r"sma-hil (\w+): \1: ", line), line      # the command named once
     for word in words:
         assert word in line, (word, line)
 
