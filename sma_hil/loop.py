@@ -214,7 +214,7 @@ class Loop:
     def log_time_ns(self, seq: int) -> int:
         """The log time of sample ``seq``: wall clock in real time, synthetic in lockstep."""
         if self.lockstep:
-            return self._t0_ns + int(round(max(seq, 0) * self.dt_s * 1e9))
+            return self._t0_ns + round(seq * self.dt_s * 1e9) if seq > 0 else self._t0_ns
         return time.time_ns()
 
     def _event(self, level: str, kind: str, message: str, seq: int | None = None) -> None:
