@@ -316,8 +316,8 @@ class Run:
             lockstep = self.cfg.loop.lockstep
             if rig_bus is not None:
                 self.emulator = Emulator(self.rig_cfg, rig_bus, codec=self.codec,
-                                         lockstep=lockstep,
-                                         faults=self.fault_spec, on_event=self._rig_event)
+                                         lockstep=lockstep, faults=self.fault_spec,
+                                         on_event=self._rig_event, host_thread=True)
             self.loop = Loop(self.cfg, host_bus, estimator=self.estimator,
                              controller=self.controller, recorder=recorder, codec=self.codec,
                              lockstep=lockstep,

@@ -20,7 +20,7 @@ from rig_client import RigClient, lockstep_exchange
 
 from sma_hil import config, model
 from sma_hil.rig import protocol
-from sma_hil.rig.buses import open_bus, virtual_channel
+from sma_hil.rig.buses import open_bus, pair, virtual_channel
 from sma_hil.rig.emulator import Emulator
 from sma_hil.rig.faults import FrameFaults, parse
 from sma_hil.rig.firmware import Firmware, ObservedFirmware
@@ -417,6 +417,69 @@ def test_the_lockstep_schedule_waits_for_the_answer_or_its_liveness_watchdog():
     assert fw.k == 2 and fw.fault_watchdog and fw.volts == 0.0
     assert fw.stats.watchdog_trips == 1
     assert [v["fault"] for _, v in rig.frames("ENCODER")] == [0, 0, 1]
+
+
+def _host_stalls_between_two_pumps(host_thread: bool) -> tuple[list[dict], list[str], Emulator]:
+    """A lockstep rig on the pair bus, pumped by its host's thread as a run's embedded rig is,
+    and a host answering each sample at once, as the run's loop does; but after answering
+    sample 50 it pumps (the rig takes the command and sends sample 51, a RIG_STATUS queued
+    behind it) and then its thread stalls 1.2 s (> LOCKSTEP_TIMEOUT_S), as the loop's does when
+    the hand-off of the frame behind an ENCODER waits for a starved log writer. Returns the
+    ENCODER values the host took (to sample 100), the rig's event kinds and the rig."""
+    host_bus, rig_bus = pair()
+    events: list[str] = []
+    rig = Emulator(CFG, rig_bus, codec=CODEC, lockstep=True, host_thread=host_thread,
+                   on_event=lambda level, kind, text: events.append(kind))
+    client = RigClient(host_bus, CODEC)
+
+    def read() -> protocol.Decoded | protocol.Rejected | None:
+        rig.pump()
+        msg = host_bus.recv(timeout=0)
+        return None if msg is None else CODEC.decode(msg.arbitration_id, bytes(msg.data))
+
+    try:
+        while client.ctl_counter is None:
+            d = read()
+            if d is not None and d.message == "RIG_STATUS":
+                client.ctl_counter = int(d.values["control_counter"])
+        client.control("start", lockstep=True)
+        duty = model.volts_to_duty(P, 9.0)
+        frames: list[dict] = []
+        while len(frames) <= 100:
+            d = read()
+            if d is None or d.message != "ENCODER":
+                continue
+            frames.append(d.values)
+            k = round(d.values["rig_time_us"] / PERIOD_US)
+            client.command(k, duty)
+            if k == 50:
+                rig.pump()
+                time.sleep(1.2 * protocol.LOCKSTEP_TIMEOUT_S)
+        client.control("stop", lockstep=True)
+        rig.pump()
+    finally:
+        host_bus.shutdown()
+        rig_bus.shutdown()
+    return frames, events, rig
+
+
+def test_a_rig_pumped_in_its_hosts_thread_has_no_wall_clock_watchdog_in_lockstep():
+    """The embedded rig cannot outlive its host: a stall of the thread both share is its host
+    busy, and the rig waits for the answer to its sample however long it takes (no fault, the
+    plant running on at 9 V sample after sample). The same rig built to run apart from its host
+    (``host_thread`` False, as ``serve`` runs it) takes the stall for a dead host: its watchdog
+    fires after LOCKSTEP_TIMEOUT_S and it goes on at 0 V with the fault flag."""
+    frames, events, rig = _host_stalls_between_two_pumps(host_thread=True)
+    assert [round(f["rig_time_us"] / PERIOD_US) for f in frames] == list(range(101))
+    assert not any(f["fault"] for f in frames) and all(f["pwm_active"] for f in frames[1:])
+    assert events == ["rig_start", "rig_stop"] and rig.stats.watchdog_trips == 0
+
+    frames, events, rig = _host_stalls_between_two_pumps(host_thread=False)
+    assert "rig_watchdog" in events and rig.stats.watchdog_trips == 1
+    assert [f["fault"] for f in frames[50:53]] == [0, 0, 1]
+
+    with pytest.raises(RuntimeError, match="pumped by its host"):
+        Emulator(CFG, pair()[1], codec=CODEC, host_thread=True).serve(threading.Event())
 
 
 def test_the_rig_reports_before_it_is_started():

@@ -349,8 +349,9 @@ def test_lost_commands_in_real_time_are_ridden_through(tmp_path):
 
 def test_a_lost_command_in_lockstep_stalls_the_rig_into_its_watchdog(tmp_path):
     """In lockstep the rig waits for the command answering each sample; one that is lost never
-    comes, so after the liveness timeout (1 s of wall time) the rig advances at 0 V with its
-    watchdog fault, and the host trips rig_fault on the next frame."""
+    comes, so the embedded rig (pumped in the host's thread, no wall-clock watchdog) knows at
+    once that no answer will come: it advances at 0 V with its watchdog fault, and the host
+    trips rig_fault on the next frame."""
     outcome, topics = run(tmp_path, HOT, lockstep=True, faults="cmd_drop=0.0005,seed=14",
                           **MOVING)
     assert outcome.exit_code == 3 and outcome.trip == "rig_fault"

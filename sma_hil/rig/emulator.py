@@ -10,7 +10,9 @@ reads the bus and the clock (``time.perf_counter``) and drives both, from a call
 Timing: in real time samples are taken on absolute deadlines ``t0 + k * dt`` (no drift); in
 lockstep the emulator sends sample k and advances to k+1 only when the valid PWM_CMD answering
 k arrives, or when the liveness watchdog (the longer of the watchdog time and
-``protocol.LOCKSTEP_TIMEOUT_S``) passes in wall-clock time (then at 0 V with the fault flag).
+``protocol.LOCKSTEP_TIMEOUT_S``) passes in wall-clock time (then at 0 V with the fault flag);
+a rig pumped in its host's thread (``host_thread``, the embedded rig of a run) has no
+wall-clock liveness watchdog in lockstep, since it cannot outlive its host.
 A sample whose ENCODER frame the emulator's own fault injection kept off the bus (drop, delay,
 reorder, corrupt) cannot be answered, so lockstep advances past it at once, as if its command
 had been lost too.
@@ -48,12 +50,21 @@ class Emulator:
     a start's mode says; ``faults`` (default: none, seeded by ``emulator.seed``) are injected;
     ``on_event(level, kind, message)`` hears the firmware's events; ``observer`` (a
     :class:`~.firmware.RigObserver`, e.g. a live view) hears its samples, applied commands and
-    frames, in the rig's thread (without one the firmware has no observer to ask about)."""
+    frames, in the rig's thread (without one the firmware has no observer to ask about).
+
+    ``host_thread`` says the rig is pumped in its host's own thread (:meth:`pump` only, never
+    :meth:`serve`), as a run's embedded rig is: it cannot outlive its host, so in lockstep it
+    runs no wall-clock liveness watchdog (a stall of the host's thread, its recorder waiting
+    for a starved writer say, is no fault of the host's); its watchdog still fires on a
+    command its fault injection dropped (:class:`~.schedules.LockstepSchedule`). A rig in a
+    thread or process of its own keeps the wall-clock watchdog: its host can die."""
 
     def __init__(self, cfg: Config, bus: can.BusABC, *, codec: protocol.Codec | None = None,
                  lockstep: bool = False, faults: FaultSpec | None = None,
-                 on_event: EventSink | None = None, observer: RigObserver | None = None) -> None:
+                 on_event: EventSink | None = None, observer: RigObserver | None = None,
+                 host_thread: bool = False) -> None:
         self.bus = bus
+        self.host_thread = host_thread
         self.codec = codec or protocol.load()
         self.faults = FrameFaults(faults or FaultSpec(seed=cfg.emulator.seed))
         if observer is None:
@@ -76,7 +87,8 @@ class Emulator:
     def _start_stream(self) -> None:
         """A start was accepted: a fresh schedule for the stream, in its mode."""
         fw = self.firmware
-        self._stream = LockstepSchedule(fw) if fw.lockstep else RealTimeSchedule(fw)
+        self._stream = (LockstepSchedule(fw, wall_clock_watchdog=not self.host_thread)
+                        if fw.lockstep else RealTimeSchedule(fw))
 
     # ---- the firmware's state, read through ---------------------------------------------------
     @property
@@ -164,6 +176,9 @@ class Emulator:
 
     def serve(self, stop: threading.Event) -> EmulatorStats:
         """Run the rig in this thread until ``stop`` is set; returns the statistics."""
+        if self.host_thread:
+            raise RuntimeError("a rig built host_thread=True is pumped by its host's thread, "
+                               "never served in one of its own")
         rt.tighten_timer_slack()
         clock = time.perf_counter
         while not stop.is_set():

@@ -143,6 +143,9 @@ class Firmware:
         self.answered_k = -1
         #: When (s, the caller's clock) the last valid PWM_CMD or start arrived.
         self.last_command_s = now_s
+        #: answers_seq of the last PWM_CMD the fault injection dropped (None before any in
+        #: this stream): the emulator knows what its own injection kept from the firmware.
+        self.dropped_answer: int | None = None
         self.last_counts = round(self.plant.theta_rad / self.rad_per_count)
 
     def _event(self, level: str, kind: str, message: str) -> None:
@@ -185,12 +188,21 @@ class Firmware:
     def check_watchdog(self, now_s: float) -> None:
         """In RUNNING, with no valid PWM_CMD for :attr:`watchdog_s` before ``now_s`` (s): 0 V,
         ``fault_watchdog`` set, FAULT."""
-        if self.state == self._running and now_s - self.last_command_s > self.watchdog_s:
+        if now_s - self.last_command_s > self.watchdog_s:
+            self.trip_watchdog(f"no valid PWM_CMD for {self.watchdog_s * 1e3:.0f} ms")
+
+    def trip_watchdog(self, why: str) -> None:
+        """The watchdog passes (``why``, however the caller measured it): in RUNNING, 0 V,
+        ``fault_watchdog`` set, FAULT; in any other state nothing."""
+        if self.state == self._running:
             self.fault_watchdog = True
             self.stats.watchdog_trips += 1
-            self._event("warning", "rig_watchdog",
-                        f"no valid PWM_CMD for {self.watchdog_s * 1e3:.0f} ms: 0 V")
+            self._event("warning", "rig_watchdog", f"{why}: 0 V")
             self._update_state()
+
+    def answer_lost(self, k: int) -> bool:
+        """True when the fault injection dropped a PWM_CMD answering sample ``k``."""
+        return self.dropped_answer == k % self._seq_modulus
 
     def finish_boot(self) -> None:
         """Initialisation done: BOOT becomes IDLE (no change in any other state)."""
@@ -221,6 +233,7 @@ class Firmware:
 
     def _on_command(self, values: dict[str, float | int], counter: int, now_s: float) -> None:
         if self.faults.drop_command():
+            self.dropped_answer = int(values["answers_seq"])
             return
         tracker = self._cmd_counter
         reference = tracker.last, tracker.lost

@@ -8,6 +8,8 @@ is due: ``now_s`` itself when the caller should come back at once (the rig stopp
 
 from __future__ import annotations
 
+import math
+
 from .firmware import Firmware
 
 
@@ -37,10 +39,17 @@ class LockstepSchedule:
     intact (the emulator's own fault injection: it cannot be answered); or when the liveness
     watchdog (:attr:`Firmware.watchdog_s` of the caller's clock) passes with no answer, after the
     firmware's watchdog check (in RUNNING: its watchdog fault, then at 0 V). RIG_STATUS goes
-    with the samples at its rate of model time."""
+    with the samples at its rate of model time.
 
-    def __init__(self, firmware: Firmware) -> None:
+    Without ``wall_clock_watchdog`` (a rig pumped in its host's own thread, which it cannot
+    outlive: a gap in the caller's clock is its host busy, never its host gone) no time passes
+    for the watchdog: the rig waits for the answer however long it takes, and its watchdog
+    fires when it is known that no answer will come, the fault injection having dropped the
+    command answering k (in RUNNING: its watchdog fault, then at 0 V, at once)."""
+
+    def __init__(self, firmware: Firmware, wall_clock_watchdog: bool = True) -> None:
         self.firmware = firmware
+        self.wall_clock_watchdog = wall_clock_watchdog
         #: The sample whose answer is awaited (None between samples).
         self.awaiting: int | None = None
         #: When (s) that sample was sent.
@@ -48,21 +57,30 @@ class LockstepSchedule:
 
     def pump(self, now_s: float) -> float:
         """Take every lockstep step due at ``now_s`` (s); returns when (s) the next one is:
-        when the liveness watchdog would pass, or ``now_s`` once the rig stopped dead."""
+        when the liveness watchdog would pass (infinity without the wall-clock watchdog: only
+        a frame moves the rig on), or ``now_s`` once the rig stopped dead."""
         fw = self.firmware
+        wall = self.wall_clock_watchdog
         while not fw.stopped_dead:
-            if self.awaiting is None:
+            awaiting = self.awaiting
+            if awaiting is None:
                 self.awaiting_since_s = now_s
                 if fw.sample():
                     self.awaiting = fw.k
-                    return now_s + fw.watchdog_s
+                    return now_s + fw.watchdog_s if wall else math.inf
                 fw.advance()
-            elif fw.answered_k == self.awaiting or now_s - self.awaiting_since_s >= fw.watchdog_s:
-                fw.check_watchdog(now_s)
+            elif fw.answered_k == awaiting or (
+                    wall and now_s - self.awaiting_since_s >= fw.watchdog_s):
+                if wall:
+                    fw.check_watchdog(now_s)
+                self.awaiting = None
+                fw.advance()
+            elif not wall and fw.answer_lost(awaiting):
+                fw.trip_watchdog(f"the PWM_CMD answering sample {awaiting} was lost")
                 self.awaiting = None
                 fw.advance()
             else:
-                return self.awaiting_since_s + fw.watchdog_s
+                return self.awaiting_since_s + fw.watchdog_s if wall else math.inf
         return now_s
 
 
