@@ -5,15 +5,19 @@ shut down and its log closed."""
 from __future__ import annotations
 
 import io
+import os
 import signal
+import threading
+import time
 
 import can
 import pytest
-from harness import CFG, assert_safe, wire_commands
+from harness import CFG, assert_safe, emulate_process, events_of, wire_commands
 from logs import metadata, read_topics
 
 from sma_hil import model, session
 from sma_hil.errors import InputError
+from sma_hil.rig import protocol
 from sma_hil.rig.buses import virtual_channel
 
 
@@ -138,3 +142,85 @@ def test_the_embedded_rig_runs_its_own_plant_when_given_one(tmp_path):
             s = model.step(p, s, volts[seq], 1.0 / CFG.loop.rate_Hz)
         assert (replayed == logged) is equal
     assert "h0_W_per_m2_C = 20.0" in metadata(outcome.log_path)["sma_hil"]["config"]
+
+
+class _WriterHold:
+    """Stops the run's log writer (SIGSTOP) once its loop has run ``after_cycles`` cycles and
+    lets it go on (SIGCONT) ``hold_s`` later, from a thread; meanwhile it watches the loop's
+    cycle count, to tell how long the loop itself was held (:attr:`held_s`)."""
+
+    def __init__(self, run: session.Run, after_cycles: int, hold_s: float) -> None:
+        assert run.recorder is not None and run.recorder.writer_pid is not None
+        self.run, self.pid = run, run.recorder.writer_pid
+        self.after_cycles, self.hold_s = after_cycles, hold_s
+        self.held_s = 0.0
+        self._thread = threading.Thread(target=self._hold, daemon=True)
+
+    def _cycles(self) -> int:
+        assert self.run.loop is not None
+        return self.run.loop.stats.cycles
+
+    def _hold(self) -> None:
+        deadline = time.monotonic() + 120
+        while self._cycles() < self.after_cycles and time.monotonic() < deadline:
+            time.sleep(0.001)
+        os.kill(self.pid, signal.SIGSTOP)
+        try:
+            end = time.monotonic() + self.hold_s
+            last, since = self._cycles(), time.monotonic()
+            while (now := time.monotonic()) < end:
+                if self._cycles() != last:
+                    last, since = self._cycles(), now
+                self.held_s = max(self.held_s, now - since)
+                time.sleep(0.005)
+        finally:
+            os.kill(self.pid, signal.SIGCONT)
+
+    def __enter__(self) -> _WriterHold:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._thread.join(150)
+
+
+@pytest.mark.slow
+def test_an_embedded_lockstep_rig_outlasts_a_stopped_log_writer(tmp_path):
+    """The recorder of a lockstep run waits for its writer; a writer stopped for 3 s holds the
+    loop's thread, and with it the embedded rig pumped there, for longer than the lockstep
+    liveness timeout. The rig cannot outlive its host and keeps no wall-clock watchdog: the
+    run completes, every sample logged, with no rig fault."""
+    log = tmp_path / "run.mcap"
+    opts = session.RunOptions(lockstep=True, duration_s=20.0, log=str(log), live=False)
+    with session.Run(CFG, opts, out=io.StringIO()) as run:
+        with _WriterHold(run, after_cycles=2000, hold_s=3.0) as hold:
+            outcome = run.execute()
+    assert hold.held_s > 1.5 * protocol.LOCKSTEP_TIMEOUT_S      # the loop was held
+    assert outcome.exit_code == 0 and outcome.trip is None, outcome.trip_detail
+    assert outcome.log_error is None
+    topics = read_topics(log)
+    kinds = {e["kind"] for e in topics["/events"]}
+    assert not kinds & {"rig_watchdog", "rig_fault", "trip", "queue_overflow"}, kinds
+    for topic in ("/rig/encoder", "/rig/command", "/plant/truth"):
+        assert [m["seq"] for m in topics[topic]][:20001] == list(range(20001)), topic
+    assert_safe(topics)
+
+
+@pytest.mark.slow
+def test_a_lockstep_rig_in_its_own_process_still_trips_on_a_stalled_host(tmp_path):
+    """The same stopped writer with the rig in a process of its own (``sma-hil emulate
+    --slcan-pty``): its host can die, so its wall-clock watchdog stays and fires while the
+    host is held; the host trips on the rig's fault and ends at 0 V."""
+    log = tmp_path / "run.mcap"
+    with emulate_process("--lockstep") as (_proc, device):
+        opts = session.RunOptions(interface="slcan", channel=device, lockstep=True,
+                                  duration_s=20.0, log=str(log), live=False)
+        with session.Run(CFG, opts, out=io.StringIO()) as run:
+            with _WriterHold(run, after_cycles=1000, hold_s=3.0) as hold:
+                outcome = run.execute()
+    assert hold.held_s > 1.5 * protocol.LOCKSTEP_TIMEOUT_S
+    assert outcome.exit_code == session.EXIT_TRIPPED and outcome.trip == "rig_fault"
+    topics = read_topics(log)
+    (trip,) = events_of(topics, "trip")
+    assert trip["message"].startswith("rig_fault"), trip
+    assert_safe(topics)
