@@ -22,7 +22,7 @@ from pathlib import Path
 import jsonschema
 import pytest
 import websockets
-from harness import cli_command, patient_timeouts
+from harness import cli_command
 from mcap.reader import make_reader
 
 from sma_hil import cli
@@ -46,12 +46,9 @@ BANNER = re.compile(r"live view ws://([\d.]+):(\d+)")
 
 
 def _start_run(tmp_path: Path, live: str, duration_s: float) -> tuple[subprocess.Popen, str]:
-    """``sma-hil run --lockstep --live ...`` as a subprocess, up to its banner (returned). The
-    rig's lockstep watchdog is 30 s: on a machine loaded by other work a lockstep run has
-    stalled for longer than the shipped second (the rig then faults and the run trips)."""
+    """``sma-hil run --lockstep --live ...`` as a subprocess, up to its banner (returned)."""
     proc = subprocess.Popen(
         [*cli_command(), "run", "--lockstep", "--duration", str(duration_s), "-q",
-         "--config", patient_timeouts(tmp_path, 30.0),
          "--log", str(tmp_path / "run.mcap"), "--live", *([live] if live else [])],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     assert proc.stderr is not None
@@ -190,7 +187,6 @@ def test_by_default_it_listens_on_loopback_only(tmp_path):
 
 def test_a_run_without_live_listens_nowhere(tmp_path):
     proc = subprocess.Popen([*cli_command(), "run", "--lockstep", "--duration", "10", "-q",
-                             "--config", patient_timeouts(tmp_path, 30.0),
                              "--log", str(tmp_path / "run.mcap")],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
