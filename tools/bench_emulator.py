@@ -7,12 +7,20 @@ period between frames, for the emulator in-process (virtual bus, its own thread)
 process (`sma-hil emulate --slcan-pty`). Lockstep: samples per second through the bus with the
 same responder, in-process (threaded and pumped) and across processes.
 
-    python tools/bench_emulator.py [--seconds S] [--lockstep-samples N]
+The live view (``--only live``, what ``sma-hil emulate --live`` adds): the rig pumped in
+lockstep with the responder, in wall-clock us a sample, without a view, with a view no client
+watches and with one a client (another process) subscribed to every channel of, interleaved,
+medians of --repeats; then the real-time schedule of ``sma-hil emulate --slcan-pty`` without
+``--live``, with it and no client, and with it and that client watching (twice, interleaved).
+
+    python tools/bench_emulator.py [--seconds S] [--lockstep-samples N] [--only SECTION]
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
+import json
 import re
 import signal
 import subprocess
@@ -87,11 +95,14 @@ def schedule_figures(arrivals: list[tuple[int, float]], dt: float) -> dict[str, 
             "lost": int(seq[-1] - seq[0] + 1 - len(seq))}
 
 
-def in_process(cfg: config.Config, samples: int, lockstep: bool, pumped: bool = False):
+def in_process(cfg: config.Config, samples: int, lockstep: bool, pumped: bool = False,
+               observer=None):
     codec = protocol.load()
     channel = virtual_channel()
     rig, host = (can.Bus(interface="virtual", channel=channel) for _ in range(2))
-    emulator = Emulator(cfg, rig, codec=codec, lockstep=lockstep)
+    emulator = Emulator(cfg, rig, codec=codec, lockstep=lockstep, observer=observer,
+                        on_event=None if observer is None else observer.event,
+                        host_thread=pumped)
     stop = threading.Event()
     thread = None
     if not pumped:
@@ -113,12 +124,18 @@ def in_process(cfg: config.Config, samples: int, lockstep: bool, pumped: bool = 
     return responder.arrivals, elapsed
 
 
-def own_process(cfg: config.Config, samples: int, lockstep: bool):
+def own_process(cfg: config.Config, samples: int, lockstep: bool, live: bool = False,
+                client: bool = True):
     args = [sys.executable, "-m", "sma_hil", "emulate", "--slcan-pty"]
+    args += ["--live", "127.0.0.1:0"] if live else []
     proc = subprocess.Popen(args + (["--lockstep"] if lockstep else []),
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    watcher = None
     try:
         device = re.search(r"/dev/pts/\d+", proc.stdout.readline()).group(0)
+        if live:
+            port = int(re.search(r"ws://127.0.0.1:(\d+)", proc.stderr.readline()).group(1))
+            watcher = watch(port) if client else None
         bus = open_bus("slcan", device, 1_000_000)
         responder = Responder(bus, protocol.load(), 1e6 / cfg.loop.rate_Hz)
         responder.start(lockstep)
@@ -128,27 +145,137 @@ def own_process(cfg: config.Config, samples: int, lockstep: bool):
         bus.shutdown()
     finally:
         proc.send_signal(signal.SIGINT)
-        proc.wait(10)
+        proc.communicate(timeout=10)
+        if watcher is not None:
+            print(f"    (the client took {unwatch(watcher)} messages)")
     return responder.arrivals, elapsed
+
+
+def watch(port: int) -> subprocess.Popen:
+    """A Foxglove WebSocket client in another process, subscribed to every channel of the
+    server on ``port`` (once it prints ``subscribed``) until the server goes away."""
+    proc = subprocess.Popen([sys.executable, __file__, "--client", str(port)],
+                            stdout=subprocess.PIPE, text=True)
+    assert proc.stdout is not None and proc.stdout.readline().strip() == "subscribed"
+    time.sleep(0.2)
+    return proc
+
+
+def unwatch(client: subprocess.Popen) -> int:
+    """How many messages ``client`` took, once its server went away."""
+    out, _ = client.communicate(timeout=30)
+    return int(out.split()[-1])
+
+
+def client_main(port: int) -> None:
+    """The client process: subscribe to everything, count messages until the server closes."""
+    import websockets
+
+    async def run() -> int:
+        n = 0
+        async with websockets.connect(f"ws://127.0.0.1:{port}", max_size=None,
+                                      subprotocols=["foxglove.sdk.v1"]) as ws:
+            try:
+                async for frame in ws:
+                    if isinstance(frame, str):
+                        op = json.loads(frame)
+                        if op["op"] == "advertise":
+                            subs = [{"id": i, "channelId": c["id"]}
+                                    for i, c in enumerate(op["channels"])]
+                            await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                            print("subscribed", flush=True)
+                    else:
+                        n += 1
+            except websockets.ConnectionClosed:
+                pass
+        return n
+
+    print(asyncio.run(run()), flush=True)
+
+
+def live_cost(cfg: config.Config, samples: int, repeats: int) -> None:
+    """The rig pumped in lockstep: us a sample without a view, with one unwatched and watched."""
+    from sma_hil.log import live
+
+    def pumped(view) -> tuple[float, float]:
+        cpu = time.thread_time()
+        _arrivals, elapsed = in_process(cfg, samples, True, pumped=True, observer=view)
+        return elapsed / samples * 1e6, (time.thread_time() - cpu) / samples * 1e6
+
+    def unwatched() -> tuple[float, float]:
+        view = live.start_rig(("127.0.0.1", 0), cfg)
+        try:
+            return pumped(view)
+        finally:
+            view.close()
+
+    def watched() -> tuple[float, float]:
+        view = live.start_rig(("127.0.0.1", 0), cfg)
+        client = watch(view.port)
+        try:
+            return pumped(view)
+        finally:
+            view.close()
+            taken.append(unwatch(client))
+
+    taken: list[int] = []
+    cases = {"no view": lambda: pumped(None), "view, no client": unwatched,
+             "view, a client on every topic": watched}
+    times: dict[str, list[tuple[float, float]]] = {name: [] for name in cases}
+    for _ in range(repeats):
+        for name, case in cases.items():
+            times[name].append(case())
+    base = np.median(times["no view"], axis=0)
+    print(f"emulator lockstep pumped with a trivial responder, {samples} samples, "
+          f"medians of {repeats} (us a sample: wall clock; CPU of the rig's thread)")
+    for name, ts in times.items():
+        wall, cpu = np.median(ts, axis=0)
+        print(f"  {name:30s} wall {wall:7.2f} (+{wall - base[0]:6.2f})  cpu {cpu:7.2f} "
+              f"(+{cpu - base[1]:6.2f}); walls {', '.join(f'{t[0]:.1f}' for t in ts)}")
+    print(f"  the client took {', '.join(map(str, taken))} messages "
+          f"({np.median(taken) / samples:.1f} a sample)")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0, help="real-time run length")
     ap.add_argument("--lockstep-samples", type=int, default=20000)
+    ap.add_argument("--repeats", type=int, default=5, help="the live section's repetitions")
+    ap.add_argument("--only", choices=("schedule", "lockstep", "live"))
+    ap.add_argument("--client", type=int, metavar="PORT", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.client is not None:
+        client_main(args.client)
+        return
     cfg = config.Config()
     dt = 1.0 / cfg.loop.rate_Hz
     n = int(args.seconds / dt)
-    print(f"emulator real time at {cfg.loop.rate_Hz:g} Hz for {args.seconds:g} s "
-          "(ENCODER arrival at a trivial responder; deviation from the rig's schedule, us)")
-    for name, run in (("in-process (virtual bus)", lambda: in_process(cfg, n, False)),
-                      ("own process (SLCAN pty)", lambda: own_process(cfg, n, False))):
-        arrivals, _ = run()
-        f = schedule_figures(arrivals, dt)
-        print(f"  {name:26s} deviation p50 {f['dev_p50']:7.1f}  p99 {f['dev_p99']:7.1f}  "
-              f"max {f['dev_max']:8.1f} | period p1 {f['period_p1']:7.1f}  p50 "
-              f"{f['period_p50']:7.1f}  p99 {f['period_p99']:7.1f} | lost {f['lost']}")
+    if args.only == "live":
+        live_cost(cfg, args.lockstep_samples, args.repeats)
+        print(f"emulator real time at {cfg.loop.rate_Hz:g} Hz for {args.seconds:g} s, own "
+              "process, without --live and with it and a client on every topic (us)")
+        for _ in range(2):
+            for name, live, client in (("without --live", False, False),
+                                       ("--live, no client", True, False),
+                                       ("--live, a client", True, True)):
+                arrivals, _ = own_process(cfg, n, False, live=live, client=client)
+                f = schedule_figures(arrivals, dt)
+                print(f"  {name:20s} deviation p50 {f['dev_p50']:7.1f}  p99 {f['dev_p99']:7.1f}"
+                      f"  max {f['dev_max']:8.1f} | period p1 {f['period_p1']:7.1f}  p99 "
+                      f"{f['period_p99']:7.1f} | lost {f['lost']}")
+        return
+    if args.only in (None, "schedule"):
+        print(f"emulator real time at {cfg.loop.rate_Hz:g} Hz for {args.seconds:g} s "
+              "(ENCODER arrival at a trivial responder; deviation from the rig's schedule, us)")
+        for name, run in (("in-process (virtual bus)", lambda: in_process(cfg, n, False)),
+                          ("own process (SLCAN pty)", lambda: own_process(cfg, n, False))):
+            arrivals, _ = run()
+            f = schedule_figures(arrivals, dt)
+            print(f"  {name:26s} deviation p50 {f['dev_p50']:7.1f}  p99 {f['dev_p99']:7.1f}  "
+                  f"max {f['dev_max']:8.1f} | period p1 {f['period_p1']:7.1f}  p50 "
+                  f"{f['period_p50']:7.1f}  p99 {f['period_p99']:7.1f} | lost {f['lost']}")
+    if args.only == "schedule":
+        return
     m = args.lockstep_samples
     print(f"emulator lockstep, {m} samples with a trivial responder")
     for name, run in (("in-process, pumped", lambda: in_process(cfg, m, True, pumped=True)),
