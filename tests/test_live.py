@@ -25,7 +25,7 @@ import websockets
 from harness import cli_command
 from mcap.reader import make_reader
 
-from sma_hil import cli
+from sma_hil import cli, config
 from sma_hil.log.live import DEFAULT_ADDRESS, RIG_TOPICS, parse_address
 from sma_hil.log.schema import (
     APPLIED_SCHEMA_NAME,
@@ -366,16 +366,20 @@ def test_emulate_serves_the_rig_it_runs_to_a_client(tmp_path):
     # truth (the EMU_TRUTH frames' rounded values) is the same state
     truth = received["/plant/truth"]
     assert len(truth) > 1000
-    assert truth[0] == {**truth[0], "seq": 0, "temp_C": 20.0}
-    temps = [m["temp_C"] for m in truth]
-    assert temps[-1] > temps[0] + 20 and temps == sorted(temps)
+    t0_C = config.Config().plant.temp0_C
+    assert truth[0]["seq"] != 0 or truth[0]["temp_C"] == t0_C   # (a slow client loses the oldest)
+    applied = received[APPLIED_TOPIC]
+    volts_after = {m["seq"]: m["voltage_V"] for m in applied}   # the last applied for a sample
+    temp = {m["seq"]: m["temp_C"] for m in truth}
+    heated = [k for k in temp if k - 1 in temp and abs(volts_after.get(k - 1, 0.0) - 9.0) < 0.01]
+    assert len(heated) > 1000 and all(temp[k] > temp[k - 1] for k in heated)
+    assert max(temp.values()) > t0_C + 20
     logged = {m["seq"]: m for m in file["/plant/truth"]}
     for m in truth:
         if m["seq"] in logged:
             assert abs(m["temp_C"] - logged[m["seq"]]["temp_C"]) < 0.01
             assert abs(m["theta_rad"] - logged[m["seq"]]["theta_rad"]) < 1e-5
     # every command applied answered a sample the run commanded; 9 V, then the final 0 V
-    applied = received[APPLIED_TOPIC]
     commanded = {m["seq"] for m in file["/rig/command"]}
     assert len(applied) > 1000 and {m["seq"] for m in applied} <= commanded
     assert all(abs(m["voltage_V"] - 9.0) < 0.01 and m["enable"] for m in applied[1:-1])
