@@ -19,7 +19,6 @@ line, as the command line prints it); the rig always ends at 0 V and the log clo
 
 from __future__ import annotations
 
-import sys
 import threading
 from pathlib import Path
 from typing import Any, TextIO
@@ -41,7 +40,7 @@ def load_config(path: str | Path | None = None) -> config.Config:
 
 def run(cfg: config.Config | str | Path | None = None, *,
         controller: str | Controller | None = None, log: str | Path | None = None,
-        stop: threading.Event | None = None, out: TextIO = sys.stderr,
+        stop: threading.Event | None = None, out: TextIO | None = None,
         **options: Any) -> RunOutcome:
     """One run of the loop (``sma-hil run``): returns how it ended, with its log's path.
 
@@ -52,7 +51,7 @@ def run(cfg: config.Config | str | Path | None = None, *,
     ``live_view`` (``"HOST:PORT"``: the run served over the Foxglove WebSocket protocol, as
     ``--live``), and for a real bus ``interface``, ``channel``, ``bitrate`` (or ``can_config``).
     ``stop`` ends the run early when set (from another thread); SIGINT and SIGTERM do too.
-    The banner and any warning go to ``out``.
+    The banner and any warning go to ``out`` (None: sys.stderr as it is when called).
     """
     if not isinstance(cfg, config.Config):
         cfg = load_config(cfg)

@@ -214,12 +214,12 @@ class Run:
     def __init__(self, cfg: config.Config, opts: RunOptions | None = None, *,
                  controller: Controller | None = None, host_bus: can.BusABC | None = None,
                  rig_bus: can.BusABC | None = None, stop: threading.Event | None = None,
-                 out: TextIO = sys.stderr, rig_cfg: config.Config | None = None) -> None:
+                 out: TextIO | None = None, rig_cfg: config.Config | None = None) -> None:
         self.opts = opts or RunOptions()
         self.cfg = effective_config(cfg, self.opts)
         self.rig_cfg = self.cfg if rig_cfg is None else replace(rig_cfg, loop=self.cfg.loop)
         self.stop = stop or threading.Event()
-        self.out = out
+        self.out = sys.stderr if out is None else out
         self._given = (host_bus, rig_bus)
         self._controller = controller
         self._stack = ExitStack()
@@ -394,7 +394,7 @@ class Run:
 
 
 def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | None = None,
-            out: TextIO = sys.stderr) -> RunOutcome:
+            out: TextIO | None = None) -> RunOutcome:
     """Run the main job (:class:`Run`); returns its outcome."""
     with Run(cfg, opts, stop=stop, out=out) as run:
         return run.execute()

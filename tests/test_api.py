@@ -96,3 +96,15 @@ def test_bad_input_raises_one_clear_error(tmp_path):
     with pytest.raises(TypeError, match="duration"):
         sma_hil.run(duration=3)                              # the name is duration_s
     assert not list(tmp_path.iterdir())
+
+
+def test_the_banner_goes_to_the_stderr_of_the_call(tmp_path, monkeypatch):
+    """Without ``out`` the banner goes to sys.stderr as it is when run is called (a notebook's
+    or a test's capture), not to the stream of the moment the package was imported."""
+    run = sma_hil.run               # the API imported before the stream changes
+    captured = io.StringIO()
+    monkeypatch.setattr(sys, "stderr", captured)
+    outcome = run(log=tmp_path / "a.mcap", lockstep=True, duration_s=0.2)
+    assert outcome.exit_code == 0
+    assert captured.getvalue().startswith("sma-hil run: embedded emulated rig"), \
+        captured.getvalue()
