@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 import sma_hil
-from sma_hil.rig.faults import FaultError, FaultSpec, FrameFaults, parse
+from sma_hil.rig.faults import FaultError, FaultSpec, FrameFaults, NoFaults, frame_faults, parse
 
 N = 20000
 
@@ -156,3 +156,25 @@ def test_nothing_outside_the_faults_writes_their_counts():
                 if isinstance(t, ast.Attribute) and t.attr == "counts":
                     writers.append(f"{path.relative_to(root)}:{node.lineno}")
     assert not writers
+
+
+def test_no_faults_answers_as_the_general_faults_of_an_empty_spec():
+    """A spec that injects nothing gets :class:`NoFaults` (the fast answers), which answer
+    every question as the general class does for that spec, sample after sample; a spec
+    that injects anything (a lone stop_after too) gets the general class."""
+    spec = parse("", 7)
+    fast, general = frame_faults(spec), FrameFaults(spec)
+    assert type(fast) is NoFaults and not spec.active
+    for k in range(2000):
+        t, t_prev = k * 1e-3, (k - 1) * 1e-3
+        assert fast.outgoing(k, payload(k)) == general.outgoing(k, payload(k))
+        assert fast.spike_counts() == general.spike_counts()
+        assert fast.slip(t) == general.slip(t)
+        assert fast.drop_command() == general.drop_command()
+        assert fast.encoder_stuck(t, t_prev) == general.encoder_stuck(t, t_prev)
+        fast.count_sag(t, t_prev)
+        general.count_sag(t, t_prev)
+        assert fast.supply_V(t, 12.0) == general.supply_V(t, 12.0)
+    assert fast.counts == general.counts and fast.injected() == {} == general.injected()
+    for text in ("drop=0.01", "stop_after=10", "sag_at_s=1", "cmd_drop=0.5"):
+        assert type(frame_faults(parse(text))) is FrameFaults, text

@@ -36,7 +36,7 @@ from .. import rt
 from ..config import Config
 from . import protocol
 from .buses import Frame
-from .faults import FaultSpec, FrameFaults
+from .faults import FaultSpec, frame_faults
 from .firmware import EmulatorStats, EventSink, Firmware, ObservedFirmware, RigObserver, TruthSink
 from .schedules import IdleSchedule, LockstepSchedule, RealTimeSchedule
 
@@ -66,7 +66,7 @@ class Emulator:
         self.bus = bus
         self.host_thread = host_thread
         self.codec = codec or protocol.load()
-        self.faults = FrameFaults(faults or FaultSpec(seed=cfg.emulator.seed))
+        self.faults = frame_faults(faults or FaultSpec(seed=cfg.emulator.seed))
         if observer is None:
             self.firmware = Firmware(cfg, self.codec, self.faults, self._send,
                                      force_lockstep=lockstep, on_event=on_event,

@@ -210,3 +210,35 @@ class FrameFaults:
     def supply_V(self, t_s: float, nominal_V: float) -> float:
         """The supply voltage at rig time t_s."""
         return self.spec.sag_V if self.sagging(t_s) else nominal_V
+
+
+class NoFaults(FrameFaults):
+    """:class:`FrameFaults` of a spec that injects nothing (the rig of every run without
+    ``--faults``): each answer at once, without looking at the spec (a lockstep sample asked
+    nine times, about 2 us)."""
+
+    def outgoing(self, k: int, payload: bytes) -> list[bytes]:
+        return [payload]
+
+    def spike_counts(self) -> int:
+        return 0
+
+    def slip(self, t_s: float) -> int:
+        return 0
+
+    def drop_command(self) -> bool:
+        return False
+
+    def encoder_stuck(self, t_s: float, t_prev_s: float) -> bool:
+        return False
+
+    def count_sag(self, t_s: float, t_prev_s: float) -> None:
+        return None
+
+    def supply_V(self, t_s: float, nominal_V: float) -> float:
+        return nominal_V
+
+
+def frame_faults(spec: FaultSpec) -> FrameFaults:
+    """The faults of ``spec``: a :class:`NoFaults` when it injects nothing."""
+    return FrameFaults(spec) if spec.active else NoFaults(spec)
