@@ -227,7 +227,7 @@ class Loop:
         self._event("warning", "frame_rejected", f"{why}: id 0x{frame_id:03X} {data.hex()}")
 
     def _send(self, codec: protocol.MessageCodec, data: bytes, seq: int) -> None:
-        self.bus.send(Frame(arbitration_id=codec.frame_id, data=data, is_extended_id=False))
+        self.bus.send(Frame.standard(codec.frame_id, data))
         self.stats.frames_tx += 1
         self.rec.frame(self.log_time_ns(seq), codec.frame_id, data, "tx")
 
@@ -307,8 +307,7 @@ class Loop:
         volts = self.safety.clamp(self.controller.output(t_s, snap[SNAP_THETA], snap[SNAP_OMEGA]))
         t_ctl = clock()
         data_tx = self._command_frame(seq, volts)
-        self.bus.send(Frame(arbitration_id=self._cmd.frame_id, data=data_tx,
-                            is_extended_id=False))
+        self.bus.send(Frame.standard(self._cmd.frame_id, data_tx))
         t_tx = clock()
         # The command is on the bus: now the prediction to the next sample, with the voltage
         # just sent (the filter's order is unchanged, only its cost is off the latency path).

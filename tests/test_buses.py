@@ -128,3 +128,14 @@ def test_an_embedded_run_logs_exactly_what_it_logs_over_python_cans_virtual_bus(
             for log in logs:
                 log[topic] = [m["cycle"] for m in log[topic]]
         assert pair[topic] == virtual[topic], topic
+
+
+@pytest.mark.parametrize("data", [b"", b"\x01", bytes(range(8))])
+def test_a_standard_frame_is_what_can_message_makes(data):
+    """Frame.standard sets every slot of can.Message as its own constructor does for a
+    standard-id data frame (python-can's defaults, the data as a bytearray, its dlc)."""
+    fast = buses.Frame.standard(0x123, data)
+    made = can.Message(arbitration_id=0x123, data=data, is_extended_id=False)
+    slots = [s for s in can.Message.__slots__ if s != "__weakref__"]
+    assert {s: getattr(fast, s) for s in slots} == {s: getattr(made, s) for s in slots}
+    assert type(fast.data) is bytearray and fast.equals(made)

@@ -109,6 +109,26 @@ class Frame(can.Message):
 
     __slots__ = ()
 
+    @classmethod
+    def standard(cls, arbitration_id: int, data: bytes) -> Frame:
+        """A data frame with a standard id, as ``Frame(arbitration_id=..., data=...,
+        is_extended_id=False)`` makes it, without can.Message's general constructor (a
+        microsecond of argument checks; two such frames a lockstep cycle)."""
+        frame = cls.__new__(cls)
+        frame.timestamp = 0.0
+        frame.arbitration_id = arbitration_id
+        frame.is_extended_id = False
+        frame.is_remote_frame = False
+        frame.is_error_frame = False
+        frame.channel = None
+        frame.is_fd = False
+        frame.is_rx = True
+        frame.bitrate_switch = False
+        frame.error_state_indicator = False
+        frame.data = bytearray(data)
+        frame.dlc = len(frame.data)
+        return frame
+
     def __deepcopy__(self, memo: dict | None) -> Frame:
         return Frame(timestamp=self.timestamp, arbitration_id=self.arbitration_id,
                      is_extended_id=self.is_extended_id, is_remote_frame=self.is_remote_frame,

@@ -82,7 +82,7 @@ class Emulator:
         self._stream: LockstepSchedule | RealTimeSchedule | None = None
 
     def _send(self, frame_id: int, data: bytes) -> None:
-        self.bus.send(Frame(arbitration_id=frame_id, data=data, is_extended_id=False))
+        self.bus.send(Frame.standard(frame_id, data))
 
     def _start_stream(self) -> None:
         """A start was accepted: a fresh schedule for the stream, in its mode."""
