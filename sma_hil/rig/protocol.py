@@ -4,8 +4,10 @@ The DBC is the single source of truth (firmware_proto/PROTOCOL.md describes it):
 id, bit position, length, signedness, scale, offset and range used here is read from it, as
 is each message's AUTOSAR E2E data id (the ``E2E_DataID`` message attribute) and which
 signals wrap instead of saturating (the ``Wraps`` signal attribute). cantools parses the file;
-encoding and decoding on the 1 kHz cycle use per-message tables of plain integer bit fields
-(``int.from_bytes`` / ``int.to_bytes``) and a 256-entry CRC table, not cantools' own codec.
+encoding and decoding on the 1 kHz cycle use plain integer bit fields (``int.from_bytes`` /
+``int.to_bytes``) and a 256-entry CRC table, not cantools' own codec: each message's encode and
+decode are written out for its own fields when the DBC is loaded (:func:`_codec_source`, like
+``collections.namedtuple``), a line a signal, with no loop over a table of fields on the cycle.
 
 Checksum: CRC-8 SAE J1850 (polynomial 0x1D, initial value 0xFF, final xor 0xFF, no
 reflection) as in AUTOSAR E2E profile 1 (data id mode "both"): over the data id's low byte,
@@ -15,7 +17,7 @@ its high byte, then every payload byte except the crc byte, in order. Counter: 4
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any, NamedTuple, cast
 
@@ -166,16 +168,78 @@ def _field(message: cantools.database.Message, signal: cantools.database.Signal)
                   lo, hi, wraps, is_int)
 
 
+def _codec_source(name: str, length: int, payload: list[_Field], every: Iterable[_Field],
+                  crc: _Field, counter: _Field | None, seed: int) -> str:
+    """The source of one message's ``encode(values, counter=0)`` and ``decode(data)``: the
+    generic bit-field arithmetic written out for its fields (the constants are the DBC's, as
+    exact literals: ``repr`` of a float reads back the same float)."""
+    crc_pos = crc.start // 8
+    crc_bytes = [i for i in range(length) if i != crc_pos]
+
+    def crc_lines(src: str) -> list[str]:
+        lines, register = [], str(seed)
+        for i in crc_bytes:
+            lines.append(f"    c = T[{register} ^ {src}[{i}]]")
+            register = "c"
+        return lines if lines else [f"    c = {seed}"]
+
+    enc = ["def encode(values, counter=0):", "    v = 0"]
+    for f in payload:
+        enc.append(f"    x = values[{f.name!r}]")
+        if not f.wraps:
+            enc += [f"    if x < {f.lo!r}:", f"        x = {f.lo!r}", f"    elif x > {f.hi!r}:",
+                    f"        x = {f.hi!r}"]
+        raw = "round(x)" if f.is_int else f"round((x - {f.offset!r}) / {f.scale!r})"
+        enc.append(f"    v |= ({raw} & {f.mask}) << {f.start}")
+    if counter is not None:
+        enc.append(f"    v |= (counter & {counter.mask}) << {counter.start}")
+    enc.append(f"    data = v.to_bytes({length}, 'little')")
+    enc += crc_lines("data")
+    enc.append(f"    return (v | ((c ^ {CRC8_XOR_OUT}) << {crc.start})).to_bytes({length}, "
+               "'little')")
+
+    def value(f: _Field) -> str:
+        raw = f"((v >> {f.start}) & {f.mask})" if f.start else f"(v & {f.mask})"
+        if f.sign:
+            raw = f"(({raw} ^ {f.sign}) - {f.sign})"
+        return raw if f.is_int else f"{raw} * {f.scale!r} + {f.offset!r}"
+
+    fields = [f for f in every if f.is_int] + [f for f in every if not f.is_int]
+    values = ", ".join(f"{f.name!r}: {value(f)}" for f in fields)
+    dec = ["def decode(data):", f"    if len(data) != {length}:",
+           f"        return Rejected(CHECK_BAD_LENGTH, {name!r})", *crc_lines("data"),
+           f"    if c ^ {CRC8_XOR_OUT} != data[{crc_pos}]:",
+           f"        return Rejected(CHECK_BAD_CRC, {name!r})",
+           "    v = int.from_bytes(data, 'little')",
+           f"    return Decoded({name!r}, {{{values}}}, "
+           f"{value(counter) if counter is not None else 'None'})"]
+    return "\n".join(enc + ["", ""] + dec) + "\n"
+
+
 class MessageCodec:
     """Encoder and checker of one DBC message.
 
-    ``signals`` are the payload signals a caller provides to :meth:`encode` (DBC order, the
+    ``signals`` are the payload signals a caller provides to :attr:`encode` (DBC order, the
     counter and crc excluded); ``counter_modulus`` is 2**bits of the counter (None without one).
+
+    ``encode(values, counter=0) -> bytes``: the payload for ``values`` (physical units, every
+    name in ``signals``). Values are clamped to the signal's range and rounded to its
+    resolution; signals with the DBC attribute Wraps=1 (timestamps, sequence numbers, counts)
+    wrap modulo 2**bits instead. ``counter`` is taken modulo the counter's range (ignored
+    without a counter signal); the crc is computed and filled in. Raises KeyError for a
+    missing signal and ValueError for a NaN.
+
+    ``decode(data) -> Decoded | Rejected``: check ``data`` (length, crc) and decode it; never
+    raises for bytes-like ``data``.
+
+    Both are written for this message's fields when the DBC is loaded (:attr:`source`).
     """
 
     __slots__ = ("name", "frame_id", "length", "signals", "data_id", "counter_modulus",
-                 "resolution", "ranges", "_enc", "_ints", "_floats", "_crc_pos", "_crc_seed",
-                 "_crc_start", "_pre", "_post", "_counter", "_bits", "_choices")
+                 "resolution", "ranges", "source", "encode", "decode", "_crc_pos", "_counter",
+                 "_bits", "_choices")
+    encode: Callable[..., bytes]
+    decode: Callable[[bytes], Decoded | Rejected]
 
     def __init__(self, message: cantools.database.Message):
         attrs = message.dbc.attributes if message.dbc is not None else {}
@@ -203,16 +267,16 @@ class MessageCodec:
         self._bits = {f.name: f.mask.bit_length() for f in every}
         self._choices = {s.name: {str(label): int(value) for value, label in s.choices.items()}
                          for s in message.signals if s.choices}
-        self._enc = tuple((f.name, f.start, f.mask, f.scale, f.offset, f.lo, f.hi, f.wraps,
-                           f.is_int) for f in payload)
-        self._ints = tuple((f.name, f.start, f.mask, f.sign) for f in every if f.is_int)
-        self._floats = tuple((f.name, f.start, f.mask, f.sign, f.scale, f.offset)
-                             for f in every if not f.is_int)
-        self._crc_start = crc.start
         self._crc_pos = crc.start // 8
-        self._pre = slice(0, self._crc_pos)
-        self._post = slice(self._crc_pos + 1, self.length)
-        self._crc_seed = crc8_update(CRC8_INIT, bytes((self.data_id & 0xFF, self.data_id >> 8)))
+        seed = crc8_update(CRC8_INIT, bytes((self.data_id & 0xFF, self.data_id >> 8)))
+        #: The source of :attr:`encode` and :attr:`decode`.
+        self.source = _codec_source(self.name, self.length, payload, every, crc, counter, seed)
+        namespace: dict[str, Any] = {"T": CRC8_TABLE, "Decoded": Decoded, "Rejected": Rejected,
+                                     "CHECK_BAD_LENGTH": CHECK_BAD_LENGTH,
+                                     "CHECK_BAD_CRC": CHECK_BAD_CRC}
+        exec(compile(self.source, f"<codec {self.name}>", "exec"), namespace)  # noqa: S102
+        self.encode = namespace["encode"]
+        self.decode = namespace["decode"]
         if counter is None:
             self._counter = None
             self.counter_modulus: int | None = None
@@ -247,57 +311,6 @@ class MessageCodec:
     def counter_tracker(self) -> CounterTracker:
         """A fresh tracker for a stream of this message (its counter must exist)."""
         return CounterTracker(self.counter_range())
-
-    def _crc(self, data: bytes) -> int:
-        table = CRC8_TABLE
-        crc = self._crc_seed
-        for byte in data[self._pre]:
-            crc = table[crc ^ byte]
-        for byte in data[self._post]:
-            crc = table[crc ^ byte]
-        return crc ^ CRC8_XOR_OUT
-
-    def encode(self, values: Mapping[str, float | int], counter: int = 0) -> bytes:
-        """The payload for ``values`` (physical units, every name in ``signals``).
-
-        Values are clamped to the signal's range and rounded to its resolution; signals with
-        the DBC attribute Wraps=1 (timestamps, sequence numbers, counts) wrap modulo 2**bits
-        instead. ``counter`` is taken modulo the counter's range (ignored without a counter
-        signal); the crc is computed and filled in. Raises KeyError for a missing signal and
-        ValueError for a NaN.
-        """
-        v = 0
-        for name, start, mask, scale, offset, lo, hi, wraps, is_int in self._enc:
-            x = values[name]
-            if not wraps:
-                if x < lo:
-                    x = lo
-                elif x > hi:
-                    x = hi
-            raw = round(x) if is_int else round((x - offset) / scale)
-            v |= (raw & mask) << start
-        if self._counter is not None:
-            start, mask = self._counter
-            v |= (counter & mask) << start
-        data = v.to_bytes(self.length, "little")
-        return (v | (self._crc(data) << self._crc_start)).to_bytes(self.length, "little")
-
-    def decode(self, data: bytes) -> Decoded | Rejected:
-        """Check ``data`` (length, crc) and decode it; never raises for bytes-like ``data``."""
-        if len(data) != self.length:
-            return Rejected(CHECK_BAD_LENGTH, self.name)
-        if self._crc(data) != data[self._crc_pos]:
-            return Rejected(CHECK_BAD_CRC, self.name)
-        v = int.from_bytes(data, "little")
-        values: dict[str, float | int] = {}
-        for name, start, mask, sign in self._ints:
-            values[name] = (((v >> start) & mask) ^ sign) - sign
-        for name, start, mask, sign, scale, offset in self._floats:
-            values[name] = ((((v >> start) & mask) ^ sign) - sign) * scale + offset
-        counter = self._counter
-        return Decoded(self.name, values,
-                       None if counter is None else (v >> counter[0]) & counter[1])
-
 
 class Codec:
     """Every message of the DBC: ``codec["ENCODER"]``, ``codec.by_id(0x11)``, ``codec.decode``."""
