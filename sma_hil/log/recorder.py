@@ -18,8 +18,8 @@ Three parts, one class each, under :class:`Recorder`:
   come too slowly to fill a batch); it wakes that often and mostly finds nothing to do;
 - the transport (:class:`_Pipe`) pickles batches into frames (:mod:`sma_hil.log.pipe`) and
   writes them to a pipe read by the writer process (:mod:`sma_hil.log.writer`), which formats
-  JSON and writes through the ``mcap`` library with its own interpreter on its own core: the
-  serialisation does not hold this process's GIL;
+  JSON and writes through foxglove-sdk's MCAP writer with its own interpreter on its own
+  core: the serialisation does not hold this process's GIL;
 - the supervision (:class:`_WriterProcess`) starts the writer, reads its reports (progress,
   and the final one with the file's review figures), waits for it and kills it when it does
   not finish in time.
