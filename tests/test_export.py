@@ -109,6 +109,21 @@ def test_can_export_reads_back_frame_for_frame(request, tmp_path, which, suffix)
     _assert_frames_equal(_read_back(out, suffix), want, suffix)
 
 
+@pytest.mark.parametrize("ms", [0, 7, 83, 99, 100, 999])
+def test_asc_keeps_the_start_when_it_falls_early_in_a_second(tmp_path, ms):
+    """The ASC's start (its Begin Triggerblock time, to the millisecond) read back for a first
+    frame in the first 100 ms of a second too: python-can alone writes 83 ms as ".83", read
+    as 830 ms, and every frame came back that much late."""
+    log = tmp_path / "early.mcap"
+    t0 = 1_797_000_000_000_000_000 + ms * 1_000_000 + 456_789
+    with Recorder(log, config_toml="", bus="virtual:test", blocking=True) as rec:
+        for k in range(20):
+            rec.frame(t0 + k * 1_000_000, 0x10 + k, bytes([k]), "rx")
+    out = tmp_path / "early.asc"
+    assert cli.main(["export", str(log), "--to", str(out)]) == 0
+    _assert_frames_equal(_read_back(out, ".asc"), _frames(log), ".asc")
+
+
 def test_mf4_reads_back_with_asammdf(random_log, tmp_path):
     """asammdf itself, not through python-can, sees the ASAM bus-logging channels."""
     from asammdf import MDF

@@ -32,7 +32,7 @@ import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -40,6 +40,9 @@ from .. import outputs
 from ..errors import InputError
 from .reader import Frames, Log, read_log
 from .schema import TOPICS
+
+if TYPE_CHECKING:
+    import can
 
 CAN_FORMATS = (".log", ".asc", ".blf", ".mf4")
 SIGNAL_FORMATS = (".csv", ".parquet")
@@ -124,11 +127,25 @@ def messages(frames: Frames) -> Iterator[Any]:
                           channel=_CHANNEL)
 
 
+def _asc_writer(path: Path) -> can.io.generic.MessageWriter:
+    """python-can's ASC writer, its header times' milliseconds written with three digits:
+    python-can 4.6 writes 12:15:37.083 as "12:15:37.83", which its own reader (and CANoe)
+    takes for .830, so a log whose first frame fell in the first 100 ms of a second read back
+    up to 0.9 s late."""
+    import can
+
+    class Writer(can.ASCWriter):
+        def _format_header_datetime(self, dt: datetime.datetime) -> str:
+            return dt.strftime(self.FORMAT_DATE.format(f"{dt.microsecond // 1000:03d}"))
+
+    return Writer(path)
+
+
 def _write_python_can(path: Path, suffix: str, frames: Frames) -> None:
     import can
 
     writers: dict[str, Callable[[Path], can.io.generic.MessageWriter]] = {
-        ".log": can.CanutilsLogWriter, ".asc": can.ASCWriter, ".blf": can.BLFWriter}
+        ".log": can.CanutilsLogWriter, ".asc": _asc_writer, ".blf": can.BLFWriter}
     writer = writers[suffix](path)
     try:
         for msg in messages(frames):
