@@ -178,7 +178,6 @@ class FileWriter:
         self.context: foxglove.Context | None = None
         self.channels: list[foxglove.Channel] = []     # TOPIC_NAMES', then LOG_TOPIC's
         self.logs: list[Callable[[bytes, int], None]] = []     # their log(data, log time ns)
-        self.log_written = 0            # the events' twins on LOG_TOPIC
         self.figures: Figures | None = None
         self.kept: list[list[tuple]] = [[] for _ in TOPIC_NAMES]   # written, not yet figured
         self.kept_n = 0
@@ -388,7 +387,6 @@ class FileWriter:
         """Write ``event``'s twin on :data:`LOG_TOPIC` (Foxglove's Log panel)."""
         data = encode_log(log_time_ns, *event[2:5])
         self.logs[LOG_CODE](data, log_time_ns)
-        self.log_written += 1
         if self.live is not None:
             self.live_out.append((LOG_CODE, log_time_ns, data))
 
