@@ -236,8 +236,7 @@ class MessageCodec:
     """
 
     __slots__ = ("name", "frame_id", "length", "signals", "data_id", "counter_modulus",
-                 "resolution", "ranges", "source", "encode", "decode", "_crc_pos", "_counter",
-                 "_bits", "_choices")
+                 "resolution", "ranges", "source", "encode", "decode", "_bits", "_choices")
     encode: Callable[..., bytes]
     decode: Callable[[bytes], Decoded | Rejected]
 
@@ -267,7 +266,6 @@ class MessageCodec:
         self._bits = {f.name: f.mask.bit_length() for f in every}
         self._choices = {s.name: {str(label): int(value) for value, label in s.choices.items()}
                          for s in message.signals if s.choices}
-        self._crc_pos = crc.start // 8
         seed = crc8_update(CRC8_INIT, bytes((self.data_id & 0xFF, self.data_id >> 8)))
         #: The source of :attr:`encode` and :attr:`decode`.
         self.source = _codec_source(self.name, self.length, payload, every, crc, counter, seed)
@@ -277,12 +275,7 @@ class MessageCodec:
         exec(compile(self.source, f"<codec {self.name}>", "exec"), namespace)  # noqa: S102
         self.encode = namespace["encode"]
         self.decode = namespace["decode"]
-        if counter is None:
-            self._counter = None
-            self.counter_modulus: int | None = None
-        else:
-            self._counter = (counter.start, counter.mask)
-            self.counter_modulus = counter.mask + 1
+        self.counter_modulus: int | None = None if counter is None else counter.mask + 1
 
     def bit_length(self, signal: str) -> int:
         """The number of bits of ``signal`` (e.g. the wrap of a timestamp is 2**bits)."""
