@@ -176,9 +176,9 @@ class PairBus(can.BusABC):
             peer._wake.set()
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
-        """python-can's recv, with a frame already queued, or none queued and ``timeout`` 0,
-        answered at once (twice a cycle on each end: python-can's timing loop around it cost
-        a fifth of a microsecond each)."""
+        """python-can's recv; ``recv(timeout=0)`` without filters is answered from the queue
+        at once (twice a cycle on each end: python-can's timing loop around it cost a fifth
+        of a microsecond each)."""
         if timeout == 0 and self._filters is None and not self._is_shutdown:
             inbox = self._inbox
             return inbox.popleft() if inbox else None
