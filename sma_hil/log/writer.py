@@ -209,6 +209,12 @@ class FileWriter:
             self._write_head(self.sink)
         except (OSError, RuntimeError) as exc:  # RuntimeError: the SDK's; the OS's in the sink
             error: Exception = exc
+            if self.writer is not None:     # the head failed after the SDK's writer opened
+                writer, self.writer = self.writer, None
+                try:
+                    writer.close()
+                except Exception:
+                    pass                    # it fails the same way: the first error is kept
             if self.sink is not None:
                 error = self.sink.error or exc
                 self.sink.close()
