@@ -146,8 +146,10 @@ def test_the_embedded_rig_runs_its_own_plant_when_given_one(tmp_path):
 
 class _WriterHold:
     """Stops the run's log writer (SIGSTOP) once its loop has run ``after_cycles`` cycles and
-    lets it go on (SIGCONT) ``hold_s`` later, from a thread; meanwhile it watches the loop's
-    cycle count, to tell how long the loop itself was held (:attr:`held_s`)."""
+    lets it go on (SIGCONT) once the loop itself has been held ``hold_s`` (its cycle count still),
+    or after 60 s at most, from a thread; :attr:`held_s` is the longest the loop was held. The
+    loop goes on until the recorder's pipe (1 MB) is full, which takes a machine-dependent
+    time, so the hold is counted from the loop's stall, not from the stop."""
 
     def __init__(self, run: session.Run, after_cycles: int, hold_s: float) -> None:
         assert run.recorder is not None and run.recorder.writer_pid is not None
@@ -166,9 +168,9 @@ class _WriterHold:
             time.sleep(0.001)
         os.kill(self.pid, signal.SIGSTOP)
         try:
-            end = time.monotonic() + self.hold_s
+            end = time.monotonic() + 60.0
             last, since = self._cycles(), time.monotonic()
-            while (now := time.monotonic()) < end:
+            while (now := time.monotonic()) < end and self.held_s < self.hold_s:
                 if self._cycles() != last:
                     last, since = self._cycles(), now
                 self.held_s = max(self.held_s, now - since)
