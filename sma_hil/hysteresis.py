@@ -101,10 +101,11 @@ def tau(p: Params, direction: int, temp_C: float, sigma_Pa: float) -> float:
 def branch_value(p: Params, b: Branch, tau_C: float) -> tuple[float, float]:
     """xi on branch ``b`` at effective temperature ``tau_C`` (held at its end beyond it) and
     dxi/dtau (1/degC, <= 0 on both branches); unclamped."""
-    if b.direction > 0:
-        c, dc = curve_A(p, tau_C if tau_C < b.end_C else b.end_C)
-    elif b.direction < 0:
-        c, dc = curve_M(p, tau_C if tau_C > b.end_C else b.end_C)
+    d = b.direction
+    if d > 0:
+        c, dc = _half_cosine(p.a_A_per_C, p.A_s_C, tau_C if tau_C < b.end_C else b.end_C)
+    elif d < 0:
+        c, dc = _half_cosine(p.a_M_per_C, p.M_f_C, tau_C if tau_C > b.end_C else b.end_C)
     else:
         return b.offset, 0.0
     return b.offset + b.scale * c, b.scale * dc

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
@@ -69,6 +69,24 @@ class Params:
     temp0_C: float
     xi0: float
     max_substep_s: float
+    #: Derived (set from the fields above): r_p / l0 (1/m), r_p A_w (m^3: torque per Pa),
+    #: R l0^2 (ohm m), D eps_L (Pa), 1 / C_A and 1 / C_M (degC/Pa).
+    r_over_l0_per_m: float = field(init=False, repr=False, compare=False)
+    torque_per_Pa_m3: float = field(init=False, repr=False, compare=False)
+    R_l0_sq_ohm_m: float = field(init=False, repr=False, compare=False)
+    stiff_Pa: float = field(init=False, repr=False, compare=False)
+    inv_C_A_C_per_Pa: float = field(init=False, repr=False, compare=False)
+    inv_C_M_C_per_Pa: float = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        derived = {"r_over_l0_per_m": self.r_p_m / self.l0_m,
+                   "torque_per_Pa_m3": self.r_p_m * self.A_w_m2,
+                   "R_l0_sq_ohm_m": self.R_ohm_per_m * self.l0_m * self.l0_m,
+                   "stiff_Pa": self.D_Pa * self.eps_L,
+                   "inv_C_A_C_per_Pa": 1.0 / self.C_A_Pa_per_C,
+                   "inv_C_M_C_per_Pa": 1.0 / self.C_M_Pa_per_C}
+        for name, value in derived.items():
+            object.__setattr__(self, name, value)
 
     @classmethod
     def from_config(cls, cfg: Config) -> Params:
@@ -113,6 +131,11 @@ class PlantState(NamedTuple):
     memory: hysteresis.Memory
 
 
+#: ``_new(PlantState, (theta, omega, sigma, T, xi, memory))`` builds a state without the
+#: Python frame of the named tuple's ``__new__`` (the step's hot path).
+_new = tuple.__new__
+
+
 def initial_state(p: Params) -> PlantState:
     """The rig at rest in its initial state (spec section 3)."""
     return PlantState(p.theta0_rad, p.omega0_rad_s, p.sigma0_Pa, p.temp0_C, p.xi0,
@@ -121,7 +144,7 @@ def initial_state(p: Params) -> PlantState:
 
 def strain(p: Params, theta_rad: float) -> float:
     """Wire strain from the arm angle (kinematics, eq. 2)."""
-    return p.eps0 - (p.r_p_m / p.l0_m) * (theta_rad - p.theta0_rad)
+    return p.eps0 - p.r_over_l0_per_m * (theta_rad - p.theta0_rad)
 
 
 def stress_of(p: Params, theta_rad: float, temp_C: float, xi: float) -> float:
@@ -144,7 +167,7 @@ def volts_to_duty(p: Params, volts: float) -> float:
 
 def joule_power(p: Params, volts: float) -> float:
     """Joule heating per unit length of wire, W/m, at effective voltage ``volts``."""
-    return volts * volts / (p.R_ohm_per_m * p.l0_m * p.l0_m)
+    return volts * volts / p.R_l0_sq_ohm_m
 
 
 def temp_rate(p: Params, temp_C: float, power_W_per_m: float) -> float:
@@ -169,7 +192,7 @@ def temp_rate_dT(p: Params, temp_C: float) -> float:
 
 def arm_accel(p: Params, theta_rad: float, omega_rad_s: float, sigma_Pa: float) -> float:
     """Angular acceleration in rad/s^2 (eq. 1)."""
-    torque = (p.r_p_m * p.A_w_m2 * sigma_Pa - p.mgl_N_m * math.cos(theta_rad)
+    torque = (p.torque_per_Pa_m3 * sigma_Pa - p.mgl_N_m * math.cos(theta_rad)
               - p.k_s_N_m_per_rad * (theta_rad - p.theta_s_rad) - p.c_N_m_s_per_rad * omega_rad_s)
     return torque / p.I_e_kg_m2
 
@@ -177,7 +200,7 @@ def arm_accel(p: Params, theta_rad: float, omega_rad_s: float, sigma_Pa: float) 
 def arm_accel_partials(p: Params, theta_rad: float) -> tuple[float, float, float]:
     """Partials of :func:`arm_accel` over (theta, omega, sigma): 1/s^2, 1/s, rad/(s^2 Pa)."""
     return ((p.mgl_N_m * math.sin(theta_rad) - p.k_s_N_m_per_rad) / p.I_e_kg_m2,
-            -p.c_N_m_s_per_rad / p.I_e_kg_m2, p.r_p_m * p.A_w_m2 / p.I_e_kg_m2)
+            -p.c_N_m_s_per_rad / p.I_e_kg_m2, p.torque_per_Pa_m3 / p.I_e_kg_m2)
 
 
 def xi_on_branch(p: Params, b: hysteresis.Branch, temp_C: float, sigma_Pa: float,
@@ -220,14 +243,14 @@ def solve_stress(p: Params, theta_rad: float, temp_C: float, xi_prev: float,
     enclosing branch.
     """
     base = p.D_Pa * strain(p, theta_rad) + p.Theta_T_Pa_per_C * (temp_C - p.temp0_C)
-    stiff = p.D_Pa * p.eps_L
+    stiff = p.stiff_Pa
     while True:
         b = mem.branch
         d = b.direction
         if d == 0:
             xi = xi_prev if xi_offset is None else min(max(b.offset + xi_offset, 0.0), 1.0)
             return base - stiff * xi, xi, mem
-        inv_c = 1.0 / (p.C_A_Pa_per_C if d > 0 else p.C_M_Pa_per_C)
+        inv_c = p.inv_C_A_C_per_Pa if d > 0 else p.inv_C_M_C_per_Pa
         s = base - stiff * xi_prev
         xi, slope = xi_on_branch(p, b, temp_C, s, xi_prev, xi_offset)
         if xi != xi_prev:
@@ -261,7 +284,7 @@ def xi_from_stress(p: Params, theta_rad: float, temp_C: float,
 
     The inverse of sigma = D (eps(theta) - eps_L xi) + Theta_T (T - T0) for xi.
     """
-    stiff = p.D_Pa * p.eps_L
+    stiff = p.stiff_Pa
     xi = (p.D_Pa * strain(p, theta_rad) + p.Theta_T_Pa_per_C * (temp_C - p.temp0_C)
           - sigma_Pa) / stiff
     return xi, -p.D_Pa * p.r_p_m / (p.l0_m * stiff), p.Theta_T_Pa_per_C / stiff, -1.0 / stiff
@@ -282,13 +305,13 @@ def substep(p: Params, s: PlantState, power_W_per_m: float, h_s: float,
     theta1 = s.theta_rad + h_s * omega1
     sigma_trial = (p.D_Pa * (strain(p, theta1) - p.eps_L * s.xi)
                    + p.Theta_T_Pa_per_C * (temp1 - p.temp0_C))
-    inv_ca, inv_cm = 1.0 / p.C_A_Pa_per_C, 1.0 / p.C_M_Pa_per_C
+    inv_ca, inv_cm = p.inv_C_A_C_per_Pa, p.inv_C_M_C_per_Pa
     on_branch = s.xi if xi_offset is None else s.xi - xi_offset
     mem = hysteresis.advance(p, s.memory, on_branch, temp - s.sigma_Pa * inv_ca,
                              temp - s.sigma_Pa * inv_cm, temp1 - sigma_trial * inv_ca,
                              temp1 - sigma_trial * inv_cm)
     sigma1, xi1, mem = solve_stress(p, theta1, temp1, s.xi, mem, xi_offset)
-    return PlantState(theta1, omega1, sigma1, temp1, xi1, mem)
+    return _new(PlantState, (theta1, omega1, sigma1, temp1, xi1, mem))
 
 
 def wire_step(p: Params, mem: hysteresis.Memory, xi: float, temp_from_C: float,
@@ -298,7 +321,7 @@ def wire_step(p: Params, mem: hysteresis.Memory, xi: float, temp_from_C: float,
     wires are characterised): its martensite fraction and memory after moving from
     (``temp_from_C``, ``sigma_from_Pa``), where the fraction is ``xi``, to (``temp_to_C``,
     ``sigma_to_Pa``), by the same memory rule as :func:`substep`."""
-    inv_ca, inv_cm = 1.0 / p.C_A_Pa_per_C, 1.0 / p.C_M_Pa_per_C
+    inv_ca, inv_cm = p.inv_C_A_C_per_Pa, p.inv_C_M_C_per_Pa
     mem = hysteresis.advance(p, mem, xi, temp_from_C - sigma_from_Pa * inv_ca,
                              temp_from_C - sigma_from_Pa * inv_cm, temp_to_C - sigma_to_Pa * inv_ca,
                              temp_to_C - sigma_to_Pa * inv_cm)
@@ -340,7 +363,7 @@ def stress_tangent(p: Params, s: PlantState, xi_offset: float,
     """
     b = s.memory.branch
     d = b.direction
-    stiff = p.D_Pa * p.eps_L
+    stiff = p.stiff_Pa
     dk = p.D_Pa * p.r_p_m / p.l0_m
     t = hysteresis.tau(p, d, s.temp_C, s.sigma_Pa)
     raw, slope = hysteresis.branch_value(p, b, t)
