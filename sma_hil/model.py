@@ -18,6 +18,7 @@ Stress is algebraic: sigma = D (eps - eps_L xi) + Theta_T (T - T0), so it never 
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -333,7 +334,13 @@ def wire_step(p: Params, mem: hysteresis.Memory, xi: float, temp_from_C: float,
 
 def substeps_for(p: Params, dt_s: float) -> int:
     """Number of integration substeps in one sample of ``dt_s`` seconds."""
-    return max(1, math.ceil(dt_s / p.max_substep_s - 1e-9))
+    return _substeps(p.max_substep_s, dt_s)
+
+
+@functools.lru_cache(maxsize=64)
+def _substeps(max_substep_s: float, dt_s: float) -> int:
+    """:func:`substeps_for` (a run asks it twice a sample for the same few pairs)."""
+    return max(1, math.ceil(dt_s / max_substep_s - 1e-9))
 
 
 def step(p: Params, s: PlantState, volts: float, dt_s: float,

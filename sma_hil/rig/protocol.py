@@ -211,8 +211,8 @@ def _codec_source(name: str, length: int, payload: list[_Field], every: Iterable
            f"    if c ^ {CRC8_XOR_OUT} != data[{crc_pos}]:",
            f"        return Rejected(CHECK_BAD_CRC, {name!r})",
            "    v = int.from_bytes(data, 'little')",
-           f"    return Decoded({name!r}, {{{values}}}, "
-           f"{value(counter) if counter is not None else 'None'})"]
+           f"    return new(Decoded, ({name!r}, {{{values}}}, "
+           f"{value(counter) if counter is not None else 'None'}))"]
     return "\n".join(enc + ["", ""] + dec) + "\n"
 
 
@@ -269,7 +269,9 @@ class MessageCodec:
         seed = crc8_update(CRC8_INIT, bytes((self.data_id & 0xFF, self.data_id >> 8)))
         #: The source of :attr:`encode` and :attr:`decode`.
         self.source = _codec_source(self.name, self.length, payload, every, crc, counter, seed)
+        # new: tuple.__new__, a Decoded built without its Python __new__ (the hot path)
         namespace: dict[str, Any] = {"T": CRC8_TABLE, "Decoded": Decoded, "Rejected": Rejected,
+                                     "new": tuple.__new__,
                                      "CHECK_BAD_LENGTH": CHECK_BAD_LENGTH,
                                      "CHECK_BAD_CRC": CHECK_BAD_CRC}
         exec(compile(self.source, f"<codec {self.name}>", "exec"), namespace)  # noqa: S102
