@@ -128,6 +128,38 @@ def test_recorded_file_holds_everything_handed_over(tmp_path):
             assert msg == _expected_json(topic, args)
 
 
+@pytest.mark.parametrize("can_frames", [True, False])
+def test_a_cycle_hand_off_writes_what_its_five_calls_write(tmp_path, can_frames):
+    """Recorder.cycle (the loop's one call a cycle) against encoder, command, frame "tx", ekf
+    and timing called one by one: the same messages, times and order, with frames on or off."""
+    run = _random_run(np.random.default_rng(7), 700)    # past a batch, so sends interleave
+    rows = zip(run["/rig/encoder"], run["/rig/command"], run["/can/frames"][1::2],
+               run["/ekf/state"], run["/loop/timing"], strict=True)
+    one, five = tmp_path / "one.mcap", tmp_path / "five.mcap"
+    with Recorder(one, config_toml="", bus="none", can_frames=can_frames) as a, \
+            Recorder(five, config_toml="", bus="none", can_frames=can_frames) as b:
+        for enc, cmd, frame, est, tim in rows:
+            t = enc[0]
+            a.cycle(t, *enc[1:], *cmd[2:], *frame[1:3], est[2], *tim[1:])
+            b.encoder(*enc)
+            b.command(*cmd)
+            b.frame(t, *frame[1:])
+            b.ekf(*est)
+            b.timing(*tim)
+
+    def stream(path: Path) -> list[tuple[str, int, bytes]]:
+        with open(path, "rb") as fh:
+            return [(c.topic, m.log_time, m.data) for _s, c, m in
+                    NonSeekingReader(fh, validate_crcs=True).iter_messages(log_time_order=False)]
+
+    got = stream(one)
+    assert got == stream(five)
+    topics = {t for t, _, _ in got}
+    assert topics == {"/rig/encoder", "/rig/command", "/ekf/state", "/loop/timing"} | (
+        {"/can/frames"} if can_frames else set())
+    assert len(got) == 700 * len(topics)
+
+
 def _foxglove_levels() -> dict[str, int]:
     """Foxglove's LogLevel by name, from its published schema."""
     return {o["title"]: o["const"] for o in FOXGLOVE_LOG["properties"]["level"]["oneOf"]}

@@ -198,6 +198,23 @@ class _HandOff:
         if len(buf) >= self._send_at:
             self._send()
 
+    def cycle(self, log_time_ns: int, seq: int, counts: int, theta_rad: float,
+              rig_time_us: int, duty: float, voltage_V: float, reference_rad: float,
+              frame_id: int, data: bytes, snapshot: tuple[float, ...], cycle: int,
+              latency_us: float, period_us: float, deadline_miss: bool) -> None:
+        """A control cycle's signals in one hand-off, all at ``log_time_ns``: as
+        :meth:`encoder`, :meth:`command`, :meth:`frame` (the command's, "tx"), :meth:`ekf` and
+        :meth:`timing`, in that order."""
+        buf = self._buf
+        buf.append((ENCODER, log_time_ns, seq, counts, theta_rad, rig_time_us))
+        buf.append((COMMAND, log_time_ns, seq, duty, voltage_V, reference_rad))
+        if self._can_frames:
+            buf.append((FRAME, log_time_ns, frame_id, data, "tx"))
+        buf.append((EKF, log_time_ns, seq, snapshot))
+        buf.append((TIMING, log_time_ns, cycle, latency_us, period_us, deadline_miss))
+        if len(buf) >= self._send_at:
+            self._send()
+
     def frame(self, log_time_ns: int, frame_id: int, data: bytes, direction: str) -> None:
         """A CAN frame, ``direction`` "rx" or "tx"; ``data`` must not be mutated afterwards.
         Ignored when the recorder was built with ``can_frames=False``."""
