@@ -50,6 +50,9 @@ CATCH_UP_MAX_SCALE = 100.0
 #: The coupled filter linearises the transformation over tau +- this many standard deviations
 #: of its temperature (the divided-difference filter's sqrt(3)).
 _SPREAD = math.sqrt(3.0)
+#: ``_new(PlantState, (...))``: a state built without the named tuple's Python ``__new__``
+#: (after every update).
+_new = tuple.__new__
 
 State = tuple[float, float, float, float]
 Matrix4 = tuple[State, State, State, State]
@@ -336,7 +339,7 @@ class CoupledEKF(Estimator):
             if slid is mem:
                 break
             mem = slid
-        return PlantState(theta_rad, omega_rad_s, sigma, temp_C, xi, mem)
+        return _new(PlantState, (theta_rad, omega_rad_s, sigma, temp_C, xi, mem))
 
     def _stress_tangent(self) -> tuple[float, float, float]:
         """d(sigma)/d(theta, T, xi_offset) in Pa at the estimate (computed once per state)."""

@@ -82,19 +82,18 @@ class SignalSink(Protocol):
     """What the loop hands its signals to (:class:`sma_hil.log.recorder.Recorder`; anything
     with these methods). Log times in ns; each call only queues: it runs on the cycle."""
 
-    def encoder(self, log_time_ns: int, seq: int, counts: int, theta_rad: float,
-                rig_time_us: int) -> None: ...
-
     def command(self, log_time_ns: int, seq: int, duty: float, voltage_V: float,
                 reference_rad: float = math.nan) -> None: ...
-
-    def ekf(self, log_time_ns: int, seq: int, snapshot: tuple[float, ...]) -> None: ...
 
     def truth(self, log_time_ns: int, seq: int, theta_rad: float, omega_rad_s: float,
               sigma_MPa: float, temp_C: float, xi: float, strain: float) -> None: ...
 
-    def timing(self, log_time_ns: int, cycle: int, latency_us: float, period_us: float,
-               deadline_miss: bool) -> None: ...
+    def cycle(self, log_time_ns: int, seq: int, counts: int, theta_rad: float,
+              rig_time_us: int, duty: float, voltage_V: float, reference_rad: float,
+              frame_id: int, data: bytes, snapshot: tuple[float, ...], cycle: int,
+              latency_us: float, period_us: float, deadline_miss: bool) -> None:
+        """One cycle's encoder sample, command, command frame (tx), estimate and timing, in
+        one call (the recorder's topics of those names)."""
 
     def frame(self, log_time_ns: int, frame_id: int, data: bytes, direction: str) -> None: ...
 
@@ -200,6 +199,9 @@ class Loop:
         self._rig_faults = ""
         self._stopping = False
         self._t0_ns = time.time_ns()
+        #: The lockstep log times last computed: (seq, ns) of the latest and of the one before
+        #: (a cycle stamps its sample, the one before and the rig's next).
+        self._stamps = ((-2, 0), (-2, 0))
         #: The estimator's calls (its prediction runs after each send); the heat bound steps with
         #: its predictions.
         heat = self.safety.heat
@@ -213,9 +215,16 @@ class Loop:
     # ---- helpers off the cycle ------------------------------------------------------------
     def log_time_ns(self, seq: int) -> int:
         """The log time of sample ``seq``: wall clock in real time, synthetic in lockstep."""
-        if self.lockstep:
-            return self._t0_ns + round(seq * self.dt_s * 1e9) if seq > 0 else self._t0_ns
-        return time.time_ns()
+        if not self.lockstep:
+            return time.time_ns()
+        latest, before = self._stamps
+        if seq == latest[0]:
+            return latest[1]
+        if seq == before[0]:
+            return before[1]
+        stamp = self._t0_ns + round(seq * self.dt_s * 1e9) if seq > 0 else self._t0_ns
+        self._stamps = ((seq, stamp), latest)
+        return stamp
 
     def _event(self, level: str, kind: str, message: str, seq: int | None = None) -> None:
         stamp = self.log_time_ns(self.last_seq if seq is None else seq)
@@ -296,31 +305,33 @@ class Loop:
         if rig_us is None:
             return
         clock = time.perf_counter
+        stages = self.stage_log                 # the stage times: taken for benchmarks only
+        staged = stages is not None
         seq = protocol.sample_index(rig_us, self._period_us)
         theta = values["counts"] * self.rad_per_count
         accepted = self._drive.correct(seq, theta)
         last, self.last_seq = self.last_seq, seq
         snap = self.est.snapshot()
-        t_est = clock()
+        t_est = clock() if staged else 0.0
         tripped = self._check_rig(seq, snap[SNAP_TEMP], accepted, values["fault"])
         t_s = seq * self.dt_s
         volts = self.safety.clamp(self.controller.output(t_s, snap[SNAP_THETA], snap[SNAP_OMEGA]))
-        t_ctl = clock()
+        t_ctl = clock() if staged else 0.0
         data_tx = self._command_frame(seq, volts)
         self.bus.send(Frame.standard(self._cmd.frame_id, data_tx))
         t_tx = clock()
         # The command is on the bus: now the prediction to the next sample, with the voltage
         # just sent (the filter's order is unchanged, only its cost is off the latency path).
         self._drive.predict(volts)
-        t_pred = clock()
+        t_pred = clock() if staged else 0.0
         self._record(seq, values["counts"], theta, rig_us, volts, snap, data_tx, t_rx, t_tx)
         self._account(seq, last, accepted, tripped)
         status = self.status
         status.t_s, status.theta_rad, status.volts = t_s, theta, volts
         status.temp_C, status.misses, status.cycles = snap[SNAP_TEMP], self.stats.deadline_misses, \
             self.stats.cycles
-        if self.stage_log is not None:
-            self.stage_log.append((t_rx, t_decoded, t_est, t_ctl, t_tx, t_pred, clock()))
+        if stages is not None:
+            stages.append((t_rx, t_decoded, t_est, t_ctl, t_tx, t_pred, clock()))
 
     def _record(self, seq: int, counts: int, theta_rad: float, rig_us: int, volts: float,
                 snap: tuple[float, ...], data_tx: bytes, t_rx: float, t_tx: float) -> None:
@@ -339,12 +350,10 @@ class Loop:
             miss = t_tx > self._offset_s + t_s + self.dt_s
             if miss:
                 st.deadline_misses += 1
-        rec.encoder(now_ns, seq, counts, theta_rad, rig_us)
-        rec.command(now_ns, seq, self.duty, volts, self.controller.reference(t_s))
-        rec.frame(now_ns, self._cmd.frame_id, data_tx, "tx")
-        rec.ekf(now_ns, seq, snap)
         period_us = (t_rx - self._last_rx) * 1e6 if st.cycles > 1 else math.nan
-        rec.timing(now_ns, st.cycles, (t_tx - t_rx) * 1e6, period_us, miss)
+        rec.cycle(now_ns, seq, counts, theta_rad, rig_us, self.duty, volts,
+                  self.controller.reference(t_s), self._cmd.frame_id, data_tx, snap, st.cycles,
+                  (t_tx - t_rx) * 1e6, period_us, miss)
         self._last_rx = t_rx
         self.truth.pass_on()
 
@@ -399,14 +408,16 @@ class Loop:
         if pump is None:
             return self.bus.recv(timeout=timeout)
         recv, clock = self.bus.recv, time.perf_counter
-        deadline = clock() + timeout
+        deadline = None
         while True:
             due = pump()    # first: the rig answers only once served (no empty poll before)
             msg = recv(timeout=0)
             if msg is not None:
                 return msg
             now = clock()
-            if now >= deadline:
+            if deadline is None:    # the timeout runs from the first poll that found nothing
+                deadline = now + timeout
+            elif now >= deadline:
                 return None
             rt.wait_until(min(due, deadline, now + _PUMP_IDLE_S), clock)
 
@@ -472,7 +483,8 @@ class Loop:
         name, counter = decoded.message, decoded.counter
         if name == self._enc.name:
             assert counter is not None      # ENCODER has a counter (the DBC)
-            self._on_encoder(decoded.values, counter, data, t_rx, time.perf_counter())
+            self._on_encoder(decoded.values, counter, data, t_rx,
+                             0.0 if self.stage_log is None else time.perf_counter())
         elif name == self._truth_a.name or name == self._truth_b.name:
             self.truth.on_frame(name, decoded.values, self.last_seq)
         elif name == self._status_msg.name:
@@ -484,6 +496,7 @@ class Loop:
         """Run until the duration is reached, a trip, or ``stop``; returns why it ended
         ("completed", "tripped" or "stopped"). The rig is left at 0 V in every case."""
         self._t0_ns = time.time_ns()
+        self._stamps = ((-2, 0), (-2, 0))
         self.controller.reset()
         self._event("info", "start", f"run started: {'lockstep' if self.lockstep else 'real time'}"
                     f" at {self.cfg.loop.rate_Hz:g} Hz for {self.duration_s:g} s", 0)

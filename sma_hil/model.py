@@ -420,12 +420,12 @@ def _chain(a: Matrix4, b: Matrix4) -> Matrix4:
     and the offset row is the identity's, so the product keeps both and its mechanical rows
     need only the terms that are not zero (the same floats as the full product's sums)."""
     (b00, b01, b02, b03), (b10, b11, b12, b13), (_, _, b22, _), _ = b
-
-    def row(r0: float, r1: float, r2: float, r3: float) -> Row4:
-        return (r0 * b00 + r1 * b10, r0 * b01 + r1 * b11, r0 * b02 + r1 * b12 + r2 * b22,
-                r0 * b03 + r1 * b13 + r3)
-
-    return row(*a[0]), row(*a[1]), (0.0, 0.0, a[2][2] * b22, 0.0), (0.0, 0.0, 0.0, 1.0)
+    (a00, a01, a02, a03), (a10, a11, a12, a13), (_, _, a22, _), _ = a
+    return ((a00 * b00 + a01 * b10, a00 * b01 + a01 * b11, a00 * b02 + a01 * b12 + a02 * b22,
+             a00 * b03 + a01 * b13 + a03),
+            (a10 * b00 + a11 * b10, a10 * b01 + a11 * b11, a10 * b02 + a11 * b12 + a12 * b22,
+             a10 * b03 + a11 * b13 + a13),
+            (0.0, 0.0, a22 * b22, 0.0), (0.0, 0.0, 0.0, 1.0))
 
 
 def _substep_jacobian(p: Params, s: PlantState, h_s: float,
