@@ -266,9 +266,10 @@ class Loop:
         self.rec.command(self.log_time_ns(seq), seq, self.duty, volts)
 
     # ---- the cycle --------------------------------------------------------------------------
-    def _take(self, values: dict, counter: int, data: bytes) -> int | None:
-        """The unwrapped rig time (us) of an ENCODER frame the protocol lets the host take,
-        or None for one it rejects (counted and logged; PROTOCOL.md's reception rules)."""
+    def _take(self, values: dict, counter: int, data: bytes) -> tuple[int, int] | None:
+        """The sample index and unwrapped rig time (us) of an ENCODER frame the protocol lets
+        the host take, or None for one it rejects (counted and logged; PROTOCOL.md's
+        reception rules)."""
         if self.last_seq < 0 and values["rig_time_us"] > START_WINDOW_S * 1e6:
             self._reject("before_start", self._enc.frame_id, data)
             return None
@@ -279,12 +280,13 @@ class Loop:
             self._reject(f"counter_{verdict}", self._enc.frame_id, data)
             return None
         rig_us = self._rig_clock.unwrap(values["rig_time_us"])
-        if protocol.sample_index(rig_us, self._period_us) <= self.last_seq:
+        seq = protocol.sample_index(rig_us, self._period_us)
+        if seq <= self.last_seq:
             # a rejected frame leaves the counter reference where it was (PROTOCOL.md)
             tracker.last, tracker.lost = reference
             self._reject("stale_seq", self._enc.frame_id, data)
             return None
-        return rig_us
+        return seq, rig_us
 
     def _check_rig(self, seq: int, temp_est_C: float, accepted: bool, rig_fault: bool) -> bool:
         """The supervisor's checks of this sample: the estimate, and a fault the rig reports
@@ -301,13 +303,13 @@ class Loop:
                     t_decoded: float) -> None:
         """One control cycle: take the sample, correct, control, send; then, with the command
         on the bus, the prediction to the next sample and the bookkeeping."""
-        rig_us = self._take(values, counter, data)
-        if rig_us is None:
+        taken = self._take(values, counter, data)
+        if taken is None:
             return
+        seq, rig_us = taken
         clock = time.perf_counter
         stages = self.stage_log                 # the stage times: taken for benchmarks only
         staged = stages is not None
-        seq = protocol.sample_index(rig_us, self._period_us)
         theta = values["counts"] * self.rad_per_count
         accepted = self._drive.correct(seq, theta)
         last, self.last_seq = self.last_seq, seq
