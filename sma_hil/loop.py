@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from array import array
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -206,9 +207,11 @@ class Loop:
         #: its predictions.
         heat = self.safety.heat
         self._drive = ekf.Driver(estimator, None if heat is None else heat.advance)
-        #: Set to a list to collect (rx, decoded, corrected, controlled, sent, predicted,
-        #: recorded) perf_counter times per cycle (benchmarks).
-        self.stage_log: list[tuple[float, ...]] | None = None
+        #: Set to an ``array("d")`` to collect (rx, decoded, corrected, controlled, sent,
+        #: predicted, recorded) perf_counter times per cycle, seven floats after another
+        #: (benchmarks): a flat array, so the collection adds no object the garbage collector
+        #: counts (a tuple a cycle would set off a collection every 700 cycles).
+        self.stage_log: array | None = None
         self._pump = pump
         self._connected = False
 
@@ -333,7 +336,7 @@ class Loop:
         status.temp_C, status.misses, status.cycles = snap[SNAP_TEMP], self.stats.deadline_misses, \
             self.stats.cycles
         if stages is not None:
-            stages.append((t_rx, t_decoded, t_est, t_ctl, t_tx, t_pred, clock()))
+            stages.extend((t_rx, t_decoded, t_est, t_ctl, t_tx, t_pred, clock()))
 
     def _record(self, seq: int, counts: int, theta_rad: float, rig_us: int, volts: float,
                 snap: tuple[float, ...], data_tx: bytes, t_rx: float, t_tx: float) -> None:

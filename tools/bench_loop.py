@@ -43,6 +43,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from array import array
 from pathlib import Path
 
 import bench_floor
@@ -56,8 +57,14 @@ STAGES = ("decode", "correct", "control+safety", "encode+send", "predict",
           "recorder hand-off")
 
 
+def _stages(loop: Loop) -> np.ndarray:
+    """The loop's stage times, one row of seven a cycle (:attr:`Loop.stage_log`)."""
+    assert loop.stage_log is not None
+    return np.frombuffer(loop.stage_log, dtype=np.float64).reshape(-1, 7)
+
+
 def _report(name: str, loop: Loop, floor_pct: float | None) -> None:
-    log = np.array(loop.stage_log)
+    log = _stages(loop)
     lat = (log[:, 4] - log[:, 0]) * 1e6
     p50, p99, p999 = np.percentile(lat, [50, 99, 99.9])
     n = loop.stats.cycles
@@ -88,7 +95,7 @@ def _bench_run(cfg: config.Config, opts: session.RunOptions, floor_pct: float | 
     pinned and SCHED_FIFO as the configuration says), with the loop's stage times kept."""
     gc.collect()
     with session.Run(cfg, opts, out=io.StringIO()) as run:
-        run.loop.stage_log = []
+        run.loop.stage_log = array("d")
         run.execute()
     _report(f"{name}; {run.scheduling}", run.loop, floor_pct)
 
@@ -217,13 +224,13 @@ def _live_run(cfg: config.Config, tmp: Path, mode: str) -> tuple[np.ndarray, int
                 rt.keep_off(client.pid, run.cpu)    # as the writer: off the cycle's CPU
                 if client.stdout is None or client.stdout.readline().strip() != "subscribed":
                     raise SystemExit("bench_loop: the slow client did not subscribe")
-            run.loop.stage_log = []
+            run.loop.stage_log = array("d")
             outcome = run.execute()
         finally:
             if client is not None:
                 client.kill()
                 client.wait()
-    log = np.array(run.loop.stage_log)
+    log = _stages(run.loop)
     lat = (log[:, 4] - log[:, 0]) * 1e6
     work = np.median(log[:, -1] - log[:, 0]) * 1e6          # received to handed off
     hand_off = np.median(log[:, -1] - log[:, -2]) * 1e6
