@@ -201,7 +201,7 @@ class Loop:
         self._stopping = False
         self._t0_ns = time.time_ns()
         #: The lockstep log times last computed: (seq, ns) of the latest and of the one before
-        #: (a cycle stamps its sample, the one before and the rig's next).
+        #: (a cycle stamps its sample, the one before and the rig's next; seq -2: none yet).
         self._stamps = ((-2, 0), (-2, 0))
         #: The estimator's calls (its prediction runs after each send); the heat bound steps with
         #: its predictions.

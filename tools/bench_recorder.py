@@ -2,13 +2,15 @@
 
 Prints, each a median over repeats:
 
-- hand-off: microseconds per hand-off call (the mix of one 1 kHz cycle: encoder, command, ekf,
-  truth, timing, two CAN frames) in a burst, with the recorder never started (the calls only
-  append) and with its writer process running (every 256th call pickles a batch and writes it
-  to the pipe: the cost the cycle really pays, amortised);
+- hand-off: microseconds per message handed off as the loop hands a 1 kHz cycle over (the
+  received frame; :meth:`Recorder.cycle`: encoder, command, sent frame, ekf, timing; then the
+  truth: 7 messages in 3 calls) in a burst, with the recorder never started (the calls only
+  append) and with its writer process running (every 256th message pickles a batch and writes
+  it to the pipe: the cost the cycle really pays, amortised);
 - cycle jitter: how late a 1 kHz loop that hands its cycle over wakes up, with and without a
   recorder writing, at python's default GIL switch interval and at 0.5 ms, and what the cycle's
-  hand-off costs there (p50, p99, max of the 7 calls: the batch writes are the spikes);
+  hand-off costs there (p50, p99, max of the cycle's 3 calls: the batch writes are the
+  spikes);
 - throughput: messages per second through the Recorder (start, hand-off, pipe, writer process,
   close) against a plain mcap writer loop doing the same JSON serialisation, side by side;
 - writer: messages per second through the writer's own loop (unpickle, JSON, mcap, in this
@@ -89,12 +91,10 @@ def _hand_over(rec: Recorder, cycles: list[tuple]) -> None:
     rx, tx = b"\x01\x02\x03\x04\x05\x06\x07\x08", b"\x10\x20\x30\x40"
     for t, k, th, om, sig, temp, v, lat, nis in cycles:
         rec.frame(t, 0x101, rx, "rx")
-        rec.encoder(t, k, int(th * 1273.2), th, k * 1000)
-        rec.ekf(t, k, (th, om, sig, temp, 1e-7, 1e-3, 4.0, 2.0, 1e-4, nis))
-        rec.command(t, k, v * v / 144.0, v)
-        rec.frame(t, 0x201, tx, "tx")
+        rec.cycle(t, k, int(th * 1273.2), th, k * 1000, v * v / 144.0, v, math.nan, 0x201, tx,
+                  (th, om, sig, temp, 1e-7, 1e-3, 4.0, 2.0, 1e-4, nis), k, lat, 1000.0,
+                  lat > 900.0)
         rec.truth(t, k, th - 1e-4 * nis, om, sig, temp, 0.5, 0.03)
-        rec.timing(t, k, lat, 1000.0, lat > 900.0)
 
 
 def _tuples(cycles: list[tuple]) -> list[tuple]:
@@ -103,10 +103,10 @@ def _tuples(cycles: list[tuple]) -> list[tuple]:
     out = []
     for t, k, th, om, sig, temp, v, lat, nis in cycles:
         out += [(FRAME, t, 0x101, rx, "rx"), (ENCODER, t, k, int(th * 1273.2), th, k * 1000),
-                (EKF, t, k, (th, om, sig, temp, 1e-7, 1e-3, 4.0, 2.0, 1e-4, nis)),
                 (COMMAND, t, k, v * v / 144.0, v, math.nan), (FRAME, t, 0x201, tx, "tx"),
-                (TRUTH, t, k, th - 1e-4 * nis, om, sig, temp, 0.5, 0.03),
-                (TIMING, t, k, lat, 1000.0, lat > 900.0)]
+                (EKF, t, k, (th, om, sig, temp, 1e-7, 1e-3, 4.0, 2.0, 1e-4, nis)),
+                (TIMING, t, k, lat, 1000.0, lat > 900.0),
+                (TRUTH, t, k, th - 1e-4 * nis, om, sig, temp, 0.5, 0.03)]
     return out
 
 
@@ -128,18 +128,18 @@ def _plain_writer(path: Path, cycles: list[tuple], chunk_size: int) -> None:
         for t, k, th, om, sig, temp, v, lat, nis in cycles:
             add(f, t, encode_message("/can/frames", 0x101, rx, "rx"), t, k)
             add(e, t, encode_message("/rig/encoder", k, int(th * 1273.2), th, k * 1000), t, k)
-            add(ek, t, encode_message("/ekf/state", k, (th, om, sig, temp, 1e-7, 1e-3, 4.0, 2.0,
-                                                         1e-4, nis)), t, k)
             add(c, t, encode_message("/rig/command", k, v * v / 144.0, v, math.nan), t, k)
             add(f, t, encode_message("/can/frames", 0x201, tx, "tx"), t, k)
+            add(ek, t, encode_message("/ekf/state", k, (th, om, sig, temp, 1e-7, 1e-3, 4.0, 2.0,
+                                                         1e-4, nis)), t, k)
+            add(ti, t, encode_message("/loop/timing", k, lat, 1000.0, lat > 900.0), t, k)
             add(tr, t, encode_message("/plant/truth", k, th - 1e-4 * nis, om, sig, temp, 0.5,
                                       0.03), t, k)
-            add(ti, t, encode_message("/loop/timing", k, lat, 1000.0, lat > 900.0), t, k)
         w.finish()
 
 
 def bench_handoff(tmp: Path, repeats: int, n: int = 20000) -> tuple[list[float], list[float]]:
-    """us per hand-off call: recorder never started, and its writer process running."""
+    """us per message handed off: recorder never started, and its writer process running."""
     cycles = _cycles(n)
     idle, running = [], []
     for r in range(repeats):
@@ -277,7 +277,7 @@ def bench_end_of_run(tmp: Path, repeats: int, seconds: float) -> tuple[list[floa
 
 def _section_handoff(tmp: Path, args: argparse.Namespace) -> None:
     idle, running = bench_handoff(tmp, args.repeats)
-    print(f"hand-off, us per call ({MESSAGES_PER_CYCLE} calls a cycle, {args.repeats} x "
+    print(f"hand-off, us per message ({MESSAGES_PER_CYCLE} a cycle in 3 calls, {args.repeats} x "
           "20000 cycles; target < 5 us)")
     print(f"  not started:    median {statistics.median(idle):.3f}  max {max(idle):.3f}")
     print(f"  writer running: median {statistics.median(running):.3f}  "
