@@ -19,14 +19,13 @@ medians of --repeats; then the real-time schedule of ``sma-hil emulate --slcan-p
 from __future__ import annotations
 
 import argparse
-import asyncio
-import json
 import re
 import signal
 import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import can
 import numpy as np
@@ -154,8 +153,8 @@ def own_process(cfg: config.Config, samples: int, lockstep: bool, live: bool = F
 def watch(port: int) -> subprocess.Popen:
     """A Foxglove WebSocket client in another process, subscribed to every channel of the
     server on ``port`` (once it prints ``subscribed``) until the server goes away."""
-    proc = subprocess.Popen([sys.executable, __file__, "--client", str(port)],
-                            stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen([sys.executable, str(Path(__file__).with_name("foxglove_client.py")),
+                             str(port)], stdout=subprocess.PIPE, text=True)
     assert proc.stdout is not None and proc.stdout.readline().strip() == "subscribed"
     time.sleep(0.2)
     return proc
@@ -165,32 +164,6 @@ def unwatch(client: subprocess.Popen) -> int:
     """How many messages ``client`` took, once its server went away."""
     out, _ = client.communicate(timeout=30)
     return int(out.split()[-1])
-
-
-def client_main(port: int) -> None:
-    """The client process: subscribe to everything, count messages until the server closes."""
-    import websockets
-
-    async def run() -> int:
-        n = 0
-        async with websockets.connect(f"ws://127.0.0.1:{port}", max_size=None,
-                                      subprotocols=["foxglove.sdk.v1"]) as ws:
-            try:
-                async for frame in ws:
-                    if isinstance(frame, str):
-                        op = json.loads(frame)
-                        if op["op"] == "advertise":
-                            subs = [{"id": i, "channelId": c["id"]}
-                                    for i, c in enumerate(op["channels"])]
-                            await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
-                            print("subscribed", flush=True)
-                    else:
-                        n += 1
-            except websockets.ConnectionClosed:
-                pass
-        return n
-
-    print(asyncio.run(run()), flush=True)
 
 
 def live_cost(cfg: config.Config, samples: int, repeats: int) -> None:
@@ -242,11 +215,7 @@ def main() -> None:
     ap.add_argument("--lockstep-samples", type=int, default=20000)
     ap.add_argument("--repeats", type=int, default=5, help="the live section's repetitions")
     ap.add_argument("--only", choices=("schedule", "lockstep", "live"))
-    ap.add_argument("--client", type=int, metavar="PORT", help=argparse.SUPPRESS)
     args = ap.parse_args()
-    if args.client is not None:
-        client_main(args.client)
-        return
     cfg = config.Config()
     dt = 1.0 / cfg.loop.rate_Hz
     n = int(args.seconds / dt)

@@ -183,26 +183,9 @@ def lockstep(cfg: config.Config, tmp: Path, repeats: int = 3) -> None:
           f"{sim / wall:.1f}x real time")
 
 
-#: A slow Foxglove client: subscribes to every channel, then takes a message every argv[2] s.
-SLOW_CLIENT = """
-import asyncio, json, sys
-import websockets
-
-async def main(port, delay_s):
-    async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"],
-                                  max_size=None, max_queue=1) as ws:
-        async for frame in ws:
-            if isinstance(frame, str):
-                op = json.loads(frame)
-                if op["op"] == "advertise":
-                    subs = [{"id": c["id"], "channelId": c["id"]} for c in op["channels"]]
-                    await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
-                    print("subscribed", flush=True)
-            else:
-                await asyncio.sleep(delay_s)
-
-asyncio.run(main(int(sys.argv[1]), float(sys.argv[2])))
-"""
+#: A slow Foxglove client (another process): subscribes to every channel, then takes a message
+#: every 10 ms.
+CLIENT = Path(__file__).with_name("foxglove_client.py")
 LIVE_MODES = ("without --live", "--live, no client", "--live, slow client")
 
 
@@ -219,8 +202,9 @@ def _live_run(cfg: config.Config, tmp: Path, mode: str) -> tuple[np.ndarray, int
             if mode == LIVE_MODES[2]:
                 address = run.recorder.live_address
                 assert address is not None
-                client = subprocess.Popen([sys.executable, "-c", SLOW_CLIENT, str(address[1]),
-                                           "0.01"], stdout=subprocess.PIPE, text=True)
+                client = subprocess.Popen([sys.executable, str(CLIENT), str(address[1]),
+                                           "--delay-s", "0.01"], stdout=subprocess.PIPE,
+                                          text=True)
                 rt.keep_off(client.pid, run.cpu)    # as the writer: off the cycle's CPU
                 if client.stdout is None or client.stdout.readline().strip() != "subscribed":
                     raise SystemExit("bench_loop: the slow client did not subscribe")
