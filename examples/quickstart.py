@@ -20,7 +20,7 @@ out_dir = Path(sys.argv[1] if len(sys.argv) > 1 else "runs")
 out_dir.mkdir(parents=True, exist_ok=True)
 cfg = sma_hil.Config()                     # the shipped defaults; load_config("rig.toml") else
 
-# The plant alone, offline: 8 V for 20 s (columns: sma_hil.model.SIM_COLUMNS).
+# The plant alone, offline: 8 V for 20 s (columns: sma_hil.plant.model.SIM_COLUMNS).
 rows = sma_hil.simulate(cfg, profile="constant:volts=8", duration_s=20.0)
 t, theta, temp = rows[:, 0], rows[:, 2], rows[:, 5]
 rise = theta[0] + 0.9 * (theta[-1] - theta[0])

@@ -25,11 +25,12 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from . import config, model, profiles
-from .control import Controller
+from . import config
+from .control import Controller, profiles
 from .log import reader
 from .log.review import summary
-from .session import Run, RunOptions, RunOutcome
+from .plant import model
+from .runtime.session import Run, RunOptions, RunOutcome
 
 
 def load_config(path: str | Path | None = None) -> config.Config:
@@ -45,7 +46,8 @@ def run(cfg: config.Config | str | Path | None = None, *,
     """One run of the loop (``sma-hil run``): returns how it ended, with its log's path.
 
     ``cfg`` is a :class:`~sma_hil.config.Config`, a TOML file's path or None (the defaults).
-    ``options`` are the command line's, by their names in :class:`~sma_hil.session.RunOptions`:
+    ``options`` are the command line's, by their names in
+    :class:`~sma_hil.runtime.session.RunOptions`:
     ``profile``, ``reference``, ``duration_s``, ``rate_Hz``, ``estimator``, ``lockstep``,
     ``faults``, ``force``, ``live`` (the status line on a terminal ``out``; off by default),
     ``live_view`` (``"HOST:PORT"``: the run served over the Foxglove WebSocket protocol, as
@@ -66,7 +68,7 @@ def run(cfg: config.Config | str | Path | None = None, *,
 def simulate(cfg: config.Config | None = None, *, profile: str | None = None,
              duration_s: float | None = None, dt_s: float | None = None) -> np.ndarray:
     """The plant alone under a voltage profile, offline (``sma-hil simulate``): one row per
-    sample, columns :data:`sma_hil.model.SIM_COLUMNS` (t_s, voltage_V, theta_rad, ...). The
+    sample, columns :data:`sma_hil.plant.model.SIM_COLUMNS` (t_s, voltage_V, theta_rad, ...). The
     profile, duration (s) and step (s) default to the configuration's loop."""
     cfg = cfg or config.Config()
     dt = 1.0 / cfg.loop.rate_Hz if dt_s is None else dt_s

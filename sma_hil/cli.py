@@ -81,8 +81,8 @@ def _write_csv_file(path: Path, rows) -> None:
 def _write_mcap(path: Path, cfg: config.Config, rows, spec: str) -> None:
     """The simulation as an sma-hil log: /plant/truth and /rig/command per sample, log time
     t_s on a synthetic clock, seq the sample index."""
-    from . import model
     from .log.recorder import Recorder
+    from .plant import model
 
     p = model.Params.from_config(cfg)
     t_ns = round(rows[0, 0] * 1e9)
@@ -159,7 +159,8 @@ def _add_bus_options(p: argparse.ArgumentParser, default: str) -> None:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from . import api, session
+    from . import api
+    from .runtime import session
 
     outcome = api.run(
         _load_config(args), controller=args.controller, log=args.log, live=not args.quiet,
@@ -177,14 +178,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_emulate(args: argparse.Namespace) -> int:
-    from .rig import emulate
+    from .rig import serve
 
     cfg = _load_config(args)
     options = {"interface": args.interface, "channel": args.channel, "bitrate": args.bitrate,
                "slcan_pty": args.slcan_pty, "lockstep": args.lockstep,
                "faults_spec": args.faults, "rate_Hz": args.rate, "can_config": args.can_config}
     if args.live_view is None:
-        return emulate.serve_forever(cfg, **options)
+        return serve.serve_forever(cfg, **options)
     from .log import live
 
     if args.rate is not None:       # the view's rig is the one serve_forever configures
@@ -194,13 +195,13 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
         host = f"[{view.host}]" if ":" in view.host else view.host
         print(f"sma-hil emulate: live view ws://{host}:{view.port}", file=sys.stderr,
               flush=True)
-        return emulate.serve_forever(cfg, **options, observer=view, events=view.event)
+        return serve.serve_forever(cfg, **options, observer=view, events=view.event)
     finally:
         view.close()
 
 
 def _write_csv(fh, rows) -> None:
-    from . import model
+    from .plant import model
 
     writer = csv.writer(fh, lineterminator="\n")
     writer.writerow(model.SIM_COLUMNS)

@@ -4,7 +4,7 @@ From each log it takes the commanded voltage per sample (/rig/command ``duty`` b
 the resolution of the PWM_CMD frame that carried it, as effective volts; a sample without a
 command holds the one before, as the rig's PWM stage does) and the
 encoder's angle (/rig/encoder ``theta_rad`` by ``seq``). The plant model
-(:func:`sma_hil.model.step`, the emulator's own physics) is run from its initial state under
+(:func:`sma_hil.plant.model.step`, the emulator's own physics) is run from its initial state under
 those voltages, and :func:`scipy.optimize.least_squares` moves the chosen parameters, within
 bounds from physics, until the simulated angle matches the encoder's, from several starts.
 
@@ -49,8 +49,9 @@ from typing import Any, TextIO
 import numpy as np
 from scipy import optimize, stats  # type: ignore[import-untyped]
 
-from . import __version__, config, model, outputs
+from . import __version__, config, outputs
 from .errors import InputError
+from .plant import model
 
 #: Exit code of a log (or logs) that cannot identify the asked parameters: nothing written.
 EXIT_NOT_IDENTIFIABLE = 5
@@ -991,8 +992,8 @@ def emulated_log(cfg: config.Config, truth: config.Config, path: str | Path, *,
     """A lockstep run's log (``sma-hil run --lockstep --profile P``, or with a ``reference``
     ``--controller pid --reference R``) on the embedded emulated rig, whose plant has
     ``truth``'s parameters while the run (its estimator, the log's configuration) has
-    ``cfg``'s (:class:`sma_hil.session.Run`'s ``rig_cfg``). Returns the log's path."""
-    from . import session
+    ``cfg``'s (:class:`sma_hil.runtime.session.Run`'s ``rig_cfg``). Returns the log's path."""
+    from .runtime import session
 
     opts = session.RunOptions(lockstep=True, duration_s=duration_s, log=str(path),
                               force=force, live=False)

@@ -8,9 +8,9 @@ driven by the coupled filter's process noise with the filter's initial error dra
 P0), configurations (``[configs.NAME]``: changes for the estimator and controller side, e.g.
 PID gains), estimators, initial estimate errors (``temp_error_C``, ``theta_error_rad``,
 ``omega_error_rad_s``), fault specifications (lockstep cells) and seeds. ``[study]`` names the
-study, its ``runner`` (``offline``: :func:`sma_hil.scenario.run`, the plant, estimator and
-controller without a bus, the fast path; ``lockstep``: :class:`sma_hil.session.Run` in lockstep
-on the virtual bus through the real loop), the sample rate, an optional base configuration
+study, its ``runner`` (``offline``: :func:`sma_hil.runtime.offline.run`, the plant, estimator and
+controller without a bus, the fast path; ``lockstep``: :class:`sma_hil.runtime.session.Run` in
+lockstep on the virtual bus through the real loop), the sample rate, an optional base configuration
 file and the figures per cell. Paths are relative to the study file.
 
 :func:`execute` runs the cells not yet in DIR/table.csv on a dask.distributed cluster (a
@@ -57,11 +57,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-from . import config, outputs, scenario
+from . import config, outputs
 from .config import Config
 from .control import make_controller
 from .errors import InputError
 from .rig import faults
+from .runtime import offline
 
 RUNNERS = ("offline", "lockstep")
 ESTIMATORS = ("paper", "coupled")
@@ -493,7 +494,7 @@ def run_cell(cell: Cell) -> dict[str, str]:
 
 
 def _run_offline(cell: Cell) -> dict[str, Any]:
-    result = scenario.run(scenario.Scenario(
+    result = offline.run(offline.Scenario(
         cfg=cell.cfg, duration_s=cell.duration_s, profile=cell.profile,
         controller=cell.controller, reference=cell.reference, truth_cfg=cell.truth_cfg,
         estimator=cell.estimator, seed=cell.seed, disturbed=cell.disturbed))
@@ -508,7 +509,7 @@ def _run_lockstep(cell: Cell) -> dict[str, Any]:
     """The cell as ``sma-hil run --lockstep`` on the embedded rig (its plant the cell's truth:
     ``Run``'s ``rig_cfg``): its log in a temporary directory (deleted with it), its figures the
     recorder's (the log's review figures)."""
-    from .session import Run, RunOptions
+    from .runtime.session import Run, RunOptions
 
     cfg = cell.cfg.replace(loop={"pin_cpu": False}, emulator={"seed": cell.seed})
     rig = None if cell.truth_cfg is None else cell.truth_cfg.replace(emulator={"seed": cell.seed})
@@ -523,7 +524,7 @@ def _run_lockstep(cell: Cell) -> dict[str, Any]:
     if figs is None:
         raise RuntimeError(f"the cell's log is incomplete: {outcome.log_error}")
     rms, nis, track = figs["rms_error"], figs["nis"], figs["tracking"] or {}
-    out: dict[str, Any] = {f"rms_{name}": _none_nan(rms[name]) for name in scenario.STATES}
+    out: dict[str, Any] = {f"rms_{name}": _none_nan(rms[name]) for name in offline.STATES}
     out.update(nis_mean=_none_nan(nis["mean"]), nis_within_95=_none_nan(nis["within_95"]),
                rejected=int(figs["frames"]["rejected"]), trip=outcome.trip or "",
                rms_tracking_rad=_none_nan(track.get("rms_rad")),

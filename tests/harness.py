@@ -25,10 +25,11 @@ import reception
 from logs import read_topics
 from mcap.reader import make_reader
 
-from sma_hil import config, session
+from sma_hil import config
 from sma_hil.log import review
 from sma_hil.rig import protocol
 from sma_hil.rig.buses import virtual_channel
+from sma_hil.runtime import session
 
 CFG = config.Config()
 DBC = cantools.database.load_file(str(protocol.proto_dir() / protocol.DBC_NAME))

@@ -3,7 +3,7 @@
 The emulator's frame faults are seeded and drawn once per sample in sample order, so the
 frames a run puts on the bus are known in advance: :func:`expected` replays the same fault
 stream (:class:`sma_hil.rig.faults.FrameFaults`, with 8-byte tokens standing for the payloads)
-and applies the receiver rules of PROTOCOL.md to it, independently of ``sma_hil.loop``:
+and applies the receiver rules of PROTOCOL.md to it, independently of ``sma_hil.runtime.loop``:
 
 1. a mangled frame fails the crc (CRC-8 catches every single-bit error): ``bad_crc``;
 2. before the first frame is taken, a frame outside the new sequence's first 100 ms:

@@ -15,7 +15,7 @@ from harness import CFG, assert_safe
 from logs import read_topics
 
 import sma_hil
-from sma_hil import model
+from sma_hil.plant import model
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 

@@ -14,8 +14,8 @@ import pytest
 from harness import CFG
 from logs import read_topics
 
-from sma_hil import session
 from sma_hil.rig import buses
+from sma_hil.runtime import session
 
 
 def _frame(i: int) -> can.Message:

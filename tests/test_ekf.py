@@ -9,7 +9,9 @@ import math
 import numpy as np
 import pytest
 
-from sma_hil import config, ekf, model, profiles
+from sma_hil import config, estimation
+from sma_hil.control import profiles
+from sma_hil.plant import model
 
 CFG = config.Config()
 P = model.Params.from_config(CFG)
@@ -40,9 +42,9 @@ def _column_errors(jac: np.ndarray, fd: np.ndarray) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def default_run() -> ekf.Truth:
+def default_run() -> estimation.Truth:
     """The default run: switching-step, 30 s at 1 kHz, encoder-quantised angle."""
-    return ekf.simulate_truth(CFG, profiles.voltage_profile(CFG.loop.profile),
+    return estimation.simulate_truth(CFG, profiles.voltage_profile(CFG.loop.profile),
                               CFG.loop.duration_s, 1.0 / CFG.loop.rate_Hz)
 
 
@@ -57,11 +59,11 @@ def test_paper_jacobian_matches_central_differences(x, theta_older, accel, volts
     x = np.array(x)
 
     def f(v: np.ndarray) -> np.ndarray:
-        return np.array(ekf.paper_transition(P, DT, tuple(v), theta_older, accel, volts)[0])
+        return np.array(estimation.paper_transition(P, DT, tuple(v), theta_older, accel, volts)[0])
 
     fd = np.column_stack([(f(x + e) - f(x - e)) / (2 * e[j])
                           for j, e in enumerate(np.diag(FD_STEPS))])
-    A = np.array(ekf.paper_transition(P, DT, tuple(x), theta_older, accel, volts)[1])
+    A = np.array(estimation.paper_transition(P, DT, tuple(x), theta_older, accel, volts)[1])
     assert np.all(_column_errors(A, fd) < 1e-5), _column_errors(A, fd)
     # the paper's structure: A21 = 1/dt, A32 = c / (r_p A_w) in MPa, temperature decoupled
     assert A[1, 0] == pytest.approx(1 / DT)
@@ -71,13 +73,11 @@ def test_paper_jacobian_matches_central_differences(x, theta_older, accel, volts
 
 # --- the filters' covariance arithmetic against independent matrix algebra -------------------
 
-def _predicted(est: ekf.CoupledEKF, y: np.ndarray, volts: float) -> np.ndarray:
+def _predicted(est: estimation.CoupledEKF, y: np.ndarray, volts: float) -> np.ndarray:
     """The coupled filter's mean prediction from its coordinates y (a copy of the filter set
     to y, the memory kept)."""
     e = copy.deepcopy(est)
-    e._y = tuple(float(v) for v in y)
-    e._s = e._rebuild(e._s, y[0], float(y[1]), y[2], y[3])
-    e._tangent = None
+    e.set_coordinates(tuple(y))
     e.predict(volts)
     return e.full_state()[0]
 
@@ -85,7 +85,7 @@ def _predicted(est: ekf.CoupledEKF, y: np.ndarray, volts: float) -> np.ndarray:
 def test_paper_predict_and_update_match_the_textbook_equations():
     """P- = A P A^T + Q and the Joseph-form update, x+ = x- + K (z - theta-), from numpy."""
     e = CFG.estimator
-    est = ekf.make_estimator(CFG, DT, "paper")
+    est = estimation.make_estimator(CFG, DT, "paper")
     q, R = np.full(4, e.paper_q), e.sigma_v_rad ** 2
     H = np.array([[1.0, 0.0, 0.0, 0.0]])
     profile = profiles.voltage_profile("switching-step")
@@ -94,7 +94,7 @@ def test_paper_predict_and_update_match_the_textbook_equations():
     for k in range(1, 8001):
         volts = profile((k - 1) * DT)
         s = model.step(P, s, volts, DT)
-        A = np.array(ekf.paper_transition(P, DT, tuple(est.x), 0.0, 0.0, volts)[1])
+        A = np.array(estimation.paper_transition(P, DT, tuple(est.x), 0.0, 0.0, volts)[1])
         P_post = est.P
         est.predict(volts)
         prior_x, prior_P = est.x, est.P
@@ -119,11 +119,11 @@ def test_coupled_predict_and_update_match_the_textbook_equations(t_s, volts):
     branch), Q from the configuration; then the Joseph-form update for z = theta + bias."""
     e = CFG.estimator
     cfg = CFG.replace(estimator={"p0_temp_C2": 1e-6, "q_temp_C2_per_s": 1e-6})
-    est = ekf.make_estimator(cfg, DT)
+    est = estimation.make_estimator(cfg, DT)
     switching = profiles.voltage_profile("switching-step")
     s = model.initial_state(P)
     for k in range(int(round(t_s / DT))):
-        est.update(ekf.quantise_angle(s.theta_rad, CFG.encoder.counts_per_rev))
+        est.update(estimation.quantise_angle(s.theta_rad, CFG.encoder.counts_per_rev))
         volts_k = switching(k * DT)
         s = model.step(P, s, volts_k, DT)
         est.predict(volts_k)
@@ -145,7 +145,7 @@ def test_coupled_predict_and_update_match_the_textbook_equations(t_s, volts):
     expected = F @ P0 @ F.T + Q
     scale = np.sqrt(np.outer(np.diag(expected), np.diag(expected)))
     assert np.all(np.abs(P1 - expected) / scale < 1e-3), np.abs(P1 - expected) / scale
-    z = ekf.quantise_angle(model.step(P, s, volts, DT).theta_rad, CFG.encoder.counts_per_rev)
+    z = estimation.quantise_angle(model.step(P, s, volts, DT).theta_rad, CFG.encoder.counts_per_rev)
     H = np.array([[1.0, 0.0, 0.0, 0.0, 0.0, 1.0]])
     R = e.sigma_v_rad ** 2
     assert est.update(z)
@@ -167,7 +167,7 @@ def test_coupled_predict_and_update_match_the_textbook_equations(t_s, volts):
 def test_paper_filter_never_corrects_temperature(default_run):
     """Its A decouples temperature and P0 is diagonal, so the temperature gain is exactly 0:
     the estimate is the heat equation run open loop from the initial temperature."""
-    est = ekf.make_estimator(CFG, DT, "paper")
+    est = estimation.make_estimator(CFG, DT, "paper")
     temp = CFG.plant.temp0_C
     for k, z in enumerate(default_run.z_rad.tolist()):
         if k:
@@ -182,7 +182,7 @@ def test_paper_filter_never_corrects_temperature(default_run):
 
 
 def test_coupled_filter_corrects_temperature_from_the_angle(default_run):
-    est = ekf.make_estimator(CFG, DT, "coupled")
+    est = estimation.make_estimator(CFG, DT, "coupled")
     moves = []
     for k, z in enumerate(default_run.z_rad[:8000].tolist()):
         if k:
@@ -196,14 +196,14 @@ def test_coupled_filter_corrects_temperature_from_the_angle(default_run):
 
 # --- missing samples and gating -----------------------------------------------------------------
 
-def _settled(kind: str, steps: int = 3000) -> tuple[ekf.Estimator, model.PlantState]:
+def _settled(kind: str, steps: int = 3000) -> tuple[estimation.Estimator, model.PlantState]:
     """A filter run on the arm at rest, heated at 4 V (below the transformation)."""
-    est = ekf.make_estimator(CFG, DT, kind)
+    est = estimation.make_estimator(CFG, DT, kind)
     s = model.initial_state(P)
     for _ in range(steps):
         s = model.step(P, s, 4.0, DT)
         est.predict(4.0)
-        est.update(ekf.quantise_angle(s.theta_rad, CFG.encoder.counts_per_rev))
+        est.update(estimation.quantise_angle(s.theta_rad, CFG.encoder.counts_per_rev))
     return est, s
 
 
@@ -224,7 +224,7 @@ def test_missing_samples_grow_the_covariance(kind):
     s = model.step(P, s, 4.0, DT)
     est.predict(4.0)
     grown = est.P[0, 0]
-    assert est.update(ekf.quantise_angle(s.theta_rad, CFG.encoder.counts_per_rev))
+    assert est.update(estimation.quantise_angle(s.theta_rad, CFG.encoder.counts_per_rev))
     assert est.P[0, 0] < grown
 
 
@@ -239,7 +239,7 @@ def test_a_spike_of_50_counts_is_gated_out(kind):
     # the measurement the filter predicts: the angle, plus the coupled filter's quantisation
     # error estimate
     expected = x_before[0] + (est.full_state()[0][5] if kind == "coupled" else 0.0)
-    spike = ekf.quantise_angle(s.theta_rad, CFG.encoder.counts_per_rev) + 50 * COUNT_RAD
+    spike = estimation.quantise_angle(s.theta_rad, CFG.encoder.counts_per_rev) + 50 * COUNT_RAD
     assert est.update(spike) is False
     assert est.rejected == rejected + 1 and est.catch_ups == 0
     assert est.nis > CFG.estimator.gate_chi2
@@ -248,7 +248,7 @@ def test_a_spike_of_50_counts_is_gated_out(kind):
     twin.update(None)
     for _ in range(200):  # afterwards it runs exactly as if the sample had been missing
         s = model.step(P, s, 4.0, DT)
-        z = ekf.quantise_angle(s.theta_rad, CFG.encoder.counts_per_rev)
+        z = estimation.quantise_angle(s.theta_rad, CFG.encoder.counts_per_rev)
         for f in (est, twin):
             f.predict(4.0)
             assert f.update(z)
@@ -266,7 +266,7 @@ def test_non_finite_angle_is_rejected(kind):
 
 
 def test_driver_makes_the_loops_calls_in_order():
-    """The one order (ekf.Driver): from the prior of sample 0, a first sample at 2 is reached
+    """The one order (estimation.Driver): from the prior of sample 0, a first sample at 2 is reached
     by predict-only steps at 0 V; a missing angle is an update(None); missing samples are
     predict-only steps at the voltage in force; ``also`` steps with every prediction."""
     calls: list[tuple[str, float | None]] = []
@@ -280,7 +280,7 @@ def test_driver_makes_the_loops_calls_in_order():
             calls.append(("predict", volts))
 
     heat: list[float] = []
-    drive = ekf.Driver(Recording(), heat.append)  # type: ignore[arg-type]
+    drive = estimation.Driver(Recording(), heat.append)  # type: ignore[arg-type]
     assert drive.correct(2, 0.1)
     drive.predict(5.0)
     assert not drive.correct(3, None)
@@ -298,15 +298,15 @@ def test_skipped_samples_and_missing_angles_are_the_same_predict_only_steps(kind
     """The loop's and replay's form (samples absent from the sequence) and run_estimator's
     (nan angles) give the same estimates to the bit, a late first sample and a gated spike
     included."""
-    truth = ekf.simulate_truth(CFG, lambda t: 0.0 if t < 0.0025 else 7.0, 0.2, DT)
+    truth = estimation.simulate_truth(CFG, lambda t: 0.0 if t < 0.0025 else 7.0, 0.2, DT)
     z = truth.z_rad.copy()
     z[:3] = np.nan
     z[50:60] = np.nan
     z[120] += 50 * COUNT_RAD
-    est = ekf.make_estimator(CFG, DT, kind)
-    out = ekf.run_estimator(est, truth.volts, z)
-    twin = ekf.make_estimator(CFG, DT, kind)
-    drive = ekf.Driver(twin)
+    est = estimation.make_estimator(CFG, DT, kind)
+    out = estimation.run_estimator(est, truth.volts, z)
+    twin = estimation.make_estimator(CFG, DT, kind)
+    drive = estimation.Driver(twin)
     present = np.flatnonzero(np.isfinite(z))
     verdicts = []
     for k in present.tolist():
@@ -321,10 +321,10 @@ def test_skipped_samples_and_missing_angles_are_the_same_predict_only_steps(kind
 @pytest.mark.parametrize("kind", ["paper", "coupled"])
 def test_wrong_initial_angle_and_velocity_converge_within_five_steps(kind):
     cfg = CFG.replace(estimator={"x0_error_theta_rad": 0.05, "x0_error_omega_rad_s": 0.5})
-    truth = ekf.simulate_truth(cfg, lambda t: 7.0, 0.02, DT)
-    est = ekf.make_estimator(cfg, DT, kind)
+    truth = estimation.simulate_truth(cfg, lambda t: 7.0, 0.02, DT)
+    est = estimation.make_estimator(cfg, DT, kind)
     assert est.x[0] - truth.x[0, 0] == pytest.approx(0.05)
-    out = ekf.run_estimator(est, truth.volts, truth.z_rad)
+    out = estimation.run_estimator(est, truth.volts, truth.z_rad)
     err = out[:, :2] - truth.x[:, :2]
     assert est.rejected == 0
     assert np.all(np.abs(err[5:, 0]) < COUNT_RAD), "angle within a count after five steps"
@@ -335,11 +335,11 @@ def test_wrong_initial_angle_and_velocity_converge_within_five_steps(kind):
 
 def test_default_filter_tracks_the_default_run_without_gating(default_run):
     assert CFG.estimator.kind == "coupled"
-    coupled = ekf.make_estimator(CFG, 1.0 / CFG.loop.rate_Hz)
-    paper = ekf.make_estimator(CFG, 1.0 / CFG.loop.rate_Hz, "paper")
+    coupled = estimation.make_estimator(CFG, 1.0 / CFG.loop.rate_Hz)
+    paper = estimation.make_estimator(CFG, 1.0 / CFG.loop.rate_Hz, "paper")
     rms = {}
     for est in (coupled, paper):
-        out = ekf.run_estimator(est, default_run.volts, default_run.z_rad)
+        out = estimation.run_estimator(est, default_run.volts, default_run.z_rad)
         assert est.rejected == 0, f"{est.name} gated out a normal sample"
         rms[est.name] = np.sqrt(np.mean((out[:, :4] - default_run.x) ** 2, axis=0))
     raw = np.sqrt(np.mean((default_run.z_rad - default_run.x[:, 0]) ** 2))
@@ -355,14 +355,14 @@ def test_make_estimator_kind_and_initial_state():
     cfg = CFG.replace(estimator={"kind": "paper", "x0_error_theta_rad": 0.01,
                                  "x0_error_omega_rad_s": -0.2, "x0_error_temp_C": 4.0})
     plant = _x_of(model.initial_state(P))
-    paper = ekf.make_estimator(cfg, DT)
+    paper = estimation.make_estimator(cfg, DT)
     assert paper.name == "paper" and paper.dt_s == DT
     # the stress follows from the offset angle and temperature by the constitutive law
     sigma = model.stress_of(P, plant[0] + 0.01, plant[3] + 4.0, 1.0) * 1e-6
     assert np.allclose(paper.x, plant + [0.01, -0.2, sigma - plant[2], 4.0], rtol=1e-12)
     assert np.array_equal(paper.P, np.eye(4) * cfg.estimator.paper_p0)
-    coupled = ekf.make_estimator(cfg, DT, "coupled")
-    assert isinstance(coupled, ekf.CoupledEKF)
+    coupled = estimation.make_estimator(cfg, DT, "coupled")
+    assert isinstance(coupled, estimation.CoupledEKF)
     s = coupled.plant_state
     assert coupled.x[[0, 1, 3]] == pytest.approx(plant[[0, 1, 3]] + [0.01, -0.2, 4.0])
     # the coupled filter's initial state obeys the constitutive law with xi in [0, 1]
@@ -372,15 +372,15 @@ def test_make_estimator_kind_and_initial_state():
     for est in (paper, coupled):
         assert math.isnan(est.innovation_rad) and math.isnan(est.nis) and est.rejected == 0
         snap = est.snapshot()
-        assert len(snap) == len(ekf.SNAPSHOT_FIELDS)
+        assert len(snap) == len(estimation.SNAPSHOT_FIELDS)
         assert all(type(v) is float for v in snap)
         assert snap[:4] == tuple(est.x) and snap[4:8] == tuple(np.diag(est.P))
     with pytest.raises(ValueError, match="unknown estimator kind"):
-        ekf.make_estimator(cfg, DT, "ukf")
+        estimation.make_estimator(cfg, DT, "ukf")
 
 
 def test_x_and_P_are_copies():
-    est = ekf.make_estimator(CFG, DT)
+    est = estimation.make_estimator(CFG, DT)
     est.x[0] = 99.0
     est.P[0, 0] = -1.0
     assert est.x[0] != 99.0 and est.P[0, 0] > 0
@@ -417,7 +417,7 @@ def test_a_cold_wire_read_low_is_a_cooler_wire_within_the_bound():
     """A cold, fully martensitic wire read 0.25 count low for 3 s: xi cannot rise above 1, so
     the filter explains the reading by a cooler wire (its thermal stress) and by the encoder's
     quantisation error, and no state leaves what the plant can be in."""
-    est = ekf.make_estimator(CFG, DT)
+    est = estimation.make_estimator(CFG, DT)
     s = model.initial_state(P)
     for _ in range(3000):
         s = model.step(P, s, 0.0, DT)

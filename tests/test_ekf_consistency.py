@@ -10,7 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sma_hil import config, ekf, model, profiles, scenario
+from sma_hil import config, estimation
+from sma_hil.control import profiles
+from sma_hil.plant import model
+from sma_hil.runtime import offline
 
 CFG = config.Config()
 STUDIES = Path(__file__).resolve().parents[1] / "studies"
@@ -22,15 +25,15 @@ def test_wrong_initial_temperature_coupled_recovers_paper_does_not():
     """+15 degC initial error on the default run: during and after the transformation the
     coupled filter's temperature RMS error is under a third of the paper filter's."""
     cfg = CFG.replace(estimator={"x0_error_temp_C": 15.0})
-    truth = ekf.simulate_truth(cfg, profiles.voltage_profile(CFG.loop.profile),
+    truth = estimation.simulate_truth(cfg, profiles.voltage_profile(CFG.loop.profile),
                                CFG.loop.duration_s, DT)
     start = int(np.flatnonzero(truth.xi < 1.0)[0])
     assert 3.0 < start * DT < 10.0, "the transformation starts after the initial transient"
     rms = {}
     for kind in ("paper", "coupled"):
-        est = ekf.make_estimator(cfg, DT, kind)
+        est = estimation.make_estimator(cfg, DT, kind)
         assert est.x[3] == pytest.approx(truth.x[0, 3] + 15.0)
-        out = ekf.run_estimator(est, truth.volts, truth.z_rad)
+        out = estimation.run_estimator(est, truth.volts, truth.z_rad)
         rms[kind] = math.sqrt(np.mean((out[start:, 3] - truth.x[start:, 3]) ** 2))
     assert rms["coupled"] < rms["paper"] / 3, rms
 
@@ -38,7 +41,7 @@ def test_wrong_initial_temperature_coupled_recovers_paper_does_not():
 def _runs(inputs: dict[str, dict], seeds: int, disturbed: bool) -> dict[str, list]:
     out: dict[str, list] = {}
     for name, spec in inputs.items():
-        out[name] = [scenario.run(scenario.Scenario(cfg=CFG, seed=seed, disturbed=disturbed,
+        out[name] = [offline.run(offline.Scenario(cfg=CFG, seed=seed, disturbed=disturbed,
                                                     **spec)) for seed in range(seeds)]
     return out
 
@@ -80,7 +83,7 @@ def test_covariance_stays_symmetric_positive_definite_over_a_million_steps():
     every 997th sample missing and every 1009th a 50-count spike."""
     dt = 0.0005
     cycle = profiles.voltage_profile("switching-step:high=9,low=6,t_high=10,t_low=20")
-    truth = ekf.simulate_truth(CFG, lambda t: cycle(t % 40.0), 500.0 - dt, dt)
+    truth = estimation.simulate_truth(CFG, lambda t: cycle(t % 40.0), 500.0 - dt, dt)
     n = len(truth.z_rad)
     assert n == 1_000_000
     z = truth.z_rad.copy()
@@ -90,8 +93,8 @@ def test_covariance_stays_symmetric_positive_definite_over_a_million_steps():
     spikes &= ~np.isnan(z)
     z[spikes] += 50 * 2 * math.pi / CFG.encoder.counts_per_rev
     for kind in ("paper", "coupled"):
-        est = ekf.make_estimator(CFG, dt, kind)
-        drive = ekf.Driver(est)
+        est = estimation.make_estimator(CFG, dt, kind)
+        drive = estimation.Driver(est)
         vs, zs = truth.volts.tolist(), z.tolist()
         smallest = math.inf
         for k in range(n):

@@ -18,7 +18,8 @@ import pytest
 from harness import emulate_process
 from rig_client import RigClient, lockstep_exchange
 
-from sma_hil import config, model
+from sma_hil import config
+from sma_hil.plant import model
 from sma_hil.rig import protocol
 from sma_hil.rig.buses import open_bus, pair, virtual_channel
 from sma_hil.rig.emulator import Emulator
@@ -626,8 +627,8 @@ def test_a_host_at_another_rate_than_the_rig_refuses_to_start(tmp_path, rig_Hz, 
     from harness import rig_thread
     from logs import read_topics
 
-    from sma_hil import session
     from sma_hil.errors import InputError
+    from sma_hil.runtime import session
 
     with rig_thread(CFG.replace(loop={"rate_Hz": rig_Hz}), codec=CODEC) as (emulator, channel):
         log = tmp_path / "run.mcap"

@@ -10,7 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from sma_hil import config, scenario
+from sma_hil import config
+from sma_hil.runtime import offline
 
 STUDY_FILE = Path(__file__).resolve().parents[1] / "studies" / "estimation.toml"
 STUDY = tomllib.loads(STUDY_FILE.read_text(encoding="utf-8"))
@@ -33,7 +34,7 @@ def test_the_coupled_filter_meets_its_temperature_claims_on_every_input(name):
         cfg = base.replace(estimator={"x0_error_temp_C": error})
         changes = STUDY["truths"][truth]
         truth_cfg = base.replace(**changes) if changes else None
-        results = {kind: scenario.run(scenario.Scenario(cfg=cfg, duration_s=duration,
+        results = {kind: offline.run(offline.Scenario(cfg=cfg, duration_s=duration,
                                                         truth_cfg=truth_cfg, estimator=kind,
                                                         seed=3, **spec))
                    for kind in ("paper", "coupled")}
@@ -62,7 +63,7 @@ def test_a_wire_that_settles_at_the_end_of_its_transformation(seed, error):
     base = config.Config()
     cfg = base.replace(estimator={"x0_error_temp_C": error})
     truth_cfg = base.replace(**STUDY["truths"]["T_inf +3"])
-    results = {kind: scenario.run(scenario.Scenario(cfg=cfg, duration_s=duration,
+    results = {kind: offline.run(offline.Scenario(cfg=cfg, duration_s=duration,
                                                     truth_cfg=truth_cfg, estimator=kind,
                                                     seed=seed, **spec))
                for kind in ("paper", "coupled")}

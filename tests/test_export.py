@@ -18,9 +18,10 @@ import pytest
 from harness import cli_command
 from mcap.reader import make_reader
 
-from sma_hil import cli, config, session
+from sma_hil import cli, config
 from sma_hil.log.export import SIGNAL_TOPICS, columns_of, table_columns
 from sma_hil.log.recorder import Recorder
+from sma_hil.runtime import session
 
 #: How far a read-back timestamp may be from the log's, s: the writer's resolution (candump's
 #: and ASC's microseconds, BLF's nanoseconds, MF4's float seconds from a start in us). ASC's

@@ -13,10 +13,11 @@ import signal
 import numpy as np
 import pytest
 
-from sma_hil import cli, config, session
+from sma_hil import cli, config
 from sma_hil.log import reader, recorder, review
 from sma_hil.log.figures import ExactSum, Figures, gate_of
 from sma_hil.log.recorder import Recorder, RecorderState
+from sma_hil.runtime import session
 
 CFG = config.Config()
 CONFIG_TOML = config.dumps(CFG)

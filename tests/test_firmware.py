@@ -10,7 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from sma_hil import config, model
+from sma_hil import config
+from sma_hil.plant import model
 from sma_hil.rig import protocol
 from sma_hil.rig.faults import FrameFaults, parse
 from sma_hil.rig.firmware import SUPPLY_LOW_V, SUPPLY_OK_V, Firmware

@@ -9,7 +9,8 @@ import math
 import numpy as np
 import pytest
 
-from sma_hil import config, hysteresis, model
+from sma_hil import config
+from sma_hil.plant import hysteresis, model
 
 CFG = config.Config()
 P = model.Params.from_config(CFG)

@@ -17,8 +17,10 @@ import numpy as np
 import pytest
 
 from sma_hil import cli as entry
-from sma_hil import config, identify, model, profiles
+from sma_hil import config, identify
+from sma_hil.control import profiles
 from sma_hil.log import review
+from sma_hil.plant import model
 
 RATE_HZ = 200.0           # the loop's rate for these logs: the plant still steps 0.5 ms
 CFG = config.Config().replace(loop={"rate_Hz": RATE_HZ})

@@ -20,12 +20,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from logs import event_kinds, metadata, read_topics
 
-from sma_hil import config, ekf, model, session
+from sma_hil import config, estimation
 from sma_hil.control import Controller, OpenLoop
-from sma_hil.loop import Loop
+from sma_hil.control.safety import Supervisor
+from sma_hil.plant import model
 from sma_hil.rig import protocol
 from sma_hil.rig.buses import virtual_channel
-from sma_hil.safety import Supervisor
+from sma_hil.runtime import session
 
 CFG = config.Config()
 V_MAX = CFG.safety.V_max_V
@@ -227,8 +228,8 @@ def test_an_extended_frame_is_never_taken_for_the_rigs():
     codec = protocol.load()
     bus = can.Bus(interface="virtual", channel=virtual_channel())
     sink = Events()
-    loop = Loop(CFG, bus, estimator=ekf.make_estimator(CFG, 0.001),
-                controller=OpenLoop(lambda t: 0.0), recorder=sink, codec=codec)
+    loop = session.assemble(CFG, bus, estimator=estimation.make_estimator(CFG, 0.001),
+                            controller=OpenLoop(lambda t: 0.0), recorder=sink, codec=codec)
     enc = codec["ENCODER"]
     data = enc.encode({"counts": 0, "rig_time_us": 0, "fault": 0, "pwm_active": 0,
                        "lockstep": 0}, counter=1)

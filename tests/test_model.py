@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from sma_hil import config, hysteresis, model, profiles
+from sma_hil import config
+from sma_hil.control import profiles
+from sma_hil.plant import hysteresis, model
 
 CFG = config.Config()
 P = model.Params.from_config(CFG)

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from sma_hil.profiles import ProfileError, reference_profile, voltage_profile
+from sma_hil.control.profiles import ProfileError, reference_profile, voltage_profile
 
 
 def test_constant_and_switching_step():

@@ -32,9 +32,9 @@ from harness import (
 )
 from logs import read_topics
 
-from sma_hil import session
 from sma_hil.log import review
 from sma_hil.rig.buses import virtual_channel
+from sma_hil.runtime import session
 
 #: A rig that starts hot, so under 9 V the arm rises through 0.9 rad in 3 s: the estimator has
 #: motion to track and a lost or wrong sample matters.

@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 from logs import read_topics
 
-from sma_hil import config, session
+from sma_hil import config
 from sma_hil.log import reader, review
 from sma_hil.log.replay import replay
+from sma_hil.runtime import session
 
 
 @pytest.fixture(scope="module")

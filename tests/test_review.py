@@ -15,11 +15,13 @@ from mcap.stream_reader import breakup_chunk
 from mcap.writer import Writer
 from scipy.stats import chi2
 
-from sma_hil import config, model, profiles
+from sma_hil import config
+from sma_hil.control import profiles
 from sma_hil.errors import InputError
 from sma_hil.log import reader, review
 from sma_hil.log.recorder import Recorder
 from sma_hil.log.schema import TOPICS
+from sma_hil.plant import model
 
 STATES = ("theta_rad", "omega_rad_s", "sigma_MPa", "temp_C")
 

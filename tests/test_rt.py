@@ -171,7 +171,8 @@ def test_fifo_falls_back_to_normal_scheduling_where_not_permitted():
 def test_unpinned_the_cycle_never_runs_under_sched_fifo(tmp_path):
     """Without a CPU of its own a real-time thread could starve the log writer: pin_cpu off
     means normal scheduling, whatever rt_priority says."""
-    from sma_hil import config, session
+    from sma_hil import config
+    from sma_hil.runtime import session
 
     cfg = config.Config().replace(loop={"pin_cpu": False, "rt_priority": 50})
     outcome = session.execute(cfg, session.RunOptions(duration_s=0.3, live=False,

@@ -8,8 +8,9 @@ import random
 import pytest
 from scipy.optimize import brentq
 
-from sma_hil import config, model
-from sma_hil.safety import HeatBound, Supervisor
+from sma_hil import config
+from sma_hil.control.safety import HeatBound, Supervisor
+from sma_hil.plant import model
 
 CFG = config.Config()
 P = model.Params.from_config(CFG)

@@ -1,4 +1,4 @@
-"""The run's assembly (:class:`sma_hil.session.Run`): whatever step fails, what was opened
+"""The run's assembly (:class:`sma_hil.runtime.session.Run`): whatever step fails, what was opened
 before it is closed, and the signal handlers come back; a run that completes leaves its buses
 shut down and its log closed."""
 
@@ -12,19 +12,30 @@ import time
 
 import can
 import pytest
+from can.interfaces.virtual import VirtualBus
 from harness import CFG, assert_safe, emulate_process, events_of, wire_commands
 from logs import metadata, read_topics
 
-from sma_hil import model, session
 from sma_hil.errors import InputError
+from sma_hil.plant import model
 from sma_hil.rig import protocol
 from sma_hil.rig.buses import virtual_channel
+from sma_hil.runtime import session
 
 
-def _pair(channel: str | None = None) -> tuple[can.BusABC, can.BusABC]:
+class TrackedBus(VirtualBus):
+    """python-can's virtual bus, telling whether it was shut down."""
+
+    shut = False
+
+    def shutdown(self) -> None:
+        self.shut = True
+        super().shutdown()
+
+
+def _pair(channel: str | None = None) -> tuple[TrackedBus, TrackedBus]:
     channel = channel or virtual_channel()
-    return (can.Bus(interface="virtual", channel=channel),
-            can.Bus(interface="virtual", channel=channel))
+    return TrackedBus(channel=channel), TrackedBus(channel=channel)
 
 
 def _opts(log: str | None, **kw) -> session.RunOptions:
@@ -43,7 +54,7 @@ def test_a_log_directory_that_cannot_be_made_closes_the_buses_already_open(tmp_p
         with session.Run(CFG.replace(log={"dir": str(blocker / "logs")}), _opts(None),
                          host_bus=host, rig_bus=rig, out=io.StringIO()):
             pytest.fail("the run was entered")
-    assert host._is_shutdown and rig._is_shutdown
+    assert host.shut and rig.shut
     assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
 
 
@@ -56,7 +67,7 @@ def test_a_failure_after_the_recorder_started_still_closes_a_valid_log(tmp_path)
     with session.Run(cfg, _opts(str(log)), host_bus=host, out=io.StringIO()) as run:
         outcome = run.execute()
     assert outcome.exit_code == session.EXIT_TRIPPED, outcome.reason
-    assert host._is_shutdown
+    assert host.shut
     topics = read_topics(log)               # a valid, closed file (CRCs checked)
     assert not topics["/rig/command"] or topics["/rig/command"][-1]["voltage_V"] == 0.0
 
@@ -66,9 +77,9 @@ def test_a_completed_run_shuts_its_buses_and_its_log_is_whole(tmp_path):
     with session.Run(CFG, _opts(str(tmp_path / "run.mcap")), host_bus=host, rig_bus=rig,
                      out=io.StringIO()) as run:
         outcome = run.execute()
-        assert not host._is_shutdown        # the buses live as long as the run
+        assert not host.shut        # the buses live as long as the run
     assert outcome.exit_code == 0 and outcome.stats.cycles == 501
-    assert host._is_shutdown and rig._is_shutdown
+    assert host.shut and rig.shut
     topics = read_topics(outcome.log_path)
     assert [m["seq"] for m in topics["/rig/encoder"]] == list(range(501))
     assert_safe(topics)
@@ -83,7 +94,7 @@ def test_bad_input_is_refused_before_anything_is_sent(tmp_path):
     with pytest.raises(InputError, match="--log must end in .mcap"):
         with session.Run(CFG, _opts(str(tmp_path / "run.txt")), host_bus=host, rig_bus=rig):
             pytest.fail("the run was entered")
-    assert host._is_shutdown and rig._is_shutdown
+    assert host.shut and rig.shut
     assert sniffer.recv(0.2) is None
     sniffer.shutdown()
     assert not list(tmp_path.iterdir())

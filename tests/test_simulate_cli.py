@@ -7,7 +7,9 @@ import csv
 import numpy as np
 import pytest
 
-from sma_hil import config, model, profiles
+from sma_hil import config
+from sma_hil.control import profiles
+from sma_hil.plant import model
 
 
 def test_simulate_csv_matches_the_model(cli, tmp_path):

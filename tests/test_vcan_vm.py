@@ -50,7 +50,7 @@ def test_the_initramfs_archive_reads_back_with_busybox_cpio(tmp_path):
     entries = [("bin", 0o040755, b""), ("bin/hello", 0o100755, b"#!/bin/sh\necho hi\n"),
                ("odd", 0o100644, b"x" * 5), ("empty", 0o100644, b"")]
     archive = tmp_path / "a.cpio"
-    archive.write_bytes(tool._cpio(entries))
+    archive.write_bytes(tool.cpio(entries))
     listed = subprocess.run(["busybox", "cpio", "-t", "-F", str(archive)],
                             capture_output=True, text=True, check=True)
     assert listed.stdout.split() == [name for name, _, _ in entries]
@@ -89,11 +89,11 @@ def _check_order(order: list[str]) -> None:
 def test_modules_load_after_their_dependencies(tmp_path):
     tool = _tool()
     files = _fake_modules(tmp_path)
-    order = [p.stem.replace("-", "_") for p in tool._load_order(files)]
+    order = [p.stem.replace("-", "_") for p in tool.load_order(files)]
     _check_order(order)
     del files["netfs_base"]
     with pytest.raises(tool.Refusal, match="netfs_base"):
-        tool._load_order(files)
+        tool.load_order(files)
 
 
 def _gzip_members(data: bytes) -> list[bytes]:
@@ -116,7 +116,7 @@ def test_the_initramfs_holds_init_the_modules_in_order_and_the_job(tmp_path):
     _fake_modules(kernel / "lib" / "modules" / "6.1.0-test" / "kernel")
     job = tmp_path / "job"
     job.mkdir()
-    initrd = tool._initramfs(tmp_path, "linux-image-test", kernel, job)
+    initrd = tool.initramfs(tmp_path, "linux-image-test", kernel, job)
     assert (tmp_path / "linux-image-test.initramfs").exists()       # cached for the next run
     base, per_run = _gzip_members(initrd.read_bytes())
     names = {}

@@ -1,15 +1,16 @@
 """Estimator step cost: predict + update per sample, against filterpy's ExtendedKalmanFilter.
 
 Each filter and its filterpy peer run the same model functions (the peers call the same
-transition functions, :func:`sma_hil.ekf.paper_transition` and
-:func:`sma_hil.model.step_with_jacobian`, and the coupled peer rebuilds its plant state the same
-way) on the same default run (switching-step, 1 kHz, encoder-quantised angle), in alternating
-batches so both see the same machine load. Prints the median microseconds per step, the ratio
-measured side by side, a per-step p99 of our filters against the 50 us budget (5% of a 1 ms
-cycle), and the steps per second of an offline replay (:func:`sma_hil.ekf.run_estimator`).
-Then what the shared driver costs the loop: the per-sample medians of the correction (on the
-frame-to-command latency path) and the prediction through :class:`sma_hil.ekf.Driver`, against
-the same calls made inline, in alternating batches, with the ratio.
+transition functions, :func:`sma_hil.estimation.paper_transition` and
+:func:`sma_hil.plant.model.step_with_jacobian`, and the coupled peer rebuilds its plant state
+the same way) on the same default run (switching-step, 1 kHz, encoder-quantised angle), in
+alternating batches so both see the same machine load. Prints the median microseconds per step,
+the ratio measured side by side, a per-step p99 of our filters against the 50 us budget (5% of a
+1 ms cycle), and the steps per second of an offline replay
+(:func:`sma_hil.estimation.run_estimator`). Then what the shared driver costs the loop: the
+per-sample medians of the correction (on the frame-to-command latency path) and the prediction
+through :class:`sma_hil.estimation.Driver`, against the same calls made inline, in alternating
+batches, with the ratio.
 
 Targets: paper >= 10x faster than its filterpy peer, coupled >= 3x, both well inside 50 us.
 
@@ -25,7 +26,10 @@ import time
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
-from sma_hil import config, ekf, model, profiles
+from sma_hil import config, estimation
+from sma_hil.control import profiles
+from sma_hil.estimation import coupled
+from sma_hil.plant import model
 
 H = np.array([[1.0, 0.0, 0.0, 0.0]])
 
@@ -46,7 +50,7 @@ class PaperPeer(ExtendedKalmanFilter):
         e = cfg.estimator
         self.p = model.Params.from_config(cfg)
         self.dt = dt_s
-        self.x = ekf.make_estimator(cfg, dt_s, "paper").x.reshape(4, 1)
+        self.x = estimation.make_estimator(cfg, dt_s, "paper").x.reshape(4, 1)
         self.P = np.eye(4) * e.paper_p0
         self.Q = np.eye(4) * e.paper_q
         self.R = np.array([[e.sigma_v_rad ** 2]])
@@ -56,7 +60,7 @@ class PaperPeer(ExtendedKalmanFilter):
         x = tuple(self.x[:, 0].tolist())
         theta_older, omega_older = self.older
         self.older = (x[0], x[1])
-        x1, A = ekf.paper_transition(self.p, self.dt, x, theta_older,
+        x1, A = estimation.paper_transition(self.p, self.dt, x, theta_older,
                                      (x[1] - omega_older) / self.dt, u)
         self.F = np.array(A)
         self.x = np.array(x1).reshape(4, 1)
@@ -75,8 +79,8 @@ class CoupledPeer(ExtendedKalmanFilter):
     def __init__(self, cfg: config.Config, dt_s: float) -> None:
         super().__init__(dim_x=6, dim_z=1)
         e = cfg.estimator
-        ours = ekf.make_estimator(cfg, dt_s, "coupled")
-        assert isinstance(ours, ekf.CoupledEKF)
+        ours = estimation.make_estimator(cfg, dt_s, "coupled")
+        assert isinstance(ours, estimation.CoupledEKF)
         self._p = model.Params.from_config(cfg)
         self.dt = dt_s
         self.s = ours.plant_state
@@ -85,15 +89,15 @@ class CoupledPeer(ExtendedKalmanFilter):
         self.q = (e.q_theta_rad2_per_s * dt_s, e.q_omega_rad2_per_s3 * dt_s,
                   e.q_temp_C2_per_s * dt_s, e.q_h0_W2_per_m4_C2_s * dt_s)
         self.q_xi = e.q_xi
-        self.bias_var = ekf.count_rad(cfg) ** 2 / 12
-        self.bias_length = e.bias_length_counts * ekf.count_rad(cfg)
+        self.bias_var = estimation.count_rad(cfg) ** 2 / 12
+        self.bias_length = e.bias_length_counts * estimation.count_rad(cfg)
         self.R = np.array([[e.sigma_v_rad ** 2]])
 
     def predict_x(self, u: float = 0.0) -> None:
         p, dt = self._p, self.dt
         theta, omega, temp, off, dh, bias = self.x[:, 0].tolist()
         rise = temp - p.T_inf_C
-        tangent = model.stress_tangent(p, self.s, off, ekf._SPREAD * np.sqrt(self.P[2, 2]))
+        tangent = model.stress_tangent(p, self.s, off, coupled.SPREAD * np.sqrt(self.P[2, 2]))
         before = self.s
         xi = before.xi
         s, F4 = model.step_with_jacobian(p, before, u, dt, off, tangent,
@@ -123,11 +127,10 @@ class CoupledPeer(ExtendedKalmanFilter):
         self.predict(u=volts)
         self.update(z, lambda x: self.H, lambda x: self.H @ x)
         theta, omega, temp, off = self.x[:4, 0].tolist()
-        self.s = ekf.CoupledEKF._rebuild(self, self.s, theta, omega, temp,  # type: ignore[arg-type]
-                                         off)
+        self.s = coupled.rebuild(self._p, self.s, theta, omega, temp, off)
 
 
-def _to_batch_start(est: ekf.Estimator, peer: PaperPeer | CoupledPeer | None,
+def _to_batch_start(est: estimation.Estimator, peer: PaperPeer | CoupledPeer | None,
                     volts: list[float], z: list[float]) -> None:
     """The filters stepped, untimed, over the samples before a batch (``volts``, ``z``): the
     timed batch then starts from filters that track the run, as online. A fresh filter on a
@@ -139,7 +142,7 @@ def _to_batch_start(est: ekf.Estimator, peer: PaperPeer | CoupledPeer | None,
             peer.step(v, zk)
 
 
-def _time_ours(est: ekf.Estimator, volts: list[float], z: list[float]) -> float:
+def _time_ours(est: estimation.Estimator, volts: list[float], z: list[float]) -> float:
     predict, update = est.predict, est.update
     t0 = time.perf_counter()
     for v, zk in zip(volts, z, strict=True):
@@ -156,7 +159,7 @@ def _time_peer(peer: PaperPeer | CoupledPeer, volts: list[float], z: list[float]
     return (time.perf_counter() - t0) / len(z) * 1e6
 
 
-def _p99_per_step(est: ekf.Estimator, volts: list[float], z: list[float]) -> float:
+def _p99_per_step(est: estimation.Estimator, volts: list[float], z: list[float]) -> float:
     clock = time.perf_counter_ns
     times = []
     for v, zk in zip(volts, z, strict=True):
@@ -167,12 +170,12 @@ def _p99_per_step(est: ekf.Estimator, volts: list[float], z: list[float]) -> flo
     return float(np.percentile(times, 99)) / 1e3
 
 
-def _time_halves(est: ekf.Estimator, volts: list[float], z: list[float],
+def _time_halves(est: estimation.Estimator, volts: list[float], z: list[float],
                  driven: bool) -> tuple[float, float]:
     """Median ns per sample of the correction and of the prediction, each timed alone, through
-    :class:`sma_hil.ekf.Driver` or, ``driven`` false, its peer: the same calls inline."""
+    :class:`sma_hil.estimation.Driver` or, ``driven`` false, its peer: the same calls inline."""
     clock = time.perf_counter_ns
-    drive = ekf.Driver(est)
+    drive = estimation.Driver(est)
     correct, predict = drive.correct, drive.predict
     update, step = est.update, est.predict
     corrections, predictions = [], []
@@ -200,7 +203,7 @@ def main() -> None:
     args = ap.parse_args()
     cfg = config.Config()
     dt = 1.0 / cfg.loop.rate_Hz
-    truth = ekf.simulate_truth(cfg, profiles.voltage_profile(cfg.loop.profile),
+    truth = estimation.simulate_truth(cfg, profiles.voltage_profile(cfg.loop.profile),
                                cfg.loop.duration_s, dt)
     volts_all, z_all = truth.volts.tolist(), truth.z_rad.tolist()
     n = len(z_all) - 1
@@ -216,7 +219,7 @@ def main() -> None:
             start = (r * args.samples) % max(1, n - args.samples)
             volts = volts_all[start:start + args.samples]
             z = z_all[start + 1:start + 1 + args.samples]
-            est = ekf.make_estimator(cfg, dt, kind)
+            est = estimation.make_estimator(cfg, dt, kind)
             peer = peers[kind](cfg, dt)
             _to_batch_start(est, peer, volts_all[:start], z_all[1:start + 1])
             before = est.rejected
@@ -224,7 +227,7 @@ def main() -> None:
             gated += est.rejected - before
             peer_t.append(_time_peer(peer, volts, z))
         ours_med, peer_med = statistics.median(ours_t), statistics.median(peer_t)
-        p99 = _p99_per_step(ekf.make_estimator(cfg, dt, kind), volts_all[:n], z_all[1:])
+        p99 = _p99_per_step(estimation.make_estimator(cfg, dt, kind), volts_all[:n], z_all[1:])
         print(f"{kind:8s} ours {ours_med:6.2f} us/step  filterpy {peer_med:6.2f} us/step  "
               f"ratio {peer_med / ours_med:5.1f}x (target >= {targets[kind]:g}x)  "
               f"p99 {p99:5.1f} us (budget 50 us); gated in the timed batches: {gated}")
@@ -237,12 +240,12 @@ def main() -> None:
     print(f"  of which model.stress_tangent + step_with_jacobian: {swj:.2f} us/step "
           f"({model.substeps_for(p, dt)} substeps), shared by the coupled filter and its peer")
     for kind in ("paper", "coupled"):
-        est = ekf.make_estimator(cfg, dt, kind)
+        est = estimation.make_estimator(cfg, dt, kind)
         t0 = time.perf_counter()
-        ekf.run_estimator(est, truth.volts, truth.z_rad)
+        estimation.run_estimator(est, truth.volts, truth.z_rad)
         rate = len(z_all) / (time.perf_counter() - t0)
-        print(f"offline replay ({kind}, ekf.run_estimator with snapshots): {rate:,.0f} steps/s "
-              f"({rate * dt:,.0f}x real time)")
+        print(f"offline replay ({kind}, estimation.run_estimator with snapshots): "
+              f"{rate:,.0f} steps/s ({rate * dt:,.0f}x real time)")
     for kind in ("paper", "coupled"):
         runs: dict[bool, list[tuple[float, float]]] = {False: [], True: []}
         for r in range(args.repeats):
@@ -250,7 +253,7 @@ def main() -> None:
             volts = volts_all[start:start + args.samples]
             z = z_all[start + 1:start + 1 + args.samples]
             for driven in (False, True) if r % 2 == 0 else (True, False):
-                est = ekf.make_estimator(cfg, dt, kind)
+                est = estimation.make_estimator(cfg, dt, kind)
                 _to_batch_start(est, None, volts_all[:start], z_all[1:start + 1])
                 runs[driven].append(_time_halves(est, volts, z, driven))
         (c_in, p_in), (c_dr, p_dr) = ((statistics.median(t[0] for t in runs[d]),

@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 from identify_coverage import PERTURBED
 
-from sma_hil import config, identify, model
+from sma_hil import config, identify
+from sma_hil.plant import model
 
 
 def model_seconds(rec: identify.Record, substep_s: float | None) -> float:

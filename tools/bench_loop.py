@@ -21,7 +21,7 @@ subscribes to every channel and takes a message every 10 ms, a 70th of what a ru
 three interleaved --live-repeats times (encoder timeout and rig watchdog 0.5 s: a loaded
 machine's stall must not end a run early): latency percentiles, the cycle's own work (frame
 received to recorder hand-off done) and its hand-off, misses; medians, and each against the
-run without. Every run is assembled by :class:`sma_hil.session.Run`, as the command
+run without. Every run is assembled by :class:`sma_hil.runtime.session.Run`, as the command
 line's.
 
     python tools/bench_loop.py [--seconds S] [--lockstep-seconds S] [--no-pin] [--no-fifo]
@@ -43,28 +43,23 @@ import subprocess
 import sys
 import tempfile
 import time
-from array import array
 from pathlib import Path
 
 import bench_floor
 import bench_model
 import numpy as np
 
-from sma_hil import config, rt, session
-from sma_hil.loop import Loop
+from sma_hil import config, rt
+from sma_hil.runtime import session
+from sma_hil.runtime.loop import Loop
+from sma_hil.runtime.probe import StageProbe
 
 STAGES = ("decode", "correct", "control+safety", "encode+send", "predict",
           "recorder hand-off")
 
 
-def _stages(loop: Loop) -> np.ndarray:
-    """The loop's stage times, one row of seven a cycle (:attr:`Loop.stage_log`)."""
-    assert loop.stage_log is not None
-    return np.frombuffer(loop.stage_log, dtype=np.float64).reshape(-1, 7)
-
-
-def _report(name: str, loop: Loop, floor_pct: float | None) -> None:
-    log = _stages(loop)
+def _report(name: str, loop: Loop, probe: StageProbe, floor_pct: float | None) -> None:
+    log = probe.rows()
     lat = (log[:, 4] - log[:, 0]) * 1e6
     p50, p99, p999 = np.percentile(lat, [50, 99, 99.9])
     n = loop.stats.cycles
@@ -95,9 +90,9 @@ def _bench_run(cfg: config.Config, opts: session.RunOptions, floor_pct: float | 
     pinned and SCHED_FIFO as the configuration says), with the loop's stage times kept."""
     gc.collect()
     with session.Run(cfg, opts, out=io.StringIO()) as run:
-        run.loop.stage_log = array("d")
+        probe = StageProbe().attach(run.loop)
         run.execute()
-    _report(f"{name}; {run.scheduling}", run.loop, floor_pct)
+    _report(f"{name}; {run.scheduling}", run.loop, probe, floor_pct)
 
 
 def realtime_in_process(cfg: config.Config, tmp: Path, floor_pct: float | None) -> None:
@@ -208,13 +203,13 @@ def _live_run(cfg: config.Config, tmp: Path, mode: str) -> tuple[np.ndarray, int
                 rt.keep_off(client.pid, run.cpu)    # as the writer: off the cycle's CPU
                 if client.stdout is None or client.stdout.readline().strip() != "subscribed":
                     raise SystemExit("bench_loop: the slow client did not subscribe")
-            run.loop.stage_log = array("d")
+            probe = StageProbe().attach(run.loop)
             outcome = run.execute()
         finally:
             if client is not None:
                 client.kill()
                 client.wait()
-    log = _stages(run.loop)
+    log = probe.rows()
     lat = (log[:, 4] - log[:, 0]) * 1e6
     work = np.median(log[:, -1] - log[:, 0]) * 1e6          # received to handed off
     hand_off = np.median(log[:, -1] - log[:, -2]) * 1e6

@@ -12,7 +12,9 @@ import argparse
 import statistics
 import time
 
-from sma_hil import config, model, profiles
+from sma_hil import config
+from sma_hil.control import profiles
+from sma_hil.plant import model
 
 
 def bench(samples: int, repeats: int, dt: float = 0.001) -> list[float]:

@@ -55,7 +55,7 @@ import numpy as np
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from sma_hil import config, session
+from sma_hil import config
 from sma_hil.log import pipe, reader, review, writer
 from sma_hil.log.recorder import Recorder
 from sma_hil.log.schema import (
@@ -70,6 +70,7 @@ from sma_hil.log.schema import (
     encode_message,
     schema_of,
 )
+from sma_hil.runtime import session
 
 CONFIG_TOML = config.dumps(config.Config())
 MESSAGES_PER_CYCLE = 7

@@ -15,9 +15,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from sma_hil import config, session
+from sma_hil import config
 from sma_hil.log import reader
 from sma_hil.log.replay import replay
+from sma_hil.runtime import session
 
 
 def main() -> None:

@@ -43,7 +43,6 @@ def _cells(n: int, duration_s: float) -> study.Study:
 
 def _warm() -> None:
     """On a worker: import what a cell needs, so the first cell does not pay for it."""
-    from sma_hil import ekf, model, scenario  # noqa: F401
 
 
 def _cpu_s() -> float:

@@ -1,7 +1,7 @@
 """Run a study file's estimation matrix on the study runner and write its table and summary.
 
 Every cell (input x truth x initial temperature error x estimator x seed, and the consistency
-runs) is one offline run of :func:`sma_hil.scenario.run` on the study runner
+runs) is one offline run of :func:`sma_hil.runtime.offline.run` on the study runner
 (:mod:`sma_hil.study`, the runner of ``sma-hil study``: a Dask LocalCluster or any scheduler;
 rows stream into DIR/table.csv, a cell already in the table is not run again). Then
 DIR/summary.md tabulates, per cell, the mean over seeds of each filter's RMS errors, the
@@ -27,8 +27,9 @@ from typing import Any
 import numpy as np
 from scipy.stats import chi2
 
-from sma_hil import outputs, scenario, study
+from sma_hil import outputs, study
 from sma_hil.errors import InputError
+from sma_hil.runtime import offline
 
 MATRIX, CONSISTENCY = "matrix", "consistency"
 
@@ -104,7 +105,7 @@ def summarise(data: dict[str, Any], rows: list[dict], seconds: float) -> str:
             rs = groups[key]
             n = len(rs)
             lo, hi = chi2.ppf([0.025, 0.975], 4 * n) / n
-            terms = " / ".join(f"{_mean(rs, f'nees_{s}'):.2f}" for s in scenario.STATES)
+            terms = " / ".join(f"{_mean(rs, f'nees_{s}'):.2f}" for s in offline.STATES)
             lines.append(f"| {key[1]} | {key[2]} | {n} | {_mean(rs, 'nees_mean'):.2f} | "
                          f"{_mean(rs, 'nees_median'):.2f} | "
                          f"{lo:.2f} .. {hi:.2f} | {terms} | {_mean(rs, 'nis_mean'):.3f} |")

@@ -1,6 +1,6 @@
 """Re-create the experiments of Elahinia et al. (2004), figures 4 to 12, with both filters.
 
-Truth is the plant model (sma_hil.model.step). Each experiment runs in two series of
+Truth is the plant model (sma_hil.plant.model.step). Each experiment runs in two series of
 measurements: ``encoder``, the angle in whole counts as the rig's encoder gives it (plus
 Gaussian noise where an experiment adds noise), and ``paper``, the paper's own conditions: the
 angle with Gaussian noise of the same variance and no quantisation. Both estimators run on the
@@ -26,7 +26,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from sma_hil import config, ekf, model, outputs, profiles  # noqa: E402
+from sma_hil import config, estimation, outputs
+from sma_hil.control import profiles
+from sma_hil.plant import model
 
 KINDS = ("paper", "coupled")
 STATES = ("theta_rad", "omega_rad_s", "sigma_MPa", "temp_C")
@@ -52,7 +54,7 @@ class Case:
     experiment: str
     variant: str
     series: str
-    truth: ekf.Truth
+    truth: estimation.Truth
     out: dict[str, np.ndarray]
     rejected: dict[str, int]
     x0: dict[str, np.ndarray]
@@ -78,13 +80,14 @@ def run_case(experiment: str, variant: str, series: str, cfg: config.Config,
     quantised = series == "encoder"
     count = 2 * math.pi / cfg.encoder.counts_per_rev
     noise = extra_noise_rad if quantised else math.hypot(count / math.sqrt(12), extra_noise_rad)
-    truth = ekf.simulate_truth(truth_cfg or cfg, voltage, duration_s, dt_s, quantise=quantised,
-                               sigma_v_rad=noise, disturbance=disturbance, rng=rng)
+    truth = estimation.simulate_truth(truth_cfg or cfg, voltage, duration_s, dt_s,
+                                      quantise=quantised, sigma_v_rad=noise,
+                                      disturbance=disturbance, rng=rng)
     out, rejected, x0 = {}, {}, {}
     for kind in KINDS:
-        est = ekf.make_estimator(cfg, dt_s, kind)
+        est = estimation.make_estimator(cfg, dt_s, kind)
         x0[kind] = est.x
-        out[kind] = ekf.run_estimator(est, truth.volts, truth.z_rad)
+        out[kind] = estimation.run_estimator(est, truth.volts, truth.z_rad)
         rejected[kind] = est.rejected
     return Case(experiment, variant, series, truth, out, rejected, x0)
 
@@ -276,7 +279,7 @@ def _table(cases: list[Case]) -> list[str]:
 
 def _results(sections: list[tuple[str, list[str]]], cases: list[Case], seed: int) -> str:
     lines = ["# Reproducing Elahinia et al. (2004), figures 4-12, with both filters", "",
-             f"Seed {seed}. Truth: the plant model (`sma_hil.model.step`). Two series of "
+             f"Seed {seed}. Truth: the plant model (`sma_hil.plant.model.step`). Two series of "
              "measurements: `encoder`, whole counts of the rig's 8000-count encoder (plus "
              "Gaussian noise where an experiment adds it), and `paper`, the paper's own "
              "conditions: the angle with Gaussian noise of the quantisation's variance "

@@ -46,9 +46,10 @@ from pathlib import Path
 import numpy as np
 from mcap.reader import make_reader
 
-from sma_hil import config, outputs, session
+from sma_hil import config, outputs
 from sma_hil.log import reader, review
 from sma_hil.rig import protocol
+from sma_hil.runtime import session
 
 FRAME_FAULTS = ("drop", "delay", "duplicate", "reorder", "corrupt", "replay")
 #: chi-square, 1 dof, 99.9 % point

@@ -25,9 +25,9 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any, TypeVar
 
-from .. import model
 from ..config import Config
 from ..errors import InputError
+from ..plant import model
 from .schema import (
     APPLIED_SCHEMA_NAME,
     APPLIED_TOPIC,

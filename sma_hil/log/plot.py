@@ -17,8 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from .. import config, model, outputs
+from .. import config, outputs
 from ..errors import InputError
+from ..plant import model
 from .figures import NIS_BAND_95
 from .reader import Log, Series
 from .review import paired

@@ -2,13 +2,13 @@
 
 The online loop's estimator calls are rebuilt from the log alone: for every cycle (each
 /rig/encoder message, in order) the missing samples since the last one are predict-only steps,
-then one predict with the voltage commanded in the previous cycle and the update with the
-logged angle, exactly as :mod:`sma_hil.loop` makes them. With the estimator and configuration
+then one predict with the voltage commanded in the previous cycle and the update with the logged
+angle, exactly as :mod:`sma_hil.runtime.loop` makes them. With the estimator and configuration
 of the run (the log's ``sma_hil`` metadata) the replay reproduces the online estimates to the
-bit; with another (``--estimator``) it shows what that one would have made of the same data.
-The comparison: the largest difference from the online estimate per state, and the RMS error
-against the truth where the log has it. ``--out`` writes a log with the replayed /ekf/state
-beside the run's encoder, command and truth messages, for ``sma-hil review``.
+bit; with another (``--estimator``) it shows what that one would have made of the same data. The
+comparison: the largest difference from the online estimate per state, and the RMS error against
+the truth where the log has it. ``--out`` writes a log with the replayed /ekf/state beside the
+run's encoder, command and truth messages, for ``sma-hil review``.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from typing import TextIO
 
 import numpy as np
 
-from .. import config, ekf, outputs
+from .. import config, estimation, outputs
 from ..errors import InputError
 from .reader import Log, read_log
 from .recorder import Recorder
@@ -63,8 +63,8 @@ def replay(log: Log, kind: str | None = None, progress: bool = False) -> ReplayR
     volts_of: dict[int, float] = {}
     for s, v in zip(cmd["seq"].tolist(), cmd["voltage_V"].tolist(), strict=True):
         volts_of.setdefault(s, v)
-    est = ekf.make_estimator(cfg, dt, kind)
-    drive = ekf.Driver(est)
+    est = estimation.make_estimator(cfg, dt, kind)
+    drive = estimation.Driver(est)
     seqs, thetas = enc["seq"].tolist(), enc["theta_rad"].tolist()
     out = np.empty((len(seqs), 10))
     t0 = time.perf_counter()

@@ -24,8 +24,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from .. import model
 from ..config import Config
+from ..plant import model
 from . import protocol
 from .faults import FrameFaults
 

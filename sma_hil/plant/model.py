@@ -10,7 +10,7 @@ heat equation, both first order and stable far beyond the default substep):
 1. T' from the heat balance, T1 = T + h T';
 2. omega1 = omega + h * accel(theta, omega, sigma), theta1 = theta + h omega1;
 3. the direction of the transformation from a trial state with xi frozen (a reversal pushes a
-   turning point onto the hysteresis memory, :mod:`sma_hil.hysteresis`), then (sigma1, xi1)
+   turning point onto the hysteresis memory, :mod:`sma_hil.plant.hysteresis`), then (sigma1, xi1)
    solve the algebraic constitutive law at (theta1, T1) on the memory's branch.
 
 Stress is algebraic: sigma = D (eps - eps_L xi) + Theta_T (T - T0), so it never drifts.
@@ -26,8 +26,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..config import AUTO, Config
 from . import hysteresis
-from .config import AUTO, Config
 
 _STRESS_TOL_PA = 1e-6
 _MAX_ITER = 100

@@ -22,7 +22,7 @@ is the major curve itself. A turning point that lies on both major curves (xi 1 
 points; on overflow the innermost pair below the new point is dropped and counted.
 
 Everything here is a pure function of a :class:`Memory` (immutable) and the model's
-parameters (:class:`sma_hil.model.Params`); temperatures in degC.
+parameters (:class:`sma_hil.plant.model.Params`); temperatures in degC.
 """
 
 from __future__ import annotations

@@ -27,6 +27,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from contextlib import ExitStack, nullcontext
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -34,14 +35,22 @@ from typing import Any, TextIO
 
 import can
 
-from . import __version__, config, ekf, outputs, rt
-from .control import Controller, OpenLoop, make_controller
-from .errors import InputError
-from .log.live import parse_address
-from .log.recorder import Recorder
-from .loop import CycleStats, Loop
-from .rig import buses, faults, protocol
-from .rig.emulator import Emulator
+from .. import __version__, config, estimation, outputs, rt
+from ..control import Controller, OpenLoop, make_controller
+from ..errors import InputError
+from ..estimation import Estimator
+from ..log.live import parse_address
+from ..log.recorder import Recorder
+from ..rig import buses, faults, protocol
+from ..rig.emulator import Emulator
+from .clock import LogClock
+from .cycle import ControlCycle
+from .host_link import HostLink
+from .loop import Loop
+from .report import CycleReport
+from .sink import SignalSink
+from .stats import CycleStats
+from .truth import TruthTap
 
 EXIT_TRIPPED = 3
 EXIT_LOG_INCOMPLETE = 4
@@ -85,6 +94,25 @@ class RunOutcome:
     figures: dict[str, Any] | None = None
     """The log's review figures (:func:`sma_hil.log.review.summarize` of the file), kept by
     the recorder as it wrote; None when the log is incomplete."""
+
+
+def assemble(cfg: config.Config, bus: can.BusABC, *, estimator: Estimator,
+             controller: Controller, recorder: SignalSink, codec: protocol.Codec | None = None,
+             lockstep: bool = False, duration_s: float | None = None,
+             pump: Callable[[], float] | None = None) -> Loop:
+    """The host's loop on ``bus`` and its parts: the control cycle (with the configuration's
+    supervisor), the protocol session, the truth tap and the report, sharing one log clock
+    and one set of counts. ``pump`` serves an embedded rig sharing the loop's thread."""
+    codec = codec or protocol.load()
+    dt_s = 1.0 / cfg.loop.rate_Hz
+    clock = LogClock(lockstep, dt_s)
+    stats = CycleStats()
+    cycle = ControlCycle.from_config(cfg, estimator, controller, dt_s)
+    link = HostLink(cfg, bus, codec, recorder, stats, clock.ns, lockstep)
+    truth = TruthTap(codec, recorder, link.p, stats, clock.ns)
+    report = CycleReport(cycle, link, truth, recorder, stats)
+    return Loop(bus, cycle, link, truth, report, recorder, clock, stats,
+                duration_s=cfg.loop.duration_s if duration_s is None else duration_s, pump=pump)
 
 
 def _served(address: tuple[str, int] | None) -> str:
@@ -248,7 +276,7 @@ class Run:
                              "controller is pid: give --controller none with it, or drop it")
         dt = 1.0 / cfg.loop.rate_Hz
         self.controller = self._controller or make_controller(cfg, dt)
-        self.estimator = ekf.make_estimator(cfg, dt)
+        self.estimator = estimation.make_estimator(cfg, dt)
         if self._controller is not None:
             self.input_text, self.above = f"controller {self._controller.name}", ""
         else:
@@ -318,12 +346,12 @@ class Run:
                 self.emulator = Emulator(self.rig_cfg, rig_bus, codec=self.codec,
                                          lockstep=lockstep, faults=self.fault_spec,
                                          on_event=self._rig_event, host_thread=True)
-            self.loop = Loop(self.cfg, host_bus, estimator=self.estimator,
-                             controller=self.controller, recorder=recorder, codec=self.codec,
-                             lockstep=lockstep,
-                             pump=self.emulator.pump if self.emulator is not None else None)
+            self.loop = assemble(self.cfg, host_bus, estimator=self.estimator,
+                                 controller=self.controller, recorder=recorder,
+                                 codec=self.codec, lockstep=lockstep,
+                                 pump=self.emulator.pump if self.emulator is not None else None)
             if self.emulator is not None:
-                self.emulator.truth_sink = self.loop.record_truth
+                self.emulator.truth_sink = self.loop.truth.record
             self._stack = self._stack.pop_all()
         return self
 
@@ -405,7 +433,7 @@ def print_summary(outcome: RunOutcome, out: TextIO) -> None:
     ``sma-hil review``, estimate-against-truth RMS included when the rig is emulated). The
     figures are the ones the recorder's writer kept as it wrote the file; only when it could
     not (the log is incomplete) is the file read back for them."""
-    from .log import reader, review
+    from ..log import reader, review
 
     console = outputs.console(out, highlight=False)
     s = outcome.stats

@@ -1,13 +1,13 @@
 """One offline run: the plant as truth, an estimator and a controller, without a bus.
 
-The fast path of studies: the emulator's plant (:func:`sma_hil.model.step`) with its encoder's
-quantisation, the estimator the configuration names, the profile or the PID on the estimate,
-the safety clamp to [0, V_max] and the supervisor's innovation and temperature checks, sample by
-sample exactly as the loop orders them (correct with the new angle, command, predict: the
-loop's :class:`sma_hil.ekf.Driver`). The truth may have other parameters than the estimator (a
-mis-set convection coefficient, a warmer room) and the estimator may start off the truth. Each
-run draws the encoder's sub-count zero offset from its seed (a real encoder's counts do not line
-up with the arm's rest angle).
+The fast path of studies: the emulator's plant (:func:`sma_hil.plant.model.step`) with its
+encoder's quantisation, and the loop's own :class:`~sma_hil.runtime.cycle.ControlCycle` (the
+estimator the configuration names, the profile or the controller on the estimate, the
+supervisor's clamp and trips, its heat bound included), sample by sample as the loop runs it:
+correct with the new angle, command, predict. The truth may have other parameters than the
+estimator (a mis-set convection coefficient, a warmer room) and the estimator may start off
+the truth. Each run draws the encoder's sub-count zero offset from its seed (a real encoder's
+counts do not line up with the arm's rest angle).
 
 :func:`run` returns per-state errors and the filter's consistency figures (:class:`Result`).
 """
@@ -20,10 +20,12 @@ from typing import Any
 
 import numpy as np
 
-from . import ekf, model
-from .config import Config
-from .control import make_controller
-from .safety import Supervisor
+from .. import estimation
+from ..config import Config
+from ..control import make_controller
+from ..plant import model
+from ..plant.disturbances import Disturbances
+from .cycle import ControlCycle
 
 STATES = ("theta_rad", "omega_rad_s", "sigma_MPa", "temp_C")
 
@@ -106,21 +108,18 @@ def run(sc: Scenario) -> Result:
     count = 2.0 * math.pi / truth_cfg.encoder.counts_per_rev
     zero = float(rng.uniform(-0.5, 0.5)) * count
     e = cfg.estimator
-    heat = kick = np.zeros(n)
+    noise = Disturbances.none(n)
     if sc.disturbed:
         x0 = rng.standard_normal(3) * np.sqrt([e.p0_theta_rad2, e.p0_omega_rad2_s2, e.p0_temp_C2])
         cfg = cfg.replace(estimator={"x0_error_theta_rad": e.x0_error_theta_rad + x0[0],
                                      "x0_error_omega_rad_s": e.x0_error_omega_rad_s + x0[1],
                                      "x0_error_temp_C": e.x0_error_temp_C + x0[2]})
-        heat = rng.standard_normal(n) * math.sqrt(e.q_temp_C2_per_s / dt) * p_truth.m_cp_J_per_m_C
-        kick = rng.standard_normal(n) * math.sqrt(e.q_omega_rad2_per_s3 * dt)
-    heat_l, kick_l = heat.tolist(), kick.tolist()
-    est = ekf.make_estimator(cfg, dt, sc.estimator)
-    drive = ekf.Driver(est)
+        noise = Disturbances.draw(p_truth, e.q_temp_C2_per_s, e.q_omega_rad2_per_s3, dt, n, rng)
+    est = estimation.make_estimator(cfg, dt, sc.estimator)
     ctl = make_controller(cfg, dt, profile=sc.profile or None, controller=sc.controller,
                           reference=sc.reference or None)
     ctl.reset()
-    safety = Supervisor(cfg.safety)
+    cycle = ControlCycle.from_config(cfg, est, ctl, dt)
     s = model.initial_state(p_truth)
     truth = np.empty((n, 4))
     estimate = np.empty((n, 4))
@@ -134,13 +133,11 @@ def run(sc: Scenario) -> Result:
     for k in range(n):
         t = k * dt
         z = round((s.theta_rad + zero) / count) * count - zero
-        ok = drive.correct(k, z)
+        volts = cycle.control(k, z)
+        ok, snap = cycle.accepted, cycle.snapshot
         run_length = 0 if ok else run_length + 1
         longest = max(longest, run_length)
-        snap = est.snapshot()
-        safety.check_estimate(snap[ekf.SNAP_TEMP], ok, True)
-        volts = safety.clamp(ctl.output(t, snap[ekf.SNAP_THETA], snap[ekf.SNAP_OMEGA]))
-        truth[k] = (s.theta_rad, s.omega_rad_s, s.sigma_Pa / ekf.PA_PER_MPA, s.temp_C)
+        truth[k] = (s.theta_rad, s.omega_rad_s, s.sigma_Pa / estimation.PA_PER_MPA, s.temp_C)
         estimate[k] = snap[:4]
         variance[k] = snap[4:8]
         y, cov = est.coordinates()
@@ -150,10 +147,8 @@ def run(sc: Scenario) -> Result:
         accepted[k] = ok
         volts_out[k] = volts
         ref[k] = ctl.reference(t)
-        s = model.step(p_truth, s, volts, dt, heat_W_per_m=heat_l[k])
-        if kick_l[k]:
-            s = s._replace(omega_rad_s=s.omega_rad_s + kick_l[k])
-        drive.predict(volts)
+        s = noise.step(p_truth, s, k, volts, dt)
+        cycle.predict(volts)
     err = estimate - truth
     return Result(np.arange(n) * dt, truth, estimate, variance, nees, err * err / variance, nis,
-                  accepted, volts_out, ref, safety.tripped, longest, est.catch_ups)
+                  accepted, volts_out, ref, cycle.safety.tripped, longest, est.catch_ups)

@@ -16,9 +16,9 @@ from __future__ import annotations
 
 import math
 
-from . import model
-from .config import Safety
-from .model import Params
+from ..config import Safety
+from ..plant import model
+from ..plant.model import Params
 
 TRIP_CAUSES = ("over_temperature", "encoder_timeout", "estimator_divergence", "rig_fault",
                "bus_error")
@@ -31,10 +31,10 @@ class HeatBound:
     The estimator's temperature is corrected through the measured angle, so a wrong angle can
     drag it down: a stuck encoder on a moving arm pulls the coupled EKF's estimate several
     degrees below the truth in half a second. This bound cannot be fooled that way. It
-    integrates like the plant model (its substeps, :func:`sma_hil.model.heat_substep`), so on the
-    emulated rig it is the true temperature to within the PWM duty's resolution; on a real rig
-    a supply below nominal makes it read high (a safe error), a wire cooled better than the
-    model makes it read low (no worse than without it).
+    integrates like the plant model (its substeps, :func:`sma_hil.plant.model.heat_substep`),
+    so on the emulated rig it is the true temperature to within the PWM duty's resolution; on
+    a real rig a supply below nominal makes it read high (a safe error), a wire cooled better
+    than the model makes it read low (no worse than without it).
     """
 
     def __init__(self, p: Params, dt_s: float) -> None:
