@@ -236,7 +236,7 @@ def test_the_emulated_rig_takes_its_moduli_and_verdicts_from_the_protocol():
                 if name.startswith(("CHECK_", "COUNTER_")) and isinstance(v, str)}
     rig = Path(protocol.__file__).parent
     found = []
-    for name in ("emulator", "firmware", "schedules", "emulate"):
+    for name in ("emulator", "firmware", "schedules", "serve"):
         path = rig / f"{name}.py"
         for node in ast.walk(ast.parse(path.read_text(), str(path))):
             if (isinstance(node, ast.BinOp) and isinstance(node.op, ast.BitAnd | ast.Mod)
