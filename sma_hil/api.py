@@ -30,7 +30,7 @@ from .control import Controller, profiles
 from .log import reader
 from .log.review import summary
 from .plant import model
-from .runtime.session import Run, RunOptions, RunOutcome
+from .runtime.session import Run, RunOptions, RunOutcome, Watch
 
 
 def load_config(path: str | Path | None = None) -> config.Config:
@@ -40,28 +40,40 @@ def load_config(path: str | Path | None = None) -> config.Config:
 
 
 def run(cfg: config.Config | str | Path | None = None, *,
-        controller: str | Controller | None = None, log: str | Path | None = None,
+        controller: str | Controller | None = None, reference: str | None = None,
+        profile: str | None = None, duration_s: float | None = None,
+        rate_Hz: float | None = None, estimator: str | None = None, lockstep: bool = False,
+        log: str | Path | None = None, force: bool = False, faults: str | None = None,
+        live_view: str | None = None, interface: str | None = None,
+        channel: str | None = None, bitrate: int | None = None, can_config: bool = False,
         stop: threading.Event | None = None, out: TextIO | None = None,
-        **options: Any) -> RunOutcome:
+        watch: Watch | None = None) -> RunOutcome:
     """One run of the loop (``sma-hil run``): returns how it ended, with its log's path.
 
     ``cfg`` is a :class:`~sma_hil.config.Config`, a TOML file's path or None (the defaults).
-    ``options`` are the command line's, by their names in
-    :class:`~sma_hil.runtime.session.RunOptions`:
-    ``profile``, ``reference``, ``duration_s``, ``rate_Hz``, ``estimator``, ``lockstep``,
-    ``faults``, ``force``, ``live`` (the status line on a terminal ``out``; off by default),
-    ``live_view`` (``"HOST:PORT"``: the run served over the Foxglove WebSocket protocol, as
-    ``--live``), and for a real bus ``interface``, ``channel``, ``bitrate`` (or ``can_config``).
-    ``stop`` ends the run early when set (from another thread); SIGINT and SIGTERM do too.
-    The banner and any warning go to ``out`` (None: sys.stderr as it is when called).
+    ``controller`` is the configuration's (``"pid"``, ``"none"`` for the profile) or any
+    object implementing :class:`sma_hil.control.Controller`, with ``reference`` its angle
+    reference; otherwise ``profile`` is the voltage profile. ``duration_s``, ``rate_Hz``,
+    ``estimator`` (``"paper"`` or ``"coupled"``), ``lockstep`` and ``faults`` (for the
+    embedded emulated rig) override the configuration; ``log`` is the log's path (default
+    ``runs/<UTC time>.mcap``), not overwritten unless ``force``; ``live_view``
+    (``"HOST:PORT"``) serves the run over the Foxglove WebSocket protocol. Without a bus named
+    the run drives the embedded emulated rig; a real rig's is ``interface``, ``channel``,
+    ``bitrate`` (or ``can_config``: python-can's own configuration). ``stop`` ends the run
+    early when set (from another thread); SIGINT and SIGTERM do too. The banner and the
+    start's warnings go to ``out`` (None: nowhere); ``watch`` watches the loop as it runs
+    (the command line's status line, :data:`sma_hil.runtime.session.Watch`).
     """
     if not isinstance(cfg, config.Config):
         cfg = load_config(cfg)
     custom, named = (controller, None) if isinstance(controller, Controller) else \
         (None, controller)
-    opts = RunOptions(**{"live": False, **options}, controller=named,
-                      log=None if log is None else str(log))
-    with Run(cfg, opts, controller=custom, stop=stop, out=out) as assembled:
+    opts = RunOptions(interface=interface, channel=channel, bitrate=bitrate, profile=profile,
+                      controller=named, reference=reference, duration_s=duration_s,
+                      rate_Hz=rate_Hz, estimator=estimator, lockstep=lockstep,
+                      log=None if log is None else str(log), faults=faults, force=force,
+                      can_config=can_config, live_view=live_view)
+    with Run(cfg, opts, controller=custom, stop=stop, out=out, watch=watch) as assembled:
         return assembled.execute()
 
 

@@ -996,7 +996,7 @@ def emulated_log(cfg: config.Config, truth: config.Config, path: str | Path, *,
     from .runtime import session
 
     opts = session.RunOptions(lockstep=True, duration_s=duration_s, log=str(path),
-                              force=force, live=False)
+                              force=force)
     if reference is None:
         opts.profile, opts.controller = profile, "none"
     else:

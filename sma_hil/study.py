@@ -517,7 +517,7 @@ def _run_lockstep(cell: Cell) -> dict[str, Any]:
         opts = RunOptions(profile=cell.profile or None, controller=cell.controller,
                           reference=cell.reference or None, duration_s=cell.duration_s,
                           estimator=cell.estimator, lockstep=True, faults=cell.faults,
-                          log=str(Path(tmp) / "cell.mcap"), live=False)
+                          log=str(Path(tmp) / "cell.mcap"))
         with Run(cfg, opts, out=io.StringIO(), rig_cfg=rig) as assembled:
             outcome = assembled.execute()
     figs = outcome.figures

@@ -5,7 +5,7 @@ from __future__ import annotations
 import subprocess
 
 import pytest
-from harness import cli_command, vcan_missing
+from support.harness import cli_command, vcan_missing
 
 
 def pytest_runtest_setup(item: pytest.Item) -> None:

@@ -96,7 +96,7 @@ def _bench_run(cfg: config.Config, opts: session.RunOptions, floor_pct: float | 
 
 
 def realtime_in_process(cfg: config.Config, tmp: Path, floor_pct: float | None) -> None:
-    _bench_run(cfg, session.RunOptions(log=str(tmp / "rt.mcap"), live=False), floor_pct,
+    _bench_run(cfg, session.RunOptions(log=str(tmp / "rt.mcap")), floor_pct,
                "in-process (pair bus, pumped rig)")
 
 
@@ -110,7 +110,7 @@ def realtime_own_process(cfg: config.Config, tmp: Path, floor_pct: float | None)
     proc, device = _slcan_emulator()
     try:
         _bench_run(cfg, session.RunOptions(interface="slcan", channel=device,
-                                           log=str(tmp / "rt-slcan.mcap"), live=False),
+                                           log=str(tmp / "rt-slcan.mcap")),
                    floor_pct, "own process (SLCAN pty)")
     finally:
         proc.send_signal(signal.SIGINT)
@@ -167,8 +167,8 @@ def lockstep(cfg: config.Config, tmp: Path, repeats: int = 3) -> None:
     try:
         t0 = time.perf_counter()
         outcome = session.execute(cfg, session.RunOptions(
-            interface="slcan", channel=device, lockstep=True, log=str(tmp / "ls-slcan.mcap"),
-            live=False), out=io.StringIO())
+            interface="slcan", channel=device, lockstep=True, log=str(tmp / "ls-slcan.mcap")),
+            out=io.StringIO())
         wall = time.perf_counter() - t0
     finally:
         proc.send_signal(signal.SIGINT)
@@ -188,7 +188,7 @@ def _live_run(cfg: config.Config, tmp: Path, mode: str) -> tuple[np.ndarray, int
     """One real-time in-process run in ``mode`` (:data:`LIVE_MODES`): its latency p50, p99 and
     p99.9, the median of the cycle's whole work (frame received to recorder hand-off done) and
     of its hand-off (us); deadline misses, cycles and how it ended."""
-    opts = session.RunOptions(log=str(tmp / "live.mcap"), live=False, force=True,
+    opts = session.RunOptions(log=str(tmp / "live.mcap"), force=True,
                               live_view=None if mode == LIVE_MODES[0] else "127.0.0.1:0")
     gc.collect()
     client = None

@@ -252,7 +252,7 @@ def bench_end_of_run(tmp: Path, repeats: int, seconds: float) -> tuple[list[floa
     close_s, review_s = [], []
     cfg = config.Config()
     for r in range(repeats):
-        opts = session.RunOptions(lockstep=True, duration_s=seconds, live=False,
+        opts = session.RunOptions(lockstep=True, duration_s=seconds,
                                   log=str(tmp / f"end{r}.mcap"))
         with session.Run(cfg, opts, out=io.StringIO()) as run:
             rec = run.recorder
@@ -398,8 +398,8 @@ def bench_compression(tmp: Path, repeats: int, seconds: float) -> tuple[
     """Per (chunk size, compression): the file's bytes, write and review CPU s of each repeat;
     and the messages of the run's log."""
     log_path = tmp / "compression-run.mcap"
-    session.execute(config.Config(), session.RunOptions(lockstep=True, duration_s=seconds,
-                                                        live=False, log=str(log_path)))
+    session.execute(config.Config(),
+                    session.RunOptions(lockstep=True, duration_s=seconds, log=str(log_path)))
     with log_path.open("rb") as fh:
         records = [(c.id, m.log_time, m.data)
                    for _s, c, m in make_reader(fh).iter_messages(log_time_order=False)]

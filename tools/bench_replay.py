@@ -30,7 +30,7 @@ def main() -> None:
         path = Path(args.keep) if args.keep else Path(tmp) / "run.mcap"
         t0 = time.perf_counter()
         outcome = session.execute(config.Config(), session.RunOptions(
-            lockstep=True, duration_s=args.minutes * 60, log=str(path), live=False))
+            lockstep=True, duration_s=args.minutes * 60, log=str(path)))
         print(f"recorded {outcome.stats.cycles:,} cycles in lockstep in "
               f"{time.perf_counter() - t0:.1f} s ({path.stat().st_size / 1e6:.0f} MB)")
         t0 = time.perf_counter()

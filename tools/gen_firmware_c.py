@@ -7,9 +7,9 @@ Writes, in firmware_proto/ (every file but the ones named hand-written in PROTOC
     sma_rig_e2e_table.c    each message's E2E layout (data id, crc byte, counter bits), read by
                            the hand-written sma_rig_e2e.c
     test_vectors.json      the protocol's test vectors: the cases listed below, packed by
-                           cantools' own encoder and protected by the tests' bit-by-bit CRC
-                           oracle, tests/crc_reference.py (independent of
-                           sma_hil.rig.protocol's table-driven codec)
+                           cantools' own encoder and protected by the protocol's CRC
+                           (the tests check every vector's CRC against their bit-by-bit
+                           oracle, written from the standard independently of the codec)
     test_vectors.h         the vectors as C data with per-message pack/unpack glue over the
                            generated code, for the hand-written check_vectors.c
     PROTOCOL.md            only the message tables between the "generated" markers
@@ -32,9 +32,12 @@ from pathlib import Path
 import cantools
 from cantools.database.can.c_source import camel_to_snake_case as snake
 
+from sma_hil.rig.protocol import CRC8_INIT as INIT
+from sma_hil.rig.protocol import CRC8_POLY as POLY
+from sma_hil.rig.protocol import CRC8_XOR_OUT as XOR_OUT
+from sma_hil.rig.protocol import crc8_sae_j1850 as crc8
+
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "tests"))
-from crc_reference import INIT, POLY, XOR_OUT, bitwise_crc8  # noqa: E402  (the one CRC reference, in tests/)
 
 PROTO = ROOT / "firmware_proto"
 DB_NAME = "sma_rig"
@@ -129,7 +132,7 @@ def crc_byte(message) -> int:
 def protect(message, payload: bytes) -> bytes:
     """Put the E2E profile 1 crc into ``payload`` of ``message``."""
     i, did = crc_byte(message), data_id(message)
-    crc = bitwise_crc8(bytes((did & 0xFF, did >> 8)) + payload[:i] + payload[i + 1:])
+    crc = crc8(bytes((did & 0xFF, did >> 8)) + payload[:i] + payload[i + 1:])
     return payload[:i] + bytes((crc,)) + payload[i + 1:]
 
 
@@ -188,7 +191,7 @@ def vectors(db) -> dict:
                  "the physical values of every signal of a valid frame.",
         "crc": {"algorithm": "CRC-8 SAE J1850, AUTOSAR E2E profile 1", "poly": f"0x{POLY:02X}",
                 "init": f"0x{INIT:02X}", "xor_out": f"0x{XOR_OUT:02X}",
-                "check_data": b"123456789".hex(), "check_crc": bitwise_crc8(b"123456789")},
+                "check_data": b"123456789".hex(), "check_crc": crc8(b"123456789")},
         "data_ids": {m.name: data_id(m) for m in db.messages},
         "frames": frames,
         "counter_sequences": [

@@ -278,7 +278,7 @@ def _segments(args: argparse.Namespace, rng: random.Random, cfg: config.Config,
         t = time.perf_counter()
         outcome = session.execute(cfg, session.RunOptions(
             lockstep=True, duration_s=seg.duration_s, profile=seg.profile, faults=seg.faults,
-            log=str(out_dir / f"segment-{index:02d}.mcap"), live=False))
+            log=str(out_dir / f"segment-{index:02d}.mcap")))
         run_s = time.perf_counter() - t
         verdict = check(seg, outcome, cfg, codec)
         report(verdict)

@@ -24,11 +24,10 @@ from __future__ import annotations
 import datetime as _dt
 import gc
 import signal
-import sys
 import threading
 import time
 from collections.abc import Callable
-from contextlib import ExitStack, nullcontext
+from contextlib import AbstractContextManager, ExitStack, nullcontext
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, TextIO
@@ -49,11 +48,17 @@ from .host_link import HostLink
 from .loop import Loop
 from .report import CycleReport
 from .sink import SignalSink
-from .stats import CycleStats
+from .stats import CycleStats, Status
 from .truth import TruthTap
 
 EXIT_TRIPPED = 3
 EXIT_LOG_INCOMPLETE = 4
+
+
+#: What watches a run as it goes (the command line's status line): called with the loop's
+#: :class:`~.stats.Status` (its latest figures) and the run's duration (s) before the loop
+#: starts; its context spans the loop.
+Watch = Callable[[Status, float], AbstractContextManager[object]]
 
 
 @dataclass
@@ -72,7 +77,6 @@ class RunOptions:
     lockstep: bool = False
     log: str | None = None
     faults: str | None = None
-    live: bool = True
     force: bool = False
     can_config: bool = False
     live_view: str | None = None
@@ -187,34 +191,6 @@ def _shutdown(bus: can.BusABC) -> None:
         pass
 
 
-class _StatusLine:
-    """A live status line on a terminal, from its own thread (never on the cycle)."""
-
-    def __init__(self, loop: Loop, out: TextIO, every_s: float = 0.2) -> None:
-        self.loop, self.out, self.every_s = loop, out, every_s
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="sma-hil-status", daemon=True)
-
-    def _run(self) -> None:
-        while not self._stop.wait(self.every_s):
-            s = self.loop.status
-            self.out.write(f"\r t {s.t_s:7.2f} / {self.loop.duration_s:g} s  "
-                           f"theta {s.theta_rad:+.4f} rad  "
-                           f"V {s.volts:5.2f}  T_est {s.temp_C:6.1f} C  "
-                           f"misses {s.misses}  cycles {s.cycles} ")
-            self.out.flush()
-
-    def __enter__(self) -> _StatusLine:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join()
-        self.out.write("\r" + " " * 100 + "\r")
-        self.out.flush()
-
-
 class Run:
     """One run of the loop, assembled once for the command line, the tests and the tools.
 
@@ -237,17 +213,21 @@ class Run:
     controller (any :class:`~sma_hil.control.Controller`). ``rig_cfg`` is the embedded
     emulator's own configuration (its plant is the truth: a rig whose wire differs from the
     estimator's figures), the run's ``[loop]`` table taken over; by default the run's.
+    ``out`` is where the banner and the start's warnings go (None: nowhere); ``watch`` watches
+    the loop as it runs (:data:`Watch`).
     """
 
     def __init__(self, cfg: config.Config, opts: RunOptions | None = None, *,
                  controller: Controller | None = None, host_bus: can.BusABC | None = None,
                  rig_bus: can.BusABC | None = None, stop: threading.Event | None = None,
-                 out: TextIO | None = None, rig_cfg: config.Config | None = None) -> None:
+                 out: TextIO | None = None, rig_cfg: config.Config | None = None,
+                 watch: Watch | None = None) -> None:
         self.opts = opts or RunOptions()
         self.cfg = effective_config(cfg, self.opts)
         self.rig_cfg = self.cfg if rig_cfg is None else replace(rig_cfg, loop=self.cfg.loop)
         self.stop = stop or threading.Event()
-        self.out = sys.stderr if out is None else out
+        self.out = out
+        self.watch = watch
         self._given = (host_bus, rig_bus)
         self._controller = controller
         self._stack = ExitStack()
@@ -378,18 +358,20 @@ class Run:
             recorder.event(time.time_ns(), "info", "faults",
                            f"injecting {cfg.emulator.faults} (seed {self.fault_spec.seed})")
         loop.connect()
-        print(f"sma-hil run: {self.bus_text}; {self.input_text}; V_max "
-              f"{cfg.safety.V_max_V:g} V; {loop.duration_s:g} s"
-              f"{' in lockstep' if lockstep else ''}; log {self.log_path}"
-              f"{_served(recorder.live_address)}", file=out, flush=True)
+        if out is not None:
+            print(f"sma-hil run: {self.bus_text}; {self.input_text}; V_max "
+                  f"{cfg.safety.V_max_V:g} V; {loop.duration_s:g} s"
+                  f"{' in lockstep' if lockstep else ''}; log {self.log_path}"
+                  f"{_served(recorder.live_address)}", file=out, flush=True)
         if self.above:
-            print(f"sma-hil run: warning: {self.above}", file=out, flush=True)
+            if out is not None:
+                print(f"sma-hil run: warning: {self.above}", file=out, flush=True)
             recorder.event(time.time_ns(), "warning", "input_above_V_max", self.above)
-        live = self.opts.live and out.isatty()
         cpu = self.cpu
+        watching = self.watch(loop.status, loop.duration_s) if self.watch else nullcontext()
         gc.freeze()  # what setup made is never scanned again: full collections stay short
         with nullcontext() if lockstep else rt.switch_interval():
-            with _StatusLine(loop, out) if live else nullcontext(), rt.pinned(cpu), \
+            with watching, rt.pinned(cpu), \
                     rt.fifo(0 if lockstep or cpu is None else cfg.loop.rt_priority) \
                     as scheduling:
                 recorder.event(time.time_ns(), "info", "scheduling",
@@ -426,36 +408,3 @@ def execute(cfg: config.Config, opts: RunOptions, *, stop: threading.Event | Non
     """Run the main job (:class:`Run`); returns its outcome."""
     with Run(cfg, opts, stop=stop, out=out) as run:
         return run.execute()
-
-
-def print_summary(outcome: RunOutcome, out: TextIO) -> None:
-    """The end-of-run summary: how it ended, then the log's review (the same figures as
-    ``sma-hil review``, estimate-against-truth RMS included when the rig is emulated). The
-    figures are the ones the recorder's writer kept as it wrote the file; only when it could
-    not (the log is incomplete) is the file read back for them."""
-    from ..log import reader, review
-
-    console = outputs.console(out, highlight=False)
-    s = outcome.stats
-    console.print(f"[bold]sma-hil run {outcome.reason}[/bold] after {s.cycles} cycles "
-                  f"(exit code {outcome.exit_code}); bus: {outcome.bus}")
-    if outcome.log_error:
-        console.print(f"[bold red]the log is incomplete: the recorder stopped "
-                      f"({outcome.log_error})[/bold red]; {outcome.log_path} holds what it wrote "
-                      "before")
-    figures = outcome.figures
-    if figures is None:
-        try:
-            figures = review.summarize(reader.read_log(outcome.log_path))
-        except InputError as exc:  # a recorder that stopped before its first chunk
-            console.print(f"[red]no review: {exc}[/red]")
-            return
-    if figures["events"].get("safe_stop_failed"):
-        left = "the final 0 V could not be sent: the rig's own watchdog drives 0 V"
-    else:
-        left = "the rig was left at 0 V"
-    if outcome.trip:
-        console.print(f"[bold red]safety trip: {outcome.trip}[/bold red]: {outcome.trip_detail}; "
-                      f"{left}")
-    console.print(review.table(figures, outcome.log_path.name))
-    console.print(f"log: {outcome.log_path}")

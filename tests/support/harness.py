@@ -1,0 +1,207 @@
+"""Shared pieces of the reliability tests: a run in-process, the emulator as its own process, and
+the checks every case makes on what a run sent and logged.
+
+The commands are checked on the wire: every PWM_CMD the host put on the bus (its /can/frames
+"tx" record) is decoded with cantools straight from the DBC, independently of sma_hil's codec.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+from contextlib import contextmanager
+from pathlib import Path
+
+import can
+import cantools
+from mcap.reader import make_reader
+
+from sma_hil import config
+from sma_hil.log import review
+from sma_hil.rig import protocol
+from sma_hil.rig.buses import virtual_channel
+from sma_hil.runtime import session
+from support import reception
+from support.logs import read_topics
+
+CFG = config.Config()
+DBC = cantools.database.load_file(str(protocol.proto_dir() / protocol.DBC_NAME))
+
+
+def run(tmp_path: Path, cfg: config.Config = CFG, name: str = "run.mcap",
+        **options) -> tuple[session.RunOutcome, dict]:
+    """``session.execute`` with a log in ``tmp_path``; the outcome and the log by topic."""
+    outcome = session.execute(cfg, session.RunOptions(log=str(tmp_path / name), **options))
+    return outcome, read_topics(outcome.log_path)
+
+
+def wire_commands(topics: dict) -> list[dict]:
+    """Every PWM_CMD the host sent, decoded from the DBC: duty, enable, answers_seq."""
+    return protocol.decode_logged(topics["/can/frames"], "PWM_CMD", "tx", DBC)
+
+
+def assert_safe(topics: dict, cfg: config.Config = CFG, *, final_zero: bool = True) -> None:
+    """No command outside [0, V_max] in the log or on the wire; the last one 0 V, disabled."""
+    volts = [m["voltage_V"] for m in topics["/rig/command"]]
+    assert volts and all(0.0 <= v <= cfg.safety.V_max_V for v in volts)
+    duty_max = (cfg.safety.V_max_V / cfg.pwm.V_supply_V) ** 2
+    wire = wire_commands(topics)
+    assert len(wire) == len(volts), "a command on the wire is missing from /rig/command"
+    # the DBC's duty resolution is 1/65535; a clamped command may round up by half of it
+    assert all(0.0 <= c["duty"] <= duty_max + 1e-5 for c in wire)
+    if final_zero:
+        assert volts[-1] == 0.0, "the last command was not 0 V"
+        assert wire[-1]["duty"] == 0.0 and wire[-1]["enable"] == 0
+
+
+def events_of(topics: dict, kind: str) -> list[dict]:
+    return [e for e in topics["/events"] if e["kind"] == kind]
+
+
+def rejected_reasons(topics: dict) -> dict[str, int]:
+    """frame_rejected events by reason (the event message starts with ``reason:``)."""
+    out: dict[str, int] = {}
+    for e in events_of(topics, "frame_rejected"):
+        why = e["message"].split(":", 1)[0]
+        out[why] = out.get(why, 0) + 1
+    return out
+
+
+def injected(topics: dict) -> dict[str, int]:
+    """The emulator's count per injected fault (the faults_injected event: ``k=v, ...``)."""
+    (event,) = events_of(topics, "faults_injected")
+    return {k: int(v) for k, v in re.findall(r"(\w+)=(\d+)", event["message"])}
+
+
+def kernel_can_error() -> Exception | None:
+    """Why this kernel cannot open a CAN socket (None when it can)."""
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+    except (AttributeError, OSError) as exc:       # AttributeError: no AF_CAN on this OS
+        return exc
+    return None
+
+
+def vcan_missing() -> str | None:
+    """Why the kernel SocketCAN tests cannot run here (None when vcan0 and vcan1 are up)."""
+    try:
+        with socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW) as sock:
+            for name in ("vcan0", "vcan1"):
+                sock.bind((name,))
+    except (AttributeError, OSError) as exc:
+        return (f"no kernel SocketCAN vcan0/vcan1 here ({exc}): tools/vcan-up.sh brings them up "
+                "where the kernel has CAN; tools/vcan-vm -- python -m pytest -m vcan runs these "
+                "tests in a VM where it has not")
+    return None
+
+
+def patient_timeouts(directory: Path, seconds: float = 0.5) -> str:
+    """A configuration file giving the host's encoder timeout and the rig's watchdog
+    ``seconds`` (the shipped 50 ms are for a bench machine: tests whose subject is not the
+    timing run with these on a loaded or emulated CPU); its path."""
+    path = directory / "patient.toml"
+    path.write_text(f"[safety]\nencoder_timeout_s = {seconds}\n"
+                    f"[emulator]\nwatchdog_s = {seconds}\n")
+    return str(path)
+
+
+def cli_command() -> list[str]:
+    """How the tests start ``sma-hil``: the installed console script beside this Python (what
+    a user runs), else ``python -m sma_hil``."""
+    exe = shutil.which("sma-hil", path=os.path.dirname(sys.executable))
+    return [exe] if exe else [sys.executable, "-m", "sma_hil"]
+
+
+@contextmanager
+def emulate_process(*args: str):
+    """``sma-hil emulate --slcan-pty ARGS`` as its own process; yields (process, device).
+
+    On exit the process gets SIGINT (if still alive) and its stderr is kept in ``proc.err_text``.
+    """
+    proc = subprocess.Popen([*cli_command(), "emulate", "--slcan-pty", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        match = re.search(r"/dev/pts/\d+", line)
+        assert match, f"no pty path in {line!r}"
+        yield proc, match.group(0)
+    finally:
+        interrupt(proc, 10)
+
+
+def interrupt(proc: subprocess.Popen, timeout_s: float) -> None:
+    """SIGINT ``proc`` if it still runs and wait for it (SIGKILL after ``timeout_s``); its
+    stderr is kept in ``proc.err_text``."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+    try:
+        _, proc.err_text = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        _, proc.err_text = proc.communicate()
+
+
+@contextmanager
+def rig_thread(cfg: config.Config = CFG, **kwargs):
+    """An Emulator serving in a thread on a fresh virtual channel; yields (emulator, channel)."""
+    from sma_hil.rig.emulator import Emulator
+
+    channel = virtual_channel()
+    bus = can.Bus(interface="virtual", channel=channel)
+    emulator = Emulator(cfg, bus, **kwargs)
+    stop = threading.Event()
+    thread = threading.Thread(target=emulator.serve, args=(stop,), daemon=True)
+    thread.start()
+    try:
+        yield emulator, channel
+    finally:
+        stop.set()
+        thread.join(5)
+        bus.shutdown()
+
+
+def timed(path: str | Path, topic: str) -> list[tuple[int, dict]]:
+    """(log_time_ns, message) of every message on ``topic``, read with the mcap library."""
+    with open(path, "rb") as fh:
+        return [(m.log_time, json.loads(m.data)) for _, _, m in
+                make_reader(fh).iter_messages(topics=[topic], log_time_order=True)]
+
+
+def event_seq(path: str | Path, kind: str, cfg: config.Config = CFG) -> list[int]:
+    """The samples the ``kind`` events of a lockstep run belong to: lockstep log times are
+    sample 0's plus k * dt (docs/LOG.md), so k = (t - t0) * rate."""
+    t0 = timed(path, "/rig/encoder")[0][0]
+    return [round((t - t0) * cfg.loop.rate_Hz / 1e9) for t, e in timed(path, "/events")
+            if e["kind"] == kind]
+
+
+def check_reception(path: Path, topics: dict, spec: str, end_seq: int,
+                    injected_counts: dict[str, int]) -> reception.Reception:
+    """A run with frame faults ``spec`` took exactly the frames :mod:`reception` works out, logged
+    one event per rejected frame (with its reason) and per gap, counted them in the summary and
+    sent nothing unsafe; ``injected_counts`` is what the emulator says it injected."""
+    want = reception.expected(spec, end_seq)
+    assert [m["seq"] for m in topics["/rig/encoder"]] == want.taken
+    assert rejected_reasons(topics) == dict(want.rejected)
+    gaps = events_of(topics, "sample_missing")
+    assert len(gaps) == want.gaps
+    assert sum(int(re.match(r"(\d+) sample", e["message"]).group(1)) for e in gaps) == \
+        want.missing
+    # the emulator injected what the replayed stream did, plus what it sent after the host's
+    # last sample and before the host's stop reached it
+    for kind, n in want.injected.items():
+        assert n <= injected_counts[kind] <= n + 3, (kind, injected_counts)
+    summary = review.summary(path)
+    assert summary["frames"]["rejected"] == sum(want.rejected.values())
+    assert summary["events"].get("sample_missing", 0) == want.gaps
+    assert summary["events"].get("trip", 0) == 0
+    assert summary["cycles"] == len(want.taken)
+    assert_safe(topics)
+    return want
