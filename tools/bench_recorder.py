@@ -15,7 +15,7 @@ Prints, each a median over repeats:
   close) against a plain mcap writer loop doing the same JSON serialisation, side by side;
 - writer: messages per second through the writer's own loop (unpickle, JSON, mcap, in this
   process: no pipe, no scheduling), with and without the review figures it keeps
-  (:class:`sma_hil.log.figures.Figures`), interleaved, and the figures' final summary;
+  (:class:`sma_hil.log.summary.Figures`), interleaved, and the figures' final summary;
 - end of run: a --run-s lockstep ``sma-hil run`` (the embedded rig, the coupled EKF):
   ``Recorder.close()`` (the writer finishes the file and passes its figures back) against
   ``read_log`` + ``summarize`` of the file, what the run's summary cost before the writer

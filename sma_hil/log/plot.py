@@ -20,10 +20,10 @@ import numpy as np
 from .. import config, outputs
 from ..errors import InputError
 from ..plant import model
-from .figures import NIS_BAND_95
 from .reader import Log, Series
 from .review import paired
 from .schema import STATES
+from .summary import NIS_BAND_95
 
 _MAX_POINTS = 4000
 _FORMATS = (".png", ".svg", ".pdf")

@@ -43,7 +43,7 @@ the writer is killed too, every completed chunk stays readable and at most about
 ``flush_interval_s`` of the tail is lost.
 
 The run's summary: the writer keeps the review figures of what it writes
-(:class:`sma_hil.log.figures.Figures`) and passes them back when it finishes the file;
+(:class:`sma_hil.log.summary.Figures`) and passes them back when it finishes the file;
 :attr:`Recorder.figures` then equals :func:`sma_hil.log.review.summarize` of the file, without
 reading it back.
 

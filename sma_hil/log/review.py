@@ -31,7 +31,7 @@ The summary's figures (:func:`summarize`):
 - ``events``: count per kind.
 
 A figure that the log cannot give (no truth, no estimator, no loop) is null; the keys are
-always present. The figures are computed by :class:`sma_hil.log.figures.Figures`, the same
+always present. The figures are computed by :class:`sma_hil.log.summary.Figures`, the same
 accumulator the recorder's writer keeps as it writes (a run's own summary); its sums are
 exact, so both give the same figures to the bit.
 """
@@ -43,9 +43,9 @@ from typing import Any
 
 import numpy as np
 
-from .figures import Figures, gate_of
 from .reader import Log, Series, read_log
 from .schema import STATES
+from .summary import Figures, gate_of
 
 
 def paired(log: Log) -> tuple[Series, Series, np.ndarray, np.ndarray] | None:
@@ -61,7 +61,7 @@ def paired(log: Log) -> tuple[Series, Series, np.ndarray, np.ndarray] | None:
 
 def summarize(log: Log) -> dict[str, Any]:
     """The review summary (docs/LOG.md) as a JSON-ready dict (see the module docstring):
-    :class:`~sma_hil.log.figures.Figures` fed the whole log's columns."""
+    :class:`~sma_hil.log.summary.Figures` fed the whole log's columns."""
     meta = log.metadata
     figures = Figures(version=meta.get("version"), bus=meta.get("bus"),
                       gate=gate_of(meta.get("config", "")), can_frames=log.frames_recorded)

@@ -14,7 +14,7 @@ Started by :class:`sma_hil.log.recorder.Recorder` as ``python -P -m sma_hil.log.
   skipped while nobody reads them), and the final report (``"final": true``) once the summary
   and index are written, with the file's review figures (``figures``: what
   :func:`sma_hil.log.review.summarize` gives of the file, kept by a
-  :class:`~sma_hil.log.figures.Figures` as the batches are written; null when the file failed
+  :class:`~sma_hil.log.summary.Figures` as the batches are written; null when the file failed
   or the figures could not be followed). The final report is written blocking and may be of
   any length: the recorder reads it to the end of the pipe.
 
@@ -68,8 +68,8 @@ from .schema import (
 )
 
 if TYPE_CHECKING:
-    from .figures import Figures
     from .live import LiveView
+    from .summary import Figures
 
 _READ_BYTES = 1 << 20
 _TIME_LIMIT = 1 << 64          # MCAP times are unsigned 64-bit
@@ -188,11 +188,11 @@ class FileWriter:
 
     def keep_figures(self) -> None:
         """From now on, keep the file's review figures as batches are written: the hand-offs
-        written go to a :class:`~sma_hil.log.figures.Figures` every ``_FIGURES_BATCH``. (numpy
+        written go to a :class:`~sma_hil.log.summary.Figures` every ``_FIGURES_BATCH``. (numpy
         is imported here, after the recorder has its answer: the start does not wait for it.)"""
         spec = self.spec
         try:
-            from .figures import PENDING, Figures, gate_of
+            from .summary import PENDING, Figures, gate_of
 
             self.figures = Figures(version=__version__, bus=spec["bus"],
                                    gate=gate_of(spec["config_toml"]),

@@ -15,8 +15,8 @@ import pytest
 
 from sma_hil import cli, config
 from sma_hil.log import reader, recorder, review
-from sma_hil.log.figures import ExactSum, Figures, gate_of
 from sma_hil.log.recorder import Recorder, RecorderState
+from sma_hil.log.summary import ExactSum, Figures, gate_of
 from sma_hil.runtime import session
 
 CFG = config.Config()
