@@ -33,8 +33,9 @@ class HeatBound:
     degrees below the truth in half a second. This bound cannot be fooled that way. It
     integrates like the plant model (its substeps, :func:`sma_hil.plant.model.heat_substep`),
     so on the emulated rig it is the true temperature to within the PWM duty's resolution; on
-    a real rig a supply below nominal makes it read high (a safe error), a wire cooled better
-    than the model makes it read low (no worse than without it).
+    a real rig a supply below nominal makes it read high (a safe error), a wire cooled worse
+    than the model (still air where the model assumed a draught) makes it read low (no worse
+    than without it: the estimate's own check still trips).
     """
 
     def __init__(self, p: Params, dt_s: float) -> None:
