@@ -1,11 +1,21 @@
-"""Shared helpers: run the installed console script as a real subprocess."""
+"""Shared helpers: run the installed console script as a real subprocess; the guard that no
+test opens a real CAN interface (support/guard/interface_guard.py), in this process and in
+every Python process a test starts."""
 
 from __future__ import annotations
 
+import os
 import subprocess
+from pathlib import Path
 
 import pytest
+from support.guard import interface_guard
 from support.harness import cli_command, vcan_missing
+
+GUARD_DIR = Path(interface_guard.__file__).parent
+interface_guard.install()
+os.environ["PYTHONPATH"] = os.pathsep.join(
+    p for p in (str(GUARD_DIR), os.environ.get("PYTHONPATH")) if p)
 
 
 def pytest_runtest_setup(item: pytest.Item) -> None:

@@ -14,6 +14,10 @@ from support.logs import read_topics
 
 from sma_hil.log import reader
 
+#: The lab's adapter in these tests: a name longer than Linux's 15-character interface names,
+#: so no machine can have it (a bench PC has its adapter up as can0); the suite's interface
+#: guard (support/guard) refuses any CAN interface but vcan0 and vcan1 besides.
+LAB_ADAPTER = "sma-hil-no-such-adapter"
 
 @pytest.fixture(autouse=True)
 def in_tmp(tmp_path, monkeypatch):
@@ -25,9 +29,9 @@ def lab_canrc(tmp_path) -> dict[str, str]:
     """An environment whose ~/.canrc and CAN_INTERFACE name the lab's adapter."""
     home = tmp_path / "home"
     home.mkdir()
-    (home / ".canrc").write_text("[default]\ninterface = socketcan\nchannel = can0\n")
+    (home / ".canrc").write_text(f"[default]\ninterface = socketcan\nchannel = {LAB_ADAPTER}\n")
     return {**os.environ, "HOME": str(home), "CAN_INTERFACE": "socketcan",
-            "CAN_CHANNEL": "can0"}
+            "CAN_CHANNEL": LAB_ADAPTER}
 
 
 def test_the_main_job_ignores_python_cans_configuration(cli, lab_canrc):
@@ -41,9 +45,9 @@ def test_the_main_job_ignores_python_cans_configuration(cli, lab_canrc):
 def test_python_cans_configuration_only_when_asked(cli, lab_canrc):
     res = cli("run", "--lockstep", "--duration", "0.3", "--log", "asked.mcap", "-q",
               "--can-config", env=lab_canrc)
-    # it reaches for the configured adapter (this machine's kernel has no CAN, or no can0)
+    # it reaches for the configured adapter, which cannot exist
     assert res.returncode == 2, res.stderr
-    assert "socketcan channel 'can0'" in res.stderr and "Traceback" not in res.stderr
+    assert f"socketcan channel '{LAB_ADAPTER}'" in res.stderr and "Traceback" not in res.stderr
     assert not os.path.exists("asked.mcap")
     res = cli("run", "--can-config", "-i", "virtual", "--duration", "0.1", env=lab_canrc)
     assert res.returncode == 2 and "drop -i/-c" in res.stderr
@@ -51,7 +55,7 @@ def test_python_cans_configuration_only_when_asked(cli, lab_canrc):
 
 @pytest.mark.parametrize("args,words", [
     (["emulate"], "name the bus the rig is on"),
-    (["run", "-c", "can0"], "without an interface"),
+    (["run", "-c", LAB_ADAPTER], "without an interface"),
     (["run", "--reference", "step:theta=0.2"], "--reference is the angle reference of "
                                                "--controller pid"),
 ])

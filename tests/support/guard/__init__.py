@@ -1,0 +1,1 @@
+"""The CAN interface guard (interface_guard) and the sitecustomize that installs it."""
