@@ -31,7 +31,9 @@ The pipe's write end is non-blocking: while it is full (the writer stalls) messa
 the list, and beyond ``queue_size`` of them the newest are dropped and counted; the writer logs
 an event of kind ``queue_overflow`` carrying the count. A message that does not fit the
 contract (a NaN log time, a snapshot of the wrong length, an unknown level, a value that cannot
-be pickled) is counted and logged as ``invalid_message``. Nothing is lost silently.
+be pickled) is counted and logged as ``invalid_message``. Nothing is lost silently: at close,
+however the writer ended, every message handed over is written, dropped, invalid or counted
+not written (:class:`RecorderStats`).
 
 Crash safety: the writer closes the current chunk and flushes and fsyncs the file at least every
 ``flush_interval_s``. :meth:`Recorder.close` (idempotent, also run at interpreter exit) passes
@@ -98,10 +100,26 @@ class RecorderStats:
     """Messages not written because they did not fit the contract (``invalid_message`` events)."""
     error: str | None
     """Why the writer stopped early (e.g. a full disk, its process died), or None."""
+    handed: int = 0
+    """Messages handed over (the hand-offs taken; frames ignored with ``can_frames=False`` and
+    hand-offs after close are not)."""
+    not_written: int = 0
+    """Messages handed over that are neither written, dropped nor invalid: once closed, all of
+    them (held or in the pipe when the writer ended, written after its last flush by a writer
+    that was killed or failed); before, those known lost so far. Once closed,
+    ``handed == hand_offs_written + dropped + invalid + not_written``."""
+    own_events: int = 0
+    """The recorder's own events among ``written["/events"]`` (``queue_overflow``,
+    ``invalid_message``, ``recorder_input_lost``): written, not handed over."""
 
     @property
     def total_written(self) -> int:
         return sum(self.written.values())
+
+    @property
+    def hand_offs_written(self) -> int:
+        """Messages handed over that are in the file (``total_written`` less the own events)."""
+        return self.total_written - self.own_events
 
 
 class RecorderState(enum.Enum):
@@ -271,6 +289,8 @@ class _Pipe:
         self.fd = fd
         self._pending: memoryview | None = None
         self._pending_n = 0                 # messages in the pending frame
+        self.sent = 0
+        """Messages put into frames (written to the pipe, or pending)."""
 
     @property
     def open(self) -> bool:
@@ -282,14 +302,10 @@ class _Pipe:
         """No frame is partly written."""
         return self._pending is None
 
-    @property
-    def pending_messages(self) -> int:
-        """Messages in the frame partly written (0 if none)."""
-        return self._pending_n if self._pending is not None else 0
-
     def _frame(self, payload: bytes, n: int) -> None:
         self._pending = memoryview(pipe.FRAME_HEADER.pack(len(payload), n) + payload)
         self._pending_n = n
+        self.sent += n
 
     def spec(self, spec: dict[str, Any]) -> None:
         """Make the file's specification the pending frame (the first the writer reads)."""
@@ -382,6 +398,7 @@ class _WriterProcess:
         self._lock = threading.Lock()       # one reader of the reports at a time
         self._stderr: BinaryIO | None = None
         self.written = [0] * len(TOPIC_NAMES)
+        self.own = 0                        # its own events among written
         self.invalid = 0
         self.error: str | None = None       # as the writer last reported it
         self.final: dict[str, Any] | None = None   # its final report, once it came
@@ -471,6 +488,7 @@ class _WriterProcess:
         for line in lines:
             report = json.loads(line)
             self.written = report["written"]
+            self.own = report["own"]
             self.invalid = report["invalid"]
             self.error = report["error"]
             if report.get("final"):
@@ -551,9 +569,10 @@ class Recorder(_HandOff):
         self._stop_flusher = threading.Event()
         self._writer = _WriterProcess()
         self._pipe = _Pipe(-1)                # closed until start
-        self._lost = 0                       # messages not passed on: the writer had ended
+        self._lost = 0                       # messages let go unsent: the writer had ended
         self._gone: str | None = None        # why writing to the writer failed
         self._error: str | None = None       # the final word, at close
+        self._not_written = 0                # at close: handed over, not in the file
 
     # -- passing batches on (a hand-off that finds a batch due, or the flusher) ---------------
 
@@ -593,8 +612,9 @@ class Recorder(_HandOff):
         self._send_by = _monotonic() + self._hold_s
 
     def _writer_gone(self, exc: OSError) -> None:
-        """The pipe broke: the writer died. What is held or half-sent is lost (counted)."""
-        self._lost += self._discard() + self._pipe.pending_messages
+        """The pipe broke: the writer died. What is held is lost (counted; what was sent and
+        not written is counted at close)."""
+        self._lost += self._discard()
         self._pipe.close()
         self._gone = _ended_early(exc)
         if self._state is RecorderState.RUNNING:
@@ -606,6 +626,7 @@ class Recorder(_HandOff):
         while not self._stop_flusher.wait(self._hold_s):
             if (self._buf or not self._pipe.idle) and _monotonic() >= self._send_by:
                 self._send()
+            self._writer.poll()     # its reports do not fill their pipe and go stale
 
     # -- life cycle ---------------------------------------------------------------------------
 
@@ -672,7 +693,8 @@ class Recorder(_HandOff):
             state = self._state
             if state is RecorderState.NEW:
                 self._state = RecorderState.CLOSED
-                self._discard()
+                self._lost += self._discard()
+                self._not_written = self._lost
             if state in (RecorderState.NEW, RecorderState.CLOSED):
                 return self.stats
             deadline = _monotonic() + timeout_s
@@ -697,8 +719,9 @@ class Recorder(_HandOff):
                 tail = writer.stderr_tail()
                 error = f"the writer process ended without finishing the file (exit code " \
                     f"{code}){': ' + tail if tail else ''}"
-            if self._lost:
-                error = f"{error}; {self._lost} messages not written"
+            self._not_written = self._unaccounted()
+            if self._not_written:
+                error = f"{error}; {self._not_written} messages not written"
             self._error = error
             writer.release()
             self._state = RecorderState.CLOSED
@@ -719,7 +742,7 @@ class Recorder(_HandOff):
                                                      self._drop_time_ns, deadline)
                 except OSError as exc:
                     self._writer_gone(exc)
-            self._lost += self._discard() + self._pipe.pending_messages
+            self._lost += self._discard()
             self._pipe.close()
         finally:
             self._lock.release()
@@ -752,7 +775,20 @@ class Recorder(_HandOff):
             writer.poll()
         error = self._error if closed else writer.error or self._gone
         return RecorderStats(written=dict(zip(TOPIC_NAMES, writer.written, strict=True)),
-                             dropped=sum(self._dropped), invalid=writer.invalid, error=error)
+                             dropped=sum(self._dropped), invalid=writer.invalid, error=error,
+                             handed=self._handed(), own_events=writer.own,
+                             not_written=self._not_written if closed else self._lost)
+
+    def _handed(self) -> int:
+        """Messages handed over: sent to the writer, dropped, or let go unsent."""
+        return self._pipe.sent + sum(self._dropped) + self._lost
+
+    def _unaccounted(self) -> int:
+        """At close, the writer's last report heard: the messages handed over that it did not
+        report written (its own events aside) nor invalid, and that were not dropped."""
+        writer = self._writer
+        return (self._handed() - sum(self._dropped) - (sum(writer.written) - writer.own)
+                - writer.invalid)
 
     @property
     def figures(self) -> dict[str, Any] | None:

@@ -10,7 +10,8 @@ Started by :class:`sma_hil.log.recorder.Recorder` as ``python -P -m sma_hil.log.
 - stdout: JSON lines. The answer to the specification (``{"started": true, "live_port": ...}``
   (the live view's port, or null), ``{"strerror": ...}`` when the file cannot be written or
   ``{"live_error": ...}`` when the live view cannot listen), a progress report after every flush
-  (``written`` per topic, ``invalid``, ``error``; each under PIPE_BUF, so written whole or
+  (``written`` per topic, ``own`` (its own events among them), ``invalid``, ``unwritten``,
+  ``error``; each under PIPE_BUF, so written whole or
   skipped while nobody reads them), and the final report (``"final": true``) once the summary
   and index are written, with the file's review figures (``figures``: what
   :func:`sma_hil.log.review.summarize` gives of the file, kept by a
@@ -163,6 +164,8 @@ class FileWriter:
         self.spec = spec
         n = len(TOPIC_NAMES)
         self.written = [0] * n
+        self.own = 0                    # the writer's own events among written
+        self.flushed: tuple[list[int], int] = ([0] * n, 0)   # written, own at the last flush
         self.invalid = 0
         self.invalid_reported = 0
         self.invalid_last = ""
@@ -401,6 +404,7 @@ class FileWriter:
         data = encode_event(item)
         self.logs[EVENT](data, log_time_ns)
         self.written[EVENT] += 1
+        self.own += 1
         if self.live is not None:
             self.live_out.append((EVENT, log_time_ns, data))
         self._log_twin(log_time_ns, item)
@@ -417,6 +421,8 @@ class FileWriter:
             except Exception as exc:
                 self._fail(exc)
             self._check_sink()
+            if self.error is None:
+                self.flushed = (list(self.written), self.own)
 
     def finish(self, cut_off: int | None) -> None:
         """Write the summary and index and close the file. Without the recorder's final batch
@@ -459,6 +465,10 @@ class FileWriter:
         if self.sink is not None and self.sink.error is not None:
             exc = self.sink.error       # the OS's error, not the SDK's wrapping of it
         self.error = f"{type(exc).__name__}: {exc}"
+        # what was written after the last flush is not known to be in the file: not written
+        written, own = self.flushed
+        self.unwritten += (sum(self.written) - self.own) - (sum(written) - own)
+        self.written, self.own = list(written), own
         writer, self.writer = self.writer, None
         self.channels, self.logs = [], []
         if writer is not None:
@@ -481,12 +491,13 @@ class FileWriter:
             return None
 
     def report(self) -> dict[str, Any]:
+        """Messages written per topic (those known to be in the file: up to the last flush, or
+        all once finished), the own events among them, invalid and not written counts, error."""
         error = self.error
-        if error is not None and self.unwritten:
-            error = f"{error}; {self.unwritten} messages after it not written"
         if error is not None:
             error = error[:_REPORT_ERROR_CHARS]
-        return {"written": self.written, "invalid": self.invalid, "error": error}
+        return {"written": self.written, "own": self.own, "invalid": self.invalid,
+                "unwritten": self.unwritten, "error": error}
 
 
 def _report(fd: int, report: dict[str, Any], wait: bool) -> None:

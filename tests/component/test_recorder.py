@@ -6,6 +6,7 @@ import io
 import json
 import math
 import os
+import resource
 import signal
 import threading
 import time
@@ -82,6 +83,45 @@ def _read_all(path) -> dict[str, list[tuple[int, dict]]]:
                 log_time_order=False):
             out[channel.topic].append((message.log_time, json.loads(message.data)))
     return out
+
+
+def _until(done, what: str, timeout_s: float = 120.0) -> None:
+    """Wait for a state (``done()`` true), checking every 10 ms; fail after ``timeout_s``, a
+    bound far beyond any loaded machine's."""
+    deadline = time.monotonic() + timeout_s
+    while not done():
+        if time.monotonic() > deadline:
+            pytest.fail(f"waited {timeout_s:g} s for {what}")
+        time.sleep(0.01)
+
+
+_OWN_KINDS = {"queue_overflow", "invalid_message", "recorder_input_lost"}
+
+
+def _readable(path) -> tuple[int, list[dict]]:
+    """What a file holds, read record by record as far as its complete chunks go (CRCs
+    checked): the messages handed over (the recorder's own events and the Log twins aside) and
+    the recorder's own events."""
+    handed, own = 0, []
+    records = StreamReader(io.BytesIO(Path(path).read_bytes()), validate_crcs=True).records
+    channels: dict[int, str] = {}
+    try:
+        for record in records:
+            kind = type(record).__name__
+            if kind == "Channel":
+                channels[record.id] = record.topic
+            elif kind == "Message":
+                topic = channels[record.channel_id]
+                if topic == LOG_TOPIC:
+                    continue
+                msg = json.loads(record.data)
+                if topic == "/events" and msg["kind"] in _OWN_KINDS:
+                    own.append(msg)
+                else:
+                    handed += 1
+    except Exception:   # noqa: BLE001 (the end of what a killed or failed writer left)
+        pass
+    return handed, own
 
 
 def test_recorded_file_holds_everything_handed_over(tmp_path):
@@ -367,7 +407,8 @@ def test_open_file_is_readable_up_to_the_last_flush(tmp_path):
     try:
         for k in range(200):
             rec.command(k, k, 0.5, 6.0)
-        time.sleep(0.5)
+        # the writer reports what it has written after each flush (fsync)
+        _until(lambda: rec.stats.written["/rig/command"] == 200, "the flush of 200 commands")
         data = path.read_bytes()
     finally:
         rec.close()
@@ -409,13 +450,8 @@ def test_hand_offs_from_several_threads_are_each_written_once(tmp_path):
 
 
 def _wait_until_exited(pid: int) -> None:
-    """Until ``pid`` (a child of this process, not yet reaped) is a zombie."""
-    for _ in range(200):
-        with open(f"/proc/{pid}/stat") as fh:
-            if fh.read().rsplit(")", 1)[1].split()[0] == "Z":
-                return
-        time.sleep(0.01)
-    pytest.fail(f"process {pid} did not exit")
+    """Until ``pid`` (a child of this process) has exited, leaving it to be reaped."""
+    os.waitid(os.P_PID, pid, os.WEXITED | os.WNOWAIT)
 
 
 def test_writer_process_death_is_reported_with_the_loss(tmp_path):
@@ -426,7 +462,8 @@ def test_writer_process_death_is_reported_with_the_loss(tmp_path):
     rec.start()
     for k in range(1000):
         rec.command(k, k, 0.5, 6.0)
-    time.sleep(0.6)                 # passed on by the flusher, flushed by the writer
+    # passed on by the flusher, flushed by the writer
+    _until(lambda: rec.stats.written["/rig/command"] == 1000, "the flush of 1000 commands")
     pid = rec.writer_pid
     os.kill(pid, signal.SIGKILL)
     _wait_until_exited(pid)
@@ -493,6 +530,16 @@ def test_close_kills_a_writer_that_does_not_finish_in_time(tmp_path, backlog):
     assert rec.close() == stats
 
 
+def _in_pipe_write(tid: int) -> bool:
+    """Thread ``tid`` of this process sleeps in a write to a pipe."""
+    task = f"/proc/self/task/{tid}"
+    with open(f"{task}/stat") as fh:
+        if fh.read().rsplit(")", 1)[1].split()[0] != "S":
+            return False
+    with open(f"{task}/wchan") as fh:
+        return "pipe_write" in fh.read()
+
+
 def test_close_frees_a_sender_stuck_in_a_blocking_write(tmp_path):
     """A blocking recorder whose writer stops: the producing thread blocks in its write with
     the pipe full. close() still returns at its timeout (the writer killed, the stuck write
@@ -509,8 +556,8 @@ def test_close_frees_a_sender_stuck_in_a_blocking_write(tmp_path):
 
     producer = threading.Thread(target=produce, daemon=True)
     producer.start()
-    time.sleep(1.0)
-    assert producer.is_alive()                      # blocked: the pipe is full
+    _until(lambda: producer.native_id is not None and _in_pipe_write(producer.native_id),
+           "the producer blocked writing to the full pipe")
     t0 = time.monotonic()
     stats = rec.close(timeout_s=1.0)
     assert time.monotonic() - t0 < 5.0
@@ -518,3 +565,70 @@ def test_close_frees_a_sender_stuck_in_a_blocking_write(tmp_path):
     assert not producer.is_alive()
     assert "did not finish the file within 1 s and was killed" in stats.error
     assert rec.figures is None and _gone(pid)
+
+
+_ENDINGS = ["normal close", "normal close after drops", "stalled writer killed, pipe with room",
+            "stalled writer killed, pipe full", "writer death", "disk full"]
+
+
+@pytest.mark.parametrize("ending", _ENDINGS)
+def test_every_message_handed_over_is_accounted_for(tmp_path, ending):
+    """However the recording ends, every message handed over is written, dropped (the queue
+    full), invalid or counted as not written, in the recorder's stats and in the close's
+    error; the file holds at least what is counted written (what a killed or failed writer
+    left past its last flush is counted not written), and no more than what was not dropped.
+    When the file is finished its own events say what was dropped, and its review summary
+    counts them."""
+    path = tmp_path / "loss.mcap"
+    handed = 100000 if ending in ("stalled writer killed, pipe full", "normal close after drops",
+                                  "disk full") else 1000
+    rec = Recorder(path, config_toml="", bus="none", queue_size=1000, chunk_size_bytes=16384,
+                   flush_interval_s=0.1)
+    rec.start()
+    pid = rec.writer_pid
+    timeout_s = 60.0
+    if ending in ("normal close after drops", "stalled writer killed, pipe with room",
+                  "stalled writer killed, pipe full"):
+        os.kill(pid, signal.SIGSTOP)
+    if ending == "disk full":
+        limit = path.stat().st_size + 40000      # room for a few chunks, then EFBIG
+        resource.prlimit(pid, resource.RLIMIT_FSIZE, (limit, limit))
+    for k in range(handed // 2):
+        rec.command(k, k, 0.5, 6.0)
+    if ending == "writer death":
+        _until(lambda: rec.stats.written["/rig/command"] == handed // 2, "a flush")
+        os.kill(pid, signal.SIGKILL)
+        _wait_until_exited(pid)
+    for k in range(handed // 2, handed):
+        rec.command(k, k, 0.5, 6.0)
+    if ending == "normal close after drops":
+        os.kill(pid, signal.SIGCONT)
+    if ending.startswith("stalled"):
+        timeout_s = 1.0
+    stats = rec.close(timeout_s=timeout_s)
+
+    assert stats.handed == handed
+    assert stats.hand_offs_written + stats.dropped + stats.invalid + stats.not_written == handed
+    assert stats.invalid == 0
+    in_file, own = _readable(path)
+    assert stats.hand_offs_written <= in_file <= handed - stats.dropped
+    if stats.not_written:
+        assert stats.error is not None
+        assert stats.error.endswith(f"; {stats.not_written} messages not written")
+    if ending.startswith("normal"):
+        assert stats.error is None and stats.not_written == 0
+        assert in_file == stats.hand_offs_written
+        assert len(own) == stats.own_events
+        reported = sum(int(m["message"].split("dropped ")[1].split()[0])
+                       for m in own if m["kind"] == "queue_overflow")
+        assert reported == stats.dropped
+        assert (stats.dropped > 0) == (ending == "normal close after drops")
+        assert rec.figures["events"].get("queue_overflow", 0) == len(own)
+    else:
+        assert stats.error is not None and stats.not_written > 0 and rec.figures is None
+    if ending == "stalled writer killed, pipe with room":
+        assert stats.dropped == 0 and stats.not_written == handed   # all still in the pipe
+    if ending == "writer death":
+        assert stats.hand_offs_written == handed // 2 and stats.dropped == 0
+    if ending == "disk full":
+        assert "File too large" in stats.error

@@ -313,7 +313,7 @@ def test_the_disk_filling_mid_run_is_reported_and_the_run_ends_at_zero_volts(tmp
     text = " ".join(res.stdout.split())
     assert "sma-hil run completed after 5001 cycles" in text
     assert re.search(r"the log is incomplete: the recorder stopped \(OSError: \[Errno 27\] File "
-                     r"too large; \d+ messages after it not written\)", text)
+                     r"too large; \d+ messages not written\)", text)
     assert log.stat().st_size == limit_bytes
     if limit_bytes == 20_000:
         assert "no review:" in text and "truncated before the first complete chunk" in text
