@@ -5,7 +5,7 @@
  * AUTOSAR E2E profile 1 with a per-message data id, the frame check every receiver runs
  * before acting on a frame, the 4-bit rolling counter classification and the staleness test
  * of PWM_CMD.answers_seq. Hand-written; the per-message table it reads
- * (sma_rig_e2e_table.c) is generated from sma_rig.dbc by tools/gen_firmware_c.py.
+ * (sma_rig_e2e_table.c) is generated from sma_rig.dbc by tools/codegen/firmware_c.py.
  */
 
 #ifndef SMA_RIG_E2E_H

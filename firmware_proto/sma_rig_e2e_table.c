@@ -1,4 +1,4 @@
-/* Generated from sma_rig.dbc by tools/gen_firmware_c.py: do not edit. */
+/* Generated from sma_rig.dbc by tools/codegen/firmware_c.py: do not edit. */
 
 #include "sma_rig_e2e.h"
 

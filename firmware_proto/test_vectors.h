@@ -1,4 +1,4 @@
-/* Generated from test_vectors.json and sma_rig.dbc by tools/gen_firmware_c.py:
+/* Generated from test_vectors.json and sma_rig.dbc by tools/codegen/firmware_c.py:
  * do not edit. Included once, by check_vectors.c. */
 
 #include <stdbool.h>

@@ -284,7 +284,7 @@ def open_bus(interface: str | None, channel: str | None, bitrate: int | None,
         text = " ".join(str(exc).split()) or type(exc).__name__
         if name == "socketcan" and getattr(exc, "errno", None) == errno.EAFNOSUPPORT:
             text = ("this kernel has no CAN support (AF_CAN is not available: CONFIG_CAN is "
-                    "off, or the can module is not loaded); tools/vcan-vm runs a command on a "
+                    "off, or the can module is not loaded); tools/vcan/vcan-vm runs a command on a "
                     "VM's kernel that has it")
         raise InputError(f"bus: cannot open {name} channel {chan!r}: {text}") from None
 

@@ -229,4 +229,4 @@ def test_through_the_console_script(cli, files, args):
 def test_socketcan_without_kernel_can_says_so(capsys, cli, command):
     assert_one_line(*sma_hil(capsys, command, "-i", "socketcan", "-c", "vcan0",
                              cli=cli if command == "emulate" else None),
-                    "this kernel has no CAN support", "tools/vcan-vm")
+                    "this kernel has no CAN support", "tools/vcan/vcan-vm")

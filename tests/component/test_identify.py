@@ -181,7 +181,7 @@ def test_heating_alone_identifies_h0_and_A_s_from_three_starts(heating_log):
     fit = identify.fit([rec], ("h0", "A_s"), starts=3)
     for i, name in enumerate(("h0", "A_s")):
         assert fit.low[i] <= _value(truth, name) <= fit.high[i]
-    # the intervals are identify.covariance's (tools/identify_evidence.py's) at the optimum
+    # the intervals are identify.covariance's (tools/identify/evidence.py's) at the optimum
     c = identify.covariance(identify.Problem([rec], ("h0", "A_s")), fit.jacobian, fit.residuals)
     assert np.array_equal(c.std, fit.std) and np.array_equal(c.corr, fit.corr)
     assert [s.status for s in fit.starts[1:]] == ["reached the best start's minimum"] * 2

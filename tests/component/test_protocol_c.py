@@ -17,7 +17,7 @@ from sma_hil.rig import protocol
 
 ROOT = REPO
 PROTO = ROOT / "firmware_proto"
-GEN = ROOT / "tools" / "gen_firmware_c.py"
+GEN = ROOT / "tools" / "codegen" / "firmware_c.py"
 C_SOURCES = ["check_vectors.c", "sma_rig.c", "sma_rig_e2e.c", "sma_rig_e2e_table.c"]
 VECTORS = json.loads((PROTO / "test_vectors.json").read_text())
 

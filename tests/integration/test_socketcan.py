@@ -2,8 +2,8 @@
 processes over vcan0 (vcan1 for the test that takes its interface down), with a third socket on
 the same interface watching the traffic, as SocketCAN allows.
 
-These need vcan0 and vcan1 (tools/vcan-up.sh); on a kernel without CAN they skip here and
-`.ci/run` runs them inside a VM (tools/vcan-vm), where the CPU may be emulated: real-time runs
+These need vcan0 and vcan1 (tools/vcan/vcan-up.sh); on a kernel without CAN they skip here and
+`.ci/run` runs them inside a VM (tools/vcan/vcan-vm), where the CPU may be emulated: real-time runs
 go at 100 Hz, a rate such a CPU sustains.
 """
 

@@ -1,4 +1,4 @@
-"""tools/vcan-vm without booting: its refusals are one line and exit code 2, its initramfs is
+"""tools/vcan/vcan-vm without booting: its refusals are one line and exit code 2, its initramfs is
 an archive an independent cpio reader lists, its module order puts dependencies first. (The
 boot itself runs in .ci/run, which runs the vcan tests through it.)"""
 
@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from support import REPO
 
-TOOL = REPO / "tools" / "vcan-vm"
+TOOL = REPO / "tools" / "vcan" / "vcan-vm"
 
 
 def _tool():

@@ -96,9 +96,9 @@ def vcan_missing() -> str | None:
             for name in ("vcan0", "vcan1"):
                 sock.bind((name,))
     except (AttributeError, OSError) as exc:
-        return (f"no kernel SocketCAN vcan0/vcan1 here ({exc}): tools/vcan-up.sh brings them up "
-                "where the kernel has CAN; tools/vcan-vm -- python -m pytest -m vcan runs these "
-                "tests in a VM where it has not")
+        return (f"no kernel SocketCAN vcan0/vcan1 here ({exc}): tools/vcan/vcan-up.sh brings "
+                "them up where the kernel has CAN; tools/vcan/vcan-vm -- python -m pytest -m vcan "
+                "runs these tests in a VM where it has not")
     return None
 
 

@@ -1,6 +1,6 @@
 """The estimators over many runs and long runs: Monte Carlo consistency, recovery from a wrong
 initial temperature, and a covariance that stays symmetric positive definite (the full
-scenario matrix: tools/estimation_matrix.py)."""
+scenario matrix: tools/check/estimation_matrix.py)."""
 
 from __future__ import annotations
 

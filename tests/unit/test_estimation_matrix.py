@@ -1,7 +1,7 @@
 """The estimation matrix's claims, fast: every input of the shipped study file
 (studies/estimation.toml), each with an exact-model cell, a mis-set convection coefficient and
 a warmer room, from a right and two wrong initial temperatures, one seed, both filters, the
-shipped defaults (the full matrix, 20 seeds a cell: tools/estimation_matrix.py)."""
+shipped defaults (the full matrix, 20 seeds a cell: tools/check/estimation_matrix.py)."""
 
 from __future__ import annotations
 

@@ -11,7 +11,7 @@ trips; and, for the consistency runs, the coupled filter's NEES (its four coordi
 logged state's term) and NIS against the two-sided 95 % chi-square bounds for that number of
 runs (docs/estimation-matrix.md is this file for studies/estimation.toml).
 
-    python tools/estimation_matrix.py studies/estimation.toml --out DIR [--workers N |
+    python tools/check/estimation_matrix.py studies/estimation.toml --out DIR [--workers N |
         --scheduler tcp://HOST:PORT] [--seeds N] [--only INPUT,...] [--summary-only]
 """
 
@@ -53,7 +53,7 @@ def summarise(data: dict[str, Any], rows: list[dict], seconds: float) -> str:
                 r["estimator"])].append(r)
     matrix = data["matrix"][MATRIX]
     took = f" (the last invocation: {seconds / 60:.0f} min)" if seconds else ""
-    intro = (f"{len(rows)} runs of `tools/estimation_matrix.py`{took}; "
+    intro = (f"{len(rows)} runs of `tools/check/estimation_matrix.py`{took}; "
              + " ".join(INTRO.split()))
     lines = [f"# Estimation matrix: {data['study']['name']}", "", intro, "",
              "| input | truth | T0 error | seeds | T RMS paper | T RMS coupled | ratio | claim "

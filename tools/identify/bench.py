@@ -1,14 +1,15 @@
-"""Benchmark of ``sma-hil identify``: a 60 s log at 1 kHz (issue 17: under 2 minutes here).
+"""Benchmark of ``sma-hil identify``: a 60 s log at 1 kHz (the target:
+under 2 minutes here).
 
-Logs the ident profile (60 s, lockstep, the loop's 1 kHz) on the emulated rig with issue 17's
-perturbed truth, then identifies the default parameters from it with the shipped settings
+Logs the ident profile (60 s, lockstep, the loop's 1 kHz) on the emulated rig with the perturbed
+truth (perturbed.py), then identifies the default parameters from it with the shipped settings
 (``--starts 3``, ``--jobs`` one per CPU), ``--repeats`` times. Prints, per repetition, each
 start's evaluations, time and time per evaluation, the polish's, the whole fit's wall time;
 then the medians, and the
 cost of one model evaluation of the log (the fit's 1 ms substep and the log's own 0.5 ms,
 median of five). The machine is shared: medians, and the load average is printed beside them.
 
-    tools/bench_identify.py [--repeats 3] [--starts 3] [--jobs N] [--log FILE.mcap]
+    tools/identify/bench.py [--repeats 3] [--starts 3] [--jobs N] [--log FILE.mcap]
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from identify_coverage import PERTURBED
+from perturbed import PERTURBED
 
 from sma_hil import config, identify
 from sma_hil.plant import model
@@ -88,7 +89,7 @@ def main() -> int:
               f"(min {min(totals):.1f}, max {max(totals):.1f})"
               + (f"; median polish {statistics.median(polish):.1f} s" if polish else ""))
         print("verdict: " + ("under" if float(np.median(totals)) < 120.0 else "OVER")
-              + " the 2 minutes of issue 17")
+              + " the target of 2 minutes")
     return 0
 
 

@@ -10,7 +10,7 @@ scheduler: on two CPUs there is none to spare for it) and under SCHED_FIFO where
 deadline misses, and the per-stage split (decode, estimator correction, control and safety,
 encode and send, then after the send the estimator's prediction and the recorder hand-off),
 medians and p99 in microseconds. Beside them, the machine's floor for the same length of time:
-cyclictest's 1 kHz wake-ups (tools/bench_floor.py), and the loop's misses as a multiple of its.
+cyclictest's 1 kHz wake-ups (tools/bench/floor.py), and the loop's misses as a multiple of its.
 Then lockstep: simulated seconds per wall second for the whole stack with logging (embedded
 rig: the whole `sma-hil run --lockstep` process from its banner to its exit, summary included,
 the median of three runs, beside the plant model step's cost measured just before as a
@@ -24,7 +24,7 @@ received to recorder hand-off done) and its hand-off, misses; medians, and each 
 run without. Every run is assembled by :class:`sma_hil.runtime.session.Run`, as the command
 line's.
 
-    python tools/bench_loop.py [--seconds S] [--lockstep-seconds S] [--no-pin] [--no-fifo]
+    python tools/bench/loop.py [--seconds S] [--lockstep-seconds S] [--no-pin] [--no-fifo]
                                [--no-floor] [--live-seconds S] [--live-repeats N]
                                [--only realtime|lockstep|live ...]
 """
@@ -45,8 +45,7 @@ import tempfile
 import time
 from pathlib import Path
 
-import bench_floor
-import bench_model
+import benchkit
 import numpy as np
 
 from sma_hil import config, rt
@@ -118,16 +117,16 @@ def realtime_own_process(cfg: config.Config, tmp: Path, floor_pct: float | None)
 
 
 def machine_floor(seconds: float) -> float | None:
-    """cyclictest's miss percentage over ``seconds`` (tools/bench_floor.py), or None."""
+    """cyclictest's miss percentage over ``seconds`` (tools/bench/floor.py), or None."""
     if shutil.which("cyclictest") is None:
         print("  machine floor: cyclictest not on PATH (apt-get install rt-tests); skipped")
         return None
-    cpu0 = bench_floor.cpu_times()
-    cmd, late, error = bench_floor.run_cyclictest(max(1, round(seconds)))
+    cpu0 = benchkit.cpu_times()
+    cmd, late, error = benchkit.run_cyclictest(max(1, round(seconds)))
     if late is None:
         print(f"  machine floor: cyclictest could not run ({error}); skipped")
         return None
-    f = bench_floor.figures(late, bench_floor.cpu_times() - cpu0)
+    f = benchkit.figures(late, benchkit.cpu_times() - cpu0)
     print(f"  machine floor, {shlex.join(cmd)}: wake latency p50 {f.p50:.0f}  p99 {f.p99:.0f}  "
           f"max {f.max:.0f} us; misses {f.missed} ({f.miss_pct:.3f} %), stalls > 3 ms "
           f"{f.stalls} (longest {f.longest_ms:.1f} ms)")
@@ -143,7 +142,7 @@ def _whole_process(args: list[str]) -> float:
     t0 = time.perf_counter()
     if not line.startswith("sma-hil run:"):
         proc.kill()
-        raise SystemExit(f"bench_loop: sma-hil run did not start: {line.strip()}")
+        raise SystemExit(f"bench/loop.py: sma-hil run did not start: {line.strip()}")
     proc.stderr.read()
     proc.wait()
     return time.perf_counter() - t0
@@ -151,9 +150,9 @@ def _whole_process(args: list[str]) -> float:
 
 def lockstep(cfg: config.Config, tmp: Path, repeats: int = 3) -> None:
     # This machine's speed drifts by half over minutes: the plant step's cost, measured here,
-    # tells a slow phase from a slow change (tools/bench_model.py; 4.47 us on 2026-12-14).
-    step_us = statistics.median(bench_model.bench(20000, 3))
-    print(f"  machine reference: plant model step {step_us:.2f} us/sample (bench_model)")
+    # tells a slow phase from a slow change (tools/bench/model.py; 4.47 us on 2026-12-14).
+    step_us = statistics.median(benchkit.plant_step_us(20000, 3))
+    print(f"  machine reference: plant model step {step_us:.2f} us/sample (benchkit.plant_step_us)")
     factors = []
     for _ in range(repeats):
         wall = _whole_process(["--lockstep", "--duration", f"{cfg.loop.duration_s:g}",
@@ -178,9 +177,6 @@ def lockstep(cfg: config.Config, tmp: Path, repeats: int = 3) -> None:
           f"{sim / wall:.1f}x real time")
 
 
-#: A slow Foxglove client (another process): subscribes to every channel, then takes a message
-#: every 10 ms.
-CLIENT = Path(__file__).with_name("foxglove_client.py")
 LIVE_MODES = ("without --live", "--live, no client", "--live, slow client")
 
 
@@ -197,12 +193,11 @@ def _live_run(cfg: config.Config, tmp: Path, mode: str) -> tuple[np.ndarray, int
             if mode == LIVE_MODES[2]:
                 address = run.recorder.live_address
                 assert address is not None
-                client = subprocess.Popen([sys.executable, str(CLIENT), str(address[1]),
-                                           "--delay-s", "0.01"], stdout=subprocess.PIPE,
-                                          text=True)
+                # a slow client: subscribes to every channel, takes a message every 10 ms
+                client = benchkit.start_client(address[1], delay_s=0.01)
                 rt.keep_off(client.pid, run.cpu)    # as the writer: off the cycle's CPU
                 if client.stdout is None or client.stdout.readline().strip() != "subscribed":
-                    raise SystemExit("bench_loop: the slow client did not subscribe")
+                    raise SystemExit("bench/loop.py: the slow client did not subscribe")
             probe = StageProbe().attach(run.loop)
             outcome = run.execute()
         finally:

@@ -33,7 +33,7 @@ Prints, each a median over repeats:
   no client watches, and with one that a client (its own process) takes every message from;
   the writer process's CPU time a message (its server's threads included), interleaved.
 
-    python tools/bench_recorder.py [--minutes M] [--repeats R] [--run-s S] [--only SECTION ...]
+    python tools/bench/recorder.py [--minutes M] [--repeats R] [--run-s S] [--only SECTION ...]
 """
 
 from __future__ import annotations
@@ -45,12 +45,12 @@ import json
 import math
 import pickle
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+import benchkit
 import numpy as np
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
@@ -439,8 +439,6 @@ LIVE_MODES = ("no live view", "live, no client", "live, a client taking all")
 
 def bench_live(tmp: Path, repeats: int, n: int = 20000) -> dict[str, list[float]]:
     """The writer's CPU us a message in each of :data:`LIVE_MODES`, interleaved."""
-    from bench_loop import SLOW_CLIENT
-
     items = _tuples(_cycles(n))
     frames = [(pickle.dumps((items[a:a + 256], (0,) * len(TOPIC_NAMES), 0,
                              a + 256 >= len(items)), pipe.PICKLE_PROTOCOL),
@@ -457,8 +455,7 @@ def bench_live(tmp: Path, repeats: int, n: int = 20000) -> dict[str, list[float]
             client = None
             if mode == LIVE_MODES[2]:
                 assert w.live is not None
-                client = subprocess.Popen([sys.executable, "-c", SLOW_CLIENT, str(w.live.port),
-                                           "0"], stdout=subprocess.PIPE, text=True)
+                client = benchkit.start_client(w.live.port)
                 assert client.stdout is not None and client.stdout.readline() == "subscribed\n"
             t0 = time.process_time()
             for payload, count in frames:

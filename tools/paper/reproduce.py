@@ -8,7 +8,7 @@ same measurements. Figure 12 also runs a truth driven by process noise above the
 Writes PNG figures and DIR/results.md: per figure, the paper's trend, the reproduced trend in
 each series and why they differ where they do, and a table of RMS errors. Seeded.
 
-    python tools/reproduce_paper.py --out DIR [--seed N]
+    python tools/paper/reproduce.py --out DIR [--seed N]
 """
 
 from __future__ import annotations
@@ -522,7 +522,7 @@ def main() -> int:
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        print(f"reproduce_paper: cannot create {out}: {exc.strerror}", file=sys.stderr)
+        print(f"paper/reproduce.py: cannot create {out}: {exc.strerror}", file=sys.stderr)
         return 2
     rng = np.random.default_rng(args.seed)
     done = [0]

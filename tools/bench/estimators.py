@@ -14,7 +14,7 @@ batches, with the ratio.
 
 Targets: paper >= 10x faster than its filterpy peer, coupled >= 3x, both well inside 50 us.
 
-    python tools/bench_estimators.py [--samples N] [--repeats R]
+    python tools/bench/estimators.py [--samples N] [--repeats R]
 """
 
 from __future__ import annotations

@@ -1,14 +1,14 @@
-"""Seeded repetitions of the identification (issue 17's claims, docs/IDENTIFY.md).
+"""Seeded repetitions of the identification (docs/IDENTIFY.md's claims).
 
 Each repetition logs the ``ident:seed=S`` profile (60 s, lockstep) on the emulated rig whose
-plant has the perturbed truth (h0 x1.3, h2 x0.7, A_s +3 degC, M_s -2 degC, k_s x0.9) while
-the run's configuration is the shipped one, identifies the default parameters from that log,
-and records the estimates, their intervals and whether each interval covers the truth. Each
-repetition's Jacobian and residuals are kept (``DIR/seed-S.npz``), so the intervals can be
-recomputed without refitting. Resumable: a seed whose file exists is not run again.
+plant has the perturbed truth (perturbed.py: h0 x1.3, h2 x0.7, A_s +3 degC, M_s -2 degC, k_s
+x0.9) while the run's configuration is the shipped one, identifies the default parameters
+from that log, and records the estimates, their intervals and whether each interval covers the
+truth. Each repetition's Jacobian and residuals are kept (``DIR/seed-S.npz``), so the
+intervals can be recomputed without refitting. Resumable: a seed whose file exists is not run again.
 
-    tools/identify_coverage.py --out DIR [--seeds 1-20] [--starts 1]
-    tools/identify_coverage.py --out DIR --summary      # the table over the seeds done
+    tools/identify/coverage.py --out DIR [--seeds 1-20] [--starts 1]
+    tools/identify/coverage.py --out DIR --summary      # the table over the seeds done
 """
 
 from __future__ import annotations
@@ -21,13 +21,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+from perturbed import PERTURBED
 
 from sma_hil import config, identify
-
-#: The perturbed truth of issue 17, as configuration changes.
-PERTURBED = {"heat": {"h0_W_per_m2_C": 20.0 * 1.3, "h2_W_per_m2_C3": 1e-3 * 0.7},
-             "wire": {"A_s_C": 68.0 + 3.0, "M_s_C": 52.0 - 2.0},
-             "arm": {"k_s_N_m_per_rad": 0.04 * 0.9}}
 
 
 def truth_values(names: tuple[str, ...], truth: config.Config) -> np.ndarray:

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Bring up SocketCAN virtual interfaces (default vcan0 and vcan1: the vcan tests use both; a run
 # uses `-i socketcan -c vcan0`). Needs root and a kernel with CAN support (the vcan module);
-# says clearly when it cannot. Where the kernel has no CAN: tools/vcan-vm.
+# says clearly when it cannot. Where the kernel has no CAN: tools/vcan/vcan-vm.
 set -euo pipefail
 if [ "$#" -eq 0 ]; then set -- vcan0 vcan1; fi
 
@@ -12,7 +12,7 @@ fi
 for iface in "$@"; do
   if ! ip link show "$iface" >/dev/null 2>&1; then
     if ! modprobe vcan 2>/dev/null && ! grep -qsw vcan /proc/modules; then
-      echo "vcan-up: this kernel has no vcan module (no SocketCAN here): use tools/vcan-vm" >&2
+      echo "vcan-up: this kernel has no vcan module (no SocketCAN here): use tools/vcan/vcan-vm" >&2
       exit 1
     fi
     if ! ip link add dev "$iface" type vcan 2>/dev/null; then

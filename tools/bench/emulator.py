@@ -13,7 +13,7 @@ watches and with one a client (another process) subscribed to every channel of, 
 medians of --repeats; then the real-time schedule of ``sma-hil emulate --slcan-pty`` without
 ``--live``, with it and no client, and with it and that client watching (twice, interleaved).
 
-    python tools/bench_emulator.py [--seconds S] [--lockstep-samples N] [--only SECTION]
+    python tools/bench/emulator.py [--seconds S] [--lockstep-samples N] [--only SECTION]
 """
 
 from __future__ import annotations
@@ -25,8 +25,8 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
+import benchkit
 import can
 import numpy as np
 
@@ -153,8 +153,7 @@ def own_process(cfg: config.Config, samples: int, lockstep: bool, live: bool = F
 def watch(port: int) -> subprocess.Popen:
     """A Foxglove WebSocket client in another process, subscribed to every channel of the
     server on ``port`` (once it prints ``subscribed``) until the server goes away."""
-    proc = subprocess.Popen([sys.executable, str(Path(__file__).with_name("foxglove_client.py")),
-                             str(port)], stdout=subprocess.PIPE, text=True)
+    proc = benchkit.start_client(port)
     assert proc.stdout is not None and proc.stdout.readline().strip() == "subscribed"
     time.sleep(0.2)
     return proc

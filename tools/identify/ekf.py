@@ -1,12 +1,12 @@
 """The coupled EKF on an identified configuration against the same filter on the true
-parameters and on the paper's (issue 17; docs/IDENTIFY.md).
+parameters and on the paper's (docs/IDENTIFY.md).
 
-Each input is a lockstep run on the emulated rig whose plant has issue 17's perturbed truth
-(tools/identify_coverage.PERTURBED), the coupled filter configured three ways: the file
+Each input is a lockstep run on the emulated rig whose plant has the perturbed truth
+(tools/identify/perturbed.py), the coupled filter configured three ways: the file
 ``sma-hil identify --out`` wrote, the truth's own parameters, and the shipped (the paper's)
 ones. Prints the review's temperature RMS (degC) of each and the ratios.
 
-    tools/identify_ekf.py RIG.toml [--rate 1000]
+    tools/identify/ekf.py RIG.toml [--rate 1000]
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from identify_coverage import PERTURBED
+from perturbed import PERTURBED
 
 from sma_hil import config, identify
 from sma_hil.log import review

@@ -1,14 +1,14 @@
 """What the angle alone identifies, under which input (docs/IDENTIFY.md's evidence).
 
-For each input, a lockstep log of the emulated rig with issue 17's perturbed truth
-(tools/identify_coverage.PERTURBED); at the truth, the Jacobian of the encoder residual (counts)
+For each input, a lockstep log of the emulated rig with the perturbed truth
+(tools/identify/perturbed.py); at the truth, the Jacobian of the encoder residual (counts)
 over each candidate parameter (forward differences of 1e-3 of its scale, the fit's own model
 and steps), then what :func:`sma_hil.identify.fit` would report there: the singular values of
 the Jacobian in the parameters' scales, each parameter's 95 % half-width (the sandwich
 covariance over the residuals, which at the truth are the encoder's quantisation error), and
 the pairs correlated beyond 0.95.
 
-    tools/identify_evidence.py [--rate 200] [--params h0,h2,...] [--inputs ident,...]
+    tools/identify/evidence.py [--rate 200] [--params h0,h2,...] [--inputs ident,...]
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from identify_coverage import PERTURBED
+from perturbed import PERTURBED
 
 from sma_hil import config, identify
 

@@ -17,7 +17,7 @@ does not change the way it changes the wall clock. The target is a speed-up of a
 2 workers on a 2-core machine. The machine is shared: read the medians and the ratios, and the
 load average each round prints (with other work on both cores, 2 workers cannot get 2 cores).
 
-    python tools/bench_study.py [--cells 8] [--duration 30] [--rounds 3]
+    python tools/bench/study.py [--cells 8] [--duration 30] [--rounds 3]
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ The same work is timed with cantools' own Message.encode / Message.decode (defau
 plus the same crc and counter steps, side by side in the same run, as the peer. Prints medians
 over repeated batches in microseconds per cycle, and the peer ratio. Target: <= 10 us a cycle.
 
-    python tools/bench_protocol.py [--cycles N] [--repeats R]
+    python tools/bench/protocol.py [--cycles N] [--repeats R]
 """
 
 from __future__ import annotations

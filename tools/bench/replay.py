@@ -5,7 +5,7 @@ rig, then times ``reader.read_log`` (messages/s) and ``replay.replay`` with the 
 filter and with the paper's (cycles/s), checking that the coupled replay reproduces the online
 estimates exactly.
 
-    python tools/bench_replay.py [--minutes M] [--keep FILE.mcap]
+    python tools/bench/replay.py [--minutes M] [--keep FILE.mcap]
 """
 
 from __future__ import annotations

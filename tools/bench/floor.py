@@ -22,90 +22,23 @@ the run (the host running something else while this VM wanted a CPU, from /proc/
 busy the guest's CPUs were (tick-sampled, so a guide to other load on the guest: a 1 kHz loop's
 own spinning aliases with the tick). Last, the Python loop's miss fraction over cyclictest's.
 
-    python tools/bench_floor.py [--seconds S] [--repeats R]
+    python tools/bench/floor.py [--seconds S] [--repeats R]
 """
 
 from __future__ import annotations
 
 import argparse
 import gc
-import re
 import shlex
 import shutil
 import statistics
-import subprocess
-import tempfile
 import time
-from dataclasses import dataclass, fields
+from dataclasses import fields
 
 import numpy as np
+from benchkit import INTERVAL_US, MISS_US, STALL_US, Figures, cpu_times, figures, run_cyclictest
 
 from sma_hil import rt
-
-INTERVAL_US = 1000
-#: A 1 kHz loop that wakes this late misses its deadline (us).
-MISS_US = 900.0
-#: A wake this late is a stall (us).
-STALL_US = 3000.0
-#: cyclictest's privileged options, best first: locked memory and SCHED_FIFO 80, then less.
-PRIVILEGE_LADDER = (("-m", "-p", "80"), ("-p", "80"), ("--policy=other",))
-SAMPLE_LINE = re.compile(r"^\s*0:\s*\d+:\s*(-?\d+)\s*$")
-
-
-@dataclass
-class Figures:
-    samples: int
-    periods: int
-    p50: float
-    p99: float
-    p999: float
-    max: float
-    missed: int
-    miss_pct: float
-    stalls: int
-    longest_ms: float
-    steal_pct: float
-    busy_pct: float
-
-
-def cpu_times() -> np.ndarray:
-    """Cumulative (busy, idle, steal) CPU ticks of all cores, from /proc/stat."""
-    with open("/proc/stat") as fh:
-        user, nice, system, idle, iowait, irq, softirq, steal = map(int, fh.readline().split()[1:9])
-    return np.array([user + nice + system + irq + softirq, idle + iowait, steal])
-
-
-def figures(late_us: np.ndarray, cpu: np.ndarray) -> Figures:
-    """The figures of one run from its per-sample latencies and its CPU ticks (busy, idle,
-    steal) over the run."""
-    skipped = int(np.floor(late_us / INTERVAL_US).sum())
-    periods = len(late_us) + skipped
-    missed = int((late_us > MISS_US).sum()) + skipped
-    stalls = late_us[late_us > STALL_US]
-    p50, p99, p999 = np.percentile(late_us, [50, 99, 99.9])
-    total = max(int(cpu.sum()), 1)
-    return Figures(len(late_us), periods, p50, p99, p999, float(late_us.max()), missed,
-                   100.0 * missed / periods, len(stalls),
-                   float(stalls.max()) / 1000 if len(stalls) else 0.0,
-                   100.0 * cpu[2] / total, 100.0 * cpu[0] / total)
-
-
-def run_cyclictest(seconds: int) -> tuple[list[str], np.ndarray | None, str]:
-    """Run cyclictest with the most privileged options that work: (command line, latencies in
-    us, the last error line if no option set worked)."""
-    error = ""
-    for extra in PRIVILEGE_LADDER:
-        cmd = ["cyclictest", "-t", "1", "-i", str(INTERVAL_US), "-D", str(seconds), "-v",
-               "--default-system", *extra]
-        with tempfile.TemporaryFile("w+") as out:
-            proc = subprocess.run(cmd, stdout=out, stderr=subprocess.PIPE, text=True)
-            out.seek(0)
-            late = [int(m.group(1)) for m in map(SAMPLE_LINE.match, out) if m]
-        if proc.returncode == 0 and late:
-            return cmd, np.array(late, dtype=float), ""
-        lines = proc.stderr.strip().splitlines()
-        error = lines[0] if lines else f"exit status {proc.returncode}"
-    return cmd, None, error
 
 
 def python_loop(seconds: int) -> np.ndarray:

@@ -1,7 +1,7 @@
 """Soak: one simulated hour of ``sma-hil run --lockstep`` on the embedded emulated rig with
 random faults drawn from a seed; prints what it tried and what happened.
 
-    python tools/soak.py [--minutes 60] [--segment-minutes 10] [--seed 1] [--keep DIR]
+    python tools/check/soak.py [--minutes 60] [--segment-minutes 10] [--seed 1] [--keep DIR]
 
 The hour is cut into segments, each a run of its own (a trip ends a segment; the next one takes
 the remaining time). Each segment draws from the seed: the voltage input (a sinusoid, which
