@@ -10,8 +10,12 @@ configuration back as TOML, and ``loads(dumps(c)) == c`` for every valid ``c``.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
+import re
+import textwrap
 import tomllib
+from collections.abc import Iterable
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, get_type_hints
@@ -362,6 +366,13 @@ RETIRED = {
 }
 
 
+def _did_you_mean(word: str, known: Iterable[str], prefix: str = "") -> str:
+    """``; did you mean X?`` for the known name closest to ``word`` (case aside), else ""."""
+    names = {name.lower(): name for name in known}
+    close = difflib.get_close_matches(word.lower(), names, n=1, cutoff=0.6)
+    return f"; did you mean {prefix}{names[close[0]]}?" if close else ""
+
+
 def from_dict(raw: dict[str, Any], *, drop_retired: bool = False) -> Config:
     """Build and validate a Config from nested dicts (TOML tables); missing keys take defaults.
 
@@ -372,8 +383,8 @@ def from_dict(raw: dict[str, Any], *, drop_retired: bool = False) -> Config:
     group_types = {f.name: type(getattr(defaults, f.name)) for f in fields(Config)}
     for name in raw:
         if name not in group_types:
-            raise ConfigError(f"config: unknown table [{name}] "
-                              f"(known: {', '.join(group_types)})")
+            raise ConfigError(f"config: unknown table [{name}]{_did_you_mean(name, group_types)}"
+                              f" (known: {', '.join(group_types)})")
     for name, factory in group_types.items():
         values = raw.get(name, {})
         if not isinstance(values, dict):
@@ -388,7 +399,8 @@ def from_dict(raw: dict[str, Any], *, drop_retired: bool = False) -> Config:
                 raise ConfigError(f"config: {name}.{key} was retired in sma-hil 0.2: "
                                   f"{RETIRED[name, key]}")
             if key not in known:
-                raise ConfigError(f"config: unknown key {name}.{key}")
+                raise ConfigError(f"config: unknown key {name}.{key}"
+                                  f"{_did_you_mean(key, known, f'{name}.')}")
             kwargs[key] = _coerce(f"{name}.{key}", value, hints[key])
         groups[name] = factory(**kwargs)
     cfg = Config(**groups)
@@ -435,13 +447,25 @@ def _toml_value(value: Any) -> str:
     return f'"{text}"'
 
 
+#: Sphinx markup in a docstring: ``literal``, :role:`target`.
+_MARKUP = re.compile(r"``([^`]+)``|:\w+:`~?([^`]+)`")
+
+
+def plain(doc: str, width: int = 88, prefix: str = "") -> list[str]:
+    """A docstring as plain text: its markup dropped (````x````, ``:data:`x``` read x), its
+    words wrapped at ``width`` columns, each line starting with ``prefix``."""
+    text = _MARKUP.sub(lambda m: m.group(1) or m.group(2), " ".join(doc.split()))
+    return textwrap.wrap(text, width, initial_indent=prefix, subsequent_indent=prefix,
+                         break_long_words=False, break_on_hyphens=False)
+
+
 def dumps(cfg: Config) -> str:
-    """The complete configuration as TOML, with each group's docstring as a comment."""
+    """The complete configuration as TOML, with each group's docstring as a comment (plain
+    text, wrapped at 88 columns)."""
     out = []
     for f in fields(Config):
         group = getattr(cfg, f.name)
-        doc = " ".join((type(group).__doc__ or "").split())
-        out.append(f"# {doc}")
+        out.extend(plain(type(group).__doc__ or "", prefix="# "))
         out.append(f"[{f.name}]")
         for g in fields(group):
             out.append(f"{g.name} = {_toml_value(getattr(group, g.name))}")

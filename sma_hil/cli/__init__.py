@@ -31,25 +31,45 @@ def build_parser() -> Parser:
     return parser
 
 
+def _named(argv: Sequence[str]) -> str | None:
+    """The command ``argv`` names (its first word that is one), before it is parsed."""
+    names = {command.__name__.rsplit(".", 1)[-1] for command in COMMANDS}
+    return next((word for word in argv if word in names), None)
+
+
+def _who(command: str) -> str:
+    """The start of a message line: ``sma-hil COMMAND`` (``sma-hil`` before one is known)."""
+    return f"sma-hil {command}" if command else "sma-hil"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the console script; returns the exit code.
 
     SIGINT and SIGTERM end a command with one line and 128 + the signal (a run's loop handles
-    them itself and stops at 0 V); an output file is then not left half-written. A reader
-    that closes our stdout early (``| head``) is not an error of the command.
+    them itself and stops at 0 V); an output file is then not left half-written. One that
+    comes while the command line is still being read names the command and says so. A
+    reader that closes our stdout early (``| head``) is not an error of the command. Bare
+    ``sma-hil`` prints the usage and exits with code 2.
     """
-    command = "?"
+    words = sys.argv[1:] if argv is None else list(argv)
+    command, started = _named(words) or "", False
     try:
         with outputs.raise_on_signals():
-            args = build_parser().parse_args(argv)
-            command = args.command
-            return args.func(args)
+            parser = build_parser()
+            if not words:
+                parser.print_usage(sys.stderr)
+                print("sma-hil: name a command (sma-hil --help lists them)", file=sys.stderr)
+                return 2
+            args = parser.parse_args(words)
+            command, started = args.command, True
+            return int(args.func(args))
     except InputError as exc:
         text = str(exc)     # the library names its command too: said once
-        print(f"sma-hil {command}: {text.removeprefix(f'{command}: ')}", file=sys.stderr)
+        print(f"{_who(command)}: {text.removeprefix(f'{command}: ')}", file=sys.stderr)
         return 2
     except outputs.Interrupted as exc:
-        print(f"sma-hil {command}: interrupted by {exc}", file=sys.stderr)
+        during = "" if started else " during start-up"
+        print(f"{_who(command)}: interrupted by {exc}{during}", file=sys.stderr)
         return 128 + exc.signum
     except BrokenPipeError:
         stdout_gone()

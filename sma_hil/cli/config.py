@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from .. import config
+from ..errors import InputError
 from .common import NewParser, load_config
 
 
@@ -17,6 +18,9 @@ def add(new: NewParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.defaults and args.config:
+        raise InputError("config: --defaults prints the shipped defaults, --config a file over "
+                         "them: give one of the two")
     cfg = config.Config() if args.defaults else load_config(args)
     sys.stdout.write(config.dumps(cfg))
     return 0

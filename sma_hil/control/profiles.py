@@ -4,7 +4,8 @@ A profile is named ``NAME[:key=value,...]`` (README, Profiles). :func:`voltage_p
 and :func:`reference_profile` parse a name into a callable of time in seconds; bad names, keys
 or values raise :class:`ProfileError` with one line.
 
-Voltage profiles (effective volts, never below 0):
+Voltage profiles (effective volts: a level below 0 V is refused, as the wire can only be
+heated; the sinusoid's sign is its phase, and it heats on both):
 
 - ``constant:volts=7``
 - ``switching-step[:high=9,low=6,t_high=10,t_low=20]``: ``high`` volts until ``t_high``, then
@@ -132,18 +133,28 @@ def _interp(t: np.ndarray, y: np.ndarray, outside: float | None) -> Profile:
     return value
 
 
+def _not_negative(spec: str, **volts: float) -> None:
+    """Refuse a level below 0 V: the PWM stage only heats the wire (0 V is off), so a negative
+    level could only be run as 0 V, which is not what was asked."""
+    for key, value in volts.items():
+        if value < 0:
+            raise ProfileError(f"profile: {spec!r}: {key} must be >= 0 V (got {value:g}; the "
+                               "wire can only be heated, 0 V is off)")
+
+
 def voltage_profile(spec: str) -> Profile:
     """The voltage profile named by ``spec``: a function of time (s) giving volts >= 0."""
     name, options = parse_spec(spec)
     if name == "constant":
-        volts = max(_numbers(spec, options, {"volts": None})["volts"], 0.0)
+        volts = _numbers(spec, options, {"volts": None})["volts"]
+        _not_negative(spec, volts=volts)
         return lambda t: volts
     if name == "switching-step":
         o = _numbers(spec, options, {"high": 9.0, "low": 6.0, "t_high": 10.0, "t_low": 20.0})
         if not 0 <= o["t_high"] <= o["t_low"]:
             raise ProfileError(f"profile: {spec!r}: needs 0 <= t_high <= t_low")
-        high, low, t_high, t_low = (max(o["high"], 0.0), max(o["low"], 0.0), o["t_high"],
-                                    o["t_low"])
+        _not_negative(spec, high=o["high"], low=o["low"])
+        high, low, t_high, t_low = o["high"], o["low"], o["t_high"], o["t_low"]
         return lambda t: high if t < t_high else low if t < t_low else 0.0
     if name == "sinusoid":
         o = _numbers(spec, options, {"amplitude": 10.0, "omega": 0.5, "offset": 0.0})
@@ -151,7 +162,10 @@ def voltage_profile(spec: str) -> Profile:
         return lambda t: abs(offset + amp * math.sin(omega * t))
     if name == "csv":
         t, v = _read_table(spec, options, "voltage_V")
-        return _interp(t, np.maximum(v, 0.0), 0.0)
+        if np.any(v < 0):
+            raise ProfileError(f"profile: {options['path']}: voltage_V must be >= 0 (got "
+                               f"{float(v.min()):g} V; the wire can only be heated, 0 V is off)")
+        return _interp(t, v, 0.0)
     if name == "ident":
         return _ident(spec, options)
     raise ProfileError(f"profile: unknown voltage profile {name!r} "
@@ -165,6 +179,7 @@ IDENT_SEGMENTS = ((16.0, "high"), (12.0, "off"), (16.0, "low"), (16.0, "off"))
 def _ident(spec: str, options: dict[str, str]) -> Profile:
     """The ``ident`` profile (module docstring): its segments' ends and levels, seeded."""
     o = _numbers(spec, options, {"high": 8.2, "low": 7.2, "seed": 0.0})
+    _not_negative(spec, high=o["high"], low=o["low"])
     if o["seed"] != int(o["seed"]) or o["seed"] < 0:
         raise ProfileError(f"profile: {spec!r}: seed must be a whole number >= 0")
     rng = np.random.default_rng(int(o["seed"])) if o["seed"] else None
@@ -172,7 +187,7 @@ def _ident(spec: str, options: dict[str, str]) -> Profile:
     levels: list[float] = []
     t_end = 0.0
     for duration_s, level in IDENT_SEGMENTS:
-        volts = 0.0 if level == "off" else max(o[level], 0.0)
+        volts = 0.0 if level == "off" else o[level]
         if rng is not None:
             duration_s *= float(rng.uniform(0.9, 1.1))
             if volts:
@@ -191,7 +206,15 @@ def _ident(spec: str, options: dict[str, str]) -> Profile:
 
 
 def reference_profile(spec: str, theta0_rad: float) -> Profile:
-    """The angle reference named by ``spec``: a function of time (s) giving radians."""
+    """The angle reference named by ``spec``: a function of time (s) giving radians. Its
+    errors are labelled ``reference:`` (a voltage profile's ``profile:``)."""
+    try:
+        return _reference(spec, theta0_rad)
+    except ProfileError as exc:
+        raise ProfileError(f"reference: {str(exc).removeprefix('profile: ')}") from None
+
+
+def _reference(spec: str, theta0_rad: float) -> Profile:
     name, options = parse_spec(spec)
     if name == "step":
         o = _numbers(spec, options, {"theta": None, "t": 0.0})

@@ -240,6 +240,12 @@ def describe(bus: can.BusABC) -> str:
     return f"{name} {channel}"
 
 
+#: What to do when python-can's own configuration names no bus.
+NO_PYTHON_CAN_CONFIG = ("bus: python-can's configuration names no interface: set CAN_INTERFACE "
+                        "and CAN_CHANNEL, or interface and channel under [default] in "
+                        "~/.canrc, or name the bus with -i/-c")
+
+
 def open_bus(interface: str | None, channel: str | None, bitrate: int | None,
              **kwargs) -> can.BusABC:
     """Open a python-can bus (pieces not given come from python-can's configuration: with no
@@ -258,10 +264,12 @@ def open_bus(interface: str | None, channel: str | None, bitrate: int | None,
     try:
         resolved = can.util.load_config(config=config)
     except (can.CanInterfaceNotImplementedError, ValueError) as exc:
+        if not interface:           # python-can's own configuration names no interface
+            raise InputError(NO_PYTHON_CAN_CONFIG) from None
         raise InputError(f"bus: {exc}") from None
     name = resolved.get("interface")
     if not name:
-        raise InputError("bus: no interface given (-i) and none in python-can's configuration")
+        raise InputError(NO_PYTHON_CAN_CONFIG)
     if name not in can.interfaces.VALID_INTERFACES:
         known = ", ".join(sorted(can.interfaces.VALID_INTERFACES))
         raise InputError(f"bus: unknown interface {name!r} (python-can knows: {known})")

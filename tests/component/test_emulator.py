@@ -213,7 +213,7 @@ def test_rejected_frames_over_slcan_process():
         while status["rejected_frames"] < 2 and time.monotonic() < deadline:
             status = client.wait_status(2.0)
         assert status["rejected_frames"] == 2
-    assert proc.returncode == 0
+    assert proc.returncode == 130           # ended by the harness's SIGINT
     assert "bad_crc 1" in proc.err_text and "bad_length 1" in proc.err_text
 
 
