@@ -6,6 +6,7 @@
 - :func:`run_cyclictest`, :func:`cpu_times`, :func:`figures`: the machine's real-time floor,
   cyclictest's 1 kHz wake-ups and their figures (floor.py prints them beside a Python loop's,
   loop.py beside the loop's misses);
+- :func:`printed`: what a child process printed (a device path, a port), or a clear exit;
 - :func:`start_client`: a Foxglove WebSocket client in a process of its own, for the
   live-view benchmarks (loop.py, emulator.py). It is this file run as a script: it connects to
   the server on 127.0.0.1:PORT (subprotocol ``foxglove.sdk.v1``), subscribes to every channel
@@ -119,6 +120,15 @@ def run_cyclictest(seconds: int) -> tuple[list[str], np.ndarray | None, str]:
         lines = proc.stderr.strip().splitlines()
         error = lines[0] if lines else f"exit status {proc.returncode}"
     return cmd, None, error
+
+
+def printed(pattern: str, line: str, who: str, group: int = 0) -> str:
+    """``group`` of ``pattern``'s first match in ``line``, a line a child process printed
+    (``who``: its name for the message); SystemExit naming the line where it does not match."""
+    m = re.search(pattern, line)
+    if m is None:
+        raise SystemExit(f"{who} did not print what was expected ({pattern!r}): {line.strip()!r}")
+    return m.group(group)
 
 
 def start_client(port: int, delay_s: float = 0.0) -> subprocess.Popen[str]:

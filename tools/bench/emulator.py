@@ -19,7 +19,6 @@ medians of --repeats; then the real-time schedule of ``sma-hil emulate --slcan-p
 from __future__ import annotations
 
 import argparse
-import re
 import signal
 import subprocess
 import sys
@@ -52,7 +51,8 @@ class Responder:
         while status is None:
             msg = self.bus.recv(1.0)
             if msg is not None and msg.arbitration_id == self.codec["RIG_STATUS"].frame_id:
-                status = self.codec.decode(msg.arbitration_id, bytes(msg.data)).values
+                got = self.codec.decode(msg.arbitration_id, bytes(msg.data))
+                status = got.values if isinstance(got, protocol.Decoded) else None
         ctl = self.codec["RIG_CONTROL"]
         data = ctl.encode({"command": ctl.choice("command", "start"),
                            "mode": int(lockstep)}, counter=status["control_counter"] + 1)
@@ -72,8 +72,11 @@ class Responder:
             t = clock()
             if msg.arbitration_id != self.enc.frame_id:
                 continue
-            values = self.enc.decode(bytes(msg.data)).values
-            seq = protocol.sample_index(unwrap.unwrap(values["rig_time_us"]), self.period_us)
+            got = self.enc.decode(bytes(msg.data))
+            if not isinstance(got, protocol.Decoded):
+                raise ValueError(f"the emulator sent a bad ENCODER frame ({got.check})")
+            seq = protocol.sample_index(unwrap.unwrap(int(got.values["rig_time_us"])),
+                                        self.period_us)
             self.arrivals.append((seq, t))
             self.counter = (self.counter + 1) % self.counter_range
             data = self.cmd.encode({"duty": 0.0, "enable": 1,
@@ -131,9 +134,11 @@ def own_process(cfg: config.Config, samples: int, lockstep: bool, live: bool = F
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     watcher = None
     try:
-        device = re.search(r"/dev/pts/\d+", proc.stdout.readline()).group(0)
+        assert proc.stdout is not None and proc.stderr is not None
+        device = benchkit.printed(r"/dev/pts/\d+", proc.stdout.readline(), "sma-hil emulate")
         if live:
-            port = int(re.search(r"ws://127.0.0.1:(\d+)", proc.stderr.readline()).group(1))
+            port = int(benchkit.printed(r"ws://127.0.0.1:(\d+)", proc.stderr.readline(),
+                                        "sma-hil emulate --live", group=1))
             watcher = watch(port) if client else None
         bus = open_bus("slcan", device, 1_000_000)
         responder = Responder(bus, protocol.load(), 1e6 / cfg.loop.rate_Hz)

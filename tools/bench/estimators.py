@@ -210,7 +210,8 @@ def main() -> None:
     print(f"default run: {cfg.loop.profile}, {cfg.loop.duration_s:g} s at "
           f"{cfg.loop.rate_Hz:g} Hz, quantised angle; {args.repeats} alternating batches of "
           f"{args.samples} steps per filter")
-    peers = {"paper": PaperPeer, "coupled": CoupledPeer}
+    peers: dict[str, type[PaperPeer] | type[CoupledPeer]] = {"paper": PaperPeer,
+                                                             "coupled": CoupledPeer}
     targets = {"paper": 10.0, "coupled": 3.0}
     for kind in ("paper", "coupled"):
         ours_t, peer_t = [], []

@@ -34,7 +34,6 @@ from __future__ import annotations
 import argparse
 import gc
 import io
-import re
 import shlex
 import shutil
 import signal
@@ -89,9 +88,11 @@ def _bench_run(cfg: config.Config, opts: session.RunOptions, floor_pct: float | 
     pinned and SCHED_FIFO as the configuration says), with the loop's stage times kept."""
     gc.collect()
     with session.Run(cfg, opts, out=io.StringIO()) as run:
-        probe = StageProbe().attach(run.loop)
+        loop = run.loop
+        assert loop is not None
+        probe = StageProbe().attach(loop)
         run.execute()
-    _report(f"{name}; {run.scheduling}", run.loop, probe, floor_pct)
+    _report(f"{name}; {run.scheduling}", loop, probe, floor_pct)
 
 
 def realtime_in_process(cfg: config.Config, tmp: Path, floor_pct: float | None) -> None:
@@ -99,10 +100,11 @@ def realtime_in_process(cfg: config.Config, tmp: Path, floor_pct: float | None) 
                "in-process (pair bus, pumped rig)")
 
 
-def _slcan_emulator(*args: str) -> tuple[subprocess.Popen, str]:
+def _slcan_emulator(*args: str) -> tuple[subprocess.Popen[str], str]:
     proc = subprocess.Popen([sys.executable, "-m", "sma_hil", "emulate", "--slcan-pty", *args],
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    return proc, re.search(r"/dev/pts/\d+", proc.stdout.readline()).group(0)
+    assert proc.stdout is not None
+    return proc, benchkit.printed(r"/dev/pts/\d+", proc.stdout.readline(), "sma-hil emulate")
 
 
 def realtime_own_process(cfg: config.Config, tmp: Path, floor_pct: float | None) -> None:
@@ -138,6 +140,7 @@ def _whole_process(args: list[str]) -> float:
     the process's exit (the cycle, the log's close and the printed summary)."""
     proc = subprocess.Popen([sys.executable, "-m", "sma_hil", "run", *args, "-q"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    assert proc.stderr is not None
     line = proc.stderr.readline()
     t0 = time.perf_counter()
     if not line.startswith("sma-hil run:"):
@@ -190,6 +193,8 @@ def _live_run(cfg: config.Config, tmp: Path, mode: str) -> tuple[np.ndarray, int
     client = None
     with session.Run(cfg, opts, out=io.StringIO()) as run:
         try:
+            assert run.loop is not None and run.recorder is not None
+            loop = run.loop
             if mode == LIVE_MODES[2]:
                 address = run.recorder.live_address
                 assert address is not None
@@ -198,7 +203,7 @@ def _live_run(cfg: config.Config, tmp: Path, mode: str) -> tuple[np.ndarray, int
                 rt.keep_off(client.pid, run.cpu)    # as the writer: off the cycle's CPU
                 if client.stdout is None or client.stdout.readline().strip() != "subscribed":
                     raise SystemExit("bench/loop.py: the slow client did not subscribe")
-            probe = StageProbe().attach(run.loop)
+            probe = StageProbe().attach(loop)
             outcome = run.execute()
         finally:
             if client is not None:
@@ -209,7 +214,7 @@ def _live_run(cfg: config.Config, tmp: Path, mode: str) -> tuple[np.ndarray, int
     work = np.median(log[:, -1] - log[:, 0]) * 1e6          # received to handed off
     hand_off = np.median(log[:, -1] - log[:, -2]) * 1e6
     return np.array([*np.percentile(lat, [50, 99, 99.9]), work, hand_off]), \
-        run.loop.stats.deadline_misses, run.loop.stats.cycles, outcome.reason
+        loop.stats.deadline_misses, loop.stats.cycles, outcome.reason
 
 
 def live_side_by_side(cfg: config.Config, tmp: Path, repeats: int) -> None:

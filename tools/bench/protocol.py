@@ -28,13 +28,13 @@ def sma_hil_cycle(codec: protocol.Codec):
         data = enc.encode({"counts": -1000 + (k & 255), "rig_time_us": k * 1000,
                            "pwm_active": 1, "fault": 0, "lockstep": 0}, k)
         got = codec.decode(enc_id, data)
-        if got.check != protocol.CHECK_OK or host_t.classify(got.counter) not in \
-                protocol.COUNTER_ACCEPTED:
+        if not isinstance(got, protocol.Decoded) or got.counter is None or \
+                host_t.classify(got.counter) not in protocol.COUNTER_ACCEPTED:
             raise AssertionError("ENCODER rejected")
         cmd = pwm.encode({"duty": 0.25, "enable": 1, "answers_seq": k}, k)
         got = codec.decode(pwm_id, cmd)
-        if got.check != protocol.CHECK_OK or rig_t.classify(got.counter) not in \
-                protocol.COUNTER_ACCEPTED:
+        if not isinstance(got, protocol.Decoded) or got.counter is None or \
+                rig_t.classify(got.counter) not in protocol.COUNTER_ACCEPTED:
             raise AssertionError("PWM_CMD rejected")
 
     return cycle
@@ -64,7 +64,10 @@ def cantools_cycle(codec: protocol.Codec):
         if not check(enc_pre, data):
             raise AssertionError("ENCODER rejected")
         values = enc_m.decode(data)
-        if host_t.classify(values["counter"]) not in protocol.COUNTER_ACCEPTED:
+        assert isinstance(values, dict)         # a plain message, no container
+        counter = values["counter"]
+        if not isinstance(counter, int) or host_t.classify(counter) not in \
+                protocol.COUNTER_ACCEPTED:
             raise AssertionError("ENCODER rejected")
         cmd = protect(pwm_pre, pwm_m.encode(
             {"crc": 0, "counter": k & 15, "duty": 0.25, "enable": 1,
@@ -72,7 +75,10 @@ def cantools_cycle(codec: protocol.Codec):
         if not check(pwm_pre, cmd):
             raise AssertionError("PWM_CMD rejected")
         values = pwm_m.decode(cmd)
-        if rig_t.classify(values["counter"]) not in protocol.COUNTER_ACCEPTED:
+        assert isinstance(values, dict)
+        counter = values["counter"]
+        if not isinstance(counter, int) or rig_t.classify(counter) not in \
+                protocol.COUNTER_ACCEPTED:
             raise AssertionError("PWM_CMD rejected")
 
     return cycle

@@ -256,6 +256,7 @@ def bench_end_of_run(tmp: Path, repeats: int, seconds: float) -> tuple[list[floa
                                   log=str(tmp / f"end{r}.mcap"))
         with session.Run(cfg, opts, out=io.StringIO()) as run:
             rec = run.recorder
+            assert rec is not None
             close = rec.close
             took: list[float] = []
 
@@ -265,7 +266,8 @@ def bench_end_of_run(tmp: Path, repeats: int, seconds: float) -> tuple[list[floa
                 took.append(time.perf_counter() - t0)
                 return stats
 
-            rec.close = timed_close             # this instance's close(), as execute() calls it
+            # this instance's close(), as execute() calls it: the benchmark's probe
+            rec.close = timed_close  # type: ignore[method-assign]
             outcome = run.execute()
         close_s.append(took[0])
         t0 = time.perf_counter()

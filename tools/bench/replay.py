@@ -41,7 +41,8 @@ def main() -> None:
             t0 = time.perf_counter()
             result = replay(log, kind)
             elapsed = time.perf_counter() - t0
-            exact = kind == "coupled" and all(v == 0.0 for v in result.max_diff_online.values())
+            diff = result.max_diff_online
+            exact = kind == "coupled" and diff is not None and all(v == 0.0 for v in diff.values())
             print(f"  replay {kind:8s}: {elapsed:.1f} s, {len(result.seq) / elapsed:,.0f} "
                   f"cycles/s ({len(result.seq) / elapsed / 1000:.0f}x real time)"
                   + ("; reproduces the online estimates exactly" if exact else ""))

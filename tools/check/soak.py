@@ -32,6 +32,7 @@ check passed, 1 otherwise. Never run from the tests.
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import random
 import re
@@ -119,6 +120,14 @@ def wire_duties(path: Path, codec: protocol.Codec) -> np.ndarray:
     return np.array([c["duty"] for c in protocol.decode_logged(frames, "PWM_CMD", db=codec.db)])
 
 
+def _number(pattern: str, message: str) -> int:
+    """The number ``pattern``'s group 1 finds at the start of an event's ``message``."""
+    m = re.match(pattern, message)
+    if m is None:
+        raise ValueError(f"an event's message is not of the form {pattern!r}: {message!r}")
+    return int(m.group(1))
+
+
 def check(seg: Segment, outcome: session.RunOutcome, cfg: config.Config,
           codec: protocol.Codec) -> Verdict:
     """Read the segment's log and make every check of the module docstring."""
@@ -131,9 +140,9 @@ def check(seg: Segment, outcome: session.RunOutcome, cfg: config.Config,
             injected = {k: int(v) for k, v in re.findall(r"(\w+)=(\d+)", e.message)}
     reasons = Counter(e.message.split(":", 1)[0] for e in log.events
                       if e.kind == "frame_rejected")
-    gaps = [int(re.match(r"(\d+) sample", e.message).group(1)) for e in log.events
+    gaps = [_number(r"(\d+) sample", e.message) for e in log.events
             if e.kind == "sample_missing"]
-    gated = [int(re.match(r"sample (\d+):", e.message).group(1)) for e in log.events
+    gated = [_number(r"sample (\d+):", e.message) for e in log.events
              if e.kind == "sample_gated"]
     detected = {**{f"rejected {k}": v for k, v in sorted(reasons.items())},
                 "missing samples": sum(gaps), "gaps": len(gaps), "gated": len(gated)}
@@ -249,7 +258,8 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--keep", metavar="DIR", help="keep the segments' logs in DIR")
     args = ap.parse_args()
-    sys.stdout.reconfigure(line_buffering=True)     # each segment as it ends, also into a file
+    if isinstance(sys.stdout, io.TextIOWrapper):    # each segment as it ends, also into a file
+        sys.stdout.reconfigure(line_buffering=True)
     rng = random.Random(args.seed)
     cfg = config.Config()
     codec = protocol.load()
@@ -257,7 +267,8 @@ def main() -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     print(f"soak: {args.minutes:g} simulated minutes in lockstep, segments up to "
           f"{args.segment_minutes:g} min, seed {args.seed}; logs in {out_dir}")
-    remaining_s, verdicts = args.minutes * 60.0, []
+    remaining_s = args.minutes * 60.0
+    verdicts: list[Verdict] = []
     t_wall = time.perf_counter()
     try:
         with outputs.progress(remaining_s, "soak (simulated seconds)") as progress:
@@ -290,9 +301,9 @@ def _segments(args: argparse.Namespace, rng: random.Random, cfg: config.Config,
         index += 1
 
 
-def _totals(verdicts: list, t_wall: float) -> int:
+def _totals(verdicts: list[Verdict], t_wall: float) -> int:
     """Print the soak's totals; the exit code."""
-    total = Counter()
+    total: Counter[str] = Counter()
     for v in verdicts:
         total.update(v.injected)
     rig_min = sum(v.rig_s for v in verdicts) / 60

@@ -47,7 +47,8 @@ CHECKS = ("ok", "bad_length", "unknown_id", "bad_crc")
 CLASSES = ("first", "in_order", "repeated", "skipped", "stale")
 
 # Valid frames: (case name, message, counter, physical values of the payload signals).
-VALID = [
+#: (case, message, counter, the signals' physical values) of each valid frame
+VALID: list[tuple[str, str, int, dict[str, float]]] = [
     ("PWM_CMD all zero", "PWM_CMD", 0, {"enable": 0, "duty": 0.0, "answers_seq": 0}),
     ("PWM_CMD quarter duty", "PWM_CMD", 1, {"enable": 1, "duty": 0.25, "answers_seq": 1234}),
     ("PWM_CMD full duty, last seq", "PWM_CMD", 15,

@@ -19,6 +19,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from perturbed import PERTURBED
@@ -58,7 +59,7 @@ def one(seed: int, out: Path, starts: int) -> None:
                       zip(names, f.value, want, f.std, strict=True)), flush=True)
 
 
-def summary(out: Path) -> dict:
+def summary(out: Path) -> dict[str, Any]:
     """Coverage and errors over the repetitions done."""
     runs = [np.load(p) for p in sorted(out.glob("seed-*.npz"))]
     if not runs:
@@ -68,9 +69,10 @@ def summary(out: Path) -> dict:
     covered = np.array([(r["low"] <= r["truth"]) & (r["truth"] <= r["high"]) for r in runs])
     rel = np.array([np.abs(r["value"] - r["truth"]) / np.abs(r["truth"]) for r in runs])
     z = np.array([(r["value"] - r["truth"]) / r["std"] for r in runs])
-    out_d = {"repetitions": len(runs), "parameters": {}}
+    parameters: dict[str, dict[str, float]] = {}
+    out_d: dict[str, Any] = {"repetitions": len(runs), "parameters": parameters}
     for i, n in enumerate(names):
-        out_d["parameters"][n] = {
+        parameters[n] = {
             "coverage": float(covered[:, i].mean()),
             "max_abs_error": float(np.abs(err[:, i]).max()),
             "max_rel_error": float(rel[:, i].max()),

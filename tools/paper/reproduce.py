@@ -437,10 +437,11 @@ def _experiments(out: Path, rng: np.random.Generator,
     for series in SERIES:
         sweep = []
         for sigma_v in (quantisation_rad, 1e-3, 3e-3):
-            c = cfg.replace(estimator={"sigma_v_rad": sigma_v})
+            noisy = cfg.replace(estimator={"sigma_v_rad": sigma_v})
             extra = math.sqrt(max(sigma_v ** 2 - quantisation_rad ** 2, 0.0))
             sweep.append(run_case("fig 11 measurement noise", f"sigma_v {sigma_v:.3g} rad",
-                                  series, c, volts(SWITCHING), 30.0, rng, extra_noise_rad=extra))
+                                  series, noisy, volts(SWITCHING), 30.0, rng,
+                                  extra_noise_rad=extra))
         cases += sweep
         line, _ = _sweep(sweep, 0)
         body.append(f"Reproduced {SERIES_TEXT[series]}, angle RMS (rad): {line}.")
@@ -467,12 +468,12 @@ def _experiments(out: Path, rng: np.random.Generator,
         for series in SERIES:
             sweep = []
             for scale in (0.01, 1.0, 100.0):
-                c = cfg.replace(estimator={
+                scaled = cfg.replace(estimator={
                     "sigma_v_rad": sigma_v, "paper_q": e.paper_q * scale,
                     "q_theta_rad2_per_s": e.q_theta_rad2_per_s * scale,
                     "q_omega_rad2_per_s3": e.q_omega_rad2_per_s3 * scale,
                     "q_temp_C2_per_s": e.q_temp_C2_per_s * scale})
-                sweep.append(run_case("fig 12 process noise", f"Q x {scale:g}", series, c,
+                sweep.append(run_case("fig 12 process noise", f"Q x {scale:g}", series, scaled,
                                       volts(SWITCHING), 30.0, rng, extra_noise_rad=extra,
                                       disturbance=disturbance))
             cases += sweep
