@@ -624,8 +624,8 @@ def test_the_stock_slcan_client_under_load_reads_only_whole_frames():
 def test_a_host_at_another_rate_than_the_rig_refuses_to_start(tmp_path, rig_Hz, host_Hz):
     """The rig reports its period in RIG_STATUS; a run at another rate stops before the rig
     starts (InputError: exit 2 at the CLI), with the reason logged and the log closed."""
-    from harness import rig_thread
-    from logs import read_topics
+    from support.harness import rig_thread
+    from support.logs import read_topics
 
     from sma_hil.errors import InputError
     from sma_hil.runtime import session

@@ -102,7 +102,7 @@ def test_a_real_run_puts_its_cycle_and_its_log_writer_on_different_cpus(tmp_path
     """`sma-hil run` in real time: its main thread (the cycle) on loop.cpu alone and under
     SCHED_FIFO where permitted, the recorder's writer process on the other CPUs under normal
     scheduling, read from /proc while it runs; the log says what the cycle ran under."""
-    from harness import cli_command
+    from support.harness import cli_command
 
     proc = subprocess.Popen([*cli_command(), "run", "--duration", "4", "-q",
                              "--log", str(tmp_path / "run.mcap")],

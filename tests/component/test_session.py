@@ -109,7 +109,7 @@ def test_bad_input_is_refused_before_anything_is_sent(tmp_path):
 def test_the_run_summary_is_the_review_of_its_file(tmp_path, options):
     """The figures the run prints come from the recorder's accumulators, not from reading the
     file back; they are exactly what ``review`` computes from the file."""
-    from harness import run
+    from support.harness import run
 
     from sma_hil.log import review
 
