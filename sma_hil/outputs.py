@@ -96,15 +96,24 @@ def atomic(path: Path) -> Iterator[Path]:
         raise
 
 
+#: The width of a console that is not a terminal: lines are never wrapped (a pipe to grep, a
+#: file).
+UNWRAPPED_COLUMNS = 10_000
+
+
 def console(file: TextIO | None = None, **options: Any) -> Console:
     """A rich console on ``file`` (stdout) whose reader going away (``| head``) raises
-    BrokenPipeError for the command line to handle; rich's own handler would exit with 1."""
+    BrokenPipeError for the command line to handle; rich's own handler would exit with 1.
+    Off a terminal its lines are not wrapped (rich's default there is 80 columns)."""
     from rich.console import Console
 
     class _Console(Console):
         def on_broken_pipe(self) -> None:
             raise BrokenPipeError
 
+    target = sys.stdout if file is None else file
+    if not target.isatty():
+        options.setdefault("width", UNWRAPPED_COLUMNS)
     return _Console(file=file, **options)
 
 

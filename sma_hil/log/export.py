@@ -127,25 +127,44 @@ def messages(frames: Frames) -> Iterator[Any]:
                           channel=_CHANNEL)
 
 
-def _asc_writer(path: Path) -> can.io.generic.MessageWriter:
-    """python-can's ASC writer, its header times' milliseconds written with three digits:
-    python-can 4.6 writes 12:15:37.083 as "12:15:37.83", which its own reader (and CANoe)
-    takes for .830, so a log whose first frame fell in the first 100 ms of a second read back
-    up to 0.9 s late."""
+def _asc_writer(path: Path, start_ns: int) -> can.io.generic.MessageWriter:
+    """python-can's ASC writer with its header from the log: the date line and the Begin
+    Triggerblock time are the log's start ``start_ns`` to the millisecond (the header's
+    resolution), and every frame's offset is taken from that start, so absolute times read
+    back to the microsecond. python-can alone writes the export's own time as the date, takes
+    the offsets from the exact first frame (absolute times read back early by its
+    sub-millisecond part) and writes 12:15:37.083 as "12:15:37.83", which its own reader and
+    CANoe take for .830."""
     import can
 
+    start_ms = start_ns // 1_000_000
+
     class Writer(can.ASCWriter):
+        def __init__(self, file: Path) -> None:
+            can.io.generic.TextIOMessageWriter.__init__(self, file, mode="w")
+            self.channel = _CHANNEL + 1
+            start = self._format_header_datetime(
+                datetime.datetime.fromtimestamp(start_ms / 1e3))
+            self.file.write(f"date {start}\nbase hex  timestamps absolute\n"
+                            f"internal events logged\nBegin Triggerblock {start}\n")
+            self.started = self.last_timestamp = start_ms / 1e3
+            self.header_written = True
+            self.log_event("Start of measurement", self.started)
+
         def _format_header_datetime(self, dt: datetime.datetime) -> str:
             return dt.strftime(self.FORMAT_DATE.format(f"{dt.microsecond // 1000:03d}"))
 
     return Writer(path)
 
 
-def _write_python_can(path: Path, suffix: str, frames: Frames) -> None:
+def _write_python_can(path: Path, suffix: str, frames: Frames, start_ns: int) -> None:
+    """The frames in a format python-can writes; ``start_ns`` is the log's start (ASC's
+    header)."""
     import can
 
     writers: dict[str, Callable[[Path], can.io.generic.MessageWriter]] = {
-        ".log": can.CanutilsLogWriter, ".asc": _asc_writer, ".blf": can.BLFWriter}
+        ".log": can.CanutilsLogWriter, ".blf": can.BLFWriter,
+        ".asc": lambda p: _asc_writer(p, start_ns)}
     writer = writers[suffix](path)
     try:
         for msg in messages(frames):
@@ -335,19 +354,28 @@ def _write(log: Log, log_path: str | Path, out: Path, suffix: str) -> Exported:
     with outputs.atomic(out) as tmp:
         if suffix in CAN_FORMATS:
             if log.can is None or not log.frames_recorded:
-                raise InputError(f"{log_path}: the run did not record its CAN frames "
-                                 "(log.can_frames = false): nothing to export")
+                raise InputError(f"{log_path}: {_why_no_frames(log)}: nothing to export")
             frames = in_time_order(log.can)
             if suffix == ".mf4":
                 _write_mf4(tmp, frames)
             else:
-                _write_python_can(tmp, suffix, frames)
+                _write_python_can(tmp, suffix, frames, min(log.start_ns,
+                                                           int(frames.log_time_ns[0])))
             result = Exported(out, len(frames), "CAN frames")
         elif suffix == ".csv":
             result = Exported(out, _write_csv(tmp, log), "messages")
         else:
             result = Exported(out, _write_parquet(tmp, log), "messages")
     return result
+
+
+def _why_no_frames(log: Log) -> str:
+    """Why a log holds no CAN frames, in words."""
+    if log.metadata.get("bus", "").startswith("none"):
+        return "an offline simulation (sma-hil simulate) has no bus, so no CAN frames"
+    if not log.frames_recorded:
+        return "the run did not record its CAN frames (log.can_frames = false)"
+    return "the log holds no CAN frames"
 
 
 def main(log_path: str, out_path: str, *, force: bool = False) -> int:

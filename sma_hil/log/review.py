@@ -27,6 +27,8 @@ The summary's figures (:func:`summarize`):
 - ``tracking``: the closed loop's reference minus the measured angle of the command's
   sample (its first /rig/encoder message), RMS and largest, rad; null in open loop;
 - ``trip``: the safety trip's cause, log time from the start (s) and detail (null without);
+- ``stop``: the ``stop`` event's message: how the run ended, the signal that stopped it
+  included ("run stopped after 3732 cycles by SIGINT; 0 V sent"; null without one);
 - ``version``, ``bus``: of the run (its metadata);
 - ``events``: count per kind.
 
@@ -95,6 +97,25 @@ def _fmt(x: float | int | None, unit: str = "", spec: str = ".4g") -> str:
     return f"{text} {unit}".rstrip()
 
 
+def nis_verdict(mean: float | None, accepted: int | None) -> str:
+    """Whether a filter's mean NIS over ``accepted`` samples is consistent with 1, and which
+    way it is off: the two-sided 95 % bounds of the mean of that many chi-square(1) samples
+    (Bar-Shalom's average NIS test; taken as independent, so the bounds are, if anything, too
+    narrow for a filter's correlated samples). Below them the filter is conservative (its
+    variance larger than its innovations), above them overconfident."""
+    if mean is None or not accepted:
+        return "no samples to judge"
+    from scipy.stats import chi2  # type: ignore[import-untyped]
+
+    lo, hi = chi2.ppf([0.025, 0.975], accepted) / accepted
+    bounds = f"the 95 % bounds [{lo:.3g}, {hi:.3g}] for {accepted} samples"
+    if mean < lo:
+        return f"conservative: below {bounds}; the variance is larger than the innovations"
+    if mean > hi:
+        return f"overconfident: above {bounds}; the variance is smaller than the innovations"
+    return f"consistent: within {bounds}"
+
+
 def table(figures: dict[str, Any], name: str) -> Any:
     """The summary as a rich Table (the same figures as the JSON), titled with ``name`` (the
     log's file name); ``figures`` as :func:`summarize` or the recorder
@@ -130,11 +151,13 @@ def table(figures: dict[str, Any], name: str) -> Any:
     table.add_row(f"NIS of used samples: mean / inside [{lo:.3g}, {hi:.3g}]",
                   f"{_fmt(nis['mean'], spec='.3f')} / "
                   + ("-" if nis["within_95"] is None else f"{100 * nis['within_95']:.1f} %")
-                  + " (consistent: 1 / 95 %)")
+                  + f" ({nis_verdict(nis['mean'], nis['accepted'])})")
     track = figures["tracking"]
     if track is not None:
         table.add_row("tracking error RMS / max", f"{track['rms_rad']:.4g} / "
                                                   f"{track['max_abs_rad']:.4g} rad")
+    if figures.get("stop") is not None:
+        table.add_row("stop", figures["stop"])
     trip = figures["trip"]
     table.add_row("trip", "none" if trip is None else
                   f"{trip['cause']} at {trip['time_s']:.3f} s: {trip['detail']}")

@@ -253,6 +253,7 @@ class Figures:
         self._kinds: Counter[str] = Counter()
         self._run_start_ns: int | None = None
         self._trip: tuple[int, str] | None = None
+        self._stop: str | None = None
         self._nis = ExactSum()
         self._nis_n = 0
         self._nis_within = 0
@@ -316,6 +317,8 @@ class Figures:
             self._run_start_ns = log_time_ns
         elif kind == "trip" and self._trip is None:
             self._trip = (log_time_ns, message)
+        elif kind == "stop" and self._stop is None:
+            self._stop = message
 
     def _pair_states(self, estimate: np.ndarray, truth: np.ndarray) -> None:
         err = estimate - truth
@@ -417,6 +420,7 @@ class Figures:
             "nis": nis,
             "tracking": tracking,
             "trip": trip,
+            "stop": self._stop,
             "events": dict(sorted(self._kinds.items())),
         }
 

@@ -170,9 +170,10 @@ class Loop:
                 return
 
     # ---- the run ----------------------------------------------------------------------------
-    def run(self, stop: threading.Event) -> str:
+    def run(self, stop: threading.Event, why: Callable[[], str] | None = None) -> str:
         """Run until the duration is reached, a trip, or ``stop``; returns why it ended
-        ("completed", "tripped" or "stopped"). The rig is left at 0 V in every case."""
+        ("completed", "tripped" or "stopped"). The rig is left at 0 V in every case. ``why``
+        says what set ``stop`` ("SIGINT", ...), for the ``stop`` event."""
         self.clock.start()
         self.cycle.controller.reset()
         rate = self.link.cfg.loop.rate_Hz
@@ -181,6 +182,7 @@ class Loop:
                         f"{self.duration_s:g} s", 0)
         end_seq = int(round(self.duration_s / self.dt_s))
         timeout_s = protocol.LOCKSTEP_TIMEOUT_S if self.lockstep else self.safety.encoder_timeout_s
+        cause = ""
         try:
             self.connect()
             self.link.send_control("start")
@@ -191,6 +193,7 @@ class Loop:
             while True:
                 if stop.is_set():
                     reason = "stopped"
+                    cause = why() if why is not None else ""
                     break
                 if self.safety.tripped is not None:
                     reason = "tripped"
@@ -214,15 +217,16 @@ class Loop:
             self.link.event("error", "trip", f"bus_error: {self.safety.detail}")
             reason = "tripped"
         finally:
-            self.safe_stop()
+            self.safe_stop(cause)
         if reason == "completed" and self.safety.tripped is not None:
             reason = "tripped"
         return reason
 
-    def safe_stop(self) -> None:
+    def safe_stop(self, cause: str = "") -> None:
         """Leave the rig at 0 V (:meth:`HostLink.safe_stop`), the truth held passed on, and
-        the ``stop`` event."""
+        the ``stop`` event, naming ``cause`` when one stopped the run early ("SIGINT")."""
         outcome = self.link.safe_stop(self._pump)
         self.truth.pass_on()
+        by = f" by {cause}" if cause else ""
         self.link.event("info", "stop",
-                        f"run stopped after {self.stats.cycles} cycles; {outcome}")
+                        f"run stopped after {self.stats.cycles} cycles{by}; {outcome}")

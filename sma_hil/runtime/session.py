@@ -345,6 +345,11 @@ class Run:
         stamp = loop.log_time_ns(emulator.k) if loop and emulator else time.time_ns()
         self.recorder.event(stamp, level, kind, message)
 
+    def _stop_cause(self) -> str:
+        """What set the run's stop: the signal received, else the caller's ``stop``."""
+        received = self.signals.received
+        return "the caller's stop" if received is None else signal.Signals(received).name
+
     def execute(self) -> RunOutcome:
         """Run the cycle to its end (duration, trip, signal or bus failure), leave the rig at
         0 V and close the log; returns the outcome (the summary is the caller's to print)."""
@@ -378,7 +383,7 @@ class Run:
                                f"cycle on {'any CPU' if cpu is None else f'CPU {cpu}'}, "
                                f"{scheduling}")
                 self.scheduling = scheduling
-                reason = loop.run(self.stop)
+                reason = loop.run(self.stop, self._stop_cause)
         if loop.safety.clamped:
             recorder.event(loop.log_time_ns(loop.last_seq), "warning", "commands_clamped",
                            f"{loop.safety.clamped} commands above V_max "

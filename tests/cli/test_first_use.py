@@ -143,3 +143,51 @@ def test_the_configurations_comments_are_plain_and_wrapped(cli):
 def test_help_shows_no_markup(cli, command):
     res = cli(*command, "--help")
     assert res.returncode == 0 and "``" not in res.stdout and ":class:" not in res.stdout
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_an_interrupted_runs_log_says_which_signal_stopped_it(cli, tmp_path, sig):
+    from support.logs import read_topics
+
+    log = tmp_path / "stopped.mcap"
+    proc = subprocess.Popen([*cli_command(), "run", "--lockstep", "--duration", "600", "-q",
+                             "--log", str(log)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stderr.readline().startswith("sma-hil run: ")    # the banner: it runs
+        proc.send_signal(sig)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 128 + sig
+    name = signal.Signals(sig).name
+    (stop,) = [e["message"] for e in read_topics(log)["/events"] if e["kind"] == "stop"]
+    assert f" by {name}; 0 V sent" in stop
+    assert f"stop | {stop}" in " ".join(out.replace("│", "|").split())     # the run's summary
+    reviewed = cli("review", str(log))
+    assert f" by {name}; 0 V sent" in reviewed.stdout
+    assert f"by {name}" in cli("review", str(log), "--json").stdout
+
+
+def test_a_completed_runs_stop_names_no_cause(cli, tmp_path):
+    res = cli("run", "--lockstep", "--duration", "0.2", "-q", "--log", "done.mcap")
+    assert res.returncode == 0, res.stderr
+    assert "run stopped after 201 cycles; 0 V sent" in res.stdout
+
+
+def test_result_lines_are_not_wrapped_off_a_terminal(cli, tmp_path):
+    """Piped (to grep, a file), each figure is one line however long; rich wrapped them at
+    80 columns."""
+    folder = tmp_path / "a-long-directory-name-for-the-log"
+    folder.mkdir()
+    res = cli("run", "--lockstep", "--duration", "0.2", "-q", "--log",
+              str(folder / ("x" * 60 + ".mcap")))
+    assert res.returncode == 0, res.stderr
+    lines = res.stdout.splitlines()
+    assert any(len(line) > 80 for line in lines)
+    (nis,) = [line for line in lines if "NIS of used samples" in line]
+    assert "samples" in nis.split("NIS")[1] and ("conservative" in nis or "consistent" in nis
+                                                  or "overconfident" in nis)
+    (log_line,) = [line for line in lines if line.startswith("log: ")]
+    assert log_line.endswith("x" * 60 + ".mcap")
