@@ -78,15 +78,24 @@ def run(cfg: config.Config | str | Path | None = None, *,
 
 
 def simulate(cfg: config.Config | None = None, *, profile: str | None = None,
-             duration_s: float | None = None, dt_s: float | None = None) -> np.ndarray:
+             duration_s: float | None = None, dt_s: float | None = None,
+             out: TextIO | None = None) -> np.ndarray:
     """The plant alone under a voltage profile, offline (``sma-hil simulate``): one row per
     sample, columns :data:`sma_hil.plant.model.SIM_COLUMNS` (t_s, voltage_V, theta_rad, ...). The
-    profile, duration (s) and step (s) default to the configuration's loop."""
+    profile, duration (s) and step (s) default to the configuration's loop. The PWM stage
+    delivers at most its supply ``pwm.V_supply_V``: a profile above it is simulated at the
+    supply, with a warning to ``out`` (None: nowhere)."""
     cfg = cfg or config.Config()
     dt = 1.0 / cfg.loop.rate_Hz if dt_s is None else dt_s
-    return model.simulate(model.Params.from_config(cfg),
-                          profiles.voltage_profile(profile or cfg.loop.profile),
-                          cfg.loop.duration_s if duration_s is None else duration_s, dt)
+    duration = cfg.loop.duration_s if duration_s is None else duration_s
+    voltage = profiles.voltage_profile(profile or cfg.loop.profile)
+    supply = cfg.pwm.V_supply_V
+    peak = max(voltage(k * dt) for k in range(int(round(duration / dt)) + 1))
+    if peak > supply and out is not None:
+        print(f"sma-hil simulate: warning: the profile reaches {peak:g} V, above the supply "
+              f"pwm.V_supply_V {supply:g} V: a PWM stage delivers at most its supply (duty 1), "
+              f"so {supply:g} V is simulated there", file=out, flush=True)
+    return model.simulate(model.Params.from_config(cfg), voltage, duration, dt)
 
 
 def read_log(path: str | Path) -> reader.Log:

@@ -32,13 +32,13 @@ def run(args: argparse.Namespace) -> int:
     dt = args.dt if args.dt is not None else 1.0 / cfg.loop.rate_Hz
     out = args.out
     if out == "-":
-        simulation.write_csv(sys.stdout,
-                             api.simulate(cfg, profile=spec, duration_s=duration, dt_s=dt))
+        rows = api.simulate(cfg, profile=spec, duration_s=duration, dt_s=dt, out=sys.stderr)
+        simulation.write_csv(sys.stdout, rows)
         return 0
     path = outputs.check(out, "--out", force=args.force)
     if path.suffix.lower() not in (".csv", ".mcap"):
         raise InputError(f"simulate: --out must end in .csv or .mcap (got {out})")
-    rows = api.simulate(cfg, profile=spec, duration_s=duration, dt_s=dt)
+    rows = api.simulate(cfg, profile=spec, duration_s=duration, dt_s=dt, out=sys.stderr)
     with outputs.atomic(path) as tmp:
         if path.suffix.lower() == ".mcap":
             simulation.write_mcap(tmp, cfg, rows, spec)

@@ -467,14 +467,15 @@ def simulate(p: Params, voltage: Callable[[float], float], duration_s: float,
              dt_s: float) -> np.ndarray:
     """The model alone, open loop: one row per sample (columns :data:`SIM_COLUMNS`).
 
-    Row k holds the state at t = k dt and the voltage applied over [k dt, (k+1) dt).
+    Row k holds the state at t = k dt and the voltage applied over [k dt, (k+1) dt): the
+    profile's, but at most the supply ``V_supply_V`` (a PWM stage at duty 1 delivers no more).
     """
     n = int(round(duration_s / dt_s)) + 1
     out = np.empty((n, len(SIM_COLUMNS)))
     s = initial_state(p)
     for k in range(n):
         t = k * dt_s
-        volts = voltage(t)
+        volts = min(voltage(t), p.V_supply_V)
         out[k] = (t, volts, s.theta_rad, s.omega_rad_s, s.sigma_Pa * 1e-6, s.temp_C, s.xi,
                   strain(p, s.theta_rad))
         s = step(p, s, volts, dt_s)

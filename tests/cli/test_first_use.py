@@ -191,3 +191,27 @@ def test_result_lines_are_not_wrapped_off_a_terminal(cli, tmp_path):
                                                   or "overconfident" in nis)
     (log_line,) = [line for line in lines if line.startswith("log: ")]
     assert log_line.endswith("x" * 60 + ".mcap")
+
+
+@pytest.mark.parametrize("volts", [12.5, 30.0])
+def test_simulate_above_the_supply_runs_at_the_supply_with_a_warning(cli, volts):
+    """A PWM stage at duty 1 delivers its supply and no more: 30 V simulates as 12 V does."""
+    import io
+
+    import numpy as np
+
+    supply = config.Config().pwm.V_supply_V
+    res = cli("simulate", "--profile", f"constant:volts={volts:g}", "--duration", "2")
+    assert res.returncode == 0
+    (warning,) = res.stderr.strip().splitlines()
+    assert f"reaches {volts:g} V, above the supply pwm.V_supply_V {supply:g} V" in warning
+    at_supply = cli("simulate", "--profile", f"constant:volts={supply:g}", "--duration", "2")
+    assert at_supply.stderr == ""
+    got, want = (np.loadtxt(io.StringIO(r.stdout), delimiter=",", skiprows=1)
+                 for r in (res, at_supply))
+    assert np.array_equal(got, want) and np.all(got[:, 1] == supply)
+
+
+def test_simulate_below_the_supply_says_nothing(cli):
+    res = cli("simulate", "--profile", "sinusoid:amplitude=11.9", "--duration", "15")
+    assert res.returncode == 0 and res.stderr == ""
