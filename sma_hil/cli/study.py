@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import os
+from pathlib import Path
 
+from ..errors import InputError
 from .common import NewParser
 
 
@@ -20,8 +23,41 @@ def add(new: NewParser) -> None:
     p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    from .. import study
+def out_dir(given: str | None, name: str) -> Path:
+    """The study's directory (``--out``, default runs/study-NAME), created if it is not there;
+    :class:`InputError` (one line) where it cannot be."""
+    target = Path(given) if given else Path("runs") / f"study-{name}"
+    if not target.parent.is_dir() and given:
+        raise InputError(f"--out {target}: the directory {target.parent} does not exist")
+    if target.exists() and not target.is_dir():
+        raise InputError(f"--out {target} is not a directory")
+    try:
+        target.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"--out {target}: cannot create it: {exc.strerror or exc}") from None
+    if not os.access(target, os.W_OK | os.X_OK):
+        raise InputError(f"--out {target}: the directory is not writable")
+    return target
 
-    return study.main(args.file, scheduler=args.scheduler, workers=args.workers,
-                      out_dir=args.out)
+
+def run(args: argparse.Namespace) -> int:
+    """Run the study file and print what it did; 0 when every cell is in the table, 1 when
+    some failed."""
+    from ..studies import runner, spec
+
+    study = spec.load(args.file)
+    if args.scheduler is not None and args.workers is not None:
+        raise InputError("--workers sizes the local cluster; a --scheduler's workers are its own")
+    if args.workers is not None and args.workers < 1:
+        raise InputError(f"--workers must be at least 1 (got {args.workers})")
+    target = out_dir(args.out, study.name)
+    outcome = runner.execute(study, target, scheduler=args.scheduler, workers=args.workers)
+    rate = outcome.ran / outcome.elapsed_s if outcome.elapsed_s > 0 else 0.0
+    retried = "not known" if outcome.retried is None else str(outcome.retried)
+    print(f"study {study.name}: ran {outcome.ran} cells in {outcome.elapsed_s:.1f} s "
+          f"({rate:.2f} cells/s); {outcome.skipped} were in the table already; "
+          f"{retried} re-run after their worker died; {len(outcome.failed)} failed")
+    for cell, why in outcome.failed[:5]:
+        print(f"  failed: {' / '.join(cell.key())}: {why}")
+    print(f"wrote {', '.join(str(p) for p in outcome.wrote)}")
+    return outcome.exit_code

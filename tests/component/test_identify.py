@@ -1,5 +1,6 @@
-"""``sma-hil identify`` (issue 17) on real logs of the emulated rig whose plant has other
-parameters than the run's configuration (issue 17's perturbed truth), read, fitted and written
+"""``sma-hil identify`` on real logs of the emulated rig whose plant has other parameters than
+the run's configuration (a perturbed truth: convection, transformation temperatures and spring
+off by a few per cent or degrees), read, fitted and written
 by the command line's own entry point; the pieces checked against independent calculations."""
 
 from __future__ import annotations
@@ -17,8 +18,10 @@ import numpy as np
 import pytest
 
 from sma_hil import cli as entry
-from sma_hil import config, identify
+from sma_hil import config
+from sma_hil.cli import identify as cli_identify
 from sma_hil.control import profiles
+from sma_hil.identify import fit, problem, records, uncertainty
 from sma_hil.log import review
 from sma_hil.plant import model
 
@@ -31,7 +34,7 @@ TRUTH = CFG.replace(**PERTURBED)
 
 
 def _value(cfg: config.Config, name: str) -> float:
-    p = identify.PARAMETERS[name]
+    p = problem.PARAMETERS[name]
     return float(getattr(getattr(cfg, p.table), p.key))
 
 
@@ -56,7 +59,7 @@ def _one_line(code: int, err: str, want_code: int, *words: str) -> None:
 def ident_log(tmp_path_factory) -> Path:
     """60 s of the ident profile on the rig with the perturbed truth."""
     path = tmp_path_factory.mktemp("ident") / "ident.mcap"
-    return identify.emulated_log(CFG, TRUTH, path, out=io.StringIO())
+    return records.emulated_log(CFG, TRUTH, path, out=io.StringIO())
 
 
 @pytest.fixture(scope="module")
@@ -83,13 +86,13 @@ def test_the_fit_model_is_the_emulators_plant(ident_log):
     """At the truth, the fit's simulation of the log's voltages gives every encoder count the
     emulated rig logged (the model is the same physics, stepped the same way), and its coarse
     1 ms substep stays within half a count of it."""
-    rec = identify.load_record(ident_log)
+    rec = records.load_record(ident_log)
     count = rec.rad_per_count
-    exact = identify.simulate_angles(model.Params.from_config(rec.cfg.replace(**PERTURBED)),
+    exact = problem.simulate_angles(model.Params.from_config(rec.cfg.replace(**PERTURBED)),
                                      rec.volts, rec.dt_s, rec.seq)
     assert np.array_equal(np.round(exact / count), np.round(rec.theta_rad / count))
-    coarse = identify.simulate_angles(
-        model.Params.from_config(identify.fit_params(rec.cfg.replace(**PERTURBED))),
+    coarse = problem.simulate_angles(
+        model.Params.from_config(problem.fit_params(rec.cfg.replace(**PERTURBED))),
         rec.volts, rec.dt_s, rec.seq)
     assert np.max(np.abs(coarse - exact)) < 0.5 * count
     # the voltage over each sample is the command the rig applied, the profile's to the
@@ -102,11 +105,11 @@ def test_the_fit_model_is_the_emulators_plant(ident_log):
 def test_the_perturbed_truth_is_recovered_inside_its_intervals(identified):
     fitted, printed, out = identified
     for name in ("h0", "h2", "A_s", "M_s", "k_s", "A_f", "M_f"):
-        key = identify.PARAMETERS[name].key
+        key = problem.PARAMETERS[name].key
         value, low, high = fitted[key]
         truth = _value(TRUTH, name)
         assert low <= truth <= high, (name, truth, low, high)
-        if identify.PARAMETERS[name].unit == "degC":
+        if problem.PARAMETERS[name].unit == "degC":
             assert abs(value - truth) < 0.5, (name, value, truth)
         else:
             assert abs(value - truth) < 0.05 * truth, (name, value, truth)
@@ -114,10 +117,10 @@ def test_the_perturbed_truth_is_recovered_inside_its_intervals(identified):
     # the file is a configuration `sma-hil run --config` takes, with the fitted values, as
     # --json printed them
     cfg = config.load(out)
-    for name in identify.DEFAULT_PARAMS:
+    for name in problem.DEFAULT_PARAMS:
         value = printed["parameters"][name]["value"]
         assert _value(cfg, name) == value
-        assert fitted[identify.PARAMETERS[name].key][0] == pytest.approx(value, rel=1e-5)
+        assert fitted[problem.PARAMETERS[name].key][0] == pytest.approx(value, rel=1e-5)
 
 
 def test_the_file_names_its_logs_by_hash(identified, ident_log):
@@ -138,7 +141,7 @@ def test_the_identified_file_serves_the_coupled_filter(identified, tmp_path):
     rms = {}
     for label, cfg in (("identified", config.load(out).replace(loop={"rate_Hz": RATE_HZ})),
                        ("true", TRUTH), ("paper", CFG)):
-        log = identify.emulated_log(cfg, TRUTH, tmp_path / f"{label}.mcap",
+        log = records.emulated_log(cfg, TRUTH, tmp_path / f"{label}.mcap",
                                     profile="switching-step", duration_s=30.0,
                                     out=io.StringIO())
         rms[label] = review.summary(log)["rms_error"]["temp_C"]
@@ -147,19 +150,19 @@ def test_the_identified_file_serves_the_coupled_filter(identified, tmp_path):
 
 
 def test_a_log_where_the_wire_never_transforms_is_refused(capsys, tmp_path):
-    log = identify.emulated_log(CFG, TRUTH, tmp_path / "warm.mcap", profile="constant:volts=4",
+    log = records.emulated_log(CFG, TRUTH, tmp_path / "warm.mcap", profile="constant:volts=4",
                                 duration_s=20.0, out=io.StringIO())
     code, out, err = _cli(capsys, "identify", str(log), "--out", str(tmp_path / "rig.toml"))
-    _one_line(code, err, identify.EXIT_NOT_IDENTIFIABLE, "not identifiable",
+    _one_line(code, err, cli_identify.EXIT_NOT_IDENTIFIABLE, "not identifiable",
               "never transformed", "ident profile")
     assert out == "" and not (tmp_path / "rig.toml").exists()
 
 
 def test_a_log_that_never_cools_back_cannot_give_the_cooling_temperatures(capsys, tmp_path):
-    log = identify.emulated_log(CFG, TRUTH, tmp_path / "hot.mcap", profile="constant:volts=8",
+    log = records.emulated_log(CFG, TRUTH, tmp_path / "hot.mcap", profile="constant:volts=8",
                                 duration_s=20.0, out=io.StringIO())
     code, _, err = _cli(capsys, "identify", str(log))
-    _one_line(code, err, identify.EXIT_NOT_IDENTIFIABLE, "M_s, M_f", "never back on cooling")
+    _one_line(code, err, cli_identify.EXIT_NOT_IDENTIFIABLE, "M_s, M_f", "never back on cooling")
 
 
 HEATING_TRUTH = CFG.replace(heat=PERTURBED["heat"] | {"h2_W_per_m2_C3": 1e-3},
@@ -169,7 +172,7 @@ HEATING_TRUTH = CFG.replace(heat=PERTURBED["heat"] | {"h2_W_per_m2_C3": 1e-3},
 @pytest.fixture(scope="module")
 def heating_log(tmp_path_factory) -> Path:
     """20 s at 8 V on a rig whose h0 and A_s alone differ from the configuration's."""
-    return identify.emulated_log(CFG, HEATING_TRUTH, tmp_path_factory.mktemp("hot") / "h.mcap",
+    return records.emulated_log(CFG, HEATING_TRUTH, tmp_path_factory.mktemp("hot") / "h.mcap",
                                  profile="constant:volts=8", duration_s=20.0, out=io.StringIO())
 
 
@@ -177,16 +180,17 @@ def test_heating_alone_identifies_h0_and_A_s_from_three_starts(heating_log):
     """Where only h0 and A_s differ from the configuration, a heating log identifies both; the
     further starts end as they reach the first one's minimum."""
     truth = HEATING_TRUTH
-    rec = identify.load_record(heating_log)
-    fit = identify.fit([rec], ("h0", "A_s"), starts=3)
+    rec = records.load_record(heating_log)
+    result = fit.fit([rec], ("h0", "A_s"), starts=3)
     for i, name in enumerate(("h0", "A_s")):
-        assert fit.low[i] <= _value(truth, name) <= fit.high[i]
-    # the intervals are identify.covariance's (tools/identify/evidence.py's) at the optimum
-    c = identify.covariance(identify.Problem([rec], ("h0", "A_s")), fit.jacobian, fit.residuals)
-    assert np.array_equal(c.std, fit.std) and np.array_equal(c.corr, fit.corr)
-    assert [s.status for s in fit.starts[1:]] == ["reached the best start's minimum"] * 2
-    assert all(s.cost <= fit.starts[0].cost * 1.001 for s in fit.starts)
-    assert all(s.evaluations < fit.starts[0].evaluations for s in fit.starts[1:])
+        assert result.low[i] <= _value(truth, name) <= result.high[i]
+    # the intervals are uncertainty.covariance's (tools/identify/evidence.py's) at the optimum
+    c = uncertainty.covariance(problem.Problem([rec], ("h0", "A_s")), result.jacobian,
+                               result.residuals)
+    assert np.array_equal(c.std, result.std) and np.array_equal(c.corr, result.corr)
+    assert [s.status for s in result.starts[1:]] == ["reached the best start's minimum"] * 2
+    assert all(s.cost <= result.starts[0].cost * 1.001 for s in result.starts)
+    assert all(s.evaluations < result.starts[0].evaluations for s in result.starts[1:])
 
 
 #: A heating band 12 and 10 degC above the configuration's (A_s 80, A_f 88 against 68, 78).
@@ -196,7 +200,7 @@ HIGH_BAND_TRUTH = CFG.replace(wire={"A_s_C": 80.0, "A_f_C": 88.0})
 @pytest.fixture(scope="module")
 def high_band_log(tmp_path_factory) -> Path:
     """10 s at 8 V on a rig whose heating band lies above the configuration's."""
-    return identify.emulated_log(CFG, HIGH_BAND_TRUTH,
+    return records.emulated_log(CFG, HIGH_BAND_TRUTH,
                                  tmp_path_factory.mktemp("band") / "band.mcap",
                                  profile="constant:volts=8", duration_s=10.0, out=io.StringIO())
 
@@ -236,11 +240,11 @@ def test_every_point_within_a_lone_band_ends_bounds_is_a_valid_band(name):
     (the logs' configured partners differ: the tightest holds)."""
     cfgs = [CFG, CFG.replace(wire={"A_s_C": 60.0, "A_f_C": 74.0, "M_s_C": 56.0,
                                    "M_f_C": 40.0})]
-    recs = [identify.Record(Path(f"{k}.mcap"), "", c, 1 / RATE_HZ, np.zeros(2), np.arange(2),
+    recs = [records.Record(Path(f"{k}.mcap"), "", c, 1 / RATE_HZ, np.zeros(2), np.arange(2),
                             np.zeros(2)) for k, c in enumerate(cfgs)]
-    problem = identify.Problem(recs, ("h0", name))
-    for corner in itertools.product(*zip(*problem.bounds, strict=True)):
-        problem.configs(np.array(corner))          # ConfigError where the band is inverted
+    pr = problem.Problem(recs, ("h0", name))
+    for corner in itertools.product(*zip(*pr.bounds, strict=True)):
+        pr.configs(np.array(corner))          # ConfigError where the band is inverted
 
 
 def test_bad_input_is_one_line_and_exit_2(capsys, tmp_path, ident_log):
@@ -274,14 +278,14 @@ def test_the_sandwich_covariance_against_a_direct_sum():
     jac, r = rng.standard_normal((300, 3)), rng.standard_normal(300)
     a_inv = np.linalg.inv(jac.T @ jac)
     white = a_inv @ (jac.T * r * r) @ jac @ a_inv
-    assert np.allclose(identify.sandwich_covariance(jac, r, 0), white)
+    assert np.allclose(uncertainty.sandwich_covariance(jac, r, 0), white)
     s = jac * r[:, None]
     lag = 7
     omega = s.T @ s
     for k in range(1, lag + 1):
         g = s[k:].T @ s[:-k]
         omega += (1 - k / (lag + 1)) * (g + g.T)
-    assert np.allclose(identify.sandwich_covariance(jac, r, lag), a_inv @ omega @ a_inv)
+    assert np.allclose(uncertainty.sandwich_covariance(jac, r, lag), a_inv @ omega @ a_inv)
 
 
 @pytest.mark.parametrize("scale", [0.7, 1.0, 1.3])
@@ -309,11 +313,11 @@ def test_unseen_parameters_are_those_along_the_null_space():
     the Jacobian's null space (their interval is infinite); a full-rank Jacobian has none."""
     rng = np.random.default_rng(2)
     jac = rng.standard_normal((5000, 5))
-    assert not identify.unseen(jac).any()
+    assert not uncertainty.unseen(jac).any()
     jac[:, 3] = 0.0
-    assert identify.unseen(jac).tolist() == [False, False, False, True, False]
+    assert uncertainty.unseen(jac).tolist() == [False, False, False, True, False]
     jac[:, 1] = -2.5 * jac[:, 0]
-    assert identify.unseen(jac).tolist() == [True, True, False, True, False]
+    assert uncertainty.unseen(jac).tolist() == [True, True, False, True, False]
 
 
 def test_the_fit_on_a_dask_scheduler_is_the_fit_here(heating_log):
@@ -321,11 +325,11 @@ def test_the_fit_on_a_dask_scheduler_is_the_fit_here(heating_log):
     same fit, to the bit, as in this process."""
     from distributed import LocalCluster
 
-    rec = identify.load_record(heating_log)
-    here = identify.fit([rec], ("h0", "A_s"), starts=1)
+    rec = records.load_record(heating_log)
+    here = fit.fit([rec], ("h0", "A_s"), starts=1)
     with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
                       dashboard_address=None) as cluster:
-        there = identify.fit([rec], ("h0", "A_s"), starts=1,
+        there = fit.fit([rec], ("h0", "A_s"), starts=1,
                              scheduler=cluster.scheduler_address)
     assert np.array_equal(here.value, there.value) and np.array_equal(here.std, there.std)
     assert there.starts[0].evaluations == here.starts[0].evaluations

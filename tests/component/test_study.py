@@ -25,8 +25,10 @@ import pytest
 from support import REPO
 from support.harness import cli_command
 
-from sma_hil import cli, study
+from sma_hil import cli
 from sma_hil.errors import InputError
+from sma_hil.studies import report, runner, spec
+from sma_hil.studies.table import TABLE, Table, read_rows
 
 ROOT = REPO
 
@@ -85,14 +87,14 @@ def _write(directory: Path, name: str, text: str) -> Path:
 
 
 def _rows(out: Path) -> list[dict[str, str]]:
-    with (out / study.TABLE).open(newline="", encoding="utf-8") as fh:
+    with (out / TABLE).open(newline="", encoding="utf-8") as fh:
         return list(csv.DictReader(fh))
 
 
 def _table(out: Path) -> dict[tuple[str, ...], dict[str, str]]:
     """The table by cell key; every cell exactly once."""
     rows = _rows(out)
-    table = {tuple(r[k] for k in study.KEY): r for r in rows}
+    table = {tuple(r[k] for k in spec.KEY): r for r in rows}
     assert len(table) == len(rows), "a cell is in the table twice"
     return table
 
@@ -104,30 +106,30 @@ def studies(tmp_path_factory) -> dict[str, tuple[Path, dict]]:
     out = {}
     for name, text in (("small", SMALL), ("long", LONG)):
         path = _write(base, name, text)
-        s = study.load(path)
-        outcome = study.execute(s, base / f"{name}-sequential", sequential=True, plot=False)
+        s = spec.load(path)
+        outcome = runner.execute(s, base / f"{name}-sequential", sequential=True, plot=False)
         assert outcome.ran == len(s.cells) and not outcome.failed
         out[name] = (path, _table(base / f"{name}-sequential"))
     return out
 
 
 def test_the_shipped_study_files_load_with_their_cells():
-    estimation = study.load(ROOT / "studies" / "estimation.toml")
+    estimation = spec.load(ROOT / "studies" / "estimation.toml")
     # 8 inputs x 4 truths x 3 initial errors x 2 filters x 20 seeds, and 8 x 2 x 50 consistency
     assert len(estimation.cells) == 8 * 4 * 3 * 2 * 20 + 8 * 2 * 50
-    consistency = study.load(ROOT / "studies" / "consistency.toml")
+    consistency = spec.load(ROOT / "studies" / "consistency.toml")
     assert consistency.cells and {c.truth for c in consistency.cells} == {"deterministic",
                                                                           "disturbed"}
     assert "nees_mean" in consistency.summary
-    faults = study.load(ROOT / "studies" / "faults.toml")
+    faults = spec.load(ROOT / "studies" / "faults.toml")
     assert {c.runner for c in faults.cells} == {"lockstep"} and "" in {c.faults for c in
                                                                        faults.cells}
 
 
 def test_a_cell_is_the_same_to_the_bit_from_its_seed_and_differs_with_another(studies):
     path, reference = studies["small"]
-    cells = study.load(path).cells
-    again = {tuple(r[k] for k in study.KEY): r for r in map(study.run_cell, cells[:4])}
+    cells = spec.load(path).cells
+    again = {tuple(r[k] for k in spec.KEY): r for r in map(runner.run_cell, cells[:4])}
     assert all(reference[key] == row for key, row in again.items())
     a, b = (reference[c.key()] for c in cells[:2])       # seeds 0 and 1 of one cell
     assert a["seed"] != b["seed"] and a["rms_theta_rad"] != b["rms_theta_rad"]
@@ -136,45 +138,45 @@ def test_a_cell_is_the_same_to_the_bit_from_its_seed_and_differs_with_another(st
 @pytest.mark.slow
 def test_a_local_cluster_gives_the_sequential_table_to_the_bit(studies, tmp_path):
     path, reference = studies["small"]
-    s = study.load(path)
-    outcome = study.execute(s, tmp_path / "out", workers=2)
+    s = spec.load(path)
+    outcome = runner.execute(s, tmp_path / "out", workers=2)
     assert (outcome.ran, outcome.skipped, outcome.failed) == (len(s.cells), 0, [])
     assert outcome.where.startswith("a local cluster of 2 worker processes")
     assert _table(tmp_path / "out") == reference
-    summary = (tmp_path / "out" / study.SUMMARY_MD).read_text()
+    summary = (tmp_path / "out" / report.SUMMARY_MD).read_text()
     assert summary.count("\n| step |") + summary.count("\n| pid |") == 2 * 8 + 2
-    assert (tmp_path / "out" / study.SUMMARY_PNG).stat().st_size > 1000
+    assert (tmp_path / "out" / report.SUMMARY_PNG).stat().st_size > 1000
 
 
 def test_the_summary_does_not_depend_on_the_order_cells_finished_in(studies, tmp_path):
     path, reference = studies["small"]
-    s = study.load(path)
+    s = spec.load(path)
     summaries = []
     for name, rows in (("forward", list(reference.values())),
                        ("backward", list(reference.values())[::-1])):
         out = tmp_path / name
         out.mkdir()
-        with study.Table(out / study.TABLE, s.columns) as table:
+        with Table(out / TABLE, s.columns) as table:
             for row in rows:
                 table.append(row)
-        outcome = study.execute(s, out, sequential=True, plot=False)
+        outcome = runner.execute(s, out, sequential=True, plot=False)
         assert outcome.ran == 0 and outcome.skipped == len(s.cells)
-        summaries.append((out / study.SUMMARY_MD).read_text())
+        summaries.append((out / report.SUMMARY_MD).read_text())
     assert summaries[0] == summaries[1]
 
 
 def test_a_torn_last_line_is_cut_and_its_cell_runs_again(studies, tmp_path):
     path, reference = studies["small"]
-    s = study.load(path)
+    s = spec.load(path)
     out = tmp_path / "out"
     out.mkdir()
     rows = list(reference.values())
-    with study.Table(out / study.TABLE, s.columns) as table:
+    with Table(out / TABLE, s.columns) as table:
         for row in rows[:5]:
             table.append(row)
-    with (out / study.TABLE).open("a", encoding="utf-8") as fh:
+    with (out / TABLE).open("a", encoding="utf-8") as fh:
         fh.write(",".join(rows[5][c] for c in s.columns)[:40])    # a machine died mid-write
-    outcome = study.execute(s, out, sequential=True, plot=False)
+    outcome = runner.execute(s, out, sequential=True, plot=False)
     assert (outcome.skipped, outcome.ran) == (5, len(s.cells) - 5)
     assert _table(out) == reference
 
@@ -192,8 +194,8 @@ def test_the_parquet_table_holds_the_csv_rows(studies, tmp_path):
     import pyarrow.parquet as pq
 
     path, reference = studies["small"]
-    study.execute(study.load(path), tmp_path / "out", sequential=True, plot=False)
-    columns = pq.read_table(tmp_path / "out" / study.PARQUET).to_pydict()
+    runner.execute(spec.load(path), tmp_path / "out", sequential=True, plot=False)
+    columns = pq.read_table(tmp_path / "out" / report.PARQUET).to_pydict()
     rows = _rows(tmp_path / "out")
     assert len(columns["seed"]) == len(rows)
     assert [repr(v) for v in columns["rms_temp_C"]] == [r["rms_temp_C"] for r in rows]
@@ -223,9 +225,9 @@ duration_s = 0.5
 faults = ["drop=0.05"]
 seeds = [1]
 """)
-    (cell,) = study.load(path).cells
-    row = study.run_cell(cell)
-    assert row == study.run_cell(cell)
+    (cell,) = spec.load(path).cells
+    row = runner.run_cell(cell)
+    assert row == runner.run_cell(cell)
     assert int(row["cycles"]) < 501          # 5 % of the encoder frames dropped
     assert float(row["rms_theta_rad"]) < 1e-3 and row["trip"] == ""
     logs = [d for d in made if d.name.startswith("sma-hil-cell-")]
@@ -250,13 +252,13 @@ heat = { h0_W_per_m2_C = 26.0 }
 [matrix.m]
 truths = ["exact", "h0"]
 """
-    cells = study.load(_write(tmp_path, "lockt", body)).cells
-    rows = {c.truth: study.run_cell(c) for c in cells}
-    assert rows["h0"] == study.run_cell(next(c for c in cells if c.truth == "h0"))
+    cells = spec.load(_write(tmp_path, "lockt", body)).cells
+    rows = {c.truth: runner.run_cell(c) for c in cells}
+    assert rows["h0"] == runner.run_cell(next(c for c in cells if c.truth == "h0"))
     assert float(rows["h0"]["rms_temp_C"]) > float(rows["exact"]["rms_temp_C"])
     bad = _write(tmp_path, "lockd", body + "[truths.noisy]\ndisturbed = true\n")
     with pytest.raises(InputError, match="disturbed truth"):
-        study.load(bad)
+        spec.load(bad)
 
 
 # --- a real scheduler and workers on 127.0.0.1 ----------------------------------------------
@@ -341,7 +343,7 @@ def _study_with_rows(path: Path, out: Path, *args: str) -> subprocess.Popen:
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     deadline = time.monotonic() + 60
-    while not (out / study.TABLE).exists() or len(_rows(out)) < 2:
+    while not (out / TABLE).exists() or len(_rows(out)) < 2:
         if time.monotonic() >= deadline or proc.poll() is not None:
             _stop(proc)
             pytest.fail(f"no two rows in 60 s: {proc.stderr.read() if proc.stderr else ''}")
@@ -427,8 +429,8 @@ estimators = ["paper"]
 """
 
 
-def _by_truth(s: study.Study, out: Path) -> dict[tuple[str, str], dict[str, str]]:
-    return {(r["truth"], r["seed"]): r for r in study.read_rows(s, out)}
+def _by_truth(s: spec.Study, out: Path) -> dict[tuple[str, str], dict[str, str]]:
+    return {(r["truth"], r["seed"]): r for r in read_rows(s, out)}
 
 
 def test_an_edited_cell_runs_again_and_only_it(tmp_path, monkeypatch):
@@ -437,19 +439,19 @@ def test_an_edited_cell_runs_again_and_only_it(tmp_path, monkeypatch):
     longer in the file stay in the table, left out of the summary (and are the study's again
     when the file is edited back)."""
     ran: list[tuple[str, ...]] = []
-    run_cell = study.run_cell
+    run_cell = runner.run_cell
 
-    def counted(cell: study.Cell) -> dict[str, str]:
+    def counted(cell: spec.Cell) -> dict[str, str]:
         ran.append(cell.key())
         return run_cell(cell)
 
-    monkeypatch.setattr(study, "run_cell", counted)
+    monkeypatch.setattr(runner, "run_cell", counted)
     out = tmp_path / "out"
 
-    def invoke(text: str) -> tuple[study.Study, study.Outcome, list[tuple[str, ...]]]:
+    def invoke(text: str) -> tuple[spec.Study, runner.Outcome, list[tuple[str, ...]]]:
         ran.clear()
-        s = study.load(_write(tmp_path, "edited", text))
-        outcome = study.execute(s, out, sequential=True, plot=False, out=io.StringIO())
+        s = spec.load(_write(tmp_path, "edited", text))
+        outcome = runner.execute(s, out, sequential=True, plot=False, out=io.StringIO())
         assert outcome.ran == len(ran) and not outcome.failed
         return s, outcome, list(ran)
 
@@ -462,10 +464,10 @@ def test_an_edited_cell_runs_again_and_only_it(tmp_path, monkeypatch):
     after = _by_truth(s, out)
     assert after[("exact", "0")] == before[("exact", "0")]
     assert after[("exact", "1")] == before[("exact", "1")]
-    assert after[("warm", "0")][study.SPEC] != before[("warm", "0")][study.SPEC]
+    assert after[("warm", "0")][spec.SPEC] != before[("warm", "0")][spec.SPEC]
     assert after[("warm", "0")]["rms_temp_C"] != before[("warm", "0")]["rms_temp_C"]
     assert len(_rows(out)) == 4                             # the old row stays in the table
-    summary = (out / study.SUMMARY_MD).read_text()
+    summary = (out / report.SUMMARY_MD).read_text()
     assert "Rows left out: 1 of the table's rows" in summary
     line = summary.split("## b")[1].splitlines()[4]         # matrix b: its new row alone
     assert line.startswith("| 1 | ") and f"| {float(after[('warm', '0')]['rms_temp_C']):.4g} |" \
@@ -474,12 +476,12 @@ def test_an_edited_cell_runs_again_and_only_it(tmp_path, monkeypatch):
     s, back, cells = invoke(EDITED.format(T_inf=23.0))      # edited back: the old row again
     assert cells == [] and _by_truth(s, out) == before and back.stale == 1
     s, removed, cells = invoke(EDITED.format(T_inf=23.0).split("[matrix.b]")[0])
-    assert cells == [] and removed.stale == 2 and len(study.read_rows(s, out)) == 2
+    assert cells == [] and removed.stale == 2 and len(read_rows(s, out)) == 2
 
 
 def _hashes(text: str, directory: Path) -> dict[tuple[str, ...], str]:
     directory.mkdir(exist_ok=True)
-    return {c.key(): c.spec_hash for c in study.load(_write(directory, "spec", text)).cells}
+    return {c.key(): c.spec_hash for c in spec.load(_write(directory, "spec", text)).cells}
 
 
 SPEC_BASE = """
@@ -527,7 +529,7 @@ def test_the_spec_hash_changes_with_exactly_the_cells_an_edit_changes(edit, tmp_
     assert old in SPEC_BASE
     before = _hashes(SPEC_BASE, tmp_path)
     after = _hashes(SPEC_BASE.replace(old, new), tmp_path)
-    cells = study.load(tmp_path / "spec.toml").cells
+    cells = spec.load(tmp_path / "spec.toml").cells
     assert before.keys() == after.keys() and len(set(before.values())) == len(before)
     want = {c.key() for c in cells if changed(c)}
     assert want and {k for k in before if before[k] != after[k]} == want
@@ -542,8 +544,8 @@ def test_the_spec_hash_is_a_csv_files_content_not_its_path_nor_the_process(tmp_p
         (tmp_path / where / "volts.csv").write_text(csv_text, encoding="utf-8")
     here, there = _hashes(SPEC_BASE, tmp_path / "here"), _hashes(SPEC_BASE, tmp_path / "there")
     assert here == there
-    code = ("import json, sys; from sma_hil import study; print(json.dumps("
-            "[[list(c.key()), c.spec_hash] for c in study.load(sys.argv[1]).cells]))")
+    code = ("import json, sys; from sma_hil.studies import spec; print(json.dumps("
+            "[[list(c.key()), c.spec_hash] for c in spec.load(sys.argv[1]).cells]))")
     done = subprocess.run([sys.executable, "-c", code, str(tmp_path / "there" / "spec.toml")],
                           capture_output=True, text=True, check=True,
                           env={**os.environ, "PYTHONHASHSEED": "12345"})
@@ -557,16 +559,16 @@ def test_a_table_without_the_spec_column_is_one_line_and_exit_2(tmp_path, capsys
     """An older sma-hil's table (no spec_hash column) cannot tell a changed cell: refused, the
     table untouched."""
     path = _write(tmp_path, "edited", EDITED.format(T_inf=23.0))
-    s = study.load(path)
+    s = spec.load(path)
     out = tmp_path / "out"
     out.mkdir()
-    old = [c for c in s.columns if c != study.SPEC]
-    (out / study.TABLE).write_text(",".join(old) + "\n", encoding="utf-8")
+    old = [c for c in s.columns if c != spec.SPEC]
+    (out / TABLE).write_text(",".join(old) + "\n", encoding="utf-8")
     assert cli.main(["study", str(path), "--out", str(out)]) == 2
     (line,) = capsys.readouterr().err.splitlines()
-    assert line.startswith(f"sma-hil study: {out / study.TABLE} is a table without the "
-                           f"{study.SPEC} column") and "give another --out" in line
-    assert (out / study.TABLE).read_text() == ",".join(old) + "\n"
+    assert line.startswith(f"sma-hil study: {out / TABLE} is a table without the "
+                           f"{spec.SPEC} column") and "give another --out" in line
+    assert (out / TABLE).read_text() == ",".join(old) + "\n"
 
 
 BAD = {
@@ -632,7 +634,7 @@ def test_bad_options_are_one_line_and_exit_2(case, tmp_path, capsys):
     path = _write(tmp_path, "good", EDITED.format(T_inf=23.0))
     (tmp_path / "file").write_text("", encoding="utf-8")
     (tmp_path / "other").mkdir()
-    (tmp_path / "other" / study.TABLE).write_text("a,b\n1,2\n", encoding="utf-8")
+    (tmp_path / "other" / TABLE).write_text("a,b\n1,2\n", encoding="utf-8")
     args = [a.format(tmp=tmp_path) for a in args]
     if "--out" not in args:
         args += ["--out", str(tmp_path / "out")]
@@ -641,7 +643,7 @@ def test_bad_options_are_one_line_and_exit_2(case, tmp_path, capsys):
     assert captured.out == "" and "Traceback" not in captured.err
     (line,) = captured.err.splitlines()
     assert line.startswith("sma-hil study: ") and message.format(tmp=tmp_path) in line, line
-    assert (tmp_path / "other" / study.TABLE).read_text() == "a,b\n1,2\n"
+    assert (tmp_path / "other" / TABLE).read_text() == "a,b\n1,2\n"
 
 
 def test_a_missing_study_file_is_one_line_and_exit_2_from_the_installed_command(tmp_path, cli):
@@ -667,16 +669,16 @@ duration_s = 0.3
 [matrix.m]
 seeds = 2
 """)
-    s = study.load(path)
+    s = spec.load(path)
     profile.rename(tmp_path / "gone.csv")
-    outcome = study.execute(s, tmp_path / "out", sequential=True, plot=False)
+    outcome = runner.execute(s, tmp_path / "out", sequential=True, plot=False)
     assert outcome.exit_code == 1 and outcome.ran == 2
     assert sorted(c.input for c, _ in outcome.failed) == ["csv", "csv"]
     assert all("cannot read" in why for _, why in outcome.failed)
     assert {r["input"] for r in _rows(tmp_path / "out")} == {"step"}
-    assert "- failed: m / csv / " in (tmp_path / "out" / study.SUMMARY_MD).read_text()
+    assert "- failed: m / csv / " in (tmp_path / "out" / report.SUMMARY_MD).read_text()
     (tmp_path / "gone.csv").rename(profile)
-    again = study.execute(s, tmp_path / "out", sequential=True, plot=False)
+    again = runner.execute(s, tmp_path / "out", sequential=True, plot=False)
     assert (again.exit_code, again.skipped, again.ran) == (0, 2, 2)
     assert len(_table(tmp_path / "out")) == 4
 
@@ -685,19 +687,19 @@ def test_a_second_study_on_the_same_directory_is_refused(studies, tmp_path, caps
     path, _ = studies["small"]
     out = tmp_path / "out"
     out.mkdir()
-    with study.Table(out / study.TABLE, study.load(path).columns):   # a study writing there
+    with Table(out / TABLE, spec.load(path).columns):   # a study writing there
         assert cli.main(["study", str(path), "--out", str(out)]) == 2
     (line,) = capsys.readouterr().err.splitlines()
-    assert line == (f"sma-hil study: {out / study.TABLE} is being written by another study: "
+    assert line == (f"sma-hil study: {out / TABLE} is being written by another study: "
                     "wait for it, or give another --out")
-    assert len((out / study.TABLE).read_text().splitlines()) == 1      # the header alone
+    assert len((out / TABLE).read_text().splitlines()) == 1      # the header alone
 
 
 def test_the_table_writes_floats_that_read_back_to_the_same_bits():
     import numpy as np
 
     for value in (0.1, 1 / 3, 2.0 ** -1074, -0.0, np.float64(np.pi), float("nan")):
-        written = study.text(value)
+        written = spec.text(value)
         assert "np." not in written
         back = float(written)
         assert back == value or (back != back and value != value)

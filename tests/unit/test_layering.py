@@ -32,7 +32,7 @@ REPO = ROOT.parent
 #: layer rank of each top-level name of the package (a module or a subpackage)
 LAYER = {"config": 0, "errors": 0, "rt": 0, "outputs": 0, "plant": 1, "kernel": 1.5,
          "rig": 2, "estimation": 2, "control": 2, "log": 3, "runtime": 4, "studies": 5,
-         "study": 5, "identify": 6, "api": 7, "cli": 8, "__main__": 9}
+         "identify": 6, "api": 7, "cli": 8, "__main__": 9}
 #: layers of one rank that must not import each other
 APART = {"rig", "estimation", "control"}
 #: the public methods of a named tuple (their underscore keeps them from its fields' names)

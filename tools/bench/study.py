@@ -4,11 +4,11 @@ against a plain loop over the same cells in one process, and the parallel effici
 The cells are 30 s runs (``--duration``) of the coupled filter on the switching-step input,
 one seed each (the estimation matrix's kind of cell). Each round times, side by side:
 
-- ``plain``: ``for cell in cells: study.run_cell(cell)`` in this process (no table, no Dask);
-- ``dask 1`` and ``dask 2``: :func:`sma_hil.study.execute` on a LocalCluster of 1 or 2 worker
-  processes as ``sma-hil study`` makes it (:func:`sma_hil.study.connect`), the table written;
-  the cluster is started and its workers have imported the model before the clock starts (the
-  start-up is printed on its own).
+- ``plain``: ``for cell in cells: runner.run_cell(cell)`` in this process (no table, no Dask);
+- ``dask 1`` and ``dask 2``: :func:`sma_hil.studies.runner.execute` on a LocalCluster of 1 or 2
+  worker processes as ``sma-hil study`` makes it (:func:`sma_hil.studies.cluster.connect`), the
+  table written; the cluster is started and its workers have imported the model before the
+  clock starts (the start-up is printed on its own).
 
 Prints every round, then the medians of the rates and of the per-round ratios (speed-up over
 the plain loop; efficiency = speed-up / workers), and the CPU seconds a cell took in each mode
@@ -31,14 +31,14 @@ import tempfile
 import time
 from pathlib import Path
 
-from sma_hil import study
+from sma_hil.studies import cluster, runner, spec
 
 
-def _cells(n: int, duration_s: float) -> study.Study:
-    data = {"study": {"name": "bench", "figures": list(study.FIGURES["offline"])},
+def _cells(n: int, duration_s: float) -> spec.Study:
+    data = {"study": {"name": "bench", "figures": list(spec.FIGURES["offline"])},
             "inputs": {"step": {"profile": "switching-step", "duration_s": duration_s}},
             "matrix": {"bench": {"estimators": ["coupled"], "seeds": n}}}
-    return study.parse(data, Path("bench.toml"))
+    return spec.parse(data, Path("bench.toml"))
 
 
 def _warm() -> None:
@@ -50,25 +50,25 @@ def _cpu_s() -> float:
     return time.process_time()
 
 
-def plain(s: study.Study) -> tuple[float, float]:
+def plain(s: spec.Study) -> tuple[float, float]:
     """(wall seconds, CPU seconds) for every cell, one after another, in this process."""
     t0, c0 = time.perf_counter(), time.process_time()
     for cell in s.cells:
-        study.run_cell(cell)
+        runner.run_cell(cell)
     return time.perf_counter() - t0, time.process_time() - c0
 
 
-def on_cluster(s: study.Study, workers: int) -> tuple[float, float, float]:
+def on_cluster(s: spec.Study, workers: int) -> tuple[float, float, float]:
     """(wall seconds for every cell on a LocalCluster of ``workers``, the CPU seconds its
     workers spent on them, its start-up in seconds)."""
     t0 = time.perf_counter()
-    with study.connect(workers=workers) as (client, _), \
+    with cluster.connect(workers=workers) as (client, _), \
             tempfile.TemporaryDirectory() as tmp:
         client.run(_warm)
         started = time.perf_counter() - t0
         before = client.run(_cpu_s)
         t1 = time.perf_counter()
-        outcome = study.execute(s, Path(tmp), client=client, plot=False, show_progress=False,
+        outcome = runner.execute(s, Path(tmp), client=client, plot=False, show_progress=False,
                                 out=io.StringIO())
         elapsed = time.perf_counter() - t1
         cpu = sum(client.run(_cpu_s)[w] - before[w] for w in before)

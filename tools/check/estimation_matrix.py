@@ -2,7 +2,7 @@
 
 Every cell (input x truth x initial temperature error x estimator x seed, and the consistency
 runs) is one offline run of :func:`sma_hil.runtime.offline.run` on the study runner
-(:mod:`sma_hil.study`, the runner of ``sma-hil study``: a Dask LocalCluster or any scheduler;
+(:mod:`sma_hil.studies`, the runner of ``sma-hil study``: a Dask LocalCluster or any scheduler;
 rows stream into DIR/table.csv, a cell already in the table is not run again). Then
 DIR/summary.md tabulates, per cell, the mean over seeds of each filter's RMS errors, the
 coupled/paper temperature ratio against the claims (at most 1/3 with an initial error or a
@@ -27,9 +27,11 @@ from typing import Any
 import numpy as np
 from scipy.stats import chi2  # type: ignore[import-untyped]
 
-from sma_hil import outputs, study
+from sma_hil import outputs
 from sma_hil.errors import InputError
 from sma_hil.runtime import offline
+from sma_hil.studies import report, runner, spec
+from sma_hil.studies import table as tables
 
 MATRIX, CONSISTENCY = "matrix", "consistency"
 
@@ -115,11 +117,11 @@ def summarise(data: dict[str, Any], rows: list[dict], seconds: float) -> str:
 
 def restrict(data: dict[str, Any], seeds: int | None, only: set[str] | None) -> None:
     """The study file's TOML with ``seeds`` seeds per cell and only the inputs ``only``."""
-    for spec in data["matrix"].values():
+    for matrix in data["matrix"].values():
         if seeds:
-            spec["seeds"] = seeds
+            matrix["seeds"] = seeds
         if only:
-            spec["inputs"] = [name for name in data["inputs"] if name in only]
+            matrix["inputs"] = [name for name in data["inputs"] if name in only]
 
 
 def main() -> int:
@@ -135,23 +137,23 @@ def main() -> int:
                     help="write DIR/summary.md from the table as it is, running nothing")
     args = ap.parse_args()
     try:
-        data = study.read(args.study)
+        data = spec.read(args.study)
         restrict(data, args.seeds, set(args.only.split(",")) if args.only else None)
-        cells = study.parse(data, args.study)
+        cells = spec.parse(data, args.study)
         if {MATRIX, CONSISTENCY} - set(cells.matrices):
             raise InputError(f"{args.study}: needs [matrix.{MATRIX}] and [matrix.{CONSISTENCY}]")
         if args.summary_only:
-            rows = study.read_rows(cells, args.out)
+            rows = tables.read_rows(cells, args.out)
             try:
-                with outputs.atomic(args.out / study.SUMMARY_MD) as tmp:
+                with outputs.atomic(args.out / report.SUMMARY_MD) as tmp:
                     tmp.write_text(summarise(data, rows, 0.0), encoding="utf-8")
             except OSError as exc:
-                raise InputError(f"cannot write {args.out / study.SUMMARY_MD}: "
+                raise InputError(f"cannot write {args.out / report.SUMMARY_MD}: "
                                  f"{exc.strerror or exc}") from None
-            print(f"wrote {args.out / study.SUMMARY_MD} from {len(rows)} runs")
+            print(f"wrote {args.out / report.SUMMARY_MD} from {len(rows)} runs")
             return 0
         with outputs.raise_on_signals():
-            outcome = study.execute(
+            outcome = runner.execute(
                 cells, args.out, scheduler=args.scheduler, workers=args.workers, plot=False,
                 summarise=lambda s, rows, o: summarise(data, rows, o.elapsed_s))
     except InputError as exc:
@@ -162,7 +164,7 @@ def main() -> int:
         return 128 + exc.signum
     print(f"ran {outcome.ran} cells in {outcome.elapsed_s:.0f} s ({outcome.retried} re-run "
           f"after their worker died, {len(outcome.failed)} failed); wrote "
-          f"{args.out / study.TABLE} and {args.out / study.SUMMARY_MD}")
+          f"{args.out / tables.TABLE} and {args.out / report.SUMMARY_MD}")
     return outcome.exit_code
 
 

@@ -26,18 +26,19 @@ from pathlib import Path
 import numpy as np
 from perturbed import PERTURBED
 
-from sma_hil import config, identify
+from sma_hil import config
+from sma_hil.identify import fit, problem, records
 from sma_hil.plant import model
 
 
-def model_seconds(rec: identify.Record, substep_s: float | None) -> float:
+def model_seconds(rec: records.Record, substep_s: float | None) -> float:
     """One evaluation of the model over the log (s), median of five."""
-    cfg = rec.cfg if substep_s is None else identify.fit_params(rec.cfg, substep_s)
+    cfg = rec.cfg if substep_s is None else problem.fit_params(rec.cfg, substep_s)
     p = model.Params.from_config(cfg)
     times = []
     for _ in range(5):
         t0 = time.perf_counter()
-        identify.simulate_angles(p, rec.volts, rec.dt_s, rec.seq)
+        problem.simulate_angles(p, rec.volts, rec.dt_s, rec.seq)
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
 
@@ -55,19 +56,19 @@ def main() -> int:
         if path is None:
             cfg = config.Config()
             t0 = time.perf_counter()
-            path = identify.emulated_log(cfg, cfg.replace(**PERTURBED), Path(tmp) / "b.mcap",
+            path = records.emulated_log(cfg, cfg.replace(**PERTURBED), Path(tmp) / "b.mcap",
                                          out=io.StringIO())
             print(f"logged 60 s of ident at 1 kHz in {time.perf_counter() - t0:.1f} s")
-        rec = identify.load_record(path)
+        rec = records.load_record(path)
         print(f"{len(rec.seq)} samples; one model evaluation: "
-              f"{model_seconds(rec, identify.FIT_SUBSTEP_S):.3f} s at the fit's 1 ms substep, "
+              f"{model_seconds(rec, problem.FIT_SUBSTEP_S):.3f} s at the fit's 1 ms substep, "
               f"{model_seconds(rec, None):.3f} s at the log's own "
               f"{rec.cfg.plant.max_substep_s * 1e3:g} ms (load {os.getloadavg()[0]:.1f})")
         print(f"{args.starts} starts, {args.jobs} jobs")
         totals, polish = [], []
         for k in range(args.repeats):
             t0 = time.perf_counter()
-            f = identify.fit([rec], starts=args.starts, jobs=args.jobs)
+            f = fit.fit([rec], starts=args.starts, jobs=args.jobs)
             total = time.perf_counter() - t0
             totals.append(total)
             for i, s in enumerate(f.starts):
@@ -82,8 +83,8 @@ def main() -> int:
                   "estimate - truth: " + ", ".join(
                       f"{n} {v - t:+.3g}" for n, v, t in zip(
                           f.names, f.value, [float(getattr(getattr(rec.cfg.replace(
-                              **PERTURBED), identify.PARAMETERS[n].table),
-                              identify.PARAMETERS[n].key)) for n in f.names], strict=True)),
+                              **PERTURBED), problem.PARAMETERS[n].table),
+                              problem.PARAMETERS[n].key)) for n in f.names], strict=True)),
                   flush=True)
         print(f"median whole fit {statistics.median(totals):.1f} s over {args.repeats} "
               f"(min {min(totals):.1f}, max {max(totals):.1f})"

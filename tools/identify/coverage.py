@@ -24,13 +24,14 @@ from typing import Any
 import numpy as np
 from perturbed import PERTURBED
 
-from sma_hil import config, identify
+from sma_hil import config
+from sma_hil.identify import fit, problem, records
 
 
 def truth_values(names: tuple[str, ...], truth: config.Config) -> np.ndarray:
     """The truth's value of each parameter (their units)."""
-    return np.array([float(getattr(getattr(truth, identify.PARAMETERS[n].table),
-                                   identify.PARAMETERS[n].key)) for n in names])
+    return np.array([float(getattr(getattr(truth, problem.PARAMETERS[n].table),
+                                   problem.PARAMETERS[n].key)) for n in names])
 
 
 def one(seed: int, out: Path, starts: int) -> None:
@@ -39,12 +40,12 @@ def one(seed: int, out: Path, starts: int) -> None:
     truth = cfg.replace(**PERTURBED)
     log = out / f"seed-{seed}.mcap"
     t0 = time.perf_counter()
-    identify.emulated_log(cfg, truth, log, profile=f"ident:seed={seed}", force=True,
+    records.emulated_log(cfg, truth, log, profile=f"ident:seed={seed}", force=True,
                           out=io.StringIO())
     t_log = time.perf_counter() - t0
-    rec = identify.load_record(log)
+    rec = records.load_record(log)
     t0 = time.perf_counter()
-    f = identify.fit([rec], starts=starts, seed=seed)
+    f = fit.fit([rec], starts=starts, seed=seed)
     t_fit = time.perf_counter() - t0
     names = f.names
     want = truth_values(names, truth)

@@ -19,7 +19,8 @@ from pathlib import Path
 
 from perturbed import PERTURBED
 
-from sma_hil import config, identify
+from sma_hil import config
+from sma_hil.identify import records
 from sma_hil.log import review
 
 #: label -> (profile, PID reference, duration s): inputs the identification did not see.
@@ -46,7 +47,7 @@ def main() -> int:
         for label, (profile, reference, duration) in INPUTS.items():
             rms = {}
             for name, cfg in cfgs.items():
-                log = identify.emulated_log(cfg, truth, Path(tmp) / f"{name}.mcap",
+                log = records.emulated_log(cfg, truth, Path(tmp) / f"{name}.mcap",
                                             profile=profile or "ident", reference=reference,
                                             duration_s=duration, force=True, out=io.StringIO())
                 rms[name] = review.summary(log)["rms_error"]["temp_C"]
