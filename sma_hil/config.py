@@ -11,18 +11,21 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import math
 import re
 import textwrap
 import tomllib
-from collections.abc import Iterable
+import types
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, get_type_hints
+from typing import Any, TypeVar, Union, cast, get_args, get_origin, get_type_hints
 
 from .errors import InputError
 
 AUTO = "auto"
+T = TypeVar("T")
 
 
 class ConfigError(InputError):
@@ -241,11 +244,10 @@ class Config:
 
         ``cfg.replace(loop={"rate_Hz": 500.0})``.
         """
-        raw = to_dict(self)
+        raw: dict[str, Any] = to_dict(self)
         for group, values in groups.items():
-            if group not in raw:
-                raise ConfigError(f"config: unknown table [{group}]")
-            raw[group].update(values)
+            raw[group] = {**raw[group], **values} if group in raw and isinstance(values, dict) \
+                else values
         return from_dict(raw)
 
 
@@ -328,30 +330,125 @@ def _check_values(cfg: Config) -> None:
                           f"(got {cfg.safety.T_max_C})")
 
 
-def _coerce(where: str, value: Any, hint: Any) -> Any:
-    """Check one TOML value against its field's type hint; ints are accepted as floats."""
+def _did_you_mean(word: str, known: Iterable[str], prefix: str = "") -> str:
+    """``; did you mean X?`` for the known name closest to ``word`` (case aside), else ""."""
+    names = {name.lower(): name for name in known}
+    close = difflib.get_close_matches(word.lower(), names, n=1, cutoff=0.6)
+    return f"; did you mean {prefix}{names[close[0]]}?" if close else ""
+
+
+@functools.cache
+def _hints(schema: type) -> dict[str, Any]:
+    return get_type_hints(schema)
+
+
+#: What a value of each type must be, in the messages.
+_EXPECTED = {bool: "a boolean", int: "an integer", float: "a number", str: "a string"}
+
+
+def _expected(hint: Any) -> str:
+    """A type hint in words: "a number", "a list of strings", "a table"."""
+    origin, args = get_origin(hint), get_args(hint)
+    if origin in (Union, types.UnionType):
+        return " or ".join(_expected(a) for a in args if a is not type(None))
+    if origin in (list, tuple):
+        item = _expected(args[0]).removeprefix("a ").removeprefix("an ")
+        return f"a list of {item}s" if item != "boolean" else "a list of booleans"
+    if origin is dict or dataclasses.is_dataclass(hint) or hint is dict:
+        return "a table"
+    return _EXPECTED.get(hint, "a value")
+
+
+def _is(value: Any, hint: Any) -> bool:
+    """Whether ``value``'s TOML type is the one ``hint`` takes (ints are numbers)."""
+    origin = get_origin(hint)
+    if hint is Any:
+        return True
     if hint is bool:
-        if isinstance(value, bool):
-            return value
-    elif hint is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-    elif hint is float:
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint is float:
+        return isinstance(value, int | float) and not isinstance(value, bool)
+    if hint is str:
+        return isinstance(value, str)
+    if origin in (list, tuple):
+        return isinstance(value, list)
+    return isinstance(value, dict) and (origin is dict or hint is dict
+                                        or dataclasses.is_dataclass(hint))
+
+
+def check_value(where: str, value: Any, hint: Any, rules: Mapping[str, Any] | None = None
+                ) -> Any:
+    """One TOML value checked against a field's type hint and its ``rules`` (a field's
+    metadata: ``choices``, a tuple of the allowed values; ``min``, the smallest allowed;
+    ``above``, a bound it must exceed; ``non_empty``), applied to each item of a list.
+    Ints are accepted as floats, a list gives a tuple, a table of a dataclass type is checked
+    as that table (:func:`check_table`); ``where`` is the value's dotted name in every message
+    (:class:`ConfigError`, one line)."""
+    rules = rules or {}
+    origin, args = get_origin(hint), get_args(hint)
+    if origin in (Union, types.UnionType):
+        for alternative in (a for a in args if a is not type(None)):
+            if _is(value, alternative):
+                return check_value(where, value, alternative, rules)
+    elif _is(value, hint):
+        if origin in (list, tuple):
+            return tuple(check_value(f"{where}[{i}]", v, args[0], rules)
+                         for i, v in enumerate(value))
+        if origin is dict:
+            return {k: check_value(f"{where}.{k}", v, args[1], rules) for k, v in value.items()}
+        if dataclasses.is_dataclass(hint):
+            return check_table(value, hint, where)  # type: ignore[arg-type]
+        if hint is float:
             value = float(value)
-            if math.isfinite(value):
-                return value
-            raise ConfigError(f"config: {where} must be finite (got {value!r})")
-    elif hint is str:
-        if isinstance(value, str):
-            return value
-    elif hint == (float | str):
-        if isinstance(value, str):
-            return value
-        return _coerce(where, value, float)
-    names = {bool: "a boolean", int: "an integer", float: "a number", str: "a string"}
-    expected = names.get(hint, "a number or a string")
-    raise ConfigError(f"config: {where} must be {expected} (got {type(value).__name__} {value!r})")
+            if not math.isfinite(value):
+                raise ConfigError(f"{where} must be finite (got {value!r})")
+        _check_rules(where, value, rules)
+        return value
+    raise ConfigError(f"{where} must be {_expected(hint)} (got {type(value).__name__} "
+                      f"{value!r})")
+
+
+def _check_rules(where: str, value: Any, rules: Mapping[str, Any]) -> None:
+    choices = rules.get("choices")
+    if choices is not None and value not in choices:
+        raise ConfigError(f"{where} must be one of {', '.join(map(str, choices))} "
+                          f"(got {value!r})")
+    if "min" in rules and not value >= rules["min"]:
+        raise ConfigError(f"{where} must be >= {rules['min']} (got {value!r})")
+    if "above" in rules and not value > rules["above"]:
+        raise ConfigError(f"{where} must be > {rules['above']} (got {value!r})")
+    if rules.get("non_empty") and not value:
+        raise ConfigError(f"{where} must not be empty")
+
+
+def check_table(values: Any, schema: type[T], where: str = "") -> T:
+    """The TOML table ``values`` as the dataclass ``schema``: each key a field, its value
+    checked against the field's type hint and metadata (:func:`check_value`), missing keys
+    the fields' defaults. An unknown key, a wrong type or a value against its field's rules is
+    a :class:`ConfigError` (one line) naming the key by its dotted name under ``where`` (the
+    table's own, "" for a file's top level, whose keys are tables), with the closest known
+    name where one is close."""
+    if not isinstance(values, dict):
+        raise ConfigError(f"{where} must be a table")
+    known = {f.name: f for f in fields(schema)}  # type: ignore[arg-type]
+    hints = _hints(cast(type, schema))
+    kwargs = {}
+    for key, value in values.items():
+        if key not in known:
+            if not where:
+                raise ConfigError(f"unknown table [{key}]{_did_you_mean(key, known)} "
+                                  f"(known: {', '.join(known)})")
+            raise ConfigError(f"unknown key {where}.{key}"
+                              f"{_did_you_mean(key, known, f'{where}.')}")
+        name = f"{where}.{key}" if where else key
+        kwargs[key] = check_value(name, value, hints[key], known[key].metadata)
+    for f in known.values():
+        if f.name not in kwargs and f.default is dataclasses.MISSING \
+                and f.default_factory is dataclasses.MISSING:
+            raise ConfigError(f"{where}.{f.name} is missing ({_expected(hints[f.name])})")
+    return schema(**kwargs)
 
 
 #: Keys of earlier versions that no longer exist, and why: a file that gives one is refused
@@ -366,44 +463,24 @@ RETIRED = {
 }
 
 
-def _did_you_mean(word: str, known: Iterable[str], prefix: str = "") -> str:
-    """``; did you mean X?`` for the known name closest to ``word`` (case aside), else ""."""
-    names = {name.lower(): name for name in known}
-    close = difflib.get_close_matches(word.lower(), names, n=1, cutoff=0.6)
-    return f"; did you mean {prefix}{names[close[0]]}?" if close else ""
-
-
 def from_dict(raw: dict[str, Any], *, drop_retired: bool = False) -> Config:
-    """Build and validate a Config from nested dicts (TOML tables); missing keys take defaults.
+    """Build and validate a Config from nested dicts (TOML tables); missing keys take defaults
+    (:func:`check_table` over :class:`Config`'s tables, then the values' physics).
 
     A key of :data:`RETIRED` is refused with its reason, or with ``drop_retired`` (the
     configuration a log of an earlier version carries) left out."""
-    groups: dict[str, Any] = {}
-    defaults = Config()
-    group_types = {f.name: type(getattr(defaults, f.name)) for f in fields(Config)}
-    for name in raw:
-        if name not in group_types:
-            raise ConfigError(f"config: unknown table [{name}]{_did_you_mean(name, group_types)}"
-                              f" (known: {', '.join(group_types)})")
-    for name, factory in group_types.items():
-        values = raw.get(name, {})
-        if not isinstance(values, dict):
-            raise ConfigError(f"config: {name} must be a table")
-        hints = get_type_hints(factory)
-        known = {f.name for f in fields(factory)}
-        kwargs = {}
-        for key, value in values.items():
-            if (name, key) in RETIRED:
-                if drop_retired:
-                    continue
-                raise ConfigError(f"config: {name}.{key} was retired in sma-hil 0.2: "
-                                  f"{RETIRED[name, key]}")
-            if key not in known:
-                raise ConfigError(f"config: unknown key {name}.{key}"
-                                  f"{_did_you_mean(key, known, f'{name}.')}")
-            kwargs[key] = _coerce(f"{name}.{key}", value, hints[key])
-        groups[name] = factory(**kwargs)
-    cfg = Config(**groups)
+    kept = dict(raw)
+    for name, values in raw.items():
+        retired = [k for k in values if (name, k) in RETIRED] if isinstance(values, dict) else []
+        if retired and not drop_retired:
+            raise ConfigError(f"config: {name}.{retired[0]} was retired in sma-hil 0.2: "
+                              f"{RETIRED[name, retired[0]]}")
+        if retired:
+            kept[name] = {k: v for k, v in values.items() if k not in retired}
+    try:
+        cfg = check_table(kept, Config)
+    except ConfigError as exc:
+        raise ConfigError(f"config: {exc}") from None
     _check_values(cfg)
     return cfg
 

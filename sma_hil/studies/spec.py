@@ -20,13 +20,14 @@ specification, not sma-hil's code.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
+import itertools
 import json
-import math
 import tomllib
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -58,13 +59,66 @@ FIGURES = {
 #: What the summary tabulates by default (means over seeds; ``trip``: how many runs tripped).
 SUMMARY = ("rms_theta_rad", "rms_sigma_MPa", "rms_temp_C", "nees_mean", "nis_mean", "trip")
 
-_STUDY_KEYS = {"name", "runner", "rate_Hz", "config", "figures", "summary", "plot"}
-_INPUT_KEYS = {"profile", "controller", "reference", "duration_s"}
-_MATRIX_KEYS = {"inputs", "truths", "configs", "estimators", "seeds", "temp_error_C",
-                "theta_error_rad", "omega_error_rad_s", "faults"}
-_TOP_KEYS = {"study", "inputs", "truths", "configs", "matrix"}
 _ERRORS = {"temp_error_C": "x0_error_temp_C", "theta_error_rad": "x0_error_theta_rad",
            "omega_error_rad_s": "x0_error_omega_rad_s"}
+
+
+@dataclass(frozen=True)
+class Head:
+    """``[study]``: the study's name (default: the file's stem), its runner, the loop's rate
+    (Hz; default the base configuration's), the base configuration file (relative to the study
+    file), the figures each cell computes (default: all of the runner's), those the summary
+    tabulates and the one it plots."""
+
+    name: str = field(default="", metadata={"non_empty": True})
+    runner: str = field(default="offline", metadata={"choices": RUNNERS})
+    rate_Hz: float | None = None
+    config: str = ""
+    figures: tuple[str, ...] | None = None
+    summary: tuple[str, ...] | None = None
+    plot: str = ""
+
+
+@dataclass(frozen=True)
+class Input:
+    """``[inputs.NAME]``: how long (s), and a voltage ``profile`` or ``controller = "pid"``
+    with a ``reference`` (the profiles and references of ``sma-hil run``)."""
+
+    duration_s: float = field(metadata={"above": 0})
+    profile: str = ""
+    controller: str = field(default="none", metadata={"choices": ("none", "pid")})
+    reference: str = ""
+
+
+@dataclass(frozen=True)
+class Matrix:
+    """``[matrix.NAME]``: the cells, every combination of the listed names and values. A list
+    left out is every input, truth and configuration of the file; the initial estimate errors
+    left out are the configuration's; ``seeds`` is a count or a list."""
+
+    inputs: tuple[str, ...] | None = None
+    truths: tuple[str, ...] | None = None
+    configs: tuple[str, ...] | None = None
+    estimators: tuple[str, ...] = field(default=("coupled",), metadata={"choices": ESTIMATORS})
+    seeds: int | tuple[int, ...] = field(default=1, metadata={"min": 0})
+    temp_error_C: tuple[float, ...] | None = None
+    theta_error_rad: tuple[float, ...] | None = None
+    omega_error_rad_s: tuple[float, ...] | None = None
+    faults: tuple[str, ...] = ("",)
+
+
+@dataclass(frozen=True)
+class StudyFile:
+    """A study file's tables, checked as a configuration file's are
+    (:func:`sma_hil.config.check_table`). ``[truths.NAME]`` and ``[configs.NAME]`` hold
+    configuration tables (checked by :meth:`sma_hil.config.Config.replace`); a truth also
+    ``disturbed``."""
+
+    study: Head = field(default_factory=Head)
+    inputs: dict[str, Input] = field(default_factory=dict)
+    truths: dict[str, dict[str, Any]] = field(default_factory=dict)
+    configs: dict[str, dict[str, Any]] = field(default_factory=dict)
+    matrix: dict[str, Matrix] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -177,51 +231,15 @@ def text(value: Any) -> str:
     return str(value)
 
 
-def _check_keys(table: dict[str, Any], allowed: set[str], where: str) -> None:
-    unknown = sorted(set(table) - allowed)
-    if unknown:
-        raise InputError(f"unknown key {unknown[0]!r} in {where} (known: "
-                         f"{', '.join(sorted(allowed))})")
-
-
-def _table(data: dict[str, Any], key: str, where: str) -> dict[str, Any]:
-    value = data.get(key, {})
-    if not isinstance(value, dict):
-        raise InputError(f"{where} must be a table")
-    return value
-
-
-def _names(spec: dict[str, Any], key: str, known: dict[str, Any], where: str) -> list[str]:
-    names = spec.get(key, list(known))
-    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
-        raise InputError(f"{where}: {key} must be a list of names")
+def _names(listed: tuple[str, ...] | None, known: dict[str, Any], what: str,
+           where: str) -> tuple[str, ...]:
+    """The names a matrix lists (None: every one the file defines), each one it defines."""
+    names = tuple(known) if listed is None else listed
     for name in names:
         if name not in known:
-            raise InputError(f"{where}: unknown {key[:-1]} {name!r} (known: "
+            raise InputError(f"{where}: unknown {what} {name!r} (known: "
                              f"{', '.join(known) or 'none'})")
     return names
-
-
-def _numbers(spec: dict[str, Any], key: str, where: str) -> list[float | None]:
-    if key not in spec:
-        return [None]
-    values = spec[key]
-    ok = isinstance(values, list) and all(
-        isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-        for v in values)
-    if not ok:
-        raise InputError(f"{where}: {key} must be a list of finite numbers")
-    return [float(v) for v in values]
-
-
-def _seeds(spec: dict[str, Any], where: str) -> list[int]:
-    seeds = spec.get("seeds", 1)
-    if isinstance(seeds, int) and not isinstance(seeds, bool) and seeds >= 0:
-        return list(range(seeds))
-    if isinstance(seeds, list) and all(isinstance(s, int) and not isinstance(s, bool)
-                                       and s >= 0 for s in seeds):
-        return list(seeds)
-    raise InputError(f"{where}: seeds must be a count or a list of seeds (integers >= 0)")
 
 
 def _relative(spec: str, base: Path) -> str:
@@ -261,13 +279,13 @@ def _files_sha256(specs: Sequence[str], where: str) -> str:
 
 
 def _replace(cfg: Config, changes: dict[str, Any], where: str) -> Config:
-    if not all(isinstance(v, dict) for v in changes.values()):
-        raise InputError(f"{where}: each key names a configuration table (a table of "
-                         "`sma-hil config --defaults`)")
+    """``cfg`` with the configuration tables ``changes``, its errors named under ``where``."""
+    for group, values in changes.items():
+        config.check_value(f"{where}.{group}", values, dict[str, Any])
     try:
         return cfg.replace(**changes)
-    except InputError as exc:
-        raise InputError(f"{where}: {exc}") from None
+    except config.ConfigError as exc:
+        raise InputError(f"{where}: {str(exc).removeprefix('config: ')}") from None
 
 
 def read(path: str | Path) -> dict[str, Any]:
@@ -300,154 +318,123 @@ def parse(data: dict[str, Any], source: Path) -> Study:
 
 
 def _parse(data: dict[str, Any], source: Path) -> Study:
-    _check_keys(data, _TOP_KEYS, "the study file")
-    head = _table(data, "study", "[study]")
-    _check_keys(head, _STUDY_KEYS, "[study]")
-    name = head.get("name", source.stem)
-    if not isinstance(name, str) or not name:
-        raise InputError("[study] name must be a non-empty string")
-    for key in ("figures", "summary"):
-        if key in head and not (isinstance(head[key], list)
-                                and all(isinstance(f, str) for f in head[key])):
-            raise InputError(f"[study] {key} must be a list of figure names")
-    runner = head.get("runner", "offline")
-    if runner not in RUNNERS:
-        raise InputError(f"[study] runner {runner!r} is unknown (known: {', '.join(RUNNERS)})")
-    rate = head.get("rate_Hz")
+    f = config.check_table(data, StudyFile)
+    head = f.study
     base_dir = source.parent.resolve()   # absolute: a worker may run in another directory
-    if not isinstance(head.get("config", ""), str):
-        raise InputError("[study] config must be the path of a configuration file")
-    base = config.load(base_dir / head["config"]) if "config" in head else Config()
-    if rate is not None:
-        base = _replace(base, {"loop": {"rate_Hz": rate}}, "[study] rate_Hz")
-    figures = tuple(head.get("figures", FIGURES[runner]))
-    if not figures:
-        raise InputError("[study] figures is empty: a cell would compute nothing")
-    for fig in figures:
-        if fig not in FIGURES[runner]:
-            raise InputError(f"[study] figures: unknown figure {fig!r} for the {runner} runner "
-                             f"(known: {', '.join(FIGURES[runner])})")
-    summary = tuple(head.get("summary", [f for f in SUMMARY if f in figures]))
-    for fig in summary:
-        if fig not in figures:
-            raise InputError(f"[study] summary: {fig!r} is not one of the study's figures")
-    plot = head.get("plot", "rms_temp_C" if "rms_temp_C" in figures else figures[0])
-    if plot not in figures or plot == "trip":
-        raise InputError(f"[study] plot: {plot!r} is not one of the study's numeric figures")
-
-    dt = 1.0 / base.loop.rate_Hz
-    inputs = _table(data, "inputs", "[inputs]")
-    files: dict[str, str] = {}
-    for key, spec in inputs.items():
-        where = f"[inputs.{key}]"
-        if not isinstance(spec, dict):
-            raise InputError(f"{where} must be a table")
-        _check_keys(spec, _INPUT_KEYS, where)
-        duration = spec.get("duration_s")
-        if not isinstance(duration, int | float) or isinstance(duration, bool) or \
-                not duration > 0:
-            raise InputError(f"{where}: duration_s (s) must be a number > 0")
-        for item in ("profile", "reference"):
-            if item in spec:
-                spec[item] = _relative(str(spec[item]), base_dir)
-        if spec.get("controller", "none") == "pid" and "profile" in spec:
-            raise InputError(f"{where}: a pid input takes a reference, not a profile")
-        if spec.get("controller", "none") != "pid" and "reference" in spec:
-            raise InputError(f"{where}: a reference is for controller = \"pid\"")
-        try:
-            make_controller(base, dt, profile=spec.get("profile") or None,
-                            controller=spec.get("controller", "none"),
-                            reference=spec.get("reference") or None)
-        except InputError as exc:
-            raise InputError(f"{where}: {exc}") from None
-        files[key] = _files_sha256([spec.get("profile", ""), spec.get("reference", "")], where)
-    truths = _table(data, "truths", "[truths]") or {"exact": {}}
-    configs = _table(data, "configs", "[configs]") or {"default": {}}
-    setups = {}
-    for key, changes in configs.items():
-        if not isinstance(changes, dict):
-            raise InputError(f"[configs.{key}] must be a table")
-        setups[key] = _replace(base, changes, f"[configs.{key}]") if changes else base
-    truth_changes: dict[str, tuple[dict[str, Any], bool]] = {}
-    for key, changes in truths.items():
-        where = f"[truths.{key}]"
-        if not isinstance(changes, dict):
-            raise InputError(f"{where} must be a table")
-        changes = dict(changes)
-        disturbed = changes.pop("disturbed", False)
-        if not isinstance(disturbed, bool):
-            raise InputError(f"{where}: disturbed must be true or false")
-        if runner == "lockstep" and disturbed:
-            raise InputError(f"{where}: a disturbed truth (process noise) is the offline "
-                             "runner's; a lockstep cell's rig is the emulator's plant")
-        _replace(base, changes, where)
-        truth_changes[key] = (changes, disturbed)
-
-    matrices = _table(data, "matrix", "[matrix]")
-    if not matrices:
+    base = config.load(base_dir / head.config) if head.config else Config()
+    if head.rate_Hz is not None:
+        base = _replace(base, {"loop": {"rate_Hz": head.rate_Hz}}, "study.rate_Hz")
+    figures, summary, plot = _figures(head)
+    inputs = {key: _input(spec, base, base_dir, f"inputs.{key}")
+              for key, spec in f.inputs.items()}
+    setups = {key: _replace(base, changes, f"configs.{key}") if changes else base
+              for key, changes in (f.configs or {"default": {}}).items()}
+    truths = {key: _truth(base, changes, head.runner, f"truths.{key}")
+              for key, changes in (f.truths or {"exact": {}}).items()}
+    if not f.matrix:
         raise InputError("the study has no [matrix.NAME] table: it names no cells")
     cells: list[Cell] = []
-    for mname, spec in matrices.items():
-        where = f"[matrix.{mname}]"
-        if not isinstance(spec, dict):
-            raise InputError(f"{where} must be a table")
-        _check_keys(spec, _MATRIX_KEYS, where)
-        estimators = spec.get("estimators", ["coupled"])
-        if not isinstance(estimators, list):
-            raise InputError(f"{where}: estimators must be a list")
-        for kind in estimators:
-            if kind not in ESTIMATORS:
-                raise InputError(f"{where}: unknown estimator {kind!r} (known: "
-                                 f"{', '.join(ESTIMATORS)})")
-        fault_specs = spec.get("faults", [""])
-        if not isinstance(fault_specs, list) or not all(isinstance(f, str) for f in fault_specs):
-            raise InputError(f"{where}: faults must be a list of fault specifications")
-        if runner == "offline" and any(fault_specs):
-            raise InputError(f"{where}: faults are injected by the emulated rig: they need "
-                             "runner = \"lockstep\"")
-        for spec_text in fault_specs:
-            try:
-                faults.parse(spec_text)
-            except InputError as exc:
-                raise InputError(f"{where}: {exc}") from None
-        axes = {name: _numbers(spec, name, where) for name in _ERRORS}
-        seeds = _seeds(spec, where)
-        before = len(cells)
-        for iname in _names(spec, "inputs", inputs, where):
-            ispec = inputs[iname]
-            for tname in _names(spec, "truths", truths, where):
-                changes, disturbed = truth_changes[tname]
-                for cname in _names(spec, "configs", configs, where):
-                    setup = setups[cname]
-                    truth_cfg = setup.replace(**changes) if changes else None
-                    for terr in axes["temp_error_C"]:
-                        for therr in axes["theta_error_rad"]:
-                            for omerr in axes["omega_error_rad_s"]:
-                                given = {_ERRORS[n]: v for n, v in
-                                         (("temp_error_C", terr), ("theta_error_rad", therr),
-                                          ("omega_error_rad_s", omerr)) if v is not None}
-                                cfg = setup.replace(estimator=given) if given else setup
-                                e = cfg.estimator
-                                for kind in estimators:
-                                    for fspec in fault_specs:
-                                        cells.extend(Cell(
-                                            matrix=mname, input=iname, truth=tname,
-                                            config=cname, estimator=kind,
-                                            temp_error_C=float(e.x0_error_temp_C),
-                                            theta_error_rad=float(e.x0_error_theta_rad),
-                                            omega_error_rad_s=float(e.x0_error_omega_rad_s),
-                                            faults=fspec, seed=seed, runner=runner,
-                                            duration_s=float(ispec["duration_s"]),
-                                            profile=ispec.get("profile", ""),
-                                            controller=ispec.get("controller", "none"),
-                                            reference=ispec.get("reference", ""),
-                                            cfg=cfg, truth_cfg=truth_cfg, disturbed=disturbed,
-                                            figures=figures, files_sha256=files[iname])
-                                            for seed in seeds)
-        if len(cells) == before:
-            raise InputError(f"{where} is empty: one of its lists names nothing")
+    for mname, matrix in f.matrix.items():
+        made = _cells(mname, matrix, head.runner, inputs, truths, setups, figures)
+        if not made:
+            raise InputError(f"matrix.{mname} is empty: one of its lists names nothing")
+        cells += made
     keys = [c.key() for c in cells]
     if len(set(keys)) != len(keys):
         raise InputError("two cells have the same key (a matrix lists a value twice)")
-    return Study(name=name, source=source, runner=runner, cells=tuple(cells),
-                 figures=figures, summary=summary, plot=plot, matrices=tuple(matrices))
+    return Study(name=head.name or source.stem, source=source, runner=head.runner,
+                 cells=tuple(cells), figures=figures, summary=summary, plot=plot,
+                 matrices=tuple(f.matrix))
+
+
+def _figures(head: Head) -> tuple[tuple[str, ...], tuple[str, ...], str]:
+    """The study's figures, its summary's and its plot's, each one the runner computes."""
+    known = FIGURES[head.runner]
+    figures = known if head.figures is None else head.figures
+    if not figures:
+        raise InputError("study.figures is empty: a cell would compute nothing")
+    for fig in figures:
+        if fig not in known:
+            raise InputError(f"study.figures: unknown figure {fig!r} for the {head.runner} "
+                             f"runner (known: {', '.join(known)})")
+    summary = tuple(f for f in SUMMARY if f in figures) if head.summary is None else head.summary
+    for fig in summary:
+        if fig not in figures:
+            raise InputError(f"study.summary: {fig!r} is not one of the study's figures "
+                             f"(they are: {', '.join(figures)})")
+    plot = head.plot or ("rms_temp_C" if "rms_temp_C" in figures else figures[0])
+    numeric = [f for f in figures if f != "trip"]
+    if plot not in numeric:
+        raise InputError(f"study.plot: {plot!r} is not one of the study's numeric figures "
+                         f"(they are: {', '.join(numeric)})")
+    return figures, summary, plot
+
+
+def _input(spec: Input, base: Config, base_dir: Path, where: str) -> tuple[Input, str]:
+    """An input with its csv paths made absolute, checked by building its controller; and
+    the SHA-256 of the files it reads."""
+    spec = dataclasses.replace(spec, profile=_relative(spec.profile, base_dir),
+                               reference=_relative(spec.reference, base_dir))
+    if spec.controller == "pid" and spec.profile:
+        raise InputError(f"{where}: a pid input takes a reference, not a profile")
+    if spec.controller != "pid" and spec.reference:
+        raise InputError(f"{where}: a reference is for controller = \"pid\"")
+    try:
+        make_controller(base, 1.0 / base.loop.rate_Hz, profile=spec.profile or None,
+                        controller=spec.controller, reference=spec.reference or None)
+    except InputError as exc:
+        raise InputError(f"{where}: {exc}") from None
+    return spec, _files_sha256([spec.profile, spec.reference], where)
+
+
+def _truth(base: Config, changes: dict[str, Any], runner: str, where: str
+           ) -> tuple[dict[str, Any], bool]:
+    """A truth's configuration changes (checked against ``base``) and whether it is
+    disturbed."""
+    changes = dict(changes)
+    disturbed = config.check_value(f"{where}.disturbed", changes.pop("disturbed", False), bool)
+    if runner == "lockstep" and disturbed:
+        raise InputError(f"{where}: a disturbed truth (process noise) is the offline "
+                         "runner's; a lockstep cell's rig is the emulator's plant")
+    _replace(base, changes, where)
+    return changes, disturbed
+
+
+def _cells(mname: str, m: Matrix, runner: str, inputs: dict[str, tuple[Input, str]],
+           truths: dict[str, tuple[dict[str, Any], bool]], setups: dict[str, Config],
+           figures: tuple[str, ...]) -> list[Cell]:
+    """The cells of one matrix, in the order of its lists."""
+    where = f"matrix.{mname}"
+    if runner == "offline" and any(m.faults):
+        raise InputError(f"{where}: faults are injected by the emulated rig: they need "
+                         "runner = \"lockstep\"")
+    for spec_text in m.faults:
+        try:
+            faults.parse(spec_text)
+        except InputError as exc:
+            raise InputError(f"{where}.faults: {exc}") from None
+    seeds = range(m.seeds) if isinstance(m.seeds, int) else m.seeds
+    errors: list[tuple[float | None, ...]] = [
+        (None,) if values is None else values
+        for values in (m.temp_error_C, m.theta_error_rad, m.omega_error_rad_s)]
+    cells: list[Cell] = []
+    names = itertools.product(_names(m.inputs, inputs, "input", f"{where}.inputs"),
+                              _names(m.truths, truths, "truth", f"{where}.truths"),
+                              _names(m.configs, setups, "config", f"{where}.configs"))
+    for (iname, tname, cname), given in itertools.product(names, itertools.product(*errors)):
+        ispec, files = inputs[iname]
+        changes, disturbed = truths[tname]
+        setup = setups[cname]
+        truth_cfg = setup.replace(**changes) if changes else None
+        offsets = {_ERRORS[n]: v for n, v in zip(_ERRORS, given, strict=True) if v is not None}
+        cfg = setup.replace(estimator=offsets) if offsets else setup
+        e = cfg.estimator
+        cells.extend(Cell(
+            matrix=mname, input=iname, truth=tname, config=cname, estimator=kind,
+            temp_error_C=float(e.x0_error_temp_C), theta_error_rad=float(e.x0_error_theta_rad),
+            omega_error_rad_s=float(e.x0_error_omega_rad_s), faults=fspec, seed=seed,
+            runner=runner, duration_s=float(ispec.duration_s), profile=ispec.profile,
+            controller=ispec.controller, reference=ispec.reference, cfg=cfg,
+            truth_cfg=truth_cfg, disturbed=disturbed, figures=figures, files_sha256=files)
+            for kind in m.estimators for fspec in m.faults for seed in seeds)
+    return cells

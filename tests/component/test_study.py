@@ -1,5 +1,5 @@
-"""``sma-hil study`` (issue 16): a study's table is the same to the bit whether its cells run one
-after another in one process, on a real LocalCluster of worker processes, or on a real
+"""``sma-hil study``: a study's table is the same to the bit whether its cells run one after
+another in one process, on a real LocalCluster of worker processes, or on a real
 ``dask scheduler`` with two ``dask worker`` processes on the loopback interface; a worker
 killed mid-study costs only its cells; an interrupted study (SIGINT) resumes with only the
 cells that are missing; a bad study file is one line and exit code 2."""
@@ -571,25 +571,59 @@ def test_a_table_without_the_spec_column_is_one_line_and_exit_2(tmp_path, capsys
     assert (out / TABLE).read_text() == ",".join(old) + "\n"
 
 
+#: A bad study file's body and words of its one line: a study file's tables are checked as a
+#: configuration file's are (the same messages: the dotted key, the closest known name).
+STEP = "[inputs.a]\nprofile = 'switching-step'\nduration_s = 1.0\n"
 BAD = {
-    "unknown key": ("[study]\nname = 'x'\ncolour = 'red'\n[inputs.a]\nprofile = 'switching-step'"
-                    "\nduration_s = 1.0\n[matrix.m]\n", "unknown key 'colour' in [study]"),
+    "unknown key": ("[study]\nname = 'x'\ncolour = 'red'\n" + STEP + "[matrix.m]\n",
+                    "unknown key study.colour"),
+    "misspelt key": ("[study]\nrunnr = 'lockstep'\n" + STEP + "[matrix.m]\n",
+                     "unknown key study.runnr; did you mean study.runner?"),
+    "misspelt table": (STEP + "[matrx.m]\n", "unknown table [matrx]; did you mean matrix? "
+                       "(known: study, inputs, truths, configs, matrix)"),
+    "unknown runner": ("[study]\nrunner = 'cluster'\n" + STEP + "[matrix.m]\n",
+                       "study.runner must be one of offline, lockstep (got 'cluster')"),
+    "empty name": ("[study]\nname = ''\n" + STEP + "[matrix.m]\n",
+                   "study.name must not be empty"),
     "unknown profile": ("[inputs.a]\nprofile = 'sawtooth'\nduration_s = 1.0\n[matrix.m]\n",
-                        "[inputs.a]: profile: unknown voltage profile 'sawtooth'"),
-    "no matrix": ("[inputs.a]\nprofile = 'switching-step'\nduration_s = 1.0\n",
-                  "the study has no [matrix.NAME] table"),
-    "empty matrix": ("[inputs.a]\nprofile = 'switching-step'\nduration_s = 1.0\n[matrix.m]\n"
-                     "estimators = []\n", "[matrix.m] is empty"),
-    "unknown truth key": ("[inputs.a]\nprofile = 'switching-step'\nduration_s = 1.0\n"
-                          "[truths.t]\nheat = { h_W = 3.0 }\n[matrix.m]\n", "[truths.t]: "),
+                        "inputs.a: profile: unknown voltage profile 'sawtooth'"),
+    "no duration": ("[inputs.a]\nprofile = 'switching-step'\n[matrix.m]\n",
+                    "inputs.a.duration_s is missing (a number)"),
+    "negative duration": ("[inputs.a]\nprofile = 'switching-step'\nduration_s = -1\n"
+                          "[matrix.m]\n", "inputs.a.duration_s must be > 0 (got -1.0)"),
+    "no matrix": (STEP, "the study has no [matrix.NAME] table"),
+    "empty matrix": (STEP + "[matrix.m]\nestimators = []\n", "matrix.m is empty"),
+    "unknown truth key": (STEP + "[truths.t]\nheat = { h_W = 3.0 }\n[matrix.m]\n",
+                          "truths.t: unknown key heat.h_W"),
+    "misspelt truth key": (STEP + "[truths.t]\nheat = { h0_W_per_m2 = 3.0 }\n[matrix.m]\n",
+                           "truths.t: unknown key heat.h0_W_per_m2; did you mean "
+                           "heat.h0_W_per_m2_C?"),
+    "misspelt config table": (STEP + "[configs.c]\ncontroler = { kp_V_per_rad = 3.0 }\n"
+                              "[matrix.m]\n", "configs.c: unknown table [controler]; did you "
+                              "mean controller?"),
+    "a truth's value not a table": (STEP + "[truths.t]\nheat = 3\n[matrix.m]\n",
+                                    "truths.t.heat must be a table (got int 3)"),
     "not TOML": ("[study\nname = ", "is not a TOML file"),
-    "unknown matrix key": ("[inputs.a]\nprofile = 'switching-step'\nduration_s = 1.0\n"
-                           "[matrix.m]\ncolour = 'red'\n", "unknown key 'colour' in [matrix.m]"),
-    "unknown estimator": ("[inputs.a]\nprofile = 'switching-step'\nduration_s = 1.0\n"
-                          "[matrix.m]\nestimators = ['kalman']\n",
-                          "[matrix.m]: unknown estimator 'kalman'"),
-    "unknown figure": ("[study]\nfigures = ['speed']\n[inputs.a]\nprofile = 'switching-step'\n"
-                       "duration_s = 1.0\n[matrix.m]\n", "unknown figure 'speed'"),
+    "unknown matrix key": (STEP + "[matrix.m]\ncolour = 'red'\n", "unknown key matrix.m.colour"),
+    "seeds not a count": (STEP + "[matrix.m]\nseeds = 'two'\n", "matrix.m.seeds must be an "
+                          "integer or a list of integers (got str 'two')"),
+    "a negative seed": (STEP + "[matrix.m]\nseeds = [1, -2]\n",
+                        "matrix.m.seeds[1] must be >= 0 (got -2)"),
+    "an error not a number": (STEP + "[matrix.m]\ntemp_error_C = [1.0, 'hot']\n",
+                              "matrix.m.temp_error_C[1] must be a number (got str 'hot')"),
+    "unknown estimator": (STEP + "[matrix.m]\nestimators = ['kalman']\n",
+                          "matrix.m.estimators[0] must be one of paper, coupled (got 'kalman')"),
+    "unknown input": (STEP + "[matrix.m]\ninputs = ['b']\n",
+                      "matrix.m.inputs: unknown input 'b' (known: a)"),
+    "unknown figure": ("[study]\nfigures = ['speed']\n" + STEP + "[matrix.m]\n",
+                       "study.figures: unknown figure 'speed' for the offline runner (known: "
+                       "rms_theta_rad, "),
+    "unknown summary figure": ("[study]\nfigures = ['rms_temp_C', 'trip']\nsummary = ['speed']"
+                               "\n" + STEP + "[matrix.m]\n", "study.summary: 'speed' is not one "
+                               "of the study's figures (they are: rms_temp_C, trip)"),
+    "unknown plot figure": ("[study]\nfigures = ['rms_temp_C', 'trip']\nplot = 'trip'\n" + STEP
+                            + "[matrix.m]\n", "study.plot: 'trip' is not one of the study's "
+                            "numeric figures (they are: rms_temp_C)"),
 }
 
 
@@ -704,3 +738,85 @@ def test_the_table_writes_floats_that_read_back_to_the_same_bits():
         back = float(written)
         assert back == value or (back != back and value != value)
         assert np.signbit(back) == np.signbit(value)
+
+
+#: Configuration tables with a bad key or value, as a configuration file and a study file's
+#: truth and configuration give them.
+BAD_TABLES = {"misspelt key": ("heat", "h0_W_per_m2 = 3.0"),
+              "unknown key": ("loop", "colour = 'red'"),
+              "misspelt table": ("controler", "kp_V_per_rad = 3.0"),
+              "wrong type": ("loop", "rate_Hz = 'fast'"),
+              "out of range": ("loop", "rate_Hz = 5.0")}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_TABLES))
+@pytest.mark.parametrize("kind", ["truths", "configs"])
+def test_a_study_files_configuration_table_errs_as_a_configuration_file_does(case, kind,
+                                                                             tmp_path, capsys):
+    table, body = BAD_TABLES[case]
+    rig = tmp_path / "rig.toml"
+    rig.write_text(f"[{table}]\n{body}\n", encoding="utf-8")
+    assert cli.main(["config", "--config", str(rig)]) == 2
+    (config_line,) = capsys.readouterr().err.splitlines()
+    path = _write(tmp_path, "s", STEP + f"[{kind}.x]\n{table} = {{ {body} }}\n[matrix.m]\n")
+    assert cli.main(["study", str(path), "--out", str(tmp_path / "out")]) == 2
+    (study_line,) = capsys.readouterr().err.splitlines()
+    said = config_line.removeprefix(f"sma-hil config: {rig}: config: ")
+    assert said != config_line and study_line == f"sma-hil study: {path}: {kind}.x: {said}"
+
+
+def test_a_resume_with_nothing_to_run_starts_no_cluster(studies, tmp_path):
+    """Every cell in the table: the study reaches for no scheduler (nobody listens at this
+    one: reaching for it fails after 10 s) and writes the summary again."""
+    path, reference = studies["small"]
+    s = spec.load(path)
+    out = tmp_path / "out"
+    out.mkdir()
+    with Table(out / TABLE, s.columns) as table:
+        for row in reference.values():
+            table.append(row)
+    lines = io.StringIO()
+    outcome = runner.execute(s, out, scheduler="tcp://127.0.0.1:1", plot=False, out=lines)
+    assert (outcome.ran, outcome.skipped, outcome.failed) == (0, len(s.cells), [])
+    assert "0 to run on nothing (no cluster started)" in lines.getvalue()
+    assert out / TABLE not in outcome.wrote and outcome.wrote[0] == out / report.SUMMARY_MD
+    assert _table(out) == reference
+
+
+@pytest.fixture
+def port_8787_taken() -> Iterator[None]:
+    """127.0.0.1:8787, dask's dashboard port, held by a listening socket (or by whoever holds
+    it already)."""
+    import socket
+
+    sock = socket.socket()
+    try:
+        with contextlib.suppress(OSError):          # taken already: as good
+            sock.bind(("127.0.0.1", 8787))
+            sock.listen()
+        yield
+    finally:
+        sock.close()
+
+
+@pytest.mark.slow
+def test_the_study_says_every_file_it_wrote_and_dask_says_nothing(port_8787_taken, tmp_path,
+                                                                  cli):
+    """On a local cluster while port 8787 is taken: stderr holds the study's own lines alone
+    (no dask warning that the port is in use); the last line names each file written, and
+    those are the directory's files; resumed with nothing to run, the table is not among
+    them."""
+    path = _write(tmp_path, "edited", EDITED.format(T_inf=23.0))
+    out = tmp_path / "out"
+    done = cli("study", str(path), "--workers", "1", "--out", str(out))
+    assert done.returncode == 0, done.stderr
+    lines = done.stderr.splitlines()
+    assert lines[0].startswith("study edited: 3 cells, 0 already in ")
+    assert all(re.fullmatch(r"  \d of 3 cells in \d+ s", line) for line in lines[1:]), lines
+    wrote = done.stdout.splitlines()[-1].removeprefix("wrote ").split(", ")
+    assert {Path(p) for p in wrote} == set(out.iterdir())
+    assert {Path(p).name for p in wrote} >= {TABLE, report.SUMMARY_MD, report.SUMMARY_PNG}
+    again = cli("study", str(path), "--workers", "1", "--out", str(out))
+    assert again.returncode == 0, again.stderr
+    wrote = again.stdout.splitlines()[-1].removeprefix("wrote ").split(", ")
+    assert {Path(p) for p in wrote} == set(out.iterdir()) - {out / TABLE}
