@@ -46,7 +46,7 @@ def run(cfg: config.Config | str | Path | None = None, *,
         log: str | Path | None = None, force: bool = False, faults: str | None = None,
         live_view: str | None = None, interface: str | None = None,
         channel: str | None = None, bitrate: int | None = None, can_config: bool = False,
-        stop: threading.Event | None = None, out: TextIO | None = None,
+        embedded: bool = False, stop: threading.Event | None = None, out: TextIO | None = None,
         watch: Watch | None = None) -> RunOutcome:
     """One run of the loop (``sma-hil run``): returns how it ended, with its log's path.
 
@@ -59,7 +59,8 @@ def run(cfg: config.Config | str | Path | None = None, *,
     ``runs/<UTC time>.mcap``), not overwritten unless ``force``; ``live_view``
     (``"HOST:PORT"``) serves the run over the Foxglove WebSocket protocol. Without a bus named
     the run drives the embedded emulated rig; a real rig's is ``interface``, ``channel``,
-    ``bitrate`` (or ``can_config``: python-can's own configuration). ``stop`` ends the run
+    ``bitrate`` (or ``can_config``: python-can's own configuration); ``embedded`` drives the
+    embedded rig whatever bus the configuration names. ``stop`` ends the run
     early when set (from another thread); SIGINT and SIGTERM do too. The banner and the
     start's warnings go to ``out`` (None: nowhere); ``watch`` watches the loop as it runs
     (the command line's status line, :data:`sma_hil.runtime.session.Watch`).
@@ -72,7 +73,7 @@ def run(cfg: config.Config | str | Path | None = None, *,
                       controller=named, reference=reference, duration_s=duration_s,
                       rate_Hz=rate_Hz, estimator=estimator, lockstep=lockstep,
                       log=None if log is None else str(log), faults=faults, force=force,
-                      can_config=can_config, live_view=live_view)
+                      can_config=can_config, embedded=embedded, live_view=live_view)
     with Run(cfg, opts, controller=custom, stop=stop, out=out, watch=watch) as assembled:
         return assembled.execute()
 

@@ -31,6 +31,8 @@ def add(new: NewParser) -> None:
                        epilog=PROFILES_HELP + REFERENCES_HELP + FAULTS_HELP,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     add_bus_options(p, "the embedded emulated rig; a real bus only when named")
+    p.add_argument("--embedded", action="store_true",
+                   help="the embedded emulated rig, whatever bus the --config file names")
     p.add_argument("--config", metavar="F", help="TOML configuration file")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--profile", metavar="P", help="open-loop voltage profile")
@@ -63,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
         channel=args.channel, bitrate=args.bitrate, profile=args.profile,
         reference=args.reference, duration_s=args.duration, rate_Hz=args.rate,
         estimator=args.estimator, lockstep=args.lockstep, faults=args.faults, force=args.force,
-        can_config=args.can_config, live_view=args.live_view)
+        can_config=args.can_config, embedded=args.embedded, live_view=args.live_view)
     try:
         print_summary(outcome, sys.stdout)
         sys.stdout.flush()

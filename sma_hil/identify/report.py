@@ -39,11 +39,11 @@ def table(f: Fit) -> str:
     return "\n".join(lines)
 
 
-def config_text(f: Fit, records: Sequence[Record], when: _dt.datetime) -> str:
-    """The configuration file: the first log's configuration with the fitted values (its
-    [loop] input keys back to the defaults: they described the identification run), preceded
-    by a comment block of the fit's provenance."""
-    base = records[0].cfg
+def fitted_config(f: Fit, records: Sequence[Record]) -> config.Config:
+    """The first log's configuration with the fitted values. What described the
+    identification run rather than the plant goes back to the defaults: the [loop] input
+    keys, the emulator's faults and the bus (a log taken over ``/dev/pts/N`` would name a pty
+    gone with its emulator; the rig's bus is the user's, the embedded rig by default)."""
     groups: dict[str, dict[str, Any]] = {}
     for n, v in zip(f.names, f.value.tolist(), strict=True):
         p = PARAMETERS[n]
@@ -52,7 +52,15 @@ def config_text(f: Fit, records: Sequence[Record], when: _dt.datetime) -> str:
     groups["loop"] = {"profile": d.profile, "controller": d.controller,
                       "reference": d.reference, "duration_s": d.duration_s,
                       "lockstep": d.lockstep}
-    cfg = base.replace(**groups)
+    groups["emulator"] = {"faults": config.Emulator().faults}
+    groups["bus"] = config.to_dict(config.Config())["bus"]
+    return records[0].cfg.replace(**groups)
+
+
+def config_text(f: Fit, records: Sequence[Record], when: _dt.datetime) -> str:
+    """The configuration file: :func:`fitted_config`, preceded by a comment block of the
+    fit's provenance."""
+    cfg = fitted_config(f, records)
     head = [f"# sma-hil identify ({__version__}), {when.strftime('%Y-%m-%d %H:%M:%S UTC')}",
             "# logs:"]
     head += [f"#   {r.path.name}  sha256 {r.sha256}  {len(r.seq)} samples, "
@@ -60,13 +68,16 @@ def config_text(f: Fit, records: Sequence[Record], when: _dt.datetime) -> str:
     head.append(f"# residual {f.rms_counts:.3f} counts RMS (quantisation alone "
                 f"{f.quantisation_rms_counts:.3f}); {len(f.starts)} starts, best cost "
                 f"{min(s.cost for s in f.starts):.6g} counts^2")
-    head.append("# fitted (95 % interval), the rest as the first log's configuration:")
+    head.append("# fitted (95 % interval), the rest as the first log's configuration but for "
+                "its run's input, faults and bus:")
     for i, n in enumerate(f.names):
         p = PARAMETERS[n]
         head.append(f"#   {p.table}.{p.key} = {f.value[i]:.6g}  [{f.low[i]:.6g}, "
                     f"{f.high[i]:.6g}]  (was {f.nominal[i]:.6g})")
     head.extend(f"# note: {w}" for w in f.notes)
     head.extend(f"# warning: {w}" for w in f.warnings)
+    head.append("# [bus] is the default, the embedded rig: name your rig's with -i/-c/-b or "
+                "your own [bus] table")
     head.append("")
     return "\n".join(head) + config.dumps(cfg)
 

@@ -79,6 +79,8 @@ class RunOptions:
     faults: str | None = None
     force: bool = False
     can_config: bool = False
+    #: The embedded emulated rig whatever bus the configuration names.
+    embedded: bool = False
     live_view: str | None = None
     """HOST:PORT to serve the run on over the Foxglove WebSocket protocol (None: not served)."""
 
@@ -149,6 +151,11 @@ def effective_config(cfg: config.Config, opts: RunOptions) -> config.Config:
         groups["emulator"] = {"faults": opts.faults}
     bus = {k: v for k, v in (("interface", opts.interface), ("channel", opts.channel),
                              ("bitrate", opts.bitrate)) if v}
+    if opts.embedded:
+        if bus or opts.can_config:
+            raise InputError("--embedded runs the emulated rig in this process: it takes no "
+                             "-i/-c/-b nor --can-config")
+        bus = {"interface": "", "channel": "", "python_can_config": False}
     if opts.can_config:
         bus["python_can_config"] = True
     if bus:

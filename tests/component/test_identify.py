@@ -6,6 +6,8 @@ by the command line's own entry point; the pieces checked against independent ca
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import datetime as dt
 import hashlib
 import io
 import itertools
@@ -21,9 +23,10 @@ from sma_hil import cli as entry
 from sma_hil import config
 from sma_hil.cli import identify as cli_identify
 from sma_hil.control import profiles
-from sma_hil.identify import fit, problem, records, uncertainty
+from sma_hil.identify import fit, problem, records, report, uncertainty
 from sma_hil.log import review
 from sma_hil.plant import model
+from sma_hil.rig import buses
 
 RATE_HZ = 200.0           # the loop's rate for these logs: the plant still steps 0.5 ms
 CFG = config.Config().replace(loop={"rate_Hz": RATE_HZ})
@@ -333,3 +336,45 @@ def test_the_fit_on_a_dask_scheduler_is_the_fit_here(heating_log):
                              scheduler=cluster.scheduler_address)
     assert np.array_equal(here.value, there.value) and np.array_equal(here.std, there.std)
     assert there.starts[0].evaluations == here.starts[0].evaluations
+
+
+def test_the_written_configuration_is_the_plant_not_the_logs_bus(heating_log, tmp_path,
+                                                                 capsys):
+    """A log taken over a pty (its configuration names ``slcan /dev/pts/N``, with faults
+    injected): the file identify writes carries the fitted plant and the log's other tables,
+    but the default bus (the embedded rig) and no faults, so ``run --config`` works once the
+    emulator and its pty are gone. A configuration that names a bus runs on the embedded rig
+    with ``--embedded``."""
+    rec = records.load_record(heating_log)
+    pty = tmp_path / "pts-9"                       # no such tty: nothing to open
+    lab = rec.cfg.replace(bus={"interface": "slcan", "channel": str(pty), "bitrate": 500000},
+                          emulator={"faults": "drop=0.01"})
+    taken = dataclasses.replace(rec, cfg=lab)
+    result = fit.fit([taken], ("h0",), starts=1)
+    text = report.config_text(result, [taken], dt.datetime.now(dt.UTC))
+    assert str(pty) not in text
+    cfg = config.loads(text)
+    assert cfg.bus == config.Bus() and buses.selection(cfg.bus) == "embedded"
+    assert cfg.emulator.faults == "" and cfg.wire == lab.wire and cfg.arm == lab.arm
+    assert cfg.heat.h0_W_per_m2_C == float(result.value[0])
+    assert cfg.heat.h2_W_per_m2_C3 == lab.heat.h2_W_per_m2_C3
+
+    fitted, named = tmp_path / "fit.toml", tmp_path / "lab.toml"
+    fitted.write_text(text, encoding="utf-8")
+    named.write_text(text.replace("[bus]\n", f'[bus]\ninterface = "slcan"\nchannel = "{pty}"\n')
+                     .replace('interface = ""\n', "").replace('channel = ""\n', ""),
+                     encoding="utf-8")
+    assert buses.selection(config.load(named).bus) == "named"
+    run = ["run", "--lockstep", "--duration", "0.2", "-q", "--force"]
+    for cfg_file, extra in ((fitted, []), (named, ["--embedded"])):
+        log = tmp_path / f"{cfg_file.stem}.mcap"
+        assert entry.main([*run, "--config", str(cfg_file), *extra, "--log", str(log)]) == 0
+        assert review.summary(log)["bus"].startswith("embedded emulated rig")
+    capsys.readouterr()
+    for extra, words in (([], "bus: cannot open slcan"),
+                         (["--embedded", "-i", "socketcan", "-c", "vcan0"],
+                          "--embedded runs the emulated rig in this process")):
+        code = entry.main([*run, "--config", str(named), *extra,
+                           "--log", str(tmp_path / "no.mcap")])
+        (line,) = capsys.readouterr().err.splitlines()
+        assert code == 2 and words in line, line
