@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 from pathlib import Path
 
 from ..errors import InputError
@@ -51,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
     if args.workers is not None and args.workers < 1:
         raise InputError(f"--workers must be at least 1 (got {args.workers})")
     target = out_dir(args.out, study.name)
-    outcome = runner.execute(study, target, scheduler=args.scheduler, workers=args.workers)
+    outcome = runner.execute(study, target, scheduler=args.scheduler, workers=args.workers,
+                             out=sys.stderr)
     rate = outcome.ran / outcome.elapsed_s if outcome.elapsed_s > 0 else 0.0
     retried = "not known" if outcome.retried is None else str(outcome.retried)
     print(f"study {study.name}: ran {outcome.ran} cells in {outcome.elapsed_s:.1f} s "

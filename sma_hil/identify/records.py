@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import hashlib
 import math
-import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -184,7 +183,8 @@ def emulated_log(cfg: config.Config, truth: config.Config, path: str | Path, *,
     """A lockstep run's log (``sma-hil run --lockstep --profile P``, or with a ``reference``
     ``--controller pid --reference R``) on the embedded emulated rig, whose plant has
     ``truth``'s parameters while the run (its estimator, the log's configuration) has
-    ``cfg``'s (:class:`sma_hil.runtime.session.Run`'s ``rig_cfg``). Returns the log's path."""
+    ``cfg``'s (:class:`sma_hil.runtime.session.Run`'s ``rig_cfg``); the run's banner goes to
+    ``out`` (None: nowhere). Returns the log's path."""
     from ..runtime import session
 
     opts = session.RunOptions(lockstep=True, duration_s=duration_s, log=str(path),
@@ -193,7 +193,7 @@ def emulated_log(cfg: config.Config, truth: config.Config, path: str | Path, *,
         opts.profile, opts.controller = profile, "none"
     else:
         opts.reference, opts.controller = reference, "pid"
-    with session.Run(cfg, opts, rig_cfg=truth, out=out or sys.stderr) as run:
+    with session.Run(cfg, opts, rig_cfg=truth, out=out) as run:
         outcome = run.execute()
     if outcome.exit_code != 0:
         raise InputError(f"identify: the emulated run ended with exit code "

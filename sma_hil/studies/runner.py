@@ -26,7 +26,6 @@ from __future__ import annotations
 import contextlib
 import io
 import math
-import sys
 import tempfile
 import time
 from collections.abc import Callable, Iterator
@@ -126,9 +125,11 @@ def execute(study: Study, out_dir: Path, *, scheduler: str | None = None,
     caller holds, e.g. from :func:`sma_hil.studies.cluster.connect`), or in this process one
     after the other with ``sequential``; with no cell left to run, no cluster is started.
     ``summarise`` writes the markdown summary (default :func:`sma_hil.studies.report.summary_md`).
-    Progress lines go to ``out`` (None: sys.stderr as it is when called).
+    The start line and progress go to ``out`` (None: nowhere); ``show_progress`` draws a
+    progress bar on stderr instead of a line each tenth of the cells (None: where ``out`` is a
+    terminal).
     """
-    out = sys.stderr if out is None else out
+    out = io.StringIO() if out is None else out
     out_dir.mkdir(exist_ok=True)
     table = Table(out_dir / TABLE, study.columns)
     outcome = Outcome(cells=len(study.cells), skipped=0)
@@ -139,7 +140,7 @@ def execute(study: Study, out_dir: Path, *, scheduler: str | None = None,
             todo = [c for c in study.cells if c.row_key() not in done]
             outcome.skipped = len(study.cells) - len(todo)
             outcome.stale = len(done - {c.row_key() for c in study.cells})
-            bar = sys.stderr.isatty() if show_progress is None else show_progress
+            bar = out.isatty() if show_progress is None else show_progress
             if not todo:
                 outcome.where = "nothing (no cluster started)"
                 print(_start_line(study, outcome, table.path), file=out, flush=True)

@@ -155,7 +155,7 @@ def main() -> int:
         with outputs.raise_on_signals():
             outcome = runner.execute(
                 cells, args.out, scheduler=args.scheduler, workers=args.workers, plot=False,
-                summarise=lambda s, rows, o: summarise(data, rows, o.elapsed_s))
+                summarise=lambda s, rows, o: summarise(data, rows, o.elapsed_s), out=sys.stderr)
     except InputError as exc:
         print(f"estimation_matrix: {exc}", file=sys.stderr)
         return 2
