@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from .common import NewParser
 
@@ -21,4 +22,8 @@ def add(new: NewParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..log import export
 
-    return export.main(args.file, args.to, force=args.force)
+    result = export.export(args.file, args.to, force=args.force, progress=sys.stderr.isatty())
+    if result.recovery is not None:
+        print(f"sma-hil export: warning: {args.file}: {result.recovery}", file=sys.stderr)
+    print(f"wrote {result.rows} {result.what} to {result.path}", file=sys.stderr)
+    return 0

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
+from .. import outputs
 from .common import NewParser
 
 
@@ -19,6 +21,17 @@ def add(new: NewParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..log import replay
+    from ..log import reader, replay
 
-    return replay.main(args.file, args.estimator, args.out, force=args.force)
+    if args.out:                    # bad output is bad input: before any work or output
+        replay.check_out(args.out, args.file, force=args.force)
+    progress = sys.stderr.isatty()
+    log = reader.read_log(args.file, progress=progress)
+    if log.recovery is not None:
+        print(f"sma-hil replay: warning: {log.recovery.describe()}", file=sys.stderr)
+    result = replay.replay(log, args.estimator, progress=progress)
+    outputs.console(highlight=False).print(replay.table(result, log))
+    if args.out:
+        replay.write(result, log, args.out)
+        print(f"wrote {args.out}")
+    return 0

@@ -21,16 +21,17 @@ The output's extension picks the format:
   written as Python's shortest round-trip text, so they read back to the bit.
 
 The output follows the house's rules (:mod:`sma_hil.outputs`): never overwritten without
-``force``, never the input, written whole or not at all.
+``force``, never the input, written whole or not at all. Nothing here prints: :func:`export`
+returns what it wrote (:class:`Exported`, with how an incomplete log was recovered), the
+command says it.
 """
 
 from __future__ import annotations
 
 import csv
 import datetime
-import sys
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -63,6 +64,8 @@ class Exported:
     path: Path
     rows: int
     what: str
+    recovery: str | None = None
+    """How the log was read when it is incomplete or damaged (what was recovered), or None."""
 
 
 def columns_of(topic: str) -> list[str]:
@@ -341,13 +344,13 @@ def export(log_path: str | Path, out_path: str | Path, *, force: bool = False,
     outputs.check(out, "--to", force=force, inputs=(log_path,))
     _require(suffix)
     log = read_log(log_path, progress=progress, keep_frames=suffix in CAN_FORMATS)
-    if log.recovery is not None:
-        print(f"sma-hil export: warning: {log_path}: {log.recovery.describe()}",
-              file=sys.stderr)
     try:
-        return _write(log, log_path, out, suffix)
+        result = _write(log, log_path, out, suffix)
     except OSError as exc:        # a full disk, ...: the partial file is gone
         raise InputError(f"cannot write {out}: {exc.strerror or exc}") from None
+    if log.recovery is not None:
+        result = replace(result, recovery=log.recovery.describe())
+    return result
 
 
 def _write(log: Log, log_path: str | Path, out: Path, suffix: str) -> Exported:
@@ -376,10 +379,3 @@ def _why_no_frames(log: Log) -> str:
     if not log.frames_recorded:
         return "the run did not record its CAN frames (log.can_frames = false)"
     return "the log holds no CAN frames"
-
-
-def main(log_path: str, out_path: str, *, force: bool = False) -> int:
-    """``sma-hil export``: write the file and say what it holds (on stderr)."""
-    result = export(log_path, out_path, force=force, progress=sys.stderr.isatty())
-    print(f"wrote {result.rows} {result.what} to {result.path}", file=sys.stderr)
-    return 0

@@ -8,23 +8,23 @@ of the run (the log's ``sma_hil`` metadata) the replay reproduces the online est
 bit; with another (``--estimator``) it shows what that one would have made of the same data. The
 comparison: the largest difference from the online estimate per state, and the RMS error against
 the truth where the log has it. ``--out`` writes a log with the replayed /ekf/state beside the
-run's encoder, command and truth messages, for ``sma-hil review``.
+run's encoder, command and truth messages, for ``sma-hil review``. Nothing here prints: the
+command shows :func:`table` of :func:`replay`'s result.
 """
 
 from __future__ import annotations
 
 import math
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TextIO
+from typing import Any
 
 import numpy as np
 
 from .. import config, estimation, outputs
 from ..errors import InputError
-from .reader import Log, read_log
+from .reader import Log
 from .recorder import Recorder
 from .schema import STATES
 
@@ -153,33 +153,27 @@ def _write(result: ReplayResult, log: Log, path: Path, out_path: str | Path) -> 
         raise InputError(f"replay: cannot write {out_path}: {stats.error}")
 
 
-def main(path: str, kind: str | None, out: str | None, stream: TextIO | None = None,
-         force: bool = False) -> int:
-    """``sma-hil replay``: replay, print the comparison (on ``stream``, default stdout),
-    optionally write ``out`` (an existing file only with ``force``, the input never)."""
-    stream = stream or sys.stdout
+def table(result: ReplayResult, log: Log) -> Any:
+    """The comparison as a rich Table, titled with the log's file name, the estimator replayed
+    and the run's own."""
     from rich.table import Table
 
-    if out:                         # bad output is bad input: before any work or output
-        outputs.check(_out_path(out), "--out", force=force, inputs=(path,))
-    log = read_log(path, progress=sys.stderr.isatty())
-    if log.recovery is not None:
-        print(f"sma-hil replay: warning: {log.recovery.describe()}", file=sys.stderr)
-    result = replay(log, kind, progress=sys.stderr.isatty())
     online_kind = _config_of(log).estimator.kind
-    table = Table(title=f"sma-hil replay: {Path(path).name}, {result.kind} estimator "
-                        f"(online: {online_kind}), {len(result.seq)} cycles at "
-                        f"{result.cycles_per_s:,.0f} cycles/s")
-    table.add_column("state")
-    table.add_column("max |replay - online|", justify="right")
-    table.add_column("RMS replay vs truth", justify="right")
-    table.add_column("RMS online vs truth", justify="right")
+    out = Table(title=f"sma-hil replay: {log.path.name}, {result.kind} estimator "
+                      f"(online: {online_kind}), {len(result.seq)} cycles at "
+                      f"{result.cycles_per_s:,.0f} cycles/s")
+    out.add_column("state")
+    out.add_column("max |replay - online|", justify="right")
+    out.add_column("RMS replay vs truth", justify="right")
+    out.add_column("RMS online vs truth", justify="right")
     for name in STATES:
         cells = [(d or {}).get(name) for d in (result.max_diff_online, result.rms_replay,
                                                result.rms_online)]
-        table.add_row(name, *("-" if c is None else f"{c:.4g}" for c in cells))
-    outputs.console(stream, highlight=False).print(table)
-    if out:
-        write(result, log, out)
-        print(f"wrote {out}", file=stream)
-    return 0
+        out.add_row(name, *("-" if c is None else f"{c:.4g}" for c in cells))
+    return out
+
+
+def check_out(out_path: str | Path, log_path: str | Path, force: bool = False) -> None:
+    """Bad output is bad input (:class:`InputError`), found before any work: ``out_path`` must
+    end in .mcap, may exist only with ``force``, and is never the log ``log_path``."""
+    outputs.check(_out_path(out_path), "--out", force=force, inputs=(log_path,))
