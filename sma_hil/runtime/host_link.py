@@ -112,10 +112,10 @@ class HostLink:
             else:
                 self.event("info", "rig_fault_clear", "rig reports no fault")
 
-    def rig_fault(self, seq: int, reported: bool) -> str | None:
-        """What the rig reports when its fault flag on sample ``seq`` counts: after the grace
-        that lets a fault from before the run's first command clear; else None."""
-        if reported and self._first_cmd_seq >= 0 and \
+    def rig_fault(self, seq: int) -> str | None:
+        """What the rig reports when the fault flag it set on sample ``seq`` counts: after the
+        grace that lets a fault from before the run's first command clear; else None."""
+        if self._first_cmd_seq >= 0 and \
                 (seq - self._first_cmd_seq) * self.dt_s > FAULT_GRACE_S:
             return f"the rig reports a fault {self._rig_faults}".strip()
         return None

@@ -55,6 +55,7 @@ class Loop:
                  pump: Callable[[], float] | None = None) -> None:
         self.bus, self.cycle, self.link, self.truth, self.rec = bus, cycle, link, truth, recorder
         self.report, self.clock, self.stats = report, clock, stats
+        self._log_ns = clock.ns
         self.status = report.status
         self.lockstep = clock.lockstep
         self.duration_s = duration_s
@@ -88,7 +89,7 @@ class Loop:
         seq, rig_us, last = taken
         cycle = self.cycle
         theta = values["counts"] * self.rad_per_count
-        volts = cycle.control(seq, theta, link.rig_fault(seq, values["fault"]))
+        volts = cycle.control(seq, theta, link.rig_fault(seq) if values["fault"] else None)
         data_tx = link.command_frame(seq, volts, self.safety.tripped is None)
         self.bus.send(Frame.standard(self._cmd_id, data_tx))
         t_tx = time.perf_counter()
@@ -114,7 +115,7 @@ class Loop:
         data = bytes(msg.data)
         self.stats.frames_rx += 1
         link = self.link
-        stamp = self.clock.ns(link.last_seq)
+        stamp = self._log_ns(link.last_seq)
         if not self.lockstep:
             age_ns = stamp - int(msg.timestamp * 1e9)
             if 0 <= age_ns < 1_000_000_000:
