@@ -95,6 +95,19 @@ def _until(done, what: str, timeout_s: float = 120.0) -> None:
         time.sleep(0.01)
 
 
+def _stop(pid: int) -> None:
+    """Stop process ``pid`` (SIGSTOP) and wait until it is stopped: the signal is delivered
+    asynchronously, and a writer still running would read what the test means to leave in
+    its pipe."""
+    os.kill(pid, signal.SIGSTOP)
+
+    def stopped() -> bool:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] in ("T", "t")
+
+    _until(stopped, f"process {pid} stopped")
+
+
 _OWN_KINDS = {"queue_overflow", "invalid_message", "recorder_input_lost"}
 
 
@@ -284,7 +297,7 @@ def test_queue_overflow_is_counted_and_reported(tmp_path):
     handed = 100000                 # ~3.5 MB pickled: more than the pipe (at most 1 MiB) holds
     rec = Recorder(path, config_toml="", bus="none", queue_size=64)
     rec.start()
-    os.kill(rec.writer_pid, signal.SIGSTOP)
+    _stop(rec.writer_pid)
     try:
         for k in range(handed):
             rec.command(k, k, 0.5, 6.0)
@@ -514,7 +527,7 @@ def test_close_kills_a_writer_that_does_not_finish_in_time(tmp_path, backlog):
     rec = Recorder(path, config_toml="", bus="none", queue_size=1000)
     rec.start()
     pid = rec.writer_pid
-    os.kill(pid, signal.SIGSTOP)
+    _stop(pid)
     for k in range(1000 if backlog == "pipe with room" else 100000):
         rec.command(k, k, 0.5, 6.0)
     t0 = time.monotonic()
@@ -548,7 +561,7 @@ def test_close_frees_a_sender_stuck_in_a_blocking_write(tmp_path):
     rec = Recorder(path, config_toml="", bus="none", blocking=True)
     rec.start()
     pid = rec.writer_pid
-    os.kill(pid, signal.SIGSTOP)
+    _stop(pid)
 
     def produce() -> None:
         for k in range(200000):
@@ -589,7 +602,7 @@ def test_every_message_handed_over_is_accounted_for(tmp_path, ending):
     timeout_s = 60.0
     if ending in ("normal close after drops", "stalled writer killed, pipe with room",
                   "stalled writer killed, pipe full"):
-        os.kill(pid, signal.SIGSTOP)
+        _stop(pid)
     if ending == "disk full":
         limit = path.stat().st_size + 40000      # room for a few chunks, then EFBIG
         resource.prlimit(pid, resource.RLIMIT_FSIZE, (limit, limit))
