@@ -58,9 +58,10 @@ def check(path: str | Path, what: str, *, force: bool = False,
           inputs: tuple[str | Path, ...] = (), creatable_dir: str | Path | None = None) -> Path:
     """The output ``path`` if it may be written; else :class:`InputError` (one line).
 
-    ``what`` names the option in the message; ``inputs`` are the command's input files (an
-    output may never be one of them, ``force`` or not); ``creatable_dir`` is a directory the
-    command creates itself (the runs directory), so a missing one is fine.
+    ``what`` names the option in the message (a placeholder of :mod:`sma_hil.errors`,
+    ``"{log}"``, so that each front end reads its own words); ``inputs`` are the command's
+    input files (an output may never be one of them, ``force`` or not); ``creatable_dir`` is
+    a directory the command creates itself (the runs directory), so a missing one is fine.
     """
     out = Path(path)
     for source in inputs:
@@ -73,7 +74,7 @@ def check(path: str | Path, what: str, *, force: bool = False,
     if out.is_dir():
         raise InputError(f"{what} {out} is a directory")
     if out.exists() and not force:
-        raise InputError(f"{what} {out} exists; give --force to overwrite it")
+        raise InputError(f"{what} {out} exists; give {{force}} to overwrite it")
     parent = out.parent
     if not parent.is_dir():
         made = creatable_dir is not None and parent.resolve() == Path(creatable_dir).resolve()

@@ -64,7 +64,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             command, started = args.command, True
             return int(args.func(args))
     except InputError as exc:
-        text = str(exc)     # the library names its command too: said once
+        text = exc.for_cli()    # the library names its command too: said once
         print(f"{_who(command)}: {text.removeprefix(f'{command}: ')}", file=sys.stderr)
         return 2
     except outputs.Interrupted as exc:

@@ -24,7 +24,7 @@ def run(args: argparse.Namespace) -> int:
     from ..log import reader, review
 
     if args.plot:
-        outputs.check(args.plot, "--plot", force=args.force, inputs=(args.file,))
+        outputs.check(args.plot, "{plot}", force=args.force, inputs=(args.file,))
     log = reader.read_log(args.file, progress=sys.stderr.isatty())
     if log.recovery is not None:
         print(f"sma-hil review: warning: {args.file}: {log.recovery.describe()}",

@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
         rows = api.simulate(cfg, profile=spec, duration_s=duration, dt_s=dt, out=sys.stderr)
         simulation.write_csv(sys.stdout, rows)
         return 0
-    path = outputs.check(out, "--out", force=args.force)
+    path = outputs.check(out, "{out}", force=args.force)
     if path.suffix.lower() not in (".csv", ".mcap"):
         raise InputError(f"simulate: --out must end in .csv or .mcap (got {out})")
     rows = api.simulate(cfg, profile=spec, duration_s=duration, dt_s=dt, out=sys.stderr)

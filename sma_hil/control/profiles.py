@@ -211,7 +211,7 @@ def reference_profile(spec: str, theta0_rad: float) -> Profile:
     try:
         return _reference(spec, theta0_rad)
     except ProfileError as exc:
-        raise ProfileError(f"reference: {str(exc).removeprefix('profile: ')}") from None
+        raise ProfileError(f"reference: {exc.message.removeprefix('profile: ')}") from None
 
 
 def _reference(spec: str, theta0_rad: float) -> Profile:

@@ -79,18 +79,18 @@ def parse_address(text: str) -> tuple[str, int]:
     elif text.startswith("["):
         addr, bracket, rest = text[1:].partition("]")
         if not bracket or (rest and not rest.startswith(":")):
-            raise InputError(f"--live {text}: not HOST:PORT")
+            raise InputError(f"{{live}} {text}: not HOST:PORT")
         host, port_text = addr, rest[1:]
     elif text.count(":") == 1:
         host, _, port_text = text.partition(":")
     elif ":" in text:
-        raise InputError(f"--live {text}: write an IPv6 address as [ADDR]:PORT")
+        raise InputError(f"{{live}} {text}: write an IPv6 address as [ADDR]:PORT")
     try:
         port = int(port_text) if port_text else DEFAULT_PORT
     except ValueError:
-        raise InputError(f"--live {text}: the port is not a number") from None
+        raise InputError(f"{{live}} {text}: the port is not a number") from None
     if not 0 <= port <= 65535:
-        raise InputError(f"--live {text}: the port must be 0-65535 (0: any free port)")
+        raise InputError(f"{{live}} {text}: the port must be 0-65535 (0: any free port)")
     return host or DEFAULT_HOST, port
 
 

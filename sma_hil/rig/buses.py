@@ -243,7 +243,7 @@ def describe(bus: can.BusABC) -> str:
 #: What to do when python-can's own configuration names no bus.
 NO_PYTHON_CAN_CONFIG = ("bus: python-can's configuration names no interface: set CAN_INTERFACE "
                         "and CAN_CHANNEL, or interface and channel under [default] in "
-                        "~/.canrc, or name the bus with -i/-c")
+                        "~/.canrc, or name the bus with {interface}/{channel}")
 
 
 def open_bus(interface: str | None, channel: str | None, bitrate: int | None,
@@ -304,13 +304,14 @@ def selection(bus: config.Bus) -> str:
     ``~/.canrc`` naming the lab's adapter is used only with ``bus.python_can_config``."""
     if bus.python_can_config:
         if bus.interface or bus.channel:
-            raise InputError("bus: --can-config takes the bus from python-can's configuration; "
-                             "drop -i/-c")
+            raise InputError("bus: {can_config} takes the bus from python-can's configuration; "
+                             "drop {interface}/{channel}")
         return "python-can"
     if bus.interface:
         return "named"
     if bus.channel:
-        raise InputError(f"bus: channel {bus.channel!r} without an interface: name it with -i")
+        raise InputError(f"bus: channel {bus.channel!r} without an interface: name it with "
+                         "{interface}")
     return "embedded"
 
 

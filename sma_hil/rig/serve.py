@@ -76,7 +76,8 @@ def _open(cfg: Config, codec: protocol.Codec, interface: str | None, channel: st
     named; InputError for a choice that names none or two."""
     if slcan_pty:
         if interface or channel or can_config:
-            raise InputError("emulate: --slcan-pty opens its own device; drop -i/-c/--can-config")
+            raise InputError("emulate: {slcan_pty} opens its own device; drop "
+                             "{interface}/{channel}/{can_config}")
         pty = SlcanPtyBus()
         print(f"slcan-pty {pty.device}", flush=True)
         print(f"sma-hil emulate: SLCAN on {pty.device}; connect one client with "
@@ -87,8 +88,8 @@ def _open(cfg: Config, codec: protocol.Codec, interface: str | None, channel: st
         chosen = cfg.replace(bus={"interface": interface or "", "channel": channel or "",
                                   "python_can_config": can_config}).bus
     if buses.selection(chosen) == "embedded":
-        raise InputError("emulate: name the bus the rig is on (-i/-c), or --slcan-pty, or "
-                         "--can-config for python-can's own configuration")
+        raise InputError("emulate: name the bus the rig is on ({interface}/{channel}), or "
+                         "{slcan_pty}, or {can_config} for python-can's own configuration")
     bus = buses.open_selected(chosen, codec.sent_by("HOST"))
     print(f"sma-hil emulate: on {buses.describe(bus)}", file=sys.stderr, flush=True)
     return bus

@@ -253,14 +253,14 @@ class Run:
             self._given[0] is None and buses.selection(cfg.bus) == "embedded")
         self.fault_spec = faults.parse(cfg.emulator.faults, cfg.emulator.seed)
         if self.fault_spec.active and not self.embedded:
-            raise InputError("--faults applies to the embedded emulated rig; on a bus, give it "
+            raise InputError("{faults} applies to the embedded emulated rig; on a bus, give it "
                              "to `sma-hil emulate`")
         if opts.reference is not None and cfg.loop.controller != "pid":
-            raise InputError("--reference is the angle reference of --controller pid; without "
+            raise InputError("{reference} is the angle reference of {controller=pid}; without "
                              f"it the run would play the voltage profile {cfg.loop.profile!r}")
         if opts.profile is not None and cfg.loop.controller == "pid":
-            raise InputError("--profile is an open-loop input, but the configuration's "
-                             "controller is pid: give --controller none with it, or drop it")
+            raise InputError("{profile} is an open-loop input, but the configuration's "
+                             "controller is pid: give {controller=none} with it, or drop it")
         dt = 1.0 / cfg.loop.rate_Hz
         self.controller = self._controller or make_controller(cfg, dt)
         self.estimator = estimation.make_estimator(cfg, dt)
@@ -273,12 +273,12 @@ class Run:
         except ValueError as exc:
             raise InputError(f"run: loop.cpu: {exc}") from None
         if opts.log:
-            self.log_path = outputs.check(opts.log, "--log", force=opts.force,
+            self.log_path = outputs.check(opts.log, "{log}", force=opts.force,
                                           creatable_dir=cfg.log.dir)
         else:
             self.log_path = default_log_path(cfg.log.dir)
         if self.log_path.suffix.lower() != ".mcap":
-            raise InputError(f"run: --log must end in .mcap (got {self.log_path})")
+            raise InputError(f"run: {{log}} must end in .mcap (got {self.log_path})")
 
     def _open_buses(self) -> tuple[can.BusABC, can.BusABC | None]:
         host_bus, rig_bus = self._given

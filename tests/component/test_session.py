@@ -91,7 +91,7 @@ def test_bad_input_is_refused_before_anything_is_sent(tmp_path):
     channel = virtual_channel()
     host, rig = _pair(channel)
     sniffer = can.Bus(interface="virtual", channel=channel)
-    with pytest.raises(InputError, match="--log must end in .mcap"):
+    with pytest.raises(InputError, match="log= must end in .mcap"):
         with session.Run(CFG, _opts(str(tmp_path / "run.txt")), host_bus=host, rig_bus=rig):
             pytest.fail("the run was entered")
     assert host.shut and rig.shut
