@@ -16,7 +16,7 @@ from contextlib import contextmanager
 import can
 import pytest
 from support.harness import emulate_process
-from support.rig_client import RigClient, lockstep_exchange
+from support.rig_client import RigClient, accepted, lockstep_exchange
 
 from sma_hil import config
 from sma_hil.plant import model
@@ -86,8 +86,8 @@ DUTIES = [0.0] * 5 + [model.volts_to_duty(P, 9.0)] * 600 + [0.0] * 200
 
 def _decoded(duty: float) -> float:
     """The duty the firmware decodes from a PWM_CMD carrying ``duty``."""
-    return CODEC["PWM_CMD"].decode(CODEC["PWM_CMD"].encode(
-        {"duty": duty, "enable": 1, "answers_seq": 0})).values["duty"]
+    return accepted(CODEC["PWM_CMD"].decode(CODEC["PWM_CMD"].encode(
+        {"duty": duty, "enable": 1, "answers_seq": 0}))).values["duty"]
 
 
 def _expected_counts(duties: list[float]) -> list[int]:
@@ -228,7 +228,7 @@ def test_stop_after_goes_silent_and_spike_is_a_valid_frame():
 
 def lockstep_exchange_until_silent(client: RigClient) -> list[dict]:
     client.control("start", lockstep=True)
-    frames = []
+    frames: list[dict] = []
     while True:
         try:
             values = client.next_encoder(timeout=0.5)
@@ -271,7 +271,7 @@ class ScheduledRig:
         for d in self.sent[self.read:]:
             if d.message != "ENCODER" or isinstance(d, protocol.Rejected):
                 continue
-            seq = protocol.sample_index(d.values["rig_time_us"], PERIOD_US)
+            seq = protocol.sample_index(int(d.values["rig_time_us"]), PERIOD_US)
             if seq > self.newest:                  # a late, repeated or replayed frame: not
                 self.newest = seq
                 self.counter = (self.counter + 1) % cmd.counter_range()
@@ -433,10 +433,11 @@ def _host_stalls_between_two_pumps(host_thread: bool) -> tuple[list[dict], list[
                    on_event=lambda level, kind, text: events.append(kind))
     client = RigClient(host_bus, CODEC)
 
-    def read() -> protocol.Decoded | protocol.Rejected | None:
+    def read() -> protocol.Decoded | None:
         rig.pump()
         msg = host_bus.recv(timeout=0)
-        return None if msg is None else CODEC.decode(msg.arbitration_id, bytes(msg.data))
+        return None if msg is None else accepted(CODEC.decode(msg.arbitration_id,
+                                                              bytes(msg.data)))
 
     try:
         while client.ctl_counter is None:

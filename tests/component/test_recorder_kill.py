@@ -56,6 +56,7 @@ def _record_and_kill(tmp_path, topics: str, victims: str) -> tuple[object, int]:
     script.write_text(RECORD_AT_1KHZ)
     proc = subprocess.Popen([sys.executable, str(script), str(path), topics],
                             stdout=subprocess.PIPE, text=True)
+    assert proc.stdout is not None
     try:
         writer_pid = int(proc.stdout.readline().split()[1])
         for line in proc.stdout:

@@ -31,7 +31,9 @@ def _allowed(pid: int, tid: int | None = None) -> set[int]:
     """The CPUs of a task, read back from /proc (independent of os.sched_getaffinity)."""
     path = f"/proc/{pid}/task/{tid or pid}/status"
     with open(path) as fh:
-        text = re.search(r"^Cpus_allowed_list:\s*(\S+)", fh.read(), re.M).group(1)
+        m = re.search(r"^Cpus_allowed_list:\s*(\S+)", fh.read(), re.M)
+    assert m is not None, path
+    text = m.group(1)
     out: set[int] = set()
     for part in text.split(","):
         lo, _, hi = part.partition("-")

@@ -52,7 +52,9 @@ def host_process(device: str, log, *args: str) -> subprocess.Popen:
 
 def emulator_injected(err_text: str) -> dict[str, int]:
     """The emulator process's closing line: ``faults injected: drop 300, corrupt 5``."""
-    text = re.search(r"faults injected: (.*)$", err_text, re.M).group(1)
+    m = re.search(r"faults injected: (.*)$", err_text, re.M)
+    assert m is not None, err_text
+    text = m.group(1)
     return {k: int(v) for k, v in re.findall(r"(\w+) (\d+)", text)}
 
 

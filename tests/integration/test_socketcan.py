@@ -22,7 +22,7 @@ from contextlib import contextmanager
 import can
 import pytest
 from mcap.reader import make_reader
-from support.harness import cli_command, events_of, interrupt, patient_timeouts
+from support.harness import ChildProcess, cli_command, events_of, interrupt, patient_timeouts
 from support.harness import run as embedded_run
 from support.logs import read_topics
 
@@ -68,10 +68,11 @@ def _off_the_cycle_cpu() -> None:
 def emulate_on(channel: str, *args: str):
     """`sma-hil emulate -i socketcan -c CHANNEL ARGS` as its own process, once it is on the bus;
     SIGINT at the end, its stderr in ``proc.err_text``."""
-    proc = subprocess.Popen([*cli_command(), "emulate", "-i", "socketcan", "-c", channel, *args],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=_off_the_cycle_cpu)
+    proc = ChildProcess([*cli_command(), "emulate", "-i", "socketcan", "-c", channel, *args],
+                        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                        preexec_fn=_off_the_cycle_cpu)
     try:
+        assert proc.stderr is not None
         line = proc.stderr.readline()
         assert f"on socketcan {channel}" in line, line
         yield proc

@@ -16,6 +16,7 @@ import socket
 import subprocess
 import sys
 import threading
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -32,7 +33,16 @@ from support import reception
 from support.logs import read_topics
 
 CFG = config.Config()
-DBC = cantools.database.load_file(str(protocol.proto_dir() / protocol.DBC_NAME))
+
+
+def _load_dbc() -> cantools.database.can.Database:
+    """The rig's DBC as cantools reads it (a CAN database)."""
+    db = cantools.database.load_file(str(protocol.proto_dir() / protocol.DBC_NAME))
+    assert isinstance(db, cantools.database.can.Database)
+    return db
+
+
+DBC = _load_dbc()
 
 
 def run(tmp_path: Path, cfg: config.Config = CFG, name: str = "run.mcap",
@@ -119,15 +129,23 @@ def cli_command() -> list[str]:
     return [exe] if exe else [sys.executable, "-m", "sma_hil"]
 
 
+class ChildProcess(subprocess.Popen[str]):
+    """A child process (text mode) whose stderr, once :func:`interrupt` ended it, is in
+    ``err_text``."""
+
+    err_text: str = ""
+
+
 @contextmanager
-def emulate_process(*args: str):
+def emulate_process(*args: str) -> Iterator[tuple[ChildProcess, str]]:
     """``sma-hil emulate --slcan-pty ARGS`` as its own process; yields (process, device).
 
     On exit the process gets SIGINT (if still alive) and its stderr is kept in ``proc.err_text``.
     """
-    proc = subprocess.Popen([*cli_command(), "emulate", "--slcan-pty", *args],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = ChildProcess([*cli_command(), "emulate", "--slcan-pty", *args],
+                        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
+        assert proc.stdout is not None
         line = proc.stdout.readline()
         match = re.search(r"/dev/pts/\d+", line)
         assert match, f"no pty path in {line!r}"
@@ -136,7 +154,7 @@ def emulate_process(*args: str):
         interrupt(proc, 10)
 
 
-def interrupt(proc: subprocess.Popen, timeout_s: float) -> None:
+def interrupt(proc: ChildProcess, timeout_s: float) -> None:
     """SIGINT ``proc`` if it still runs and wait for it (SIGKILL after ``timeout_s``); its
     stderr is kept in ``proc.err_text``."""
     if proc.poll() is None:
@@ -182,6 +200,13 @@ def event_seq(path: str | Path, kind: str, cfg: config.Config = CFG) -> list[int
             if e["kind"] == kind]
 
 
+def _missing_samples(message: str) -> int:
+    """The samples a ``sample_missing`` event's message counts ("N sample(s) missing ...")."""
+    m = re.match(r"(\d+) sample", message)
+    assert m is not None, message
+    return int(m.group(1))
+
+
 def check_reception(path: Path, topics: dict, spec: str, end_seq: int,
                     injected_counts: dict[str, int]) -> reception.Reception:
     """A run with frame faults ``spec`` took exactly the frames :mod:`reception` works out, logged
@@ -192,8 +217,7 @@ def check_reception(path: Path, topics: dict, spec: str, end_seq: int,
     assert rejected_reasons(topics) == dict(want.rejected)
     gaps = events_of(topics, "sample_missing")
     assert len(gaps) == want.gaps
-    assert sum(int(re.match(r"(\d+) sample", e["message"]).group(1)) for e in gaps) == \
-        want.missing
+    assert sum(_missing_samples(e["message"]) for e in gaps) == want.missing
     # the emulator injected what the replayed stream did, plus what it sent after the host's
     # last sample and before the host's stop reached it
     for kind, n in want.injected.items():

@@ -14,6 +14,12 @@ import can
 from sma_hil.rig import protocol
 
 
+def accepted(got: protocol.Decoded | protocol.Rejected) -> protocol.Decoded:
+    """``got``, a frame the codec decoded, asserted to have passed every check."""
+    assert isinstance(got, protocol.Decoded), got
+    return got
+
+
 class RigClient:
     """Host side of the protocol on ``bus``."""
 

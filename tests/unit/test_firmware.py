@@ -9,6 +9,7 @@ import re
 from pathlib import Path
 
 import pytest
+from support.rig_client import accepted
 
 from sma_hil import config
 from sma_hil.plant import model
@@ -55,12 +56,12 @@ class Rig:
 
     def status(self) -> dict:
         self.fw.send_status()
-        return self.sent[-1].values
+        return accepted(self.sent[-1]).values
 
     def encoder(self) -> dict:
         """Sample k (the newest ENCODER frame it sent)."""
         self.fw.sample()
-        return [d for d in self.sent if d.message == "ENCODER"][-1].values
+        return accepted([d for d in self.sent if d.message == "ENCODER"][-1]).values
 
 
 def state(name: str) -> int:
@@ -69,7 +70,7 @@ def state(name: str) -> int:
 
 def decoded_duty(rig: Rig, volts: float) -> float:
     """The duty the firmware decodes from a PWM_CMD for ``volts``."""
-    return CMD.decode(rig.command_frame(0, volts, counter=0)).values["duty"]
+    return accepted(CMD.decode(rig.command_frame(0, volts, counter=0))).values["duty"]
 
 
 def test_the_watchdog_drives_zero_volts_after_its_time_without_a_valid_command():
