@@ -37,8 +37,8 @@ def sma_hil(capsys, *args: str, cli=None) -> tuple[int, str]:
         return res.returncode, res.stderr
     try:
         code = entry.main(list(args))
-    except SystemExit as exc:          # argparse's errors
-        code = exc.code
+    except SystemExit as exc:          # argparse's errors: the code the interpreter exits with
+        code = 0 if exc.code is None else exc.code if isinstance(exc.code, int) else 1
     out, err = capsys.readouterr()
     assert out == "", out
     return code, err

@@ -159,7 +159,7 @@ def _expected_columns(log) -> tuple[dict[str, list[tuple[int, dict]]], int]:
 
 
 def _field_values(topic: str, message: dict) -> list:
-    out = []
+    out: list = []
     for name, value in message.items():
         out.extend(value if name == "var" else [value])
     assert len(out) == len(columns_of(topic))

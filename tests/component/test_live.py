@@ -25,6 +25,7 @@ import websockets
 from mcap.reader import make_reader
 from support import REPO
 from support.harness import cli_command
+from websockets.typing import Subprotocol
 
 from sma_hil import cli, config
 from sma_hil.log.live import DEFAULT_ADDRESS, RIG_TOPICS, parse_address
@@ -40,8 +41,8 @@ from sma_hil.log.schema import (
 )
 from sma_hil.rig import protocol
 
-SUBPROTOCOL = "foxglove.sdk.v1"
-OLD_SUBPROTOCOL = "foxglove.websocket.v1"
+SUBPROTOCOL = Subprotocol("foxglove.sdk.v1")
+OLD_SUBPROTOCOL = Subprotocol("foxglove.websocket.v1")
 MESSAGE_DATA = 0x01              # the protocol's binary opcode of a message
 BANNER = re.compile(r"live view ws://([\d.]+):(\d+)")
 
@@ -165,7 +166,7 @@ def _listening(pid: int) -> list[tuple[str, int]]:
 
 
 def _children(pid: int) -> list[int]:
-    out = []
+    out: list[int] = []
     for task in Path(f"/proc/{pid}/task").iterdir():
         out.extend(int(p) for p in (task / "children").read_text().split())
     return out

@@ -65,6 +65,7 @@ needs_cc = pytest.mark.skipif(CC is None, reason="no C compiler ($CC, cc, gcc or
 
 
 def build_and_run(src: Path, out: Path) -> subprocess.CompletedProcess:
+    assert CC is not None
     exe = out / "check_vectors"
     subprocess.run([CC, "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2",
                     "-o", str(exe), *[str(src / f) for f in C_SOURCES], "-lm"],

@@ -10,6 +10,7 @@ import resource
 import signal
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import jsonschema
@@ -17,6 +18,7 @@ import numpy as np
 import pytest
 from mcap.exceptions import EndOfFile
 from mcap.reader import NonSeekingReader, make_reader
+from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 from support import DATA
 
@@ -53,9 +55,10 @@ def _random_run(rng: np.random.Generator, cycles: int) -> dict[str, list[tuple]]
 
 
 def _hand_over(rec: Recorder, run: dict[str, list[tuple]]) -> None:
-    calls = {"/rig/encoder": rec.encoder, "/rig/command": rec.command, "/ekf/state": rec.ekf,
-             "/plant/truth": rec.truth, "/loop/timing": rec.timing, "/can/frames": rec.frame,
-             "/events": rec.event}
+    calls: dict[str, Callable[..., None]] = {
+        "/rig/encoder": rec.encoder, "/rig/command": rec.command, "/ekf/state": rec.ekf,
+        "/plant/truth": rec.truth, "/loop/timing": rec.timing, "/can/frames": rec.frame,
+        "/events": rec.event}
     for topic, rows in run.items():
         for args in rows:
             calls[topic](*args)
@@ -120,10 +123,9 @@ def _readable(path) -> tuple[int, list[dict]]:
     channels: dict[int, str] = {}
     try:
         for record in records:
-            kind = type(record).__name__
-            if kind == "Channel":
+            if isinstance(record, Channel):
                 channels[record.id] = record.topic
-            elif kind == "Message":
+            elif isinstance(record, Message):
                 topic = channels[record.channel_id]
                 if topic == LOG_TOPIC:
                     continue

@@ -12,7 +12,7 @@ from mcap.reader import make_reader
 from mcap.records import Chunk, Message
 from mcap.stream_reader import breakup_chunk
 from mcap.writer import Writer
-from scipy.stats import chi2
+from scipy.stats import chi2  # type: ignore[import-untyped]
 from support.logs import read_topics
 
 from sma_hil import config

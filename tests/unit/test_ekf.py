@@ -280,7 +280,7 @@ def test_driver_makes_the_loops_calls_in_order():
             calls.append(("predict", volts))
 
     heat: list[float] = []
-    drive = estimation.Driver(Recording(), heat.append)  # type: ignore[arg-type]
+    drive = estimation.Driver(Recording(), heat.append)
     assert drive.correct(2, 0.1)
     drive.predict(5.0)
     assert not drive.correct(3, None)

@@ -53,7 +53,7 @@ def _imports(path: Path) -> list[tuple[str, list[str]]]:
     """(absolute module, names imported from it) for each project import in ``path``."""
     name = _module_name(path) if path.is_relative_to(ROOT) else ""
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
-    out = []
+    out: list[tuple[str, list[str]]] = []
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
         if isinstance(node, ast.ImportFrom):
             if node.level:

@@ -7,7 +7,7 @@ import math
 import random
 
 import pytest
-from scipy.optimize import brentq
+from scipy.optimize import brentq  # type: ignore[import-untyped]
 
 from sma_hil import config
 from sma_hil.control.safety import HeatBound, Supervisor

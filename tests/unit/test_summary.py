@@ -9,6 +9,7 @@ import io
 import math
 import os
 import signal
+from typing import Any
 
 import numpy as np
 import pytest
@@ -115,9 +116,9 @@ def test_a_runs_figures_equal_the_review_of_its_file(tmp_path, name):
 def _text(table) -> str:
     from rich.console import Console
 
-    console = Console(file=io.StringIO(), width=120)
-    console.print(table)
-    return console.file.getvalue()
+    text = io.StringIO()
+    Console(file=text, width=120).print(table)
+    return text.getvalue()
 
 
 class _Kept(Recorder):
@@ -151,12 +152,13 @@ def _hand_over(rec: Recorder, rng: np.random.Generator, cycles: int, t0: int = 1
     for k in range(cycles):
         t = t0 + 1000 + k * 1_000_000 + int(rng.integers(0, 500))
         f = rng.normal(size=12)
-        seq = np.int64(k) if k % 7 == 0 else k
+        seq: Any = np.int64(k) if k % 7 == 0 else k        # a numpy scalar now and then
         if k % 50 == 3:
             continue                                       # a sample that never came
+        truth = f[0:4].tolist()
         if k % 2:
-            rec.truth(t, seq, *f[0:4].tolist(), 0.5, 0.01)
-        theta = np.float32(f[4]) if k % 5 == 0 else float(f[4])
+            rec.truth(t, seq, truth[0], truth[1], truth[2], truth[3], 0.5, 0.01)
+        theta: Any = np.float32(f[4]) if k % 5 == 0 else float(f[4])
         rec.encoder(t, seq, int(f[5] * 1000), theta, k * 1000)
         ref = math.nan if k < cycles // 3 else (math.inf if k % 97 == 0 else 0.1 + f[6])
         rec.command(t, seq, 0.25, 6.0, ref)
@@ -167,8 +169,9 @@ def _hand_over(rec: Recorder, rng: np.random.Generator, cycles: int, t0: int = 1
             snap[2] = math.inf
         rec.ekf(t, seq, tuple(snap))
         if k % 2 == 0:
-            rec.truth(t, seq, *f[0:4].tolist(), 0.5, 0.01)
-        rec.timing(t, k, float(rng.lognormal(4, 0.5)) if k % 17 else None, 1000.0, k % 23 == 0)
+            rec.truth(t, seq, truth[0], truth[1], truth[2], truth[3], 0.5, 0.01)
+        latency_us: Any = float(rng.lognormal(4, 0.5)) if k % 17 else None     # null in a file
+        rec.timing(t, k, latency_us, 1000.0, k % 23 == 0)
         rec.frame(t, 0x101, b"\x01" * 8, "rx")
         rec.frame(t, 0x201, b"\x02" * 4, "tx")
         if k % 40 == 0:

@@ -46,7 +46,7 @@ def guarded_bind(sock: socket.socket, address: Any) -> None:
 
 def install() -> None:
     """Guard every socket of this process from now on."""
-    socket.socket.bind = guarded_bind  # type: ignore[method-assign]
+    socket.socket.bind = guarded_bind  # type: ignore[method-assign, assignment]
 
 
 def installed() -> bool:
