@@ -15,6 +15,9 @@ from collections.abc import Callable
 from typing import Any
 
 METADATA_NAME = "sma_hil"
+#: The log format's version, the metadata's ``log_format`` (docs/LOG.md, "Versions"): 3 is the
+#: first to carry it (`/rig/command`'s ``reference_rad`` and the `/events/log` twins).
+LOG_FORMAT = 3
 LEVELS = ("info", "warning", "error")
 DIRECTIONS = ("rx", "tx")
 

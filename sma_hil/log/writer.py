@@ -56,6 +56,7 @@ from .pipe import FRAME_HEADER, UNSENDABLE
 from .schema import (
     ENCODERS,
     EVENT,
+    LOG_FORMAT,
     LOG_SCHEMA_NAME,
     LOG_TOPIC,
     METADATA_NAME,
@@ -240,7 +241,8 @@ class FileWriter:
             for topic, (name, schema) in zip((*TOPIC_NAMES, LOG_TOPIC), schemas, strict=True)]
         self.logs = [c.base.log for c in self.channels]
         self.writer.write_metadata(METADATA_NAME, {
-            "version": __version__, "config": spec["config_toml"], "bus": spec["bus"],
+            "version": __version__, "log_format": str(LOG_FORMAT), "config": spec["config_toml"],
+            "bus": spec["bus"],
             "can_frames": "true" if spec["can_frames"] else "false"})
         now = time.time_ns()
         for name, data in spec["attachments"].items():
