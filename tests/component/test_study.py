@@ -338,15 +338,17 @@ def test_a_dask_scheduler_and_two_workers_give_the_same_table(studies, dask_clus
 
 
 def _study_with_rows(path: Path, out: Path, *args: str) -> subprocess.Popen:
-    """``sma-hil study`` started in its own session, once its table holds two rows."""
+    """``sma-hil study`` started in its own session, once its table holds two rows (a bound of
+    5 minutes only against a hang: on this loaded 2-CPU machine a local cluster has taken more
+    than a minute to start and finish two cells)."""
     proc = subprocess.Popen([*cli_command(), "study", str(path), *args, "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + 300
     while not (out / TABLE).exists() or len(_rows(out)) < 2:
         if time.monotonic() >= deadline or proc.poll() is not None:
             _stop(proc)
-            pytest.fail(f"no two rows in 60 s: {proc.stderr.read() if proc.stderr else ''}")
+            pytest.fail(f"no two rows in 300 s: {proc.stderr.read() if proc.stderr else ''}")
         time.sleep(0.05)
     return proc
 
@@ -386,8 +388,8 @@ def test_an_interrupted_study_resumes_with_only_the_missing_cells(studies, tmp_p
     proc = _study_with_rows(path, out, "--workers", "2")
     try:
         proc.send_signal(signal.SIGINT)
-        _, stderr = proc.communicate(timeout=60)
-        deadline = time.monotonic() + 20
+        _, stderr = proc.communicate(timeout=300)
+        deadline = time.monotonic() + 120
         while not _group_gone(proc.pid):      # the local cluster's processes end with it
             assert time.monotonic() < deadline, "the local cluster's processes outlived it"
             time.sleep(0.1)
