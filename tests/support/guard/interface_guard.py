@@ -18,7 +18,7 @@ import errno
 import socket
 from typing import Any
 
-#: the only CAN interfaces a test may bind (the kernel's virtual CAN, tools/vcan-up.sh)
+#: the only CAN interfaces a test may bind (the kernel's virtual CAN, tools/vcan/vcan-up.sh)
 ALLOWED = frozenset({"vcan0", "vcan1"})
 AF_CAN = getattr(socket, "AF_CAN", None)
 
