@@ -19,6 +19,12 @@ Started by :class:`sma_hil.log.recorder.Recorder` as ``python -P -m sma_hil.log.
   or the figures could not be followed). The final report is written blocking and may be of
   any length: the recorder reads it to the end of the pipe.
 
+The writer's jobs, one class each, composed by :class:`FileWriter` (and :func:`main`'s loop
+over its input): the MCAP file (:class:`~sma_hil.log.mcap_file.McapFile`), the loss accounting
+(:class:`Losses`: what was written, invalid, dropped, not written, and the events that say so),
+the review figures kept as written (:class:`KeptFigures`) and the live feed
+(:class:`LiveFeed`).
+
 With a live view (:mod:`sma_hil.log.live`) every message written to the file is served too, as
 each batch is written.
 
@@ -46,27 +52,18 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
-import foxglove
-from foxglove.mcap import MCAPCompression, MCAPWriteOptions, MCAPWriter
-
 from .. import __version__
 from ..errors import InputError
 from .live import LOG_CODE
+from .mcap_file import McapFile
 from .pipe import FRAME_HEADER, UNSENDABLE
 from .schema import (
     ENCODERS,
     EVENT,
-    LOG_FORMAT,
-    LOG_SCHEMA_NAME,
-    LOG_TOPIC,
-    METADATA_NAME,
     TOPIC_NAMES,
-    TOPICS,
     encode_event,
     encode_log,
-    log_schema,
     non_plain_count,
-    schema_of,
 )
 
 if TYPE_CHECKING:
@@ -77,11 +74,6 @@ _READ_BYTES = 1 << 20
 _TIME_LIMIT = 1 << 64          # MCAP times are unsigned 64-bit
 _REPORT_ERROR_CHARS = 1000     # keeps a report line under PIPE_BUF: written whole or not at all
 _FIGURES_BATCH = 16384         # hand-offs given to the figures at once: numpy's calls spread thin
-
-
-def _media_type(name: str) -> str:
-    return "text/plain" if name.lower().endswith((".dbc", ".toml", ".txt", ".md")) else \
-        "application/octet-stream"
 
 
 class _Input:
@@ -124,77 +116,76 @@ class _Input:
         return FRAME_HEADER.unpack_from(self.buf)[1]
 
 
-class _Sink:
-    """The file under foxglove-sdk's MCAP writer: unbuffered (the writer buffers), keeping the
-    first OSError of a write. The SDK's channels never raise: a write that fails while
-    messages are logged shows only here, its errno and strerror intact."""
+class Losses:
+    """The loss accounting of one file: messages written per topic (the writer's own events
+    among them), invalid, dropped by the recorder (as its batches say), not written once the
+    file failed; what has been reported in the file's own events, and what was known to be in
+    the file at the last flush."""
 
-    def __init__(self, path: str) -> None:
-        self.fh = open(path, "wb", buffering=0)  # noqa: SIM115 (closed in close)
-        self.error: OSError | None = None
-
-    def write(self, data: bytes | bytearray) -> int:
-        try:
-            return self.fh.write(data) or 0     # None only for a non-blocking file
-        except OSError as exc:
-            if self.error is None:
-                self.error = exc
-            raise
-
-    def seek(self, offset: int, whence: int = 0) -> int:
-        return self.fh.seek(offset, whence)
-
-    def flush(self) -> None:
-        """Nothing is buffered here (:meth:`sync` puts the file on the disk)."""
-
-    def sync(self) -> None:
-        os.fsync(self.fh.fileno())
-
-    def close(self) -> None:
-        self.fh.close()
-
-
-class FileWriter:
-    """The MCAP file of one run, written from batches of hand-offs through foxglove-sdk's MCAP
-    writer (a message is one call into its Rust writer: a fifth of the Python ``mcap``
-    library's cost). A channel is written with its first message: a topic with no message
-    (the truth of a real rig, the frames when they are not recorded) has no channel in the
-    file."""
-
-    def __init__(self, spec: dict[str, Any]) -> None:
-        self.spec = spec
+    def __init__(self) -> None:
         n = len(TOPIC_NAMES)
         self.written = [0] * n
         self.own = 0                    # the writer's own events among written
-        self.flushed: tuple[list[int], int] = ([0] * n, 0)   # written, own at the last flush
         self.invalid = 0
-        self.invalid_reported = 0
         self.invalid_last = ""
-        self.dropped = [0] * n
-        self.reported_drops = [0] * n
-        self.drop_time_ns = 0
-        self.last_time_ns = 0
-        self.final = False
-        self.error: str | None = None
         self.unwritten = 0
-        self.sink: _Sink | None = None
-        self.writer: MCAPWriter | None = None
-        self.context: foxglove.Context | None = None
-        self.channels: list[foxglove.Channel] = []     # TOPIC_NAMES', then LOG_TOPIC's
-        self.logs: list[Callable[[bytes, int], None]] = []     # their log(data, log time ns)
-        self.figures: Figures | None = None
-        self.kept: list[list[tuple]] = [[] for _ in TOPIC_NAMES]   # written, not yet figured
-        self.kept_n = 0
-        self.kept_plain = True          # no number of theirs is other than a float or an int
-        self._keep: list[Any] | None = None
-        self.live: LiveView | None = None
-        self.live_out: list[tuple[int, int, bytes]] = []   # written, not yet served live
+        self.dropped = [0] * n
+        self.drop_time_ns = 0
+        self._flushed: tuple[list[int], int] = ([0] * n, 0)   # written, own at the last flush
+        self._reported_drops = [0] * n
+        self._invalid_reported = 0
 
-    def keep_figures(self) -> None:
-        """From now on, keep the file's review figures as batches are written: the hand-offs
-        written go to a :class:`~sma_hil.log.summary.Figures` every ``_FIGURES_BATCH``. (numpy
-        is imported here, after the recorder has its answer: the start does not wait for it.)"""
-        spec = self.spec
+    def flushed(self) -> None:
+        """What is written so far is in the file (it was flushed)."""
+        self._flushed = (list(self.written), self.own)
+
+    def failed(self) -> None:
+        """The file failed: what was written after the last flush is not known to be in it."""
+        written, own = self._flushed
+        self.unwritten += (sum(self.written) - self.own) - (sum(written) - own)
+        self.written, self.own = list(written), own
+
+    def news(self, last_time_ns: int) -> list[tuple[int, str, str, str]]:
+        """The events (log time ns, level, kind, message) of the losses not yet reported."""
+        out = []
+        dropped = self.dropped
+        if dropped != self._reported_drops:
+            new = [d - r for d, r in zip(dropped, self._reported_drops, strict=True)]
+            self._reported_drops = dropped
+            parts = ", ".join(f"{TOPIC_NAMES[i]} {k}" for i, k in enumerate(new) if k)
+            out.append((max(self.drop_time_ns, last_time_ns), "warning", "queue_overflow",
+                        f"recorder queue full: dropped {sum(new)} messages ({parts}); "
+                        f"{sum(dropped)} in total"))
+        if self.invalid != self._invalid_reported:
+            new_invalid = self.invalid - self._invalid_reported
+            self._invalid_reported = self.invalid
+            out.append((last_time_ns, "error", "invalid_message",
+                        f"{new_invalid} messages did not fit the log contract and were not "
+                        f"written (last: {self.invalid_last}); {self.invalid} in total"))
+        return out
+
+    def report(self, error: str | None) -> dict[str, Any]:
+        """The progress report's counts, with ``error``."""
+        return {"written": self.written, "own": self.own, "invalid": self.invalid,
+                "unwritten": self.unwritten, "error": error}
+
+
+class KeptFigures:
+    """The file's review figures kept as batches are written: the hand-offs written go to a
+    :class:`~sma_hil.log.summary.Figures` every ``_FIGURES_BATCH``. (numpy is imported at
+    :meth:`start`, after the recorder has its answer: the start does not wait for it.) Given up
+    (with a line on stderr) when they cannot follow the file; the file is written whatever
+    becomes of them."""
+
+    def __init__(self) -> None:
+        self.figures: Figures | None = None
+        self.keep: list[Callable[[tuple], None]] | None = None
+        """Per topic code, the append of a written hand-off (None: no figures kept)."""
+        self._kept: list[list[tuple]] = [[] for _ in TOPIC_NAMES]   # written, not yet figured
+        self._n = 0
+        self._plain = True              # no number of theirs is other than a float or an int
+
+    def start(self, spec: dict[str, Any]) -> None:
         try:
             from .summary import PENDING, Figures, gate_of
 
@@ -202,80 +193,165 @@ class FileWriter:
                                    gate=gate_of(spec["config_toml"]),
                                    can_frames=spec["can_frames"], pending=PENDING)
         except Exception as exc:  # the file is written whatever becomes of the figures
-            self._lose_figures(exc)
+            self._lose(exc)
             return
-        self._keep = [k.append for k in self.kept]
+        self.keep = [k.append for k in self._kept]
+
+    def written(self, first_ns: int, last_ns: int, kept: int, plain: bool) -> None:
+        """A batch was written: ``kept`` hand-offs kept, between those log times."""
+        if self.figures is None:
+            return
+        self.figures.span(first_ns, last_ns)
+        self._n += kept
+        self._plain = self._plain and plain
+        if self._n >= _FIGURES_BATCH:
+            self._figure()
+
+    def own_event(self, item: tuple) -> None:
+        """The writer's own event ``item`` was written."""
+        if self.figures is not None:
+            self.figures.span(item[1], item[1])
+            self._kept[EVENT].append(item)
+
+    def _figure(self) -> None:
+        if self.figures is None:
+            return
+        try:
+            self.figures.add_hand_offs(self._kept, self._plain)
+        except Exception as exc:  # e.g. an int too large for a float: the figures go
+            self._lose(exc)
+        for k in self._kept:
+            k.clear()
+        self._n = 0
+        self._plain = True
+
+    def _lose(self, exc: Exception) -> None:
+        self.figures = None
+        self.keep = None
+        print(f"sma_hil.log.writer: review figures given up: {type(exc).__name__}: {exc}",
+              file=sys.stderr)
+
+    def final(self) -> dict[str, Any] | None:
+        """The summary of what was written (None: lost)."""
+        self._figure()
+        if self.figures is None:
+            return None
+        try:
+            return self.figures.summary()
+        except Exception as exc:  # the file is finished whatever the figures do
+            self._lose(exc)
+            return None
+
+
+class LiveFeed:
+    """What is written, served by the live view (:mod:`sma_hil.log.live`) batch by batch;
+    given up (with a line on stderr) when it fails: the file is written whatever becomes of
+    the view."""
+
+    def __init__(self) -> None:
+        self.view: LiveView | None = None
+        self.out: list[tuple[int, int, bytes]] = []    # written, not yet served
+
+    def start(self, address: tuple[str, int] | None) -> str | None:
+        """Listen at ``address`` (None: no view); the reason when it cannot listen there."""
+        if address is None:
+            return None
+        from . import live
+
+        try:
+            self.view = live.start(address)
+        except InputError as exc:
+            return str(exc)
+        return None
+
+    def serve(self) -> None:
+        """Send what was written since the last call to the view's clients."""
+        if self.view is None or not self.out:
+            return
+        try:
+            self.view.publish(self.out)
+        except Exception as exc:  # the file is written whatever becomes of the view
+            print(f"sma_hil.log.writer: live view given up: {type(exc).__name__}: {exc}",
+                  file=sys.stderr)
+            self.stop()
+        self.out.clear()
+
+    def stop(self) -> None:
+        """Stop the view, if one runs (one that fails to stop is left)."""
+        if self.view is not None:
+            view, self.view = self.view, None
+            try:
+                view.close()
+            except Exception as exc:
+                print(f"sma_hil.log.writer: live view did not stop cleanly: "
+                      f"{type(exc).__name__}: {exc}", file=sys.stderr)
+
+
+class FileWriter:
+    """The MCAP file of one run written from batches of hand-offs: the file
+    (:class:`~sma_hil.log.mcap_file.McapFile`), its loss accounting (:class:`Losses`), the
+    review figures kept (:class:`KeptFigures`) and the live feed (:class:`LiveFeed`)."""
+
+    def __init__(self, spec: dict[str, Any]) -> None:
+        self.spec = spec
+        self.file = McapFile(spec)
+        self.losses = Losses()
+        self.kept = KeptFigures()
+        self.feed = LiveFeed()
+        self.last_time_ns = 0
+        self.final = False
+        self.error: str | None = None
+
+    @property
+    def live(self) -> LiveView | None:
+        """The live view, while one runs."""
+        return self.feed.view
+
+    def keep_figures(self) -> None:
+        """From now on, keep the file's review figures as batches are written."""
+        self.kept.start(self.spec)
+
+    def start_live(self) -> str | None:
+        """Start the live view the specification asks for (``live``: (host, port), or None);
+        the reason when it cannot listen there."""
+        return self.feed.start(self.spec.get("live"))
+
+    def stop_live(self) -> None:
+        self.feed.stop()
 
     def open(self) -> str | None:
         """Open the file and write its head; the OS's reason (strerror) when that fails."""
-        try:
-            self.sink = _Sink(self.spec["path"])
-            self._write_head(self.sink)
-        except (OSError, RuntimeError) as exc:  # RuntimeError: the SDK's; the OS's in the sink
-            error: Exception = exc
-            if self.writer is not None:     # the head failed after the SDK's writer opened
-                writer, self.writer = self.writer, None
-                try:
-                    writer.close()
-                except Exception:
-                    pass                    # it fails the same way: the first error is kept
-            if self.sink is not None:
-                error = self.sink.error or exc
-                self.sink.close()
-            return getattr(error, "strerror", None) or str(error)
-        return None
-
-    def _write_head(self, sink: _Sink) -> None:
-        spec = self.spec
-        self.context = context = foxglove.Context()   # kept: the channels log into it
-        self.writer = foxglove.open_mcap(sink, context=context, writer_options=(
-            MCAPWriteOptions(compression=MCAPCompression.Zstd,
-                             chunk_size=spec["chunk_size_bytes"], compression_threads=0,
-                             disable_seeking=True)))
-        schemas = [(TOPICS[t][0], schema_of(t)) for t in TOPIC_NAMES]
-        schemas.append((LOG_SCHEMA_NAME, log_schema()))
-        self.channels = [
-            foxglove.Channel(topic, message_encoding="json", context=context,
-                             schema=foxglove.Schema(name=name, encoding="jsonschema",
-                                                    data=json.dumps(schema).encode()))
-            for topic, (name, schema) in zip((*TOPIC_NAMES, LOG_TOPIC), schemas, strict=True)]
-        self.logs = [c.base.log for c in self.channels]
-        self.writer.write_metadata(METADATA_NAME, {
-            "version": __version__, "log_format": str(LOG_FORMAT), "config": spec["config_toml"],
-            "bus": spec["bus"],
-            "can_frames": "true" if spec["can_frames"] else "false"})
-        now = time.time_ns()
-        for name, data in spec["attachments"].items():
-            self.writer.attach(log_time=now, create_time=now, name=name,
-                               media_type=_media_type(name), data=data)
-        self.writer.flush()
+        return self.file.open()
 
     def batch(self, payload: bytes, count: int) -> None:
         """Write one batch of ``count`` messages (or count them, once the file has failed)."""
+        losses = self.losses
         if self.error is not None:
-            self.unwritten += count
+            losses.unwritten += count
             return
         try:
             items, dropped, drop_time_ns, final = pickle.loads(payload)
         except Exception as exc:  # e.g. a value of a class this process cannot import
-            self.invalid += count
-            self.invalid_last = f"a batch of {count} messages could not be read: {exc}"
+            losses.invalid += count
+            losses.invalid_last = f"a batch of {count} messages could not be read: {exc}"
             items = ()
         else:
-            self.dropped, self.drop_time_ns = list(dropped), drop_time_ns
+            losses.dropped, losses.drop_time_ns = list(dropped), drop_time_ns
             self.final = self.final or final
         try:
             self._write(items)
-            self._report_losses()
+            for event in losses.news(self.last_time_ns):
+                self._own_event(*event)
         except Exception as exc:  # reported through the stats' error
             self._fail(exc)
         self._check_sink()
-        self._serve()
+        self.feed.serve()
 
     def _write(self, items: Any) -> None:
-        encoders, logs, written = ENCODERS, self.logs, self.written
-        keep = self._keep
-        serve = None if self.live is None else self.live_out.append
+        encoders, logs, losses = ENCODERS, self.file.logs, self.losses
+        written = losses.written
+        keep = self.kept.keep
+        serve = None if self.feed.view is None else self.feed.out.append
         non_plain = non_plain_count()
         first = last = -1               # no message written yet (log times are >= 0)
         kept = 0
@@ -290,8 +366,8 @@ class FileWriter:
                     raise ValueError(f"log time {t} ns out of range")
                 data = encoders[code](item)
             except (TypeError, ValueError, OverflowError) as exc:
-                self.invalid += 1
-                self.invalid_last = f"{TOPIC_NAMES[code]}: {exc}"
+                losses.invalid += 1
+                losses.invalid_last = f"{TOPIC_NAMES[code]}: {exc}"
                 continue
             logs[code](data, t)
             written[code] += 1
@@ -312,119 +388,36 @@ class FileWriter:
             return
         if last > self.last_time_ns:
             self.last_time_ns = last
-        if self.figures is not None:
-            self.figures.span(first, last)
-            self.kept_n += kept
-            self.kept_plain = self.kept_plain and non_plain_count() == non_plain
-            if self.kept_n >= _FIGURES_BATCH:
-                self._figure()
-
-    def _figure(self) -> None:
-        """Give the figures the hand-offs kept so far."""
-        if self.figures is None:
-            return
-        try:
-            self.figures.add_hand_offs(self.kept, self.kept_plain)
-        except Exception as exc:  # e.g. an int too large for a float: the figures go
-            self._lose_figures(exc)
-        for k in self.kept:
-            k.clear()
-        self.kept_n = 0
-        self.kept_plain = True
-
-    def start_live(self) -> str | None:
-        """Start the live view the specification asks for (``live``: (host, port), or None);
-        the reason when it cannot listen there."""
-        address = self.spec.get("live")
-        if address is None:
-            return None
-        from . import live
-
-        try:
-            self.live = live.start(address)
-        except InputError as exc:
-            return str(exc)
-        return None
-
-    def _serve(self) -> None:
-        """Send what was written since the last call to the live view's clients."""
-        if self.live is None or not self.live_out:
-            return
-        try:
-            self.live.publish(self.live_out)
-        except Exception as exc:  # the file is written whatever becomes of the view
-            print(f"sma_hil.log.writer: live view given up: {type(exc).__name__}: {exc}",
-                  file=sys.stderr)
-            self.stop_live()
-        self.live_out.clear()
-
-    def stop_live(self) -> None:
-        """Stop the live view, if one runs (a view that fails to stop is left: the file is
-        written whatever becomes of it)."""
-        if self.live is not None:
-            view, self.live = self.live, None
-            try:
-                view.close()
-            except Exception as exc:
-                print(f"sma_hil.log.writer: live view did not stop cleanly: "
-                      f"{type(exc).__name__}: {exc}", file=sys.stderr)
-
-    def _lose_figures(self, exc: Exception) -> None:
-        """The figures cannot follow the file (the file itself is unaffected)."""
-        self.figures = None
-        self._keep = None
-        print(f"sma_hil.log.writer: review figures given up: {type(exc).__name__}: {exc}",
-              file=sys.stderr)
-
-    def _report_losses(self) -> None:
-        dropped = self.dropped
-        if dropped != self.reported_drops:
-            new = [d - r for d, r in zip(dropped, self.reported_drops, strict=True)]
-            self.reported_drops = dropped
-            parts = ", ".join(f"{TOPIC_NAMES[i]} {k}" for i, k in enumerate(new) if k)
-            self._own_event(
-                max(self.drop_time_ns, self.last_time_ns), "warning", "queue_overflow",
-                f"recorder queue full: dropped {sum(new)} messages ({parts}); "
-                f"{sum(dropped)} in total")
-        if self.invalid != self.invalid_reported:
-            new_invalid = self.invalid - self.invalid_reported
-            self.invalid_reported = self.invalid
-            self._own_event(
-                self.last_time_ns, "error", "invalid_message",
-                f"{new_invalid} messages did not fit the log contract and were not written "
-                f"(last: {self.invalid_last}); {self.invalid} in total")
+        self.kept.written(first, last, kept, non_plain_count() == non_plain)
 
     def _log_twin(self, log_time_ns: int, event: tuple) -> None:
         """Write ``event``'s twin on :data:`LOG_TOPIC` (Foxglove's Log panel)."""
         data = encode_log(log_time_ns, *event[2:5])
-        self.logs[LOG_CODE](data, log_time_ns)
-        if self.live is not None:
-            self.live_out.append((LOG_CODE, log_time_ns, data))
+        self.file.logs[LOG_CODE](data, log_time_ns)
+        if self.feed.view is not None:
+            self.feed.out.append((LOG_CODE, log_time_ns, data))
 
     def _own_event(self, log_time_ns: int, level: str, kind: str, message: str) -> None:
         item = (EVENT, log_time_ns, level, kind, message)
         data = encode_event(item)
-        self.logs[EVENT](data, log_time_ns)
-        self.written[EVENT] += 1
-        self.own += 1
-        if self.live is not None:
-            self.live_out.append((EVENT, log_time_ns, data))
+        self.file.logs[EVENT](data, log_time_ns)
+        self.losses.written[EVENT] += 1
+        self.losses.own += 1
+        if self.feed.view is not None:
+            self.feed.out.append((EVENT, log_time_ns, data))
         self._log_twin(log_time_ns, item)
-        if self.figures is not None:
-            self.figures.span(log_time_ns, log_time_ns)
-            self.kept[EVENT].append(item)
+        self.kept.own_event(item)
 
     def flush(self) -> None:
         """Close the open chunk, write it and fsync."""
         if self.error is None:
             try:
-                self._mcap.flush()
-                self._sync()
+                self.file.flush()
             except Exception as exc:
                 self._fail(exc)
             self._check_sink()
             if self.error is None:
-                self.flushed = (list(self.written), self.own)
+                self.losses.flushed()
 
     def finish(self, cut_off: int | None) -> None:
         """Write the summary and index and close the file. Without the recorder's final batch
@@ -438,68 +431,36 @@ class FileWriter:
                         self.last_time_ns, "warning", "recorder_input_lost",
                         "the recording process ended without closing the recorder: the "
                         f"messages it had not yet passed on are lost{partial}")
-                self._mcap.close()
-                self._sync()
+                self.file.close()
             except Exception as exc:
                 self._fail(exc)
             self._check_sink()
-        self._serve()
-        self.stop_live()
-        if self.sink is not None:
-            self.sink.close()
-
-    @property
-    def _mcap(self) -> MCAPWriter:
-        if self.writer is None:
-            raise RuntimeError("the file is not open")
-        return self.writer
-
-    def _sync(self) -> None:
-        if self.sink is not None:
-            self.sink.sync()
+        self.feed.serve()
+        self.feed.stop()
+        self.file.release()
 
     def _check_sink(self) -> None:
         """Fail on a write the SDK's writer could not make (its channels do not raise)."""
-        if self.error is None and self.sink is not None and self.sink.error is not None:
-            self._fail(self.sink.error)
+        if self.error is None and self.file.write_error is not None:
+            self._fail(self.file.write_error)
 
     def _fail(self, exc: Exception) -> None:
-        if self.sink is not None and self.sink.error is not None:
-            exc = self.sink.error       # the OS's error, not the SDK's wrapping of it
+        exc = self.file.write_error or exc   # the OS's error, not the SDK's wrapping of it
         self.error = f"{type(exc).__name__}: {exc}"
-        # what was written after the last flush is not known to be in the file: not written
-        written, own = self.flushed
-        self.unwritten += (sum(self.written) - self.own) - (sum(written) - own)
-        self.written, self.own = list(written), own
-        writer, self.writer = self.writer, None
-        self.channels, self.logs = [], []
-        if writer is not None:
-            try:
-                writer.close()
-            except Exception:
-                pass                # the file is already failing; the first error is kept
+        self.losses.failed()
+        self.file.fail()
 
     def final_figures(self) -> dict[str, Any] | None:
         """The review figures of the finished file (None: it failed, or they were lost)."""
-        if self.error is not None or self.figures is None:
+        if self.error is not None:
             return None
-        self._figure()
-        if self.figures is None:
-            return None
-        try:
-            return self.figures.summary()
-        except Exception as exc:  # the file is finished whatever the figures do
-            self._lose_figures(exc)
-            return None
+        return self.kept.final()
 
     def report(self) -> dict[str, Any]:
         """Messages written per topic (those known to be in the file: up to the last flush, or
         all once finished), the own events among them, invalid and not written counts, error."""
-        error = self.error
-        if error is not None:
-            error = error[:_REPORT_ERROR_CHARS]
-        return {"written": self.written, "own": self.own, "invalid": self.invalid,
-                "unwritten": self.unwritten, "error": error}
+        return self.losses.report(None if self.error is None else
+                                  self.error[:_REPORT_ERROR_CHARS])
 
 
 def _report(fd: int, report: dict[str, Any], wait: bool) -> None:
