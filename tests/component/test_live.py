@@ -334,7 +334,7 @@ def test_emulate_serves_the_rig_it_runs_to_a_client(tmp_path):
             emu.kill()
             emu.communicate()
     t_end = time.time_ns()
-    assert emu.returncode == 0 and "Traceback" not in err, err
+    assert emu.returncode == 128 + signal.SIGINT and "Traceback" not in err, err
     assert "commands applied, watchdog trips 0" in err      # its statistics, at the end
     assert _refused(port)                                  # the server stopped with the rig
     ((channels, got),) = watched                           # the client saw the server go
@@ -415,7 +415,7 @@ def test_emulate_live_listens_on_loopback_only_and_sigterm_stops_it():
         if emu.poll() is None:
             emu.kill()
             emu.communicate()
-    assert emu.returncode == 0 and "Traceback" not in err, err
+    assert emu.returncode == 128 + signal.SIGTERM and "Traceback" not in err, err
     assert "0 samples" in err and _refused(port)
 
 
@@ -427,7 +427,7 @@ def test_emulate_without_live_listens_nowhere():
     finally:
         emu.send_signal(signal.SIGINT)
         emu.communicate(timeout=60)
-    assert emu.returncode == 0
+    assert emu.returncode == 128 + signal.SIGINT
 
 
 @pytest.mark.parametrize("address, needle", [
