@@ -79,9 +79,9 @@ def test_silence_trips_past_its_limit_and_never_on_nan():
 
 def test_a_trip_cause_outside_the_list_is_a_programming_error():
     sup = Supervisor(config.Config().safety)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="unknown trip cause 'overheated'"):
         sup.trip("overheated", "not a cause the log knows")
-    assert sup.tripped is None
+    assert sup.tripped is None and sup.detail == ""
 
 
 V_MAX = CFG.safety.V_max_V
@@ -199,6 +199,7 @@ def test_divergence_trips_on_exactly_the_configured_run_of_failures(limit):
 
 def test_trip_latches_the_first_cause_and_its_detail():
     sup = Supervisor(CFG.safety)
+    assert (sup.tripped, sup.detail, sup.clamped, sup.consecutive_failures) == (None, "", 0, 0)
     assert sup.trip("rig_fault", "first")
     assert not sup.trip("bus_error", "second")
     assert (sup.tripped, sup.detail) == ("rig_fault", "first")
