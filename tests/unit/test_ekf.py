@@ -181,17 +181,36 @@ def test_paper_filter_never_corrects_temperature(default_run):
         assert est.x[3] == pytest.approx(temp, rel=1e-12)
 
 
-def test_coupled_filter_corrects_temperature_from_the_angle(default_run):
-    est = estimation.make_estimator(CFG, DT, "coupled")
-    moves = []
-    for k, z in enumerate(default_run.z_rad[:8000].tolist()):
-        if k:
-            est.predict(float(default_run.volts[k - 1]))
-        before = est.x[3]
-        assert est.update(z)
-        moves.append(abs(est.x[3] - before))
-    assert est.P[0, 3] != 0.0
-    assert max(moves) > 1e-3 and np.count_nonzero(moves) > 0.9 * len(moves)
+@pytest.mark.parametrize("error_C", [15.0, -10.0])
+def test_coupled_filter_corrects_temperature_from_the_angle(default_run, error_C):
+    """Started off the truth by the estimation matrix's initial errors, the coupled filter's
+    temperature converges to the truth through the angle alone: over the first 8 s its RMS
+    error is under a third of the same filter's without corrections (the matrix's claim
+    against the paper filter), under 0.5 degC over the last 4 of them, and every sample's
+    correction moves the temperature."""
+    cfg = CFG.replace(estimator={"x0_error_temp_C": error_C})
+    n = 8000
+    errors = {}
+    for corrected in (True, False):
+        est = estimation.make_estimator(cfg, DT, "coupled")
+        moves, err = [], []
+        for k, z in enumerate(default_run.z_rad[:n].tolist()):
+            if k:
+                est.predict(float(default_run.volts[k - 1]))
+            before = est.x[3]
+            if corrected:
+                assert est.update(z)
+                moves.append(abs(est.x[3] - before))
+            err.append(est.x[3] - default_run.x[k, 3])
+        errors[corrected] = np.array(err)
+        if corrected:
+            assert est.P[0, 3] != 0.0
+            assert max(moves) > 1e-3 and np.count_nonzero(moves) > 0.9 * len(moves)
+    assert abs(errors[True][0]) == pytest.approx(abs(error_C), abs=0.5)
+    rms = {c: float(np.sqrt(np.mean(e ** 2))) for c, e in errors.items()}
+    assert rms[True] < rms[False] / 3, rms
+    assert np.sqrt(np.mean(errors[True][n // 2:] ** 2)) < 0.5
+    assert abs(errors[True][-1]) < 0.05 * abs(error_C) + 0.2
 
 
 # --- missing samples and gating -----------------------------------------------------------------
@@ -346,7 +365,9 @@ def test_default_filter_tracks_the_default_run_without_gating(default_run):
     assert rms["coupled"][0] < raw, "the filtered angle is no better than the raw encoder"
     # velocity and stress: the coupled filter beats the paper's finite differences tenfold
     assert np.all(rms["coupled"][1:3] * 10 < rms["paper"][1:3])
-    assert rms["coupled"][3] < 2.0
+    # temperature: docs/estimation-matrix.md's claim for the exact cells with no initial
+    # error, at most 0.5 degC above the paper filter's (0.199 against 0.001 there)
+    assert rms["coupled"][3] <= rms["paper"][3] + 0.5, rms
 
 
 # --- interface and helpers ---------------------------------------------------------------------
