@@ -42,7 +42,7 @@ class Target:
 TARGETS = {
     "safety": Target("sma_hil/control/safety.py",
                      ("tests/unit/test_safety.py", "tests/component/test_supervisor_run.py")),
-    "outputs": Target("sma_hil/outputs.py", ("tests/unit/test_outputs.py",)),
+    "outputs": Target("sma_hil/outputs.py", ("tests/unit/test_output_files.py",)),
     "protocol": Target("sma_hil/rig/protocol.py",
                        ("tests/unit/test_protocol.py", "tests/unit/test_protocol_properties.py")),
     "firmware": Target("sma_hil/rig/firmware.py", ("tests/unit/test_firmware.py",)),

@@ -46,7 +46,7 @@ def test_a_new_file_in_an_existing_directory_may_be_written(tmp_path):
 def test_an_existing_file_is_refused_unless_forced(tmp_path):
     old = tmp_path / "old.csv"
     old.write_text("x")
-    with pytest.raises(InputError, match=r"^--out .*old\.csv exists; give --force to "
+    with pytest.raises(InputError, match=r"^--out .*old\.csv exists; give force=True to "
                                          r"overwrite it$"):
         outputs.check(old, "--out")
     assert outputs.check(old, "--out", force=True) == old
