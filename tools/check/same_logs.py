@@ -15,7 +15,7 @@ A log's digest covers every message of every topic, its log time relative to the
 and its payload, except what the wall clock decides even in lockstep: /loop/timing's latency and
 period, and the log times of the events stamped by the wall clock (config, scheduling, ...),
 whose (kind, message) are digested as a multiset, the embedded rig's random channel
-name masked. Usage::
+name and the package's version masked. Usage::
 
     python tools/check/same_logs.py [--duration S] [--keep DIR]
 
@@ -45,6 +45,8 @@ CASES = {
 WALL_FIELDS = ("latency_us", "period_us")
 #: The embedded rig's virtual channel is named at random.
 CHANNEL = re.compile(r"sma-hil-[0-9a-f]{12}")
+#: The package's version, which the config event names.
+VERSION = re.compile(r"sma-hil \d+\.\d+\.\d+\S*")
 
 
 def log_digest(path: Path) -> str:
@@ -57,7 +59,8 @@ def log_digest(path: Path) -> str:
             data = json.loads(message.data)
             if channel.topic.startswith("/events"):
                 events.append(json.dumps([channel.topic, data.get("kind", data.get("name")),
-                                          CHANNEL.sub("CHANNEL", data.get("message", ""))],
+                                          VERSION.sub("VERSION", CHANNEL.sub("CHANNEL",
+                                                                     data.get("message", "")))],
                                           sort_keys=True))
                 continue
             if t0 is None:
