@@ -15,7 +15,7 @@ from contextlib import contextmanager
 
 import can
 import pytest
-from support.harness import emulate_process
+from support.harness import HANG_S, emulate_process, wait_until
 from support.rig_client import RigClient, accepted, lockstep_exchange
 
 from sma_hil import config
@@ -136,46 +136,75 @@ def test_lockstep_arm_moves_as_the_model_says():
         assert abs(truth_b[k]["xi"] - states[k].xi) <= 0.000051
 
 
+class RigClock:
+    """What the rig did, stamped with the rig's own clock (``time.perf_counter``, the clock
+    its watchdog counts in), in its own thread: each sample taken, each command applied, each
+    event; the Emulator's observer and event sink."""
+
+    def __init__(self) -> None:
+        self.log: list[tuple[str, int, float]] = []   # (what, sample or -1, perf_counter s)
+
+    def sampled(self, k, counts, rig_time_us, truth) -> None:
+        self.log.append(("sampled", k, time.perf_counter()))
+
+    def applied(self, k, duty, enable, volts_V) -> None:
+        self.log.append(("applied", k, time.perf_counter()))
+
+    def frame(self, sent, frame_id, data) -> None:
+        pass
+
+    def event(self, level, kind, message) -> None:
+        self.log.append((kind, -1, time.perf_counter()))
+
+
 @pytest.mark.parametrize("kind", ["virtual", VCAN])
 def test_watchdog_drives_zero_volts_and_recovers(kind):
     """Real time: at the shipped 1 kHz in-process, at 100 Hz on kernel SocketCAN (which may be
     a VM's emulated CPU, 20 times slower: 200 Hz failed there under load, the client's answer
-    reaching the rig 3 samples after the frame it answered)."""
+    reaching the rig 3 samples after the frame it answered). The watchdog's facts are the
+    rig's, asserted in the rig's clock (on a loaded machine the client's view of the samples
+    lags the rig's by any amount): it fires more than the watchdog time after the last
+    command arrived, the very next sample says so (0 V, fault), and a valid command clears it."""
     cfg = CFG if kind == "virtual" else CFG.replace(loop={"rate_Hz": 100.0})
-    DT = 1.0 / cfg.loop.rate_Hz
-    PERIOD_US = DT * 1e6
+    period_us = 1e6 / cfg.loop.rate_Hz
     watchdog = cfg.emulator.watchdog_s
-    with rig(kind, cfg) as client:
+    clock = RigClock()
+    with in_process_rig(cfg, kind="virtual" if kind == "virtual" else "socketcan",
+                        observer=clock, on_event=clock.event) as (emulator, client):
         client.control("start", lockstep=False)
         duty = model.volts_to_duty(P, 6.0)
-        t_end = time.monotonic() + 0.3
-        seq = 0
-        while time.monotonic() < t_end:
-            values = client.next_encoder()
-            seq = round(values["rig_time_us"] / PERIOD_US)
-            client.command(seq, duty)
-        assert values["pwm_active"] == 1 or client.next_encoder()["pwm_active"] == 1
-        # the last command answers the newest sample: the watchdog counts from its arrival
-        last_cmd_seq = round(client.freshest_encoder()["rig_time_us"] / PERIOD_US)
-        client.command(last_cmd_seq, duty)
-        while True:  # commands stop here
-            values = client.next_encoder()
-            seq = round(values["rig_time_us"] / PERIOD_US)
+
+        def driving() -> bool:
+            """Answer the newest sample; whether the rig drives the wire (no fault)."""
+            values = client.freshest_encoder()
+            client.command(round(values["rig_time_us"] / period_us), duty)
+            return values["pwm_active"] == 1 and values["fault"] == 0
+
+        wait_until(driving, "the rig driving the wire under the client's commands")
+        while True:                                # commands stop here
+            values = client.next_encoder(timeout=HANG_S)
             if values["pwm_active"] == 0:
                 break
-            assert (seq - last_cmd_seq) * DT < watchdog + 5 * DT, "watchdog late"
+        first_fault = round(values["rig_time_us"] / period_us)
         assert values["fault"] == 1
-        assert (seq - last_cmd_seq) * DT >= watchdog - 2 * DT, "watchdog early"
-        status = client.wait_status(1.0)
-        while not status["fault_watchdog"]:
-            status = client.wait_status(1.0)
+        status = wait_until(lambda: client.wait_status(HANG_S)["fault_watchdog"] and
+                            client.status[-1], "a RIG_STATUS with the watchdog fault")
         assert status["state"] == 3
-        client.command(seq, duty)  # a valid command clears the fault and is applied
-        for _ in range(5):
-            values = client.next_encoder()
-            client.command(round(values["rig_time_us"] / PERIOD_US), duty)
-        assert values["pwm_active"] == 1 and values["fault"] == 0
+        # a valid command clears the fault and is applied: the rig drives the wire again
+        wait_until(driving, "the rig driving the wire again after a valid command")
         client.control("stop", lockstep=False)
+        log = list(clock.log)
+    fires = [n for n, (what, _, _) in enumerate(log) if what == "rig_watchdog"]
+    assert fires and emulator.stats.watchdog_trips == len(fires)
+    for n in fires:            # every trip, the one the test made and any load made
+        arrived = max([t for what, _, t in log[:n] if what in ("applied", "rig_start")])
+        assert log[n][2] - arrived > watchdog, "watchdog early (in the rig's clock)"
+        assert log[n][2] - arrived < 10 * watchdog, "watchdog late (in the rig's clock)"
+    # the trip this test made is in the ENCODER frame of the very next sample
+    assert [n for n in fires if next(k for what, k, _ in log[n:] if what == "sampled") ==
+            first_fault]
+    cleared = [n for n, (what, _, _) in enumerate(log) if what == "rig_watchdog_clear"]
+    assert len(cleared) == len(fires) and all(c > f for c, f in zip(cleared, fires, strict=True))
 
 
 def test_invalid_frames_are_rejected_counted_and_never_applied():
@@ -192,11 +221,14 @@ def test_invalid_frames_are_rejected_counted_and_never_applied():
         client.send_raw(CODEC["PWM_CMD"].frame_id, bytes(good))  # a repeated counter
         client.send_raw(0x123, b"\x00" * 8)  # an unknown id
         client.send_raw(CODEC["PWM_CMD"].frame_id, bytes(good[:5]))  # a short frame
-        time.sleep(0.1)
+        wait_until(lambda: sum(emulator.stats.rejected.values()) >= 4,
+                   "the rig handling the four frames")
         assert emulator.duty == 0.0 and not emulator.enable
         assert emulator.stats.rejected == {"bad_crc": 1, "command_repeated": 1, "unknown_id": 1,
                                            "bad_length": 1}
-        status = client.wait_status(2.0)
+        # the first RIG_STATUS sent after them counts them (earlier ones may still be queued)
+        status = wait_until(lambda: client.wait_status(HANG_S)["rejected_frames"] >= 4 and
+                            client.status[-1], "a RIG_STATUS counting the rejected frames")
         assert status["rejected_frames"] == 4
 
 

@@ -24,7 +24,7 @@ import pytest
 import websockets
 from mcap.reader import make_reader
 from support import REPO
-from support.harness import cli_command
+from support.harness import HANG_S, cli_command
 from websockets.typing import Subprotocol
 
 from sma_hil import cli, config
@@ -62,10 +62,12 @@ def _start_run(tmp_path: Path, live: str, duration_s: float) -> tuple[subprocess
 
 
 async def _watch(port: int, ready: threading.Event | None = None,
+                 flowing: threading.Event | None = None,
                  ) -> tuple[list[dict], dict[int, list[tuple[int, bytes]]]]:
     """Connect, subscribe to every advertised channel and take messages until the server
     goes away (the run ended): the channels and, per channel id, (log time, payload).
-    ``ready`` is set once the first subscription is sent."""
+    ``ready`` is set once the first subscription is sent, ``flowing`` once the first message
+    came (the server has taken the subscriptions)."""
     channels: list[dict] = []
     got: dict[int, list[tuple[int, bytes]]] = {}
     subscribed: dict[int, int] = {}            # subscription id -> channel id
@@ -87,6 +89,8 @@ async def _watch(port: int, ready: threading.Event | None = None,
                             ready.set()
                     continue
                 assert frame[0] == MESSAGE_DATA
+                if flowing is not None:
+                    flowing.set()
                 sub_id, log_time = struct.unpack_from("<IQ", frame, 1)
                 got.setdefault(subscribed[sub_id], []).append((log_time, bytes(frame[13:])))
         except websockets.ConnectionClosed:
@@ -315,12 +319,14 @@ def test_emulate_serves_the_rig_it_runs_to_a_client(tmp_path):
         host, port = match.group(1), int(match.group(2))
         assert host == "127.0.0.1"
         assert _listening(emu.pid) == [("127.0.0.1", port)]
-        ready, watched = threading.Event(), []
+        ready, flowing, watched = threading.Event(), threading.Event(), []
         watcher = threading.Thread(target=lambda: watched.append(
-            asyncio.run(asyncio.wait_for(_watch(port, ready), 240))))
+            asyncio.run(asyncio.wait_for(_watch(port, ready, flowing), 240))))
         watcher.start()
-        assert ready.wait(30), "the client never subscribed"
-        time.sleep(0.2)                # the server has taken the subscription
+        assert ready.wait(HANG_S), "the client never subscribed"
+        # the idle rig's RIG_STATUS frames reach /can/frames: the server has taken the
+        # subscriptions once the first of them arrives
+        assert flowing.wait(HANG_S), "no message reached the subscribed client"
         run = subprocess.run(
             [*cli_command(), "run", "-i", "slcan", "-c", device, "--lockstep", "--duration",
              "3", "-q", "--profile", "constant:volts=9", "--log", str(tmp_path / "run.mcap")],

@@ -17,7 +17,14 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from support.harness import cli_command, run, wire_commands
+from support.harness import (
+    HANG_S,
+    cli_command,
+    patient_timeouts,
+    run,
+    wait_for_cycles,
+    wire_commands,
+)
 from support.logs import event_kinds, metadata, read_topics
 
 from sma_hil import config, estimation
@@ -167,12 +174,17 @@ def test_no_command_outside_limits_for_any_controller_output(outputs):
 @pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_signals_send_zero_volts_and_close_a_valid_log(tmp_path, sig, code):
     log = tmp_path / "sig.mcap"
-    proc = subprocess.Popen([*cli_command(), "run", "--duration", "60",
-                             "--profile", "constant:volts=8", "--log", str(log), "-q"],
+    # the subject is the signal, not the timing: the patient timeouts keep a loaded machine's
+    # stall from tripping the run (the rig's 50 ms watchdog) before the signal comes
+    proc = subprocess.Popen([*cli_command(), "run", "--duration", "600", "--config",
+                             patient_timeouts(tmp_path), "--profile", "constant:volts=8",
+                             "--log", str(log), "-q"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(3.0)
+    # the signal once the run is in its loop, whatever the machine's load: before, during
+    # the interpreter's imports, it was a KeyboardInterrupt, a traceback and no log
+    wait_for_cycles(log, 1001, proc)
     proc.send_signal(sig)
-    out, err = proc.communicate(timeout=60)
+    out, err = proc.communicate(timeout=HANG_S)
     assert proc.returncode == code, out + err
     assert "Traceback" not in err
     topics = read_topics(log)  # CRCs validated

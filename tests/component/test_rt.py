@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import os
 import re
+import signal
 import subprocess
 import sys
 import threading
-import time
 
 import pytest
+from support.harness import HANG_S, cli_command, patient_timeouts, wait_for_cycles
 from support.logs import read_topics
 
 from sma_hil import rt
@@ -104,35 +105,36 @@ def test_a_real_run_puts_its_cycle_and_its_log_writer_on_different_cpus(tmp_path
     """`sma-hil run` in real time: its main thread (the cycle) on loop.cpu alone and under
     SCHED_FIFO where permitted, the recorder's writer process on the other CPUs under normal
     scheduling, read from /proc while it runs; the log says what the cycle ran under."""
-    from support.harness import cli_command
-
-    proc = subprocess.Popen([*cli_command(), "run", "--duration", "4", "-q",
-                             "--log", str(tmp_path / "run.mcap")],
+    log = tmp_path / "run.mcap"
+    # the subject is where the cycle runs, not its timing: the patient timeouts keep a loaded
+    # machine's stall from ending the run before it is looked at
+    proc = subprocess.Popen([*cli_command(), "run", "--duration", "600", "-q",
+                             "--config", patient_timeouts(tmp_path), "--log", str(log)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
-        writer = None
-        deadline = time.monotonic() + 20
-        while writer is None and time.monotonic() < deadline:
-            time.sleep(0.1)
+        wait_for_cycles(log, 100, proc)           # the cycle runs: pinned, its writer moved
+
+        def writer_pid() -> int | None:
             with open(f"/proc/{proc.pid}/task/{proc.pid}/children") as fh:
                 kids = [int(k) for k in fh.read().split()]
             for kid in kids:
                 with open(f"/proc/{kid}/cmdline", "rb") as fh:
                     if b"sma_hil.log.writer" in fh.read():
-                        writer = kid
-            if writer is not None and _allowed(proc.pid) != {CPUS[-1]}:
-                writer = None                        # the cycle has not started yet
-        assert writer is not None, "no recorder writer with the cycle pinned seen"
+                        return kid
+            return None
+
+        writer = writer_pid()
+        assert writer is not None, "no recorder writer process"
         assert _allowed(proc.pid) == {CPUS[-1]}
         assert _allowed(writer) == set(CPUS) - {CPUS[-1]}
         policy = os.sched_getscheduler(proc.pid)
         assert policy == (os.SCHED_FIFO if FIFO else os.SCHED_OTHER)
         assert os.sched_getscheduler(writer) == os.SCHED_OTHER
     finally:
-        _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 0, err
-    (event,) = [e for e in read_topics(tmp_path / "run.mcap")["/events"]
-                if e["kind"] == "scheduling"]
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=HANG_S)
+    assert proc.returncode == 130, err
+    (event,) = [e for e in read_topics(log)["/events"] if e["kind"] == "scheduling"]
     assert event["message"].startswith(f"cycle on CPU {CPUS[-1]}, ")
     assert ("SCHED_FIFO 50" in event["message"]) == FIFO
 

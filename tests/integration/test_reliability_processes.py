@@ -12,7 +12,6 @@ import re
 import resource
 import signal
 import subprocess
-import time
 
 import pytest
 from support.harness import (
@@ -25,6 +24,8 @@ from support.harness import (
     events_of,
     patient_timeouts,
     timed,
+    wait_for_cycles,
+    wait_until,
 )
 from support.logs import read_topics
 from support.rig_client import RigClient
@@ -120,11 +121,14 @@ def test_the_rig_process_killed_mid_run_trips_within_the_timeout(tmp_path, locks
     bus_error at once. Either way it exits 3 and closes a valid log; the final 0 V cannot be
     sent (the rig is gone): safe_stop_failed is logged."""
     log = tmp_path / "run.mcap"
-    timeout_s = 1.0 if lockstep else CFG.safety.encoder_timeout_s
-    with emulate_process() as (rig, device):
-        run = host_process(device, log, "--profile", "constant:volts=8", "--duration", "60",
-                           *(["--lockstep"] if lockstep else []))
-        time.sleep(4.0)
+    # in real time the timeouts at 0.5 s: a loaded machine's stall must not trip the run (the
+    # rig's watchdog, the host's encoder timeout) before the kill
+    patient = patient_timeouts(tmp_path)
+    timeout_s = 1.0 if lockstep else 0.5
+    with emulate_process("--config", patient) as (rig, device):
+        run = host_process(device, log, "--profile", "constant:volts=8", "--duration", "600",
+                           "--config", patient, *(["--lockstep"] if lockstep else []))
+        wait_for_cycles(log, 1001, run)
         rig.kill()
         out, err = run.communicate(timeout=30)
     assert rig.returncode == -signal.SIGKILL
@@ -152,39 +156,32 @@ def test_the_rig_process_killed_mid_run_trips_within_the_timeout(tmp_path, locks
     assert_safe(topics, final_zero=False)
 
 
-def wait_for_cycles(log, n: int, proc: subprocess.Popen, timeout_s: float = 30.0) -> None:
-    """Wait until the run's log holds ``n`` cycles on disk (its writer flushes every second);
-    if it does not, the failure shows how the run ended and what it printed."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and proc.poll() is None:
-        try:
-            if reader.read_log(log).messages and \
-                    len(reader.read_log(log).series["/loop/timing"]) >= n:
-                return
-        except Exception:  # the head is not on disk yet
-            pass
-        time.sleep(0.25)
-    if proc.poll() is None:
-        proc.kill()
-    out, err = proc.communicate(timeout=30)
-    raise AssertionError(f"the run did not reach {n} cycles (exit code {proc.returncode}):\n"
-                         f"{out}\n{err}")
-
-
-def rig_state(device: str) -> tuple[dict, list[dict], list[float]]:
-    """From a fresh host client, over 0.5 s: the rig's latest RIG_STATUS, its ENCODER frames and
-    the true wire temperature the emulator sends with them. (The pty may still hold a few frames
-    sent to the host before it died; the latest ones are the rig's state now.)"""
+def rig_after_watchdog(device: str) -> tuple[dict, list[dict], list[float]]:
+    """From a fresh host client: the rig's first RIG_STATUS with its watchdog fault (waited
+    for, however long the loaded machine takes; any other status first fails at once), then
+    its next 300 ENCODER frames and the true wire temperature the emulator sent with them, all
+    sent after the fault."""
     client = fresh_client(device)
     try:
-        frames = []
-        deadline = time.monotonic() + 0.5
-        while time.monotonic() < deadline:
+        def faulted() -> dict | None:
+            d = client.recv(0.1)
+            if d is not None and d.message == "RIG_STATUS" and d.values["state"] != 2:
+                return d.values
+            return None
+        status = wait_until(faulted, "a RIG_STATUS after the host's kill")
+        assert status is not None
+        client.truth.clear()
+        frames: list[dict] = []
+
+        def collected() -> bool:
             d = client.recv(0.1)
             if d is not None and d.message == "ENCODER":
                 frames.append(d.values)
+            return len(frames) >= 300
+
+        wait_until(collected, "300 ENCODER frames after the rig's fault", poll_s=0.0)
         temps = [t["temp_C"] for t in client.truth if t["message"] == "EMU_TRUTH_B"]
-        return client.status[-1], frames[-300:], temps[-300:]
+        return status, frames, temps
     finally:
         client.bus.shutdown()
 
@@ -206,8 +203,7 @@ def test_the_runtime_killed_leaves_the_rig_to_its_watchdog(tmp_path):
         run.kill()
         run.wait(10)
         assert run.returncode == -signal.SIGKILL
-        time.sleep(0.6)                          # the rig's watchdog time, and a margin
-        status, frames, temps = rig_state(device)
+        status, frames, temps = rig_after_watchdog(device)
     state = {v: k for k, v in {"boot": 0, "idle": 1, "running": 2, "fault": 3}.items()}
     recovered = reader.read_log(log)
     # a rig found idle means the run stopped it before the kill: its events say why

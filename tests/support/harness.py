@@ -16,13 +16,17 @@ import socket
 import subprocess
 import sys
 import threading
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TypeVar
 
 import can
 import cantools
 from mcap.reader import make_reader
+from mcap.records import Channel, Message
+from mcap.stream_reader import StreamReader
 
 from sma_hil import config
 from sma_hil.log import review
@@ -229,3 +233,63 @@ def check_reception(path: Path, topics: dict, spec: str, end_seq: int,
     assert summary["cycles"] == len(want.taken)
     assert_safe(topics)
     return want
+
+
+T = TypeVar("T")
+
+#: How long a test waits for a state before it calls the run hung: never the expected time of
+#: anything (tests wait for events), only a bound on a hang, generous for a loaded machine.
+HANG_S = 180.0
+
+
+def wait_until(state: Callable[[], T], what: str, proc: subprocess.Popen | None = None,
+               timeout_s: float = HANG_S, poll_s: float = 0.05) -> T:
+    """Poll ``state()`` until it returns something true, and return it. If ``proc`` ends
+    first, or ``timeout_s`` passes (a hang), fail with ``what`` and how ``proc`` ended and
+    what it printed (killing it if it still runs)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = state()
+        if value:
+            return value
+        if (proc is not None and proc.poll() is not None) or time.monotonic() > deadline:
+            break
+        time.sleep(poll_s)
+    detail = ""
+    if proc is not None:
+        if proc.poll() is None:
+            proc.kill()
+        out, err = proc.communicate(timeout=30)
+        detail = f" (exit code {proc.returncode}):\n{out}\n{err}"
+    raise AssertionError(f"{what} did not happen{detail}")
+
+
+def logged_cycles(log: str | Path, at_least: int) -> bool:
+    """Whether a run's log holds ``at_least`` cycles (/loop/timing messages) on disk so far
+    (its writer flushes every ``log.flush_interval_s``): read with the mcap library's stream
+    reader from the start, up to the ``at_least``-th, so a long log costs no more than its
+    first ``at_least`` cycles; False while not even its head is written."""
+    channels: dict[int, str] = {}
+    count = 0
+    try:
+        with open(log, "rb") as fh:
+            for record in StreamReader(fh).records:
+                if isinstance(record, Channel):
+                    channels[record.id] = record.topic
+                elif isinstance(record, Message) and \
+                        channels.get(record.channel_id) == "/loop/timing":
+                    count += 1
+                    if count >= at_least:
+                        return True
+    except Exception:   # the file ends where the writer is (or is not there yet)
+        pass
+    return False
+
+
+def wait_for_cycles(log: str | Path, n: int, proc: subprocess.Popen,
+                    timeout_s: float = HANG_S) -> None:
+    """Wait until the run ``proc`` has logged ``n`` cycles on disk: its log is open, its
+    stream has started and it handles signals (it installs its handlers before it opens the
+    log); if it ends first, the failure shows how it ended and what it printed."""
+    wait_until(lambda: logged_cycles(log, n), f"the run reaching {n} logged cycles", proc,
+               timeout_s, poll_s=0.25)
