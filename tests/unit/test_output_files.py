@@ -4,6 +4,7 @@ console whose reader went away. (The command line's side: tests/cli/test_outputs
 
 from __future__ import annotations
 
+import io
 import os
 import signal
 import threading
@@ -138,3 +139,11 @@ def test_progress_off_a_terminal_shows_nothing(capfd):
         done(5.0)
     assert capfd.readouterr() == ("", "")
 
+
+
+def test_the_console_writes_to_its_file_with_the_options_given():
+    buffer = io.StringIO()
+    console = outputs.console(buffer, width=37, highlight=False)
+    console.print("[bold]summary[/bold] 1.5")
+    assert buffer.getvalue() == "summary 1.5\n"
+    assert console.width == 37
