@@ -112,13 +112,17 @@ def test_paper_predict_and_update_match_the_textbook_equations():
         assert np.allclose(est.P, joseph, rtol=1e-8, atol=1e-12 * np.abs(joseph).max())
 
 
+@pytest.mark.parametrize("noise", ["small", "shipped"])
 @pytest.mark.parametrize("t_s,volts", [(3.0, 9.0), (6.0, 9.0), (23.5, 0.0), (12.0, 6.0)])
-def test_coupled_predict_and_update_match_the_textbook_equations(t_s, volts):
+def test_coupled_predict_and_update_match_the_textbook_equations(t_s, volts, noise):
     """In all six coordinates: P- = F P F^T + Q with F the finite-difference Jacobian of the
     filter's own mean prediction (below a band, in the heating and cooling bands, on a flat
-    branch), Q from the configuration; then the Joseph-form update for z = theta + bias."""
-    e = CFG.estimator
-    cfg = CFG.replace(estimator={"p0_temp_C2": 1e-6, "q_temp_C2_per_s": 1e-6})
+    branch), Q from the configuration; then the Joseph-form update for z = theta + bias.
+    With the temperature's initial and process variances at 1e-6 and at their shipped
+    values."""
+    cfg = CFG if noise == "shipped" else \
+        CFG.replace(estimator={"p0_temp_C2": 1e-6, "q_temp_C2_per_s": 1e-6})
+    e = cfg.estimator
     est = estimation.make_estimator(cfg, DT)
     switching = profiles.voltage_profile("switching-step")
     s = model.initial_state(P)
@@ -139,7 +143,7 @@ def test_coupled_predict_and_update_match_the_textbook_equations(t_s, volts):
     assert y1[5] == pytest.approx(phi * y0[5], rel=1e-12)
     F[5] = 0.0
     F[5, 5] = phi
-    Q = np.diag([e.q_theta_rad2_per_s * DT, e.q_omega_rad2_per_s3 * DT, 1e-6 * DT,
+    Q = np.diag([e.q_theta_rad2_per_s * DT, e.q_omega_rad2_per_s3 * DT, e.q_temp_C2_per_s * DT,
                  e.q_xi * abs(est.plant_state.xi - xi0), e.q_h0_W2_per_m4_C2_s * DT,
                  (1 - phi * phi) * COUNT_RAD ** 2 / 12])
     expected = F @ P0 @ F.T + Q
