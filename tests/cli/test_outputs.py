@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 from support.harness import cli_command
+from support.logs import read_topics
 
 
 @pytest.fixture(autouse=True)
@@ -119,9 +120,14 @@ def test_a_signal_ends_a_command_in_one_line_and_leaves_no_partial_file(tmp_path
         _one_line(res, 128 + sig, "interrupted by", signal.Signals(sig).name)
         assert not target.exists()
     elif case == "run at start":
-        # it came once the loop ran: the loop stops the run cleanly at 0 V and closes its log
-        assert proc.returncode == 128 + sig or proc.returncode == 0, err
-        assert target.exists()
+        # it came once the run had its handlers (the 5 s run cannot have ended before it):
+        # the run stops cleanly at 0 V and closes a valid log of what it did
+        assert proc.returncode == 128 + sig, out + err
+        assert f"stopped by {signal.Signals(sig).name}" in out and "Traceback" not in err
+        topics = read_topics(target)                 # CRCs validated
+        volts = [m["voltage_V"] for m in topics["/rig/command"]]
+        assert not volts or volts[-1] == 0.0, "the last command was not 0 V"
+        assert "stop" in [e["kind"] for e in topics["/events"]]
     else:
         _one_line(res, 128 + sig, "interrupted by", signal.Signals(sig).name)
         assert not target.exists()
