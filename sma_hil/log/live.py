@@ -20,7 +20,10 @@ another machine only when asked for. foxglove-sdk is imported here only, when a 
 from __future__ import annotations
 
 import json
+import logging
 import math
+import re
+import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any, TypeVar
@@ -99,11 +102,13 @@ class LiveView:
     ``channels``)."""
 
     def __init__(self, host: str, port: int, channels: Sequence[ChannelSpec] | None = None,
-                 ) -> None:
+                 who: str = "sma-hil run") -> None:
         """Listen on ``host``:``port`` (0: a free port; :attr:`port` says which). Raises
-        OSError (or foxglove's RuntimeError) when the address cannot be listened on."""
+        OSError (or foxglove's RuntimeError) when the address cannot be listened on. ``who``
+        starts the SDK's lines on stderr (:func:`sdk_log_in_one_line`)."""
         import foxglove
 
+        sdk_log_in_one_line(who)
         self._context = foxglove.Context()
         self._channels = [      # before the server: a failure here leaves nothing listening
             foxglove.Channel(topic, message_encoding="json", context=self._context,
@@ -146,10 +151,10 @@ class RigView(LiveView):
     - ``/events`` and its ``foxglove.Log`` twin ``/events/log`` the firmware's events.
     """
 
-    def __init__(self, host: str, port: int, cfg: Config) -> None:
+    def __init__(self, host: str, port: int, cfg: Config, who: str = "sma-hil emulate") -> None:
         specs = {t: (t, n, s) for t, n, s in log_channels()}
         specs[APPLIED_TOPIC] = (APPLIED_TOPIC, APPLIED_SCHEMA_NAME, applied_schema())
-        super().__init__(host, port, [specs[t] for t in RIG_TOPICS])
+        super().__init__(host, port, [specs[t] for t in RIG_TOPICS], who)
         self._p = model.Params.from_config(cfg)
         self._rad_per_count = 2 * math.pi / cfg.encoder.counts_per_rev
         (self._encoder, self._applied, self._truth, self._frames, self._events,
@@ -196,6 +201,40 @@ class RigView(LiveView):
             self._log.log(encode_log(t, level, kind, message), log_time=t)
 
 
+#: foxglove-sdk's lines for a client whose connection ended without a close (Foxglove quit, the
+#: network dropped): "Error receiving from client ADDR: IO error: REASON (os error N)", and
+#: "Error sending message to client ..." when it was being sent to.
+_CLIENT_GONE = re.compile(r"Error (?:receiving from|sending message to|sending to) client "
+                          r"(\S+): (?:IO error: )?(.*?)(?: \(os error \d+\))?$")
+
+
+class _SdkLines(logging.Handler):
+    """foxglove-sdk's log (Python logging, loggers ``foxglove.*``), warnings and errors as one
+    line each on stderr in the command's words; a client that went away says so plainly."""
+
+    def __init__(self, who: str) -> None:
+        super().__init__(logging.WARNING)
+        self.who = who
+
+    def emit(self, record: logging.LogRecord) -> None:
+        text = " ".join(record.getMessage().split())
+        gone = _CLIENT_GONE.match(text)
+        if gone:
+            text = f"client {gone.group(1)} went away ({gone.group(2)})"
+        sys.stderr.write(f"{self.who}: live view: {text}\n")
+        sys.stderr.flush()
+
+
+def sdk_log_in_one_line(who: str) -> None:
+    """foxglove-sdk's log lines on stderr as ``WHO: live view: ...`` (without this Python
+    printed them bare: "Error receiving from client 127.0.0.1:48432: IO error: Connection
+    reset by peer (os error 104)" when a client reset its connection). Once per process."""
+    logger = logging.getLogger("foxglove")
+    if not any(isinstance(h, _SdkLines) for h in logger.handlers):
+        logger.addHandler(_SdkLines(who))
+        logger.propagate = False
+
+
 def start(address: Any) -> LiveView:
     """A :class:`LiveView` on ``address`` ((host, port)); one line (:class:`InputError`) when
     it cannot listen there."""
@@ -207,7 +246,7 @@ def start_rig(address: tuple[str, int], cfg: Config) -> RigView:
     """A :class:`RigView` of the rig configured by ``cfg`` on ``address`` ((host, port)); one
     line (:class:`InputError`) when it cannot listen there."""
     host, port = address
-    return _listen(lambda: RigView(host, port, cfg), host, port)
+    return _listen(lambda: RigView(host, port, cfg, who="sma-hil emulate"), host, port)
 
 
 def _listen(make: Callable[[], _View], host: str, port: int) -> _View:
