@@ -47,7 +47,7 @@ import numpy as np
 
 from .reader import Log, Series, read_log
 from .schema import STATES
-from .summary import Figures, gate_of
+from .summary import Figures, chi2_quantile, gate_of
 
 
 def paired(log: Log) -> tuple[Series, Series, np.ndarray, np.ndarray] | None:
@@ -105,9 +105,7 @@ def nis_verdict(mean: float | None, accepted: int | None) -> str:
     variance larger than its innovations), above them overconfident."""
     if mean is None or not accepted:
         return "no samples to judge"
-    from scipy.stats import chi2  # type: ignore[import-untyped]
-
-    lo, hi = chi2.ppf([0.025, 0.975], accepted) / accepted
+    lo, hi = (chi2_quantile(p, accepted) / accepted for p in (0.025, 0.975))
     bounds = f"the 95 % bounds [{lo:.3g}, {hi:.3g}] for {accepted} samples"
     if mean < lo:
         return f"conservative: below {bounds}; the variance is larger than the innovations"

@@ -45,6 +45,40 @@ REJECTED_KIND = "frame_rejected"
 # 98.75 % quantiles (no scipy import on the command line's path)
 NIS_BAND_95 = (NormalDist().inv_cdf(0.5125) ** 2, NormalDist().inv_cdf(0.9875) ** 2)
 DEFAULT_GATE = 25.0
+
+
+def chi2_quantile(p: float, dof: int) -> float:
+    """The ``p`` quantile of chi-square with ``dof`` degrees of freedom, without scipy (whose
+    import would cost every run's summary a second): below 100 dof by bisection on the CDF
+    (the regularised lower incomplete gamma by its series), from there by Wilson and
+    Hilferty's cube-root normal approximation (relative error below 1e-3)."""
+    z = NormalDist().inv_cdf(p)
+    if dof >= 100:
+        c = 2.0 / (9.0 * dof)
+        return dof * (1.0 - c + z * math.sqrt(c)) ** 3
+    lo, hi = 0.0, dof + 20.0 * math.sqrt(2.0 * dof) + 20.0
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        if _chi2_cdf(mid, dof) < p:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def _chi2_cdf(x: float, dof: int) -> float:
+    """P(chi-square(dof) <= x): P(a, y) = y^a e^-y / Gamma(a) sum_n y^n / (a (a+1)...(a+n)),
+    a = dof / 2, y = x / 2."""
+    a, y = 0.5 * dof, 0.5 * x
+    if y <= 0.0:
+        return 0.0
+    term = total = 1.0 / a
+    n = 0
+    while term > total * 1e-16:
+        n += 1
+        term *= y / (a + n)
+        total += term
+    return min(1.0, total * math.exp(a * math.log(y) - y - math.lgamma(a)))
 #: The writer's bound on the messages of one topic waiting for their partner.
 PENDING = 1 << 16
 

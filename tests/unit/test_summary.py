@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from sma_hil import cli, config
-from sma_hil.log import reader, recorder, review
+from sma_hil.log import reader, recorder, review, summary
 from sma_hil.log.recorder import Recorder, RecorderState
 from sma_hil.log.summary import ExactSum, Figures, gate_of
 from sma_hil.runtime import session
@@ -288,3 +288,13 @@ def test_figures_fed_in_batches_equal_figures_fed_at_once():
     for size in (1, 37, 5000):
         assert fed(size, 12000) == whole, size
     assert whole["tracking"] is not None and whole["rms_error"]["temp_C"] is not None
+
+
+@pytest.mark.parametrize("dof", [1, 2, 3, 7, 30, 99, 100, 1001, 30000, 10**6])
+def test_the_chi_square_quantile_matches_scipys(dof):
+    """The summary's chi-square quantile (no scipy on the command line's path) against scipy's
+    own, both tails, to the approximation's stated 1e-3."""
+    from scipy.stats import chi2  # type: ignore[import-untyped]
+
+    for p in (0.025, 0.5, 0.975):
+        assert summary.chi2_quantile(p, dof) == pytest.approx(float(chi2.ppf(p, dof)), rel=1e-3)
