@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from sma_hil import cli, config
-from sma_hil.log import reader, recorder, review, summary
+from sma_hil.log import reader, review, simulation, summary
 from sma_hil.log.recorder import Recorder, RecorderState
 from sma_hil.log.summary import ExactSum, Figures, gate_of
 from sma_hil.runtime import session
@@ -133,7 +133,7 @@ class _Kept(Recorder):
 
 
 def test_a_simulations_figures_equal_the_review_of_its_file(tmp_path, monkeypatch):
-    monkeypatch.setattr(recorder, "Recorder", _Kept)
+    monkeypatch.setattr(simulation, "Recorder", _Kept)     # the simulation's own recorder
     _Kept.made.clear()
     out = tmp_path / "sim.mcap"
     assert cli.main(["simulate", "--duration", "2", "--out", str(out)]) == 0
