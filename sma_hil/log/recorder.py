@@ -327,8 +327,11 @@ class Recorder:
             deadline = _monotonic() + timeout_s
             self._state = RecorderState.CLOSING
             self._stop_flusher.set()
-            if self._flusher is not None and self._flusher is not threading.current_thread():
-                self._flusher.join(max(0.0, deadline - _monotonic()))
+            flusher = self._flusher
+            # not started when a signal ended start() between making it and starting it
+            if flusher is not None and flusher.ident is not None and \
+                    flusher is not threading.current_thread():
+                flusher.join(max(0.0, deadline - _monotonic()))
             on_time = self._pass_on_last(deadline)
             writer = self._writer
             if on_time:
