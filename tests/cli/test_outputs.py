@@ -9,11 +9,10 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
-from support.harness import cli_command
+from support.harness import catches, cli_command, has_open, wait_until
 from support.logs import read_topics
 
 
@@ -78,21 +77,18 @@ def test_a_missing_directory_is_refused_except_the_runs_directory(cli, tmp_path)
     assert Path("runs/named.mcap").is_file()
 
 
-def _ready(proc: subprocess.Popen, timeout_s: float = 30.0) -> None:
+def _into_the_work(proc: subprocess.Popen, case: str, target: Path, long_log: Path) -> None:
     """Wait until the command has its own signal handlers (SIGTERM is caught: Python alone
-    does not catch it)."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            status = Path(f"/proc/{proc.pid}/status").read_text()
-        except FileNotFoundError:
-            return
-        caught = int(next(line.split()[1] for line in status.splitlines()
-                          if line.startswith("SigCgt:")), 16)
-        if caught & (1 << (signal.SIGTERM - 1)):
-            return
-        time.sleep(0.005)
-    pytest.fail("the command never installed its signal handlers")
+    does not catch it) and, but for the run, is doing its work: writing its output's partial
+    file (simulate) or reading its input log (replay, review)."""
+    wait_until(lambda: catches(proc.pid, signal.SIGTERM), "the command's signal handlers",
+               proc, poll_s=0.005)
+    if case == "simulate":
+        wait_until(lambda: list(target.parent.glob(f".{target.stem}.partial-*")),
+                   "simulate writing its partial file", proc, poll_s=0.01)
+    elif case != "run at start":
+        wait_until(lambda: has_open(proc.pid, long_log), f"{case} reading its log", proc,
+                   poll_s=0.01)
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
@@ -100,18 +96,17 @@ def _ready(proc: subprocess.Popen, timeout_s: float = 30.0) -> None:
 @pytest.mark.parametrize("case", ["simulate", "replay", "review --plot", "run at start"])
 def test_a_signal_ends_a_command_in_one_line_and_leaves_no_partial_file(tmp_path, long_log,
                                                                          sig, case):
-    target = tmp_path / {"simulate": "sim.csv", "replay": "replayed.mcap",
+    target = tmp_path / {"simulate": "sim.mcap", "replay": "replayed.mcap",
                          "review --plot": "plot.png", "run at start": "run.mcap"}[case]
-    args = {"simulate": ["simulate", "--duration", "2000", "--out", str(target)],
+    # simulate: 100 s take seconds to compute, then seconds to write (the partial file's time)
+    args = {"simulate": ["simulate", "--duration", "100", "--out", str(target)],
             "replay": ["replay", str(long_log), "--out", str(target)],
             "review --plot": ["review", str(long_log), "--plot", str(target)],
             "run at start": ["run", "--lockstep", "--duration", "5", "--log", str(target),
                              "-q"]}[case]
     proc = subprocess.Popen([*cli_command(), *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    _ready(proc)
-    if case != "run at start":
-        time.sleep(0.3)                     # into the work
+    _into_the_work(proc, case, target, long_log)
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=60)
     res = subprocess.CompletedProcess(args, proc.returncode, out, err)

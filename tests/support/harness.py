@@ -264,6 +264,75 @@ def wait_until(state: Callable[[], T], what: str, proc: subprocess.Popen | None 
     raise AssertionError(f"{what} did not happen{detail}")
 
 
+def proc_state(pid: int, tid: int | None = None) -> str:
+    """The state letter /proc gives process ``pid`` (its thread ``tid``): R running, S
+    sleeping, T stopped, Z a zombie, ...; "" once it is gone."""
+    try:
+        with open(f"/proc/{pid}/task/{tid or pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return ""
+
+
+def wait_stopped(pid: int) -> None:
+    """Wait until process ``pid`` is stopped (its /proc state T): a SIGSTOP is delivered
+    asynchronously, and a process not yet stopped still runs."""
+    wait_until(lambda: proc_state(pid) in ("T", "t"), f"process {pid} stopping (/proc state T)",
+               poll_s=0.01)
+
+
+def stop(pid: int) -> None:
+    """SIGSTOP process ``pid`` and wait until it is stopped."""
+    os.kill(pid, signal.SIGSTOP)
+    wait_stopped(pid)
+
+
+def gone(pid: int) -> bool:
+    """No process ``pid`` exists (not even a zombie): signal 0 finds none."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    return False
+
+
+def group_gone(pgid: int) -> bool:
+    """No process of the process group ``pgid`` is left."""
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return True
+    return False
+
+
+def catches(pid: int, sig: int) -> bool:
+    """Process ``pid`` has a handler of its own for ``sig`` (the SigCgt mask of
+    /proc/PID/status); False once it is gone."""
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            status = fh.read()
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    mask = next(line.split()[1] for line in status.splitlines() if line.startswith("SigCgt:"))
+    return bool(int(mask, 16) & (1 << (sig - 1)))
+
+
+def has_open(pid: int, path: str | Path) -> bool:
+    """Process ``pid`` has ``path`` open (one of its /proc/PID/fd links leads to it)."""
+    want = os.path.realpath(path)
+    try:
+        fds = os.listdir(f"/proc/{pid}/fd")
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    for fd in fds:
+        try:
+            if os.readlink(f"/proc/{pid}/fd/{fd}") == want:
+                return True
+        except OSError:                 # closed meanwhile
+            continue
+    return False
+
+
 def logged_cycles(log: str | Path, at_least: int) -> bool:
     """Whether a run's log holds ``at_least`` cycles (/loop/timing messages) on disk so far
     (its writer flushes every ``log.flush_interval_s``): read with the mcap library's stream
