@@ -21,6 +21,7 @@ from mcap.reader import NonSeekingReader, make_reader
 from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 from support import DATA
+from support.harness import gone, proc_state, stop, wait_until
 
 import sma_hil
 from sma_hil import config
@@ -86,29 +87,6 @@ def _read_all(path) -> dict[str, list[tuple[int, dict]]]:
                 log_time_order=False):
             out[channel.topic].append((message.log_time, json.loads(message.data)))
     return out
-
-
-def _until(done, what: str, timeout_s: float = 120.0) -> None:
-    """Wait for a state (``done()`` true), checking every 10 ms; fail after ``timeout_s``, a
-    bound far beyond any loaded machine's."""
-    deadline = time.monotonic() + timeout_s
-    while not done():
-        if time.monotonic() > deadline:
-            pytest.fail(f"waited {timeout_s:g} s for {what}")
-        time.sleep(0.01)
-
-
-def _stop(pid: int) -> None:
-    """Stop process ``pid`` (SIGSTOP) and wait until it is stopped: the signal is delivered
-    asynchronously, and a writer still running would read what the test means to leave in
-    its pipe."""
-    os.kill(pid, signal.SIGSTOP)
-
-    def stopped() -> bool:
-        with open(f"/proc/{pid}/stat") as fh:
-            return fh.read().rsplit(")", 1)[1].split()[0] in ("T", "t")
-
-    _until(stopped, f"process {pid} stopped")
 
 
 _OWN_KINDS = {"queue_overflow", "invalid_message", "recorder_input_lost"}
@@ -299,7 +277,7 @@ def test_queue_overflow_is_counted_and_reported(tmp_path):
     handed = 100000                 # ~3.5 MB pickled: more than the pipe (at most 1 MiB) holds
     rec = Recorder(path, config_toml="", bus="none", queue_size=64)
     rec.start()
-    _stop(rec.writer_pid)
+    stop(rec.writer_pid)
     try:
         for k in range(handed):
             rec.command(k, k, 0.5, 6.0)
@@ -423,7 +401,7 @@ def test_open_file_is_readable_up_to_the_last_flush(tmp_path):
         for k in range(200):
             rec.command(k, k, 0.5, 6.0)
         # the writer reports what it has written after each flush (fsync)
-        _until(lambda: rec.stats.written["/rig/command"] == 200, "the flush of 200 commands")
+        wait_until(lambda: rec.stats.written["/rig/command"] == 200, "the flush of 200 commands")
         data = path.read_bytes()
     finally:
         rec.close()
@@ -478,7 +456,7 @@ def test_writer_process_death_is_reported_with_the_loss(tmp_path):
     for k in range(1000):
         rec.command(k, k, 0.5, 6.0)
     # passed on by the flusher, flushed by the writer
-    _until(lambda: rec.stats.written["/rig/command"] == 1000, "the flush of 1000 commands")
+    wait_until(lambda: rec.stats.written["/rig/command"] == 1000, "the flush of 1000 commands")
     pid = rec.writer_pid
     os.kill(pid, signal.SIGKILL)
     _wait_until_exited(pid)
@@ -513,14 +491,6 @@ def test_states_and_figures_of_a_recorder_that_finishes(tmp_path):
     assert unwritable.state is RecorderState.CLOSED and unwritable.figures is None
 
 
-def _gone(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return True
-    return False
-
-
 @pytest.mark.parametrize("backlog", ["pipe with room", "pipe full"])
 def test_close_kills_a_writer_that_does_not_finish_in_time(tmp_path, backlog):
     """The writer is stopped (SIGSTOP: a hung disk, a debugger): close waits its timeout,
@@ -529,7 +499,7 @@ def test_close_kills_a_writer_that_does_not_finish_in_time(tmp_path, backlog):
     rec = Recorder(path, config_toml="", bus="none", queue_size=1000)
     rec.start()
     pid = rec.writer_pid
-    _stop(pid)
+    stop(pid)
     for k in range(1000 if backlog == "pipe with room" else 100000):
         rec.command(k, k, 0.5, 6.0)
     t0 = time.monotonic()
@@ -541,17 +511,15 @@ def test_close_kills_a_writer_that_does_not_finish_in_time(tmp_path, backlog):
     if backlog == "pipe full":
         assert stats.dropped > 0 and stats.error.endswith(" messages not written")
     assert rec.state is RecorderState.CLOSED and rec.figures is None
-    assert _gone(pid)
+    assert gone(pid)
     assert rec.close() == stats
 
 
 def _in_pipe_write(tid: int) -> bool:
     """Thread ``tid`` of this process sleeps in a write to a pipe."""
-    task = f"/proc/self/task/{tid}"
-    with open(f"{task}/stat") as fh:
-        if fh.read().rsplit(")", 1)[1].split()[0] != "S":
-            return False
-    with open(f"{task}/wchan") as fh:
+    if proc_state(os.getpid(), tid) != "S":
+        return False
+    with open(f"/proc/self/task/{tid}/wchan") as fh:
         return "pipe_write" in fh.read()
 
 
@@ -563,7 +531,7 @@ def test_close_frees_a_sender_stuck_in_a_blocking_write(tmp_path):
     rec = Recorder(path, config_toml="", bus="none", blocking=True)
     rec.start()
     pid = rec.writer_pid
-    _stop(pid)
+    stop(pid)
 
     def produce() -> None:
         for k in range(200000):
@@ -571,7 +539,7 @@ def test_close_frees_a_sender_stuck_in_a_blocking_write(tmp_path):
 
     producer = threading.Thread(target=produce, daemon=True)
     producer.start()
-    _until(lambda: producer.native_id is not None and _in_pipe_write(producer.native_id),
+    wait_until(lambda: producer.native_id is not None and _in_pipe_write(producer.native_id),
            "the producer blocked writing to the full pipe")
     t0 = time.monotonic()
     stats = rec.close(timeout_s=1.0)
@@ -579,7 +547,7 @@ def test_close_frees_a_sender_stuck_in_a_blocking_write(tmp_path):
     producer.join(10.0)
     assert not producer.is_alive()
     assert "did not finish the file within 1 s and was killed" in stats.error
-    assert rec.figures is None and _gone(pid)
+    assert rec.figures is None and gone(pid)
 
 
 _ENDINGS = ["normal close", "normal close after drops", "stalled writer killed, pipe with room",
@@ -604,14 +572,14 @@ def test_every_message_handed_over_is_accounted_for(tmp_path, ending):
     timeout_s = 60.0
     if ending in ("normal close after drops", "stalled writer killed, pipe with room",
                   "stalled writer killed, pipe full"):
-        _stop(pid)
+        stop(pid)
     if ending == "disk full":
         limit = path.stat().st_size + 40000      # room for a few chunks, then EFBIG
         resource.prlimit(pid, resource.RLIMIT_FSIZE, (limit, limit))
     for k in range(handed // 2):
         rec.command(k, k, 0.5, 6.0)
     if ending == "writer death":
-        _until(lambda: rec.stats.written["/rig/command"] == handed // 2, "a flush")
+        wait_until(lambda: rec.stats.written["/rig/command"] == handed // 2, "a flush")
         os.kill(pid, signal.SIGKILL)
         _wait_until_exited(pid)
     for k in range(handed // 2, handed):

@@ -9,11 +9,11 @@ import io
 import math
 import os
 import signal
-import time
 from typing import Any
 
 import numpy as np
 import pytest
+from support.harness import stop
 
 from sma_hil import cli, config
 from sma_hil.log import reader, review, simulation, summary
@@ -195,26 +195,13 @@ def test_recorder_figures_equal_review_for_hand_offs_at_the_edges(tmp_path):
     assert figures["tracking"] is not None and figures["events"]["invalid_message"] == 1
 
 
-def _until_stopped(pid: int, timeout_s: float = 120.0) -> None:
-    """Wait until process ``pid`` is stopped (its /proc state T), at most ``timeout_s``."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        with open(f"/proc/{pid}/stat") as fh:
-            if fh.read().rsplit(")", 1)[1].split()[0] in ("T", "t"):
-                return
-        if time.monotonic() > deadline:
-            pytest.fail(f"process {pid} not stopped after {timeout_s:g} s")
-        time.sleep(0.01)
-
-
 def test_figures_count_the_drops_the_file_reports(tmp_path):
     """The writer stalls (SIGSTOP): hand-offs beyond the queue are dropped; the figures are
     those of the file, with its queue_overflow events and without the dropped messages."""
     path = tmp_path / "overflow.mcap"
     rec = Recorder(path, config_toml=CONFIG_TOML, bus="none", queue_size=64)
     rec.start()
-    os.kill(rec.writer_pid, signal.SIGSTOP)
-    _until_stopped(rec.writer_pid)      # the signal is delivered asynchronously
+    stop(rec.writer_pid)                # SIGSTOP, and wait until it is stopped
     try:
         _hand_over(rec, np.random.default_rng(4), 15000)
     finally:
