@@ -10,13 +10,12 @@ import json
 import math
 import signal
 import subprocess
-import time
 
 import can
 import numpy as np
 import pytest
 from mcap.reader import make_reader
-from support.harness import cli_command
+from support.harness import cli_command, wait_until
 
 from sma_hil import cli, config
 from sma_hil.log.export import SIGNAL_TOPICS, columns_of, table_columns
@@ -304,10 +303,8 @@ def test_an_interrupted_export_leaves_no_file(tmp_path):
     out.write_text("the old table\n")
     proc = subprocess.Popen([*cli_command(), "export", str(log), "--to", str(out), "--force"],
                             stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-    while not list(tmp_path.glob(".signals.partial-*")) and proc.poll() is None:
-        assert time.monotonic() < deadline
-        time.sleep(0.001)
+    wait_until(lambda: list(tmp_path.glob(".signals.partial-*")), "the export's partial file",
+               proc, poll_s=0.001)
     proc.send_signal(signal.SIGINT)
     _out, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err

@@ -10,10 +10,10 @@ import os
 import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
+from support.harness import gone, wait_until
 from support.logs import event_kinds, read_topics
 
 from sma_hil.log import reader
@@ -31,7 +31,7 @@ k = 0
 while True:
     dt = t0 + k * 0.001 - time.monotonic()
     if dt > 0:
-        time.sleep(dt)
+        time.sleep(dt)          # the subject: a recorder fed at 1 kHz, as a run feeds it
     t = time.time_ns()
     if full:
         rec.frame(t, 0x101, b"\x00" * 8, "rx")
@@ -71,14 +71,8 @@ def _record_and_kill(tmp_path, topics: str, victims: str) -> tuple[object, int]:
         proc.wait(timeout=10)
     assert proc.returncode == -signal.SIGKILL
     if victims == "parent":         # the writer finishes the file on its own
-        for _ in range(100):
-            try:
-                os.kill(writer_pid, 0)
-            except ProcessLookupError:
-                break
-            time.sleep(0.1)
-        else:
-            pytest.fail("the writer process did not finish after its recorder was killed")
+        wait_until(lambda: gone(writer_pid),
+                   "the writer process finishing after its recorder was killed")
     return path, handed
 
 
