@@ -17,13 +17,12 @@ import signal
 import subprocess
 import sys
 import tempfile
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from support import REPO
-from support.harness import cli_command
+from support.harness import cli_command, gone, wait_until
 
 from sma_hil import cli
 from sma_hil.errors import InputError
@@ -99,6 +98,19 @@ def _table(out: Path) -> dict[tuple[str, ...], dict[str, str]]:
     return table
 
 
+def _table_with(out: Path, columns, rows) -> Path:
+    """A study directory ``out`` (made here) whose table holds ``rows``: a study run before."""
+    out.mkdir()
+    with Table(out / TABLE, columns) as table:
+        for row in rows:
+            table.append(row)
+    return out
+
+
+#: A csv voltage profile (7 V for a second) for the studies whose input reads ``volts.csv``.
+VOLTS_CSV = "t_s,voltage_V\n0,7\n1,7\n"
+
+
 @pytest.fixture(scope="module")
 def studies(tmp_path_factory) -> dict[str, tuple[Path, dict]]:
     """Each study file and its table from a plain sequential run in this process."""
@@ -154,11 +166,7 @@ def test_the_summary_does_not_depend_on_the_order_cells_finished_in(studies, tmp
     summaries = []
     for name, rows in (("forward", list(reference.values())),
                        ("backward", list(reference.values())[::-1])):
-        out = tmp_path / name
-        out.mkdir()
-        with Table(out / TABLE, s.columns) as table:
-            for row in rows:
-                table.append(row)
+        out = _table_with(tmp_path / name, s.columns, rows)
         outcome = runner.execute(s, out, sequential=True, plot=False)
         assert outcome.ran == 0 and outcome.skipped == len(s.cells)
         summaries.append((out / report.SUMMARY_MD).read_text())
@@ -168,12 +176,8 @@ def test_the_summary_does_not_depend_on_the_order_cells_finished_in(studies, tmp
 def test_a_torn_last_line_is_cut_and_its_cell_runs_again(studies, tmp_path):
     path, reference = studies["small"]
     s = spec.load(path)
-    out = tmp_path / "out"
-    out.mkdir()
     rows = list(reference.values())
-    with Table(out / TABLE, s.columns) as table:
-        for row in rows[:5]:
-            table.append(row)
+    out = _table_with(tmp_path / "out", s.columns, rows[:5])
     with (out / TABLE).open("a", encoding="utf-8") as fh:
         fh.write(",".join(rows[5][c] for c in s.columns)[:40])    # a machine died mid-write
     outcome = runner.execute(s, out, sequential=True, plot=False)
@@ -295,11 +299,8 @@ def dask_cluster(tmp_path) -> Iterator[tuple[str, list[subprocess.Popen]]]:
             _dask("scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
                   "--scheduler-file", str(info)),
             stdout=log, stderr=log, start_new_session=True))
-        deadline = time.monotonic() + 60
-        while not info.exists() or not info.read_text().strip():
-            assert time.monotonic() < deadline, "the scheduler did not start"
-            assert procs[0].poll() is None, "the scheduler exited"
-            time.sleep(0.1)
+        wait_until(lambda: info.exists() and info.read_text().strip(),
+                   "the scheduler writing its scheduler file", procs[0])
         address = json.loads(info.read_text())["address"]
         assert address.startswith("tcp://127.0.0.1:")
         for n in range(2):
@@ -344,12 +345,12 @@ def _study_with_rows(path: Path, out: Path, *args: str) -> subprocess.Popen:
     proc = subprocess.Popen([*cli_command(), "study", str(path), *args, "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
-    deadline = time.monotonic() + 300
-    while not (out / TABLE).exists() or len(_rows(out)) < 2:
-        if time.monotonic() >= deadline or proc.poll() is not None:
-            _stop(proc)
-            pytest.fail(f"no two rows in 300 s: {proc.stderr.read() if proc.stderr else ''}")
-        time.sleep(0.05)
+    try:
+        wait_until(lambda: (out / TABLE).exists() and len(_rows(out)) >= 2,
+                   "the study's table holding two rows", proc, timeout_s=300)
+    except BaseException:
+        _stop(proc)                     # its cluster too: the process group
+        raise
     return proc
 
 
@@ -373,14 +374,6 @@ def test_a_worker_killed_mid_study_costs_only_its_cells(studies, dask_cluster, t
     assert _table(out) == reference
 
 
-def _group_gone(pgid: int) -> bool:
-    try:
-        os.killpg(pgid, 0)
-    except ProcessLookupError:
-        return True
-    return False
-
-
 @pytest.mark.slow
 def test_an_interrupted_study_resumes_with_only_the_missing_cells(studies, tmp_path, cli):
     path, reference = studies["long"]
@@ -389,10 +382,8 @@ def test_an_interrupted_study_resumes_with_only_the_missing_cells(studies, tmp_p
     try:
         proc.send_signal(signal.SIGINT)
         _, stderr = proc.communicate(timeout=300)
-        deadline = time.monotonic() + 120
-        while not _group_gone(proc.pid):      # the local cluster's processes end with it
-            assert time.monotonic() < deadline, "the local cluster's processes outlived it"
-            time.sleep(0.1)
+        # the local cluster's processes end with it
+        wait_until(lambda: gone(proc.pid, group=True), "the local cluster's processes ending")
     finally:
         _stop(proc)
     assert proc.returncode == 130, stderr
@@ -486,16 +477,19 @@ def _hashes(text: str, directory: Path) -> dict[tuple[str, ...], str]:
     return {c.key(): c.spec_hash for c in spec.load(_write(directory, "spec", text)).cells}
 
 
-SPEC_BASE = """
-[study]
-rate_Hz = 500.0
+#: Two inputs, the switching step and the csv profile ``volts.csv`` (:data:`VOLTS_CSV`).
+STEP_AND_FILE = """
 [inputs.step]
 profile = "switching-step"
 duration_s = 0.3
 [inputs.file]
 profile = "csv:path=volts.csv"
 duration_s = 0.3
-[truths.exact]
+"""
+
+SPEC_BASE = """
+[study]
+rate_Hz = 500.0""" + STEP_AND_FILE + """[truths.exact]
 [truths.warm]
 heat = { T_inf_C = 23.0 }
 [configs.default]
@@ -527,7 +521,7 @@ SPEC_EDITS = {
 @pytest.mark.parametrize("edit", sorted(SPEC_EDITS))
 def test_the_spec_hash_changes_with_exactly_the_cells_an_edit_changes(edit, tmp_path):
     (old, new), changed = SPEC_EDITS[edit]
-    (tmp_path / "volts.csv").write_text("t_s,voltage_V\n0,7\n1,7\n", encoding="utf-8")
+    (tmp_path / "volts.csv").write_text(VOLTS_CSV, encoding="utf-8")
     assert old in SPEC_BASE
     before = _hashes(SPEC_BASE, tmp_path)
     after = _hashes(SPEC_BASE.replace(old, new), tmp_path)
@@ -540,10 +534,9 @@ def test_the_spec_hash_changes_with_exactly_the_cells_an_edit_changes(edit, tmp_
 def test_the_spec_hash_is_a_csv_files_content_not_its_path_nor_the_process(tmp_path):
     """The same study in another directory (another machine's checkout) and another process
     (another PYTHONHASHSEED) gives the same hashes; the csv file's content changes them."""
-    csv_text = "t_s,voltage_V\n0,7\n1,7\n"
     for where in ("here", "there"):
         (tmp_path / where).mkdir()
-        (tmp_path / where / "volts.csv").write_text(csv_text, encoding="utf-8")
+        (tmp_path / where / "volts.csv").write_text(VOLTS_CSV, encoding="utf-8")
     here, there = _hashes(SPEC_BASE, tmp_path / "here"), _hashes(SPEC_BASE, tmp_path / "there")
     assert here == there
     code = ("import json, sys; from sma_hil.studies import spec; print(json.dumps("
@@ -552,7 +545,7 @@ def test_the_spec_hash_is_a_csv_files_content_not_its_path_nor_the_process(tmp_p
                           capture_output=True, text=True, check=True,
                           env={**os.environ, "PYTHONHASHSEED": "12345"})
     assert {tuple(k): h for k, h in json.loads(done.stdout)} == here
-    (tmp_path / "here" / "volts.csv").write_text(csv_text.replace(",7", ",6"), encoding="utf-8")
+    (tmp_path / "here" / "volts.csv").write_text(VOLTS_CSV.replace(",7", ",6"), encoding="utf-8")
     edited = _hashes(SPEC_BASE, tmp_path / "here")
     assert {k for k in here if here[k] != edited[k]} == {k for k in here if k[1] == "file"}
 
@@ -694,25 +687,16 @@ def test_a_failing_cell_is_named_and_run_again_next_time(tmp_path):
     """A cell whose csv profile went away after the study was checked fails alone: exit code
     1, the other cells in the table; with the file back, running again runs only it."""
     profile = tmp_path / "volts.csv"
-    profile.write_text("t_s,voltage_V\n0,7\n1,7\n", encoding="utf-8")
-    path = _write(tmp_path, "csv", """
-[inputs.csv]
-profile = "csv:path=volts.csv"
-duration_s = 0.3
-[inputs.step]
-profile = "switching-step"
-duration_s = 0.3
-[matrix.m]
-seeds = 2
-""")
+    profile.write_text(VOLTS_CSV, encoding="utf-8")
+    path = _write(tmp_path, "csv", STEP_AND_FILE + "[matrix.m]\nseeds = 2\n")
     s = spec.load(path)
     profile.rename(tmp_path / "gone.csv")
     outcome = runner.execute(s, tmp_path / "out", sequential=True, plot=False)
     assert outcome.exit_code == 1 and outcome.ran == 2
-    assert sorted(c.input for c, _ in outcome.failed) == ["csv", "csv"]
+    assert sorted(c.input for c, _ in outcome.failed) == ["file", "file"]
     assert all("cannot read" in why for _, why in outcome.failed)
     assert {r["input"] for r in _rows(tmp_path / "out")} == {"step"}
-    assert "- failed: m / csv / " in (tmp_path / "out" / report.SUMMARY_MD).read_text()
+    assert "- failed: m / file / " in (tmp_path / "out" / report.SUMMARY_MD).read_text()
     (tmp_path / "gone.csv").rename(profile)
     again = runner.execute(s, tmp_path / "out", sequential=True, plot=False)
     assert (again.exit_code, again.skipped, again.ran) == (0, 2, 2)
@@ -772,11 +756,7 @@ def test_a_resume_with_nothing_to_run_starts_no_cluster(studies, tmp_path):
     one: reaching for it fails after 10 s) and writes the summary again."""
     path, reference = studies["small"]
     s = spec.load(path)
-    out = tmp_path / "out"
-    out.mkdir()
-    with Table(out / TABLE, s.columns) as table:
-        for row in reference.values():
-            table.append(row)
+    out = _table_with(tmp_path / "out", s.columns, reference.values())
     lines = io.StringIO()
     outcome = runner.execute(s, out, scheduler="tcp://127.0.0.1:1", plot=False, out=lines)
     assert (outcome.ran, outcome.skipped, outcome.failed) == (0, len(s.cells), [])

@@ -287,19 +287,11 @@ def stop(pid: int) -> None:
     wait_stopped(pid)
 
 
-def gone(pid: int) -> bool:
-    """No process ``pid`` exists (not even a zombie): signal 0 finds none."""
+def gone(pid: int, *, group: bool = False) -> bool:
+    """No process ``pid`` exists, not even a zombie (signal 0 finds none); with ``group``, no
+    process of the process group ``pid``."""
     try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return True
-    return False
-
-
-def group_gone(pgid: int) -> bool:
-    """No process of the process group ``pgid`` is left."""
-    try:
-        os.killpg(pgid, 0)
+        (os.killpg if group else os.kill)(pid, 0)
     except ProcessLookupError:
         return True
     return False
