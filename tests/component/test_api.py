@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from support import REPO
-from support.harness import CFG, assert_safe
+from support.harness import CFG, assert_safe, logged_cycles, then
 from support.logs import read_topics
 
 import sma_hil
@@ -79,12 +79,13 @@ def test_run_takes_a_file_options_and_a_stop(tmp_path):
     rig_toml = tmp_path / "rig.toml"
     rig_toml.write_text("[loop]\nprofile = \"constant:volts=7\"\n")
     stop = threading.Event()
-    threading.Timer(1.0, stop.set).start()
+    # once 1000 cycles are on disk (after a time, a loaded machine's run may not have started)
+    then(lambda: logged_cycles(tmp_path / "a.mcap", 1000), "1000 logged cycles", stop.set)
     outcome = sma_hil.run(rig_toml, duration_s=30.0, log=tmp_path / "a.mcap", stop=stop,
                           out=io.StringIO())
     assert outcome.exit_code == 0 and outcome.reason == "stopped"
     topics = read_topics(outcome.log_path)
-    assert 500 < len(topics["/rig/encoder"]) < 5000
+    assert len(topics["/rig/encoder"]) >= 1000             # stopped early: reason "stopped"
     assert {m["voltage_V"] for m in topics["/rig/command"][:-1]} == {7.0}
     assert_safe(topics)
     figures = sma_hil.review(outcome.log_path)

@@ -13,7 +13,6 @@ from __future__ import annotations
 import io
 import math
 import re
-import threading
 import time
 
 import can
@@ -29,6 +28,8 @@ from support.harness import (
     injected,
     rig_thread,
     run,
+    then,
+    wait_until,
 )
 from support.logs import read_topics
 
@@ -317,9 +318,13 @@ def test_a_bus_shut_down_under_the_host_leaves_the_rig_to_its_watchdog(tmp_path)
             (time.monotonic(), kind, text))) as (emulator, channel):
         host = can.Bus(interface="virtual", channel=channel)
         with host_run(tmp_path, cfg, lockstep=False, duration_s=5.0, host_bus=host) as assembled:
-            threading.Timer(0.6, host.shutdown).start()
+            # mid-run: once the loop has run 200 cycles (a time would be before its start on
+            # a loaded machine)
+            then(lambda: assembled.loop is not None and assembled.loop.stats.cycles >= 200,
+                 "200 cycles", host.shutdown)
             outcome = assembled.execute()
-            time.sleep(0.3)
+            wait_until(lambda: [e for e in rig_events if e[1] == "rig_watchdog"],
+                       "the rig's watchdog firing")
         assert outcome.reason == "tripped" and outcome.trip == "bus_error"
         assert "closed bus" in outcome.trip_detail
         assert emulator.fault_watchdog and emulator.state == emulator.STATE["fault"]

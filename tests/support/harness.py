@@ -325,6 +325,15 @@ def has_open(pid: int, path: str | Path) -> bool:
     return False
 
 
+def then(state: Callable[[], object], what: str, action: Callable[[], object]) -> threading.Thread:
+    """From a thread (daemon, started here): once ``state()`` is true (:func:`wait_until`), do
+    ``action()``; the thread, to join."""
+    thread = threading.Thread(target=lambda: (wait_until(state, what), action()), daemon=True,
+                              name=f"then: {what}")
+    thread.start()
+    return thread
+
+
 def logged_cycles(log: str | Path, at_least: int) -> bool:
     """Whether a run's log holds ``at_least`` cycles (/loop/timing messages) on disk so far
     (its writer flushes every ``log.flush_interval_s``): read with the mcap library's stream
