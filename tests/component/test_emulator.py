@@ -240,10 +240,8 @@ def test_rejected_frames_over_slcan_process():
         data[4] ^= 1
         client.send_raw(CODEC["PWM_CMD"].frame_id, bytes(data))
         client.send_raw(CODEC["PWM_CMD"].frame_id, bytes(data[:3]))
-        deadline = time.monotonic() + 3.0
-        status = client.wait_status(2.0)
-        while status["rejected_frames"] < 2 and time.monotonic() < deadline:
-            status = client.wait_status(2.0)
+        status = wait_until(lambda: (s := client.wait_status(HANG_S))["rejected_frames"] >= 2
+                            and s, "a RIG_STATUS counting the two rejected frames")
         assert status["rejected_frames"] == 2
     assert proc.returncode == 130           # ended by the harness's SIGINT
     assert "bad_crc 1" in proc.err_text and "bad_length 1" in proc.err_text
@@ -488,6 +486,7 @@ def _host_stalls_between_two_pumps(host_thread: bool) -> tuple[list[dict], list[
             client.command(k, duty)
             if k == 50:
                 rig.pump()
+                # the subject: the host's thread stalls longer than the lockstep timeout
                 time.sleep(1.2 * protocol.LOCKSTEP_TIMEOUT_S)
         client.control("stop", lockstep=True)
         rig.pump()
@@ -622,14 +621,13 @@ def test_the_stock_slcan_client_under_load_reads_only_whole_frames():
             rig.send(can.Message(arbitration_id=0x11, data=payload(i), is_extended_id=False))
             i += 1
             if i % 64 == 0:
-                time.sleep(0.0005)
+                time.sleep(0.0005)  # the subject: bursts of 64 frames, faster than a read
 
     sender = threading.Thread(target=send, daemon=True)
     try:
-        deadline = time.monotonic() + 5.0
-        while not rig.is_open and time.monotonic() < deadline:
-            rig.recv(0.05)
-        assert rig.is_open, "the client never opened the channel"
+        # rig.recv serves the client's open command
+        wait_until(lambda: rig.is_open or (rig.recv(0.05), rig.is_open)[1],
+                   "the client opening the channel", poll_s=0)
         sender.start()
         got = []
         end = time.monotonic() + 3.0

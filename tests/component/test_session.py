@@ -13,7 +13,14 @@ import time
 import can
 import pytest
 from can.interfaces.virtual import VirtualBus
-from support.harness import CFG, assert_safe, emulate_process, events_of, wire_commands
+from support.harness import (
+    CFG,
+    assert_safe,
+    emulate_process,
+    events_of,
+    wait_until,
+    wire_commands,
+)
 from support.logs import metadata, read_topics
 
 from sma_hil.errors import InputError
@@ -174,9 +181,8 @@ class _WriterHold:
         return self.run.loop.stats.cycles
 
     def _hold(self) -> None:
-        deadline = time.monotonic() + 120
-        while self._cycles() < self.after_cycles and time.monotonic() < deadline:
-            time.sleep(0.001)
+        wait_until(lambda: self._cycles() >= self.after_cycles, f"{self.after_cycles} cycles",
+                   poll_s=0.001)
         os.kill(self.pid, signal.SIGSTOP)
         try:
             end = time.monotonic() + 60.0
@@ -185,7 +191,7 @@ class _WriterHold:
                 if self._cycles() != last:
                     last, since = self._cycles(), now
                 self.held_s = max(self.held_s, now - since)
-                time.sleep(0.005)
+                time.sleep(0.005)   # the subject: a hold of hold_s, measured every 5 ms
         finally:
             os.kill(self.pid, signal.SIGCONT)
 
