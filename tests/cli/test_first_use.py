@@ -1,7 +1,8 @@
 """What a new user met in a first week, each case once wrong: exit codes and messages (the
 emulator's signals, a signal during start-up, python-can's configuration that names no bus),
 nonsense once accepted in silence (a negative voltage, ``--config`` with ``--defaults``), and
-words (a reference's errors, a mistyped key, the bare command, the configuration's comments)."""
+words (a reference's errors, the bare command, the configuration's comments; a mistyped key's
+guess is test_config's)."""
 
 from __future__ import annotations
 
@@ -110,23 +111,6 @@ def test_a_references_errors_are_labelled_reference(cli, reference):
     line = one_line(cli("run", "--controller", "pid", "--reference", reference), 2,
                     "sma-hil run: reference: ")
     assert "profile:" not in line
-
-
-@pytest.mark.parametrize("text,words", [
-    ("[safety]\nV_max_v = 3\n", "unknown key safety.V_max_v; did you mean safety.V_max_V?"),
-    ("[loop]\nrate_hz = 500\n", "did you mean loop.rate_Hz?"),
-    ("[safty]\nV_max_V = 3\n", "unknown table [safty]; did you mean safety?"),
-])
-def test_an_unknown_key_gets_the_closest_known_one(text, words):
-    with pytest.raises(config.ConfigError) as info:
-        config.loads(text)
-    assert words in str(info.value)
-
-
-def test_an_unknown_key_like_none_gets_no_guess():
-    with pytest.raises(config.ConfigError) as info:
-        config.loads("[safety]\nzzzz = 3\n")
-    assert "did you mean" not in str(info.value)
 
 
 def test_the_configurations_comments_are_plain_and_wrapped(cli):

@@ -56,6 +56,10 @@ def test_partial_file_takes_defaults(tmp_path):
     ("[arm]\ntheta_s_rad = \"manual\"\n", "arm.theta_s_rad"),
     ("[heat]\nT_inf_C = -300\n", "heat.T_inf_C"),
     ("[wire\nR = 1\n", "malformed TOML"),
+    # a mistyped name gets the closest known one
+    ("[safety]\nV_max_v = 3\n", "unknown key safety.V_max_v; did you mean safety.V_max_V?"),
+    ("[loop]\nrate_hz = 500\n", "unknown key loop.rate_hz; did you mean loop.rate_Hz?"),
+    ("[safty]\nV_max_V = 3\n", "unknown table [safty]; did you mean safety?"),
 ])
 def test_bad_values_are_one_line_naming_the_key(text, key):
     with pytest.raises(config.ConfigError) as info:
@@ -63,6 +67,12 @@ def test_bad_values_are_one_line_naming_the_key(text, key):
     message = str(info.value)
     assert key in message
     assert "\n" not in message
+
+
+def test_an_unknown_key_like_none_gets_no_guess():
+    with pytest.raises(config.ConfigError) as info:
+        config.loads("[safety]\nzzzz = 3\n")
+    assert "did you mean" not in str(info.value)
 
 
 def test_cli_config_defaults_loads_back(cli, tmp_path):
