@@ -47,6 +47,8 @@ def test_recv_waits_for_its_timeout_and_a_send_from_another_thread_wakes_it():
         t0 = time.perf_counter()
         assert rig.recv(timeout=0.05) is None
         assert time.perf_counter() - t0 >= 0.05
+        # the subject: a send while the receive blocks (any delay would do; 50 ms is not waited
+        # for: the receive returns on the frame)
         sender = threading.Timer(0.05, host.send, args=(_frame(1),))
         t0 = time.perf_counter()
         sender.start()
@@ -62,7 +64,7 @@ def test_recv_waits_for_its_timeout_and_a_send_from_another_thread_wakes_it():
 
 def test_shutting_an_end_down_ends_its_blocked_recv_and_drops_frames_sent_to_it():
     host, rig = buses.pair()
-    closer = threading.Timer(0.05, rig.shutdown)
+    closer = threading.Timer(0.05, rig.shutdown)      # the subject: a shutdown while it blocks
     t0 = time.perf_counter()
     closer.start()
     with pytest.raises(can.CanOperationError):

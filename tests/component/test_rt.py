@@ -72,6 +72,8 @@ def test_pinned_none_changes_nothing():
 
 @needs_two
 def test_keep_off_moves_a_process_off_the_cpu():
+    # a child that lives until it is killed below (its sleep is its whole body, waited for by
+    # nobody)
     child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
     try:
         rt.keep_off(child.pid, CPUS[-1])
@@ -84,7 +86,9 @@ def test_keep_off_moves_a_process_off_the_cpu():
 
 @needs_two
 def test_keep_off_moves_the_threads_a_process_started_already():
-    """The recorder's writer starts the live view's server threads before it is moved."""
+    """The recorder's writer starts the live view's server threads before it is moved (the
+    child's threads and itself sleep until it is killed: their sleeps are waited for by
+    nobody; its printed line says they have started)."""
     child = subprocess.Popen(
         [sys.executable, "-c", "import threading, time; [threading.Thread(target=time.sleep, "
          "args=(30,), daemon=True).start() for _ in range(3)]; print(flush=True); "

@@ -22,7 +22,14 @@ from contextlib import contextmanager
 import can
 import pytest
 from mcap.reader import make_reader
-from support.harness import ChildProcess, cli_command, events_of, interrupt, patient_timeouts
+from support.harness import (
+    ChildProcess,
+    cli_command,
+    events_of,
+    interrupt,
+    patient_timeouts,
+    wait_until,
+)
 from support.harness import run as embedded_run
 from support.logs import read_topics
 
@@ -165,16 +172,20 @@ def test_real_time_over_vcan_seen_by_a_third_socket_with_kernel_timestamps(tmp_p
                 sniffer.bus.send(can.Message(arbitration_id=FOREIGN_ID, data=bytes(8),
                                              is_extended_id=False))
                 foreign_sent += 1
-                time.sleep(0.02)
+                time.sleep(0.02)        # the subject: another node's traffic, at 50 Hz
             out, err = proc.communicate()
-        time.sleep(0.2)
+        topics = read_topics(tmp_path / "rt.mcap")
+        frames = frames_with_log_time(tmp_path / "rt.mcap")
+        logged = {fid: sum(f["dir"] == way and f["id"] == fid for _, f in frames)
+                  for fid, way in ((ENCODER, "rx"), (PWM_CMD, "tx"))}
+        # the sniffer has seen at least every frame the log holds (its socket's queue drained)
+        wait_until(lambda: all(len(sniffer.data_of(fid)) >= n for fid, n in logged.items()),
+                   "the third socket seeing the logged frames")
     finally:
         sniffer.close()
-    topics = read_topics(tmp_path / "rt.mcap")
     assert proc.returncode == 0, (err + emu.err_text, [e for e in topics["/events"]
                                                        if e["level"] != "info"])
     assert len(topics["/rig/encoder"]) >= 280
-    frames = frames_with_log_time(tmp_path / "rt.mcap")
     logged_rx = [(t, f["data_hex"]) for t, f in frames if f["dir"] == "rx" and f["id"] == ENCODER]
     logged_tx = [f["data_hex"] for _, f in frames if f["dir"] == "tx" and f["id"] == PWM_CMD]
     # the rig streams until the stop reaches it: the frames after the host's last find it gone
@@ -207,12 +218,15 @@ def test_the_interface_going_down_mid_run_trips_with_exit_3_and_a_closed_log(tmp
                               can_filters=[{"can_id": ENCODER, "can_mask": 0x7FF}])
             try:
                 seen = 0
-                deadline = time.monotonic() + 120
-                while seen < 100 and time.monotonic() < deadline:   # a second of streaming
+
+                def streamed() -> bool:         # a second of streaming
+                    nonlocal seen
                     seen += watcher.recv(1.0) is not None
+                    return seen >= 100
+
+                wait_until(streamed, "the run streaming 100 samples", proc, poll_s=0)
             finally:
                 watcher.shutdown()
-            assert seen >= 100, "the run never streamed"
             set_link("vcan1", up=False)
             try:
                 out, err = proc.communicate(timeout=120)
