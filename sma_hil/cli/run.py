@@ -89,7 +89,8 @@ class StatusLine:
             self.out.write(f"\r t {s.t_s:7.2f} / {self.duration_s:g} s  "
                            f"theta {s.theta_rad:+.4f} rad  "
                            f"V {s.volts:5.2f}  T_est {s.temp_C:6.1f} C  "
-                           f"misses {s.misses}  cycles {s.cycles} ")
+                           f"misses {s.misses} (late arrivals {s.late_arrivals})  "
+                           f"cycles {s.cycles} ")
             self.out.flush()
 
     def __enter__(self) -> StatusLine:

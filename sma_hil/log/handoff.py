@@ -75,17 +75,22 @@ class HandOff:
             self._send()
 
     def timing(self, log_time_ns: int, cycle: int, latency_us: float, period_us: float,
-               deadline_miss: bool) -> None:
-        """One control cycle's latency (frame received to command sent) and period, in us."""
+               deadline_miss: bool, arrival_us: float = math.nan,
+               late_arrival: bool = False) -> None:
+        """One control cycle's latency (frame received to command sent) and period, in us; a
+        miss, how long past its slot the frame came, and whether the miss was its coming late
+        (docs/LOG.md)."""
         held = self.held
-        held.append((TIMING, log_time_ns, cycle, latency_us, period_us, deadline_miss))
+        held.append((TIMING, log_time_ns, cycle, latency_us, period_us, deadline_miss,
+                     arrival_us, late_arrival))
         if len(held) >= self._send_at:
             self._send()
 
     def cycle(self, log_time_ns: int, seq: int, counts: int, theta_rad: float,
               rig_time_us: int, duty: float, voltage_V: float, reference_rad: float,
               frame_id: int, data: bytes, snapshot: tuple[float, ...], cycle: int,
-              latency_us: float, period_us: float, deadline_miss: bool) -> None:
+              latency_us: float, period_us: float, deadline_miss: bool,
+              arrival_us: float = math.nan, late_arrival: bool = False) -> None:
         """A control cycle's signals in one hand-off, all at ``log_time_ns``: as
         :meth:`encoder`, :meth:`command`, :meth:`frame` (the command's, "tx"), :meth:`ekf` and
         :meth:`timing`, in that order."""
@@ -95,7 +100,8 @@ class HandOff:
         if self._can_frames:
             held.append((FRAME, log_time_ns, frame_id, data, "tx"))
         held.append((EKF, log_time_ns, seq, snapshot))
-        held.append((TIMING, log_time_ns, cycle, latency_us, period_us, deadline_miss))
+        held.append((TIMING, log_time_ns, cycle, latency_us, period_us, deadline_miss,
+                     arrival_us, late_arrival))
         if len(held) >= self._send_at:
             self._send()
 

@@ -230,8 +230,10 @@ def _latency_panel(ax: Any, log: Log, figures: dict[str, Any]) -> None:
     for key, style in (("p50", ":"), ("p99", "--"), ("p999", "-."), ("max", "-")):
         ax.axvline(q[key], color="#333333", ls=style, lw=0.9, label=f"{key} {q[key]:.0f} µs")
     ax.legend(loc="upper right", fontsize=7, frameon=False)
+    late = figures.get("late_arrivals")
+    of_them = "" if late is None else f" ({late} late arrivals)"
     ax.set_xlabel(f"frame in to command out [µs]; {figures['deadline_misses']} deadline "
-                  "misses", fontsize=9)
+                  f"misses{of_them}", fontsize=9)
     ax.set_ylabel("cycles", fontsize=9)
 
 
@@ -271,6 +273,7 @@ def _summary_text(ax: Any, log: Log, figures: dict[str, Any]) -> None:
         f"duration        {f(figures['duration_s'], '.3f')} s",
         f"cycles          {f(figures['cycles'])}",
         f"deadline misses {f(figures['deadline_misses'])}",
+        f"  late arrivals {f(figures.get('late_arrivals'))}",
         "latency [µs]    " + " / ".join(f(lat[k], ".0f") for k in ("p50", "p99", "p999", "max")),
         "                (p50 / p99 / p99.9 / max)",
         "frames          " + " / ".join(f(fr[k]) for k in ("rx", "tx", "rejected")),

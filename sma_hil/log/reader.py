@@ -33,14 +33,16 @@ from .schema import METADATA_NAME, TOPICS
 MAGIC = b"\x89MCAP0\r\n"
 _NUMERIC_TOPICS = ("/rig/encoder", "/rig/command", "/ekf/state", "/plant/truth", "/loop/timing")
 _INT_FIELDS = frozenset({"seq", "counts", "rig_time_us", "cycle"})
-#: Fields added after 0.1: a log without them reads them as null.
-OPTIONAL_FIELDS = frozenset({"reference_rad"})
+#: Fields added after 0.1: a log without them reads them as null (``late_arrival`` as false).
+OPTIONAL_FIELDS = frozenset({"reference_rad", "arrival_us", "late_arrival"})
+_BOOL_FIELDS = frozenset({"deadline_miss", "late_arrival"})
 
 
 @dataclass
 class Series:
     """One numeric topic as columns: ``log_time_ns`` (int64) and one array per field (ints as
-    int64, numbers as float64 with null as NaN, ``deadline_miss`` as bool, ``var`` as (n, 4))."""
+    int64, numbers as float64 with null as NaN, ``deadline_miss`` and ``late_arrival`` as bool,
+    ``var`` as (n, 4))."""
 
     log_time_ns: np.ndarray
     fields: dict[str, np.ndarray]
@@ -162,8 +164,8 @@ class _Columns:
             col = block[:, i]
             if name in _INT_FIELDS:
                 col = col.astype(np.int64)
-            elif name == "deadline_miss":
-                col = col.astype(bool)
+            elif name in _BOOL_FIELDS:
+                col = np.nan_to_num(col, nan=0.0).astype(bool)
             out[name] = col
         if self.has_var:
             out["var"] = np.concatenate(self.var) if self.var else np.empty((0, 4))

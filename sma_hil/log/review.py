@@ -14,6 +14,8 @@ The summary's figures (:func:`summarize`):
 - ``duration_s``: log time of the last message minus that of the first, s;
 - ``cycles``: /loop/timing messages; for a log without a control loop (``simulate``), the
   /rig/command samples; ``deadline_misses``: timing messages with ``deadline_miss`` true;
+  ``late_arrivals``: those of them with ``late_arrival`` true (the rig's frame came late; the
+  others are host misses, the host answered late); null in a log of a format before 4;
 - ``latency_us``: percentiles (linear interpolation) and maximum of the finite latencies;
 - ``frames``: /can/frames messages per direction (null when the recorder had CAN frames off),
   and ``rejected``: events of kind ``frame_rejected`` (the loop logs one per rejected frame);
@@ -72,7 +74,10 @@ def summarize(log: Log) -> dict[str, Any]:
     s = log.series
     timing, enc, cmd = s["/loop/timing"], s["/rig/encoder"], s["/rig/command"]
     ekf, truth = s["/ekf/state"], s["/plant/truth"]
-    figures.timing(timing["latency_us"], int(np.count_nonzero(timing["deadline_miss"])))
+    # a log of a format before 4 has no late_arrival: it cannot tell its misses apart
+    told = int(meta.get("log_format", "1")) >= 4
+    figures.timing(timing["latency_us"], int(np.count_nonzero(timing["deadline_miss"])),
+                   int(np.count_nonzero(timing["late_arrival"])) if told else None)
     figures.encoder(enc["seq"], enc["theta_rad"])
     figures.command(cmd["seq"], cmd["reference_rad"])
     figures.ekf(ekf["seq"], np.column_stack([ekf[name] for name in STATES]), ekf["nis"])
@@ -95,6 +100,17 @@ def _fmt(x: float | int | None, unit: str = "", spec: str = ".4g") -> str:
         return "-"
     text = str(x) if isinstance(x, int) else format(x, spec)
     return f"{text} {unit}".rstrip()
+
+
+def misses_text(misses: int | None, late: int | None) -> str:
+    """The deadline misses and whose they were: host misses (the host answered late) and late
+    arrivals (the rig's frame came late)."""
+    if not misses:
+        return _fmt(misses)
+    if late is None:
+        return f"{misses} (this log's format cannot tell host misses from late arrivals)"
+    return (f"{misses}: {misses - late} host misses (the host answered late), {late} late "
+            "arrivals (the rig's frame came late)")
 
 
 def nis_verdict(mean: float | None, accepted: int | None) -> str:
@@ -128,7 +144,8 @@ def table(figures: dict[str, Any], name: str) -> Any:
                                    f"{'?' if bus is None else bus}")
     table.add_row("duration", _fmt(figures["duration_s"], "s", ".3f"))
     table.add_row("cycles", _fmt(figures["cycles"]))
-    table.add_row("deadline misses", _fmt(figures["deadline_misses"]))
+    table.add_row("deadline misses", misses_text(figures["deadline_misses"],
+                                                 figures.get("late_arrivals")))
     lat = figures["latency_us"]
     table.add_row("latency p50 / p99 / p99.9 / max",
                   " / ".join(_fmt(lat[k], spec=".1f") for k in ("p50", "p99", "p999", "max"))

@@ -16,8 +16,9 @@ from typing import Any
 
 METADATA_NAME = "sma_hil"
 #: The log format's version, the metadata's ``log_format`` (docs/LOG.md, "Versions"): 3 is the
-#: first to carry it (`/rig/command`'s ``reference_rad`` and the `/events/log` twins).
-LOG_FORMAT = 3
+#: first to carry it (`/rig/command`'s ``reference_rad`` and the `/events/log` twins); 4 adds
+#: /loop/timing's ``arrival_us`` and ``late_arrival``.
+LOG_FORMAT = 4
 LEVELS = ("info", "warning", "error")
 DIRECTIONS = ("rx", "tx")
 
@@ -78,6 +79,11 @@ TOPICS: dict[str, tuple[str, dict[str, dict[str, Any]]]] = {
         "latency_us": _num("encoder frame received to command sent, us"),
         "period_us": _num("time since the previous cycle, us"),
         "deadline_miss": {"type": "boolean", "description": "the command was late"},
+        "arrival_us": _num("how long past its slot the host waited for the encoder frame, us "
+                           "(null in lockstep)"),
+        "late_arrival": {"type": "boolean",
+                         "description": "a deadline miss whose larger part was the frame "
+                                        "coming late, not the host answering late"},
     }),
     "/can/frames": ("sma_hil.CanFrame", {
         "id": _int("CAN arbitration id"),
@@ -186,7 +192,8 @@ _TEMPLATES = (
     '{"seq":%d,"theta_rad":%s,"omega_rad_s":%s,"sigma_MPa":%s,"temp_C":%s,'
     '"var":[%s,%s,%s,%s],"innovation_rad":%s,"nis":%s}',
     '{"seq":%d,"theta_rad":%s,"omega_rad_s":%s,"sigma_MPa":%s,"temp_C":%s,"xi":%s,"strain":%s}',
-    '{"cycle":%d,"latency_us":%s,"period_us":%s,"deadline_miss":%s}',
+    '{"cycle":%d,"latency_us":%s,"period_us":%s,"deadline_miss":%s,"arrival_us":%s,'
+    '"late_arrival":%s}',
     '{"id":%d,"dlc":%d,"data_hex":"%s","dir":"%s"}',
 )
 _NULLS = re.compile(r"(?<=[:,\[])(?:-?nan|-?inf|None)(?=[,\]}])")
@@ -252,8 +259,9 @@ def _encode_truth(it: tuple) -> bytes:
 
 
 def _encode_timing(it: tuple) -> bytes:
-    _check_numbers(it[2:5])
-    return _json(_TEMPLATES[TIMING] % (it[2], it[3], it[4], "true" if it[5] else "false"))
+    _check_numbers((*it[2:5], it[6]))
+    return _json(_TEMPLATES[TIMING] % (it[2], it[3], it[4], "true" if it[5] else "false",
+                                       it[6], "true" if it[7] else "false"))
 
 
 def _encode_frame(it: tuple) -> bytes:

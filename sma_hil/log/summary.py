@@ -280,6 +280,7 @@ class Figures:
         self._end_ns: int | None = None
         self._timing = 0
         self._misses = 0
+        self._late: int | None = 0
         self._commands = 0
         self._latency = array("d")
         self._rx = 0
@@ -308,10 +309,14 @@ class Figures:
         if self._end_ns is None or last_ns > self._end_ns:
             self._end_ns = last_ns
 
-    def timing(self, latency_us: np.ndarray, deadline_misses: int) -> None:
-        """/loop/timing: each message's latency (us, NaN for null) and how many missed."""
+    def timing(self, latency_us: np.ndarray, deadline_misses: int,
+               late_arrivals: int | None) -> None:
+        """/loop/timing: each message's latency (us, NaN for null), how many missed and how
+        many of those were late arrivals (None: a log of a format before 4 cannot tell)."""
         self._timing += len(latency_us)
         self._misses += deadline_misses
+        if self._late is not None:
+            self._late = None if late_arrivals is None else self._late + late_arrivals
         self._latency.frombytes(latency_us[np.isfinite(latency_us)].tobytes())
 
     def command(self, seq: np.ndarray, reference_rad: np.ndarray) -> None:
@@ -394,7 +399,8 @@ class Figures:
                        np.column_stack([field(items, 3 + k, plain) for k in range(4)]))
         items = by_topic[TIMING]
         if items:
-            self.timing(field(items, 3, plain), sum(map(truth, map(itemgetter(5), items))))
+            self.timing(field(items, 3, plain), sum(map(truth, map(itemgetter(5), items))),
+                        sum(map(truth, map(itemgetter(7), items))))
         items = by_topic[FRAME]
         if items:
             rx = list(map(itemgetter(4), items)).count("rx")
@@ -446,6 +452,7 @@ class Figures:
             "duration_s": ((self._end_ns or 0) - start_ns) / 1e9,
             "cycles": self._timing if self._timing else self._commands,
             "deadline_misses": self._misses if self._timing else None,
+            "late_arrivals": self._late if self._timing else None,
             "latency_us": latency,
             "frames": {"rx": self._rx if self.can_frames else None,
                        "tx": self._tx if self.can_frames else None,

@@ -9,7 +9,11 @@ no JSON, no disk, no printing; the recorder's writer process does that.
 
 Timing: in real time the rig is the clock master; the loop tracks the rig's sample schedule
 from the frames' arrival (the earliest arrival per sample, allowing the clocks 20 ppm of
-drift) and counts a deadline miss when a command is sent after the next frame is due. In
+drift) and counts a deadline miss when a command is sent after the next frame is due. A miss
+is the rig's frame coming late (a late arrival) or the host answering late (a host miss),
+whichever was the larger part of it: the frame's part is how long past the sample's slot it
+came, by its timestamp (counted only from when the loop came back to receiving, if that was
+after the slot and before the timestamp), the host's the rest, to the command's send. In
 lockstep there are no deadlines and log times come from a synthetic clock (sample k at
 k * dt after the run's start: :class:`LogClock`).
 """
@@ -67,6 +71,8 @@ class Loop:
         self._truth_a, self._truth_b = link.codec["EMU_TRUTH_A"], link.codec["EMU_TRUTH_B"]
         self._cmd_id = link.command.frame_id
         self._offset_s = math.inf
+        #: when the loop was last back at receiving, its previous frame handled (perf_counter)
+        self._waiting_s = -math.inf
         self._pump = pump
         self._connected = False
 
@@ -96,13 +102,22 @@ class Loop:
         # The command is on the bus: now the prediction to the next sample, with the voltage
         # just sent (the filter's order is unchanged, only its cost is off the latency path).
         cycle.predict(volts)
-        miss = False
+        miss, arrival_us, late = False, math.nan, False
         if not self.lockstep:     # a miss: the command sent after the next sample was due
             t_s = seq * self.dt_s
             self._offset_s = min(self._offset_s + _DRIFT_PPM * self.dt_s, t_rx - t_s)
-            miss = t_tx > self._offset_s + t_s + self.dt_s
+            slot = self._offset_s + t_s
+            miss = t_tx > slot + self.dt_s
+            # the frame's part: how late it came by its timestamp, but a frame stamped after the
+            # loop came back to receiving counts only from then (on SLCAN the stamp is the
+            # host's read: a frame that waited for a busy host is stamped when the host came);
+            # the host's part: the rest, to the send
+            waiting = self._waiting_s
+            arrival = max(0.0, t_rx - (slot if t_rx < waiting else max(slot, waiting)))
+            arrival_us = arrival * 1e6
+            late = miss and arrival > (t_tx - slot) - arrival
         self.report.cycle_done(seq, last, values["counts"], theta, rig_us, volts, data_tx, t_rx,
-                               t_tx, miss)
+                               t_tx, miss, arrival_us, late)
 
     def handle(self, msg: can.Message, t_rx: float) -> None:
         """Validate one received frame and act on it; ``t_rx`` is when recv returned it
@@ -207,6 +222,7 @@ class Loop:
                 if msg is not None:
                     before = link.last_seq
                     handle(msg, t_rx)
+                    self._waiting_s = clock()       # back at receiving
                     if link.last_seq != before:
                         last_valid = t_rx
                         started = True

@@ -9,6 +9,7 @@ for the garbage collector to count).
 
 from __future__ import annotations
 
+import math
 import time
 from array import array
 from collections.abc import Callable
@@ -51,8 +52,9 @@ class StageProbe:
 
         def reported(seq: int, last: int, counts: int, theta_rad: float, rig_us: int,
                      volts: float, data_tx: bytes, t_rx: float, t_tx: float,
-                     miss: bool) -> None:
-            done(seq, last, counts, theta_rad, rig_us, volts, data_tx, t_rx, t_tx, miss)
+                     miss: bool, arrival_us: float = math.nan, late: bool = False) -> None:
+            done(seq, last, counts, theta_rad, rig_us, volts, data_tx, t_rx, t_tx, miss,
+                 arrival_us, late)
             log.extend((t_rx, t[1], t[2], t[3], t_tx, t[5], clock()))
 
         report.cycle_done = reported                           # type: ignore[method-assign]

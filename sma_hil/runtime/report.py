@@ -27,21 +27,24 @@ class CycleReport:
 
     def cycle_done(self, seq: int, last: int, counts: int, theta_rad: float, rig_us: int,
                    volts: float, data_tx: bytes, t_rx: float, t_tx: float,
-                   miss: bool) -> None:
+                   miss: bool, arrival_us: float = math.nan, late: bool = False) -> None:
         """Sample ``seq`` (the one taken before it: ``last``) answered with ``volts`` in
         ``data_tx``: received at ``t_rx`` and sent at ``t_tx`` (perf_counter, s), ``miss`` if
-        past its deadline."""
+        past its deadline, ``arrival_us`` how long past its slot the host waited for the frame
+        and ``late`` if the miss was mostly that (a late arrival, not a host miss)."""
         st, cycle = self.stats, self.cycle
         st.frames_tx += 1
         st.cycles += 1
         if miss:
             st.deadline_misses += 1
+            st.late_arrivals += late
         snap = cycle.snapshot
         t_s = seq * self.dt_s
         period_us = (t_rx - self._last_rx) * 1e6 if st.cycles > 1 else math.nan
         self.rec.cycle(self.link.log_time_ns(seq), seq, counts, theta_rad, rig_us,
                        self.link.duty, volts, cycle.controller.reference(t_s), self._cmd_id,
-                       data_tx, snap, st.cycles, (t_tx - t_rx) * 1e6, period_us, miss)
+                       data_tx, snap, st.cycles, (t_tx - t_rx) * 1e6, period_us, miss,
+                       arrival_us, miss and late)
         self._last_rx = t_rx
         self.truth.pass_on()
         self._account(seq, last, cycle.accepted, cycle.tripped)
@@ -49,6 +52,7 @@ class CycleReport:
         status.t_s, status.theta_rad, status.volts = t_s, theta_rad, volts
         status.temp_C, status.misses, status.cycles = snap[SNAP_TEMP], st.deadline_misses, \
             st.cycles
+        status.late_arrivals = st.late_arrivals
 
     def _account(self, seq: int, last: int, accepted: bool, tripped: bool) -> None:
         """The cycle's counts and events: missing samples before it, a gated sample, an

@@ -19,7 +19,8 @@ class SignalSink(Protocol):
     def cycle(self, log_time_ns: int, seq: int, counts: int, theta_rad: float,
               rig_time_us: int, duty: float, voltage_V: float, reference_rad: float,
               frame_id: int, data: bytes, snapshot: tuple[float, ...], cycle: int,
-              latency_us: float, period_us: float, deadline_miss: bool) -> None:
+              latency_us: float, period_us: float, deadline_miss: bool,
+              arrival_us: float = math.nan, late_arrival: bool = False) -> None:
         """One cycle's encoder sample, command, command frame (tx), estimate and timing, in
         one call (the recorder's topics of those names)."""
 

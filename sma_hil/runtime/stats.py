@@ -12,6 +12,8 @@ class CycleStats:
 
     cycles: int = 0
     deadline_misses: int = 0
+    #: the misses whose larger part was the rig's frame coming late (the others: host misses)
+    late_arrivals: int = 0
     frames_rx: int = 0
     frames_tx: int = 0
     rejected: dict[str, int] = field(default_factory=dict)
@@ -30,4 +32,5 @@ class Status:
     volts: float = 0.0
     temp_C: float = math.nan
     misses: int = 0
+    late_arrivals: int = 0
     cycles: int = 0

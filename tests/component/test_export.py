@@ -204,7 +204,7 @@ def test_csv_columns_equal_the_log(lockstep_log, tmp_path):
             return None
         if column in ("log_time_ns", "topic") or column.startswith("/events/"):
             return int(cell) if column == "log_time_ns" else cell
-        if column.endswith("deadline_miss"):
+        if column.endswith(("deadline_miss", "late_arrival")):
             return {"True": True, "False": False}[cell]
         number = float(cell)
         return int(cell) if number.is_integer() and "." not in cell and "e" not in cell \
@@ -225,6 +225,7 @@ def test_parquet_columns_equal_the_log(lockstep_log, tmp_path):
     assert table.column_names == table_columns()
     assert str(table.schema.field("/rig/encoder/seq").type) == "int64"
     assert str(table.schema.field("/loop/timing/deadline_miss").type) == "bool"
+    assert str(table.schema.field("/loop/timing/late_arrival").type) == "bool"
     rows = table.to_pylist()
 
     def parse(column: str, cell):

@@ -47,7 +47,9 @@ def _random_run(rng: np.random.Generator, cycles: int) -> dict[str, list[tuple]]
                                     f[2] if k % 2 else math.nan))
         out["/ekf/state"].append((t, k, tuple(f[2:12])))
         out["/plant/truth"].append((t, k, *f[12:16], 0.5, 0.01 * f[0]))
-        out["/loop/timing"].append((t, k, 50.0 + abs(f[3]) * 10, 1000.0 + f[4], f[5] > 2.0))
+        miss = f[5] > 2.0
+        out["/loop/timing"].append((t, k, 50.0 + abs(f[3]) * 10, 1000.0 + f[4], miss,
+                                    abs(f[6]) * 100 if k % 3 else math.nan, miss and f[6] > 0))
         out["/can/frames"].append((t, 0x101, rng.bytes(8), "rx"))
         out["/can/frames"].append((t, 0x201, rng.bytes(4), "tx"))
         if k % 100 == 0:

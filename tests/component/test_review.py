@@ -41,6 +41,7 @@ def _record_run(path, rng, cycles=4000, chunk_size=262144):
     latency = rng.lognormal(4.0, 0.6, cycles)
     latency[7] = np.nan
     miss = latency > 150.0
+    late = miss & (rng.uniform(size=cycles) < 0.4)     # the misses that were the frame's
     dirs = rng.choice(["rx", "tx"], size=3 * cycles)
     kinds = rng.choice(["frame_rejected", "fault", "trip"], size=57)
     with Recorder(path, config_toml=config.dumps(config.Config()), bus="virtual:test",
@@ -49,7 +50,8 @@ def _record_run(path, rng, cycles=4000, chunk_size=262144):
             rec.encoder(int(t[k]), k, k, 0.0, k)
             rec.command(int(t[k]), k, 0.25, 6.0)
             rec.ekf(int(t[k]), k, (*est[k], *var[k], 0.0, nis[k]))
-            rec.timing(int(t[k]), k, latency[k], 1000.0, bool(miss[k]))
+            rec.timing(int(t[k]), k, latency[k], 1000.0, bool(miss[k]), 2.0 * latency[k],
+                       bool(late[k]))
             for d in dirs[3 * k:3 * k + 3]:
                 rec.frame(int(t[k]), 0x100, b"\x00\x01", str(d))
         for i, seq in enumerate(truth_seq):
@@ -57,7 +59,8 @@ def _record_run(path, rng, cycles=4000, chunk_size=262144):
         for i, kind in enumerate(kinds):
             rec.event(int(t[-1]) + i, "warning", str(kind), "x")
     return dict(t=t, est=est, nis=nis, truth_seq=truth_seq, truth=truth, latency=latency,
-                miss=miss, dirs=dirs, kinds=kinds, last_event_t=int(t[-1]) + len(kinds) - 1)
+                miss=miss, late=late, dirs=dirs, kinds=kinds,
+                last_event_t=int(t[-1]) + len(kinds) - 1)
 
 
 def test_summary_equals_an_independent_computation(tmp_path):
@@ -71,6 +74,7 @@ def test_summary_equals_an_independent_computation(tmp_path):
     assert s["duration_s"] == pytest.approx((t_all.max() - t_all.min()) / 1e9, rel=1e-12)
     assert s["cycles"] == len(h["t"])
     assert s["deadline_misses"] == int(h["miss"].sum())
+    assert 0 < s["late_arrivals"] == int(h["late"].sum()) < s["deadline_misses"]
     lat = h["latency"][~np.isnan(h["latency"])]
     assert s["latency_us"]["max"] == lat.max()
     for key, q in (("p50", 0.5), ("p99", 0.99), ("p999", 0.999)):
@@ -319,3 +323,23 @@ def test_a_pid_run_logs_its_reference_and_review_its_tracking_error(cli, tmp_pat
     assert cli("run", "--lockstep", "--duration", "0.3", "--log", str(sim), "-q").returncode == 0
     assert all(m["reference_rad"] is None for m in read_topics(sim)["/rig/command"])
     assert json.loads(cli("review", str(sim), "--json").stdout)["tracking"] is None
+
+
+def test_a_log_before_format_4_cannot_tell_its_misses_apart(tmp_path):
+    """A log whose metadata says format 3 (no arrival_us, no late_arrival) has its misses and no
+    count of late arrivals (null), and the table says it cannot tell; a log of format 4 says
+    how many of each kind."""
+    path = tmp_path / "run.mcap"
+    h = _record_run(path, np.random.default_rng(3), cycles=500)
+    log = reader.read_log(path)
+    assert log.metadata["log_format"] == "4"
+    misses, late = int(h["miss"].sum()), int(h["late"].sum())
+    assert review.misses_text(misses, late) == (
+        f"{misses}: {misses - late} host misses (the host answered late), {late} late "
+        "arrivals (the rig's frame came late)")
+    log.metadata["log_format"] = "3"
+    s = review.summarize(log)
+    assert s["deadline_misses"] == misses and s["late_arrivals"] is None
+    assert review.misses_text(misses, None) == (
+        f"{misses} (this log's format cannot tell host misses from late arrivals)")
+    assert review.misses_text(0, 0) == "0" and review.misses_text(None, None) == "-"

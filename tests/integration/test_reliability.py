@@ -34,11 +34,13 @@ from support.harness import (
 from support.logs import read_topics
 
 from sma_hil.log import review
+from sma_hil.rig import protocol
 from sma_hil.rig.buses import virtual_channel
 from sma_hil.runtime import session
 
 #: A rig that starts hot, so under 9 V the arm rises through 0.9 rad in 3 s: the estimator has
 #: motion to track and a lost or wrong sample matters.
+CODEC = protocol.load()
 HOT = CFG.replace(plant={"temp0_C": 70.0})
 MOVING = {"profile": "constant:volts=9", "duration_s": 3.0}
 END_SEQ = 3000
@@ -365,3 +367,98 @@ def test_a_lost_command_in_lockstep_stalls_the_rig_into_its_watchdog(tmp_path):
     (trip,) = event_seq(outcome.log_path, "trip")
     assert trip == topics["/rig/encoder"][-1]["seq"]
     assert_safe(topics)
+
+
+class LateBus(VirtualBus):
+    """python-can's virtual bus, the host's end, where the rig's ENCODER frame of each sample in
+    ``late`` comes ``delay_s`` late, with what the rig sent behind it (the bus keeps its order),
+    stamped when it comes, as a bus that delivered them late does; and where the host's send of
+    the command answering each sample in ``slow`` takes ``delay_s`` (the host answering late)."""
+
+    def __init__(self, channel: str, *, late: set[int], slow: set[int], delay_s: float,
+                 period_us: float) -> None:
+        super().__init__(channel=channel)
+        self.late, self.slow, self.delay_s, self.period_us = late, slow, delay_s, period_us
+        self._behind: list[can.Message] = []
+        self._encoder = CODEC["ENCODER"].frame_id
+        self._command = CODEC["PWM_CMD"].frame_id
+
+    def _sample(self, msg: can.Message) -> int | None:
+        """The sample an ENCODER frame carries (None for any other frame)."""
+        if msg.arbitration_id != self._encoder:
+            return None
+        decoded = CODEC.decode(msg.arbitration_id, bytes(msg.data))
+        assert isinstance(decoded, protocol.Decoded)
+        return round(decoded.values["rig_time_us"] / self.period_us)
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        if self._behind:
+            return self._behind.pop(0)
+        msg = super().recv(timeout)
+        if msg is not None and self._sample(msg) in self.late:
+            # the subject: the frame comes delay_s after the rig sent it, those behind with it
+            release = msg.timestamp + self.delay_s
+            while (left := release - time.time()) > 0:
+                behind = super().recv(left)
+                if behind is not None:
+                    self._behind.append(behind)
+            now = time.time()
+            for m in (msg, *self._behind):
+                m.timestamp = now
+        return msg
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if msg.arbitration_id == self._command:
+            decoded = CODEC.decode(msg.arbitration_id, bytes(msg.data))
+            assert isinstance(decoded, protocol.Decoded)
+            if decoded.values["answers_seq"] in self.slow:
+                time.sleep(self.delay_s)        # the subject: the host's answer comes late
+        super().send(msg, timeout)
+
+
+def test_a_miss_says_whether_the_frame_came_late_or_the_host_answered_late(tmp_path):
+    """Real time at 1 kHz against a rig in its own thread: the ENCODER frames of samples 300 and
+    700 come 20 ms late (a late arrival each: the loop waited for them past their slots longer
+    than it then took), the commands answering 500 and 800 go out 20 ms late (a host miss each).
+    The log's /loop/timing says which each miss was, the summary counts both kinds (the run's
+    own figures as review's), and review's table prints them."""
+    late, slow, delay_s = {300, 700}, {500, 800}, 0.02
+    with rig_thread(CFG) as (_emulator, channel):
+        host = LateBus(channel, late=late, slow=slow, delay_s=delay_s,
+                       period_us=1e6 / CFG.loop.rate_Hz)
+        with host_run(tmp_path, CFG, lockstep=False, duration_s=1.0, host_bus=host) as assembled:
+            outcome = assembled.execute()
+    assert outcome.exit_code == 0, outcome.trip_detail
+    topics = read_topics(tmp_path / "run.mcap")
+    # a cycle's /loop/timing message follows its /rig/encoder message, one each a cycle
+    timing = dict(zip((m["seq"] for m in topics["/rig/encoder"]), topics["/loop/timing"],
+                      strict=True))
+    for seq in late:
+        t = timing[seq]
+        assert t["deadline_miss"] and t["late_arrival"], (seq, t)
+        # the slot tracked allows the clocks 20 ppm of drift: it may lie some us after the send
+        assert t["arrival_us"] >= 0.9e6 * delay_s > t["latency_us"], (seq, t)
+    for seq in slow:
+        t = timing[seq]
+        assert t["deadline_miss"] and not t["late_arrival"], (seq, t)
+        assert t["latency_us"] >= 1e6 * delay_s > t["arrival_us"], (seq, t)
+    summary = review.summary(tmp_path / "run.mcap")
+    assert summary["deadline_misses"] == sum(t["deadline_miss"] for t in timing.values())
+    assert summary["late_arrivals"] == sum(t["late_arrival"] for t in timing.values())
+    assert summary["late_arrivals"] >= len(late)
+    assert summary["deadline_misses"] - summary["late_arrivals"] >= len(slow)
+    assert outcome.figures == summary                  # the writer's figures: the same
+    assert outcome.stats.late_arrivals == summary["late_arrivals"]
+    host_misses = summary["deadline_misses"] - summary["late_arrivals"]
+    assert (f"{summary['deadline_misses']}: {host_misses} host misses (the host answered late), "
+            f"{summary['late_arrivals']} late arrivals (the rig's frame came late)") \
+        in _table_text(summary)
+
+
+def _table_text(figures: dict) -> str:
+    """review's table of ``figures`` as a wide terminal shows it."""
+    from rich.console import Console
+
+    out = io.StringIO()
+    Console(file=out, width=400, color_system=None).print(review.table(figures, "run.mcap"))
+    return out.getvalue()

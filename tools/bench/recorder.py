@@ -106,7 +106,7 @@ def _tuples(cycles: list[tuple]) -> list[tuple]:
         out += [(FRAME, t, 0x101, rx, "rx"), (ENCODER, t, k, int(th * 1273.2), th, k * 1000),
                 (COMMAND, t, k, v * v / 144.0, v, math.nan), (FRAME, t, 0x201, tx, "tx"),
                 (EKF, t, k, (th, om, sig, temp, 1e-7, 1e-3, 4.0, 2.0, 1e-4, nis)),
-                (TIMING, t, k, lat, 1000.0, lat > 900.0),
+                (TIMING, t, k, lat, 1000.0, lat > 900.0, math.nan, False),
                 (TRUTH, t, k, th - 1e-4 * nis, om, sig, temp, 0.5, 0.03)]
     return out
 

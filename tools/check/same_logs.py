@@ -12,10 +12,11 @@ Runs, each with the shipped settings:
   per-sample array.
 
 A log's digest covers every message of every topic, its log time relative to the run's start
-and its payload, except what the wall clock decides even in lockstep: /loop/timing's latency and
-period, and the log times of the events stamped by the wall clock (config, scheduling, ...),
-whose (kind, message) are digested as a multiset, the embedded rig's random channel
-name and the package's version masked. Usage::
+and its payload, except what the wall clock decides even in lockstep: /loop/timing's latency,
+period, arrival and late arrival (the last two, of format 4, null and false in lockstep: masked,
+the digests are those of format 3), and the log times of the events stamped by the wall clock
+(config, scheduling, ...), whose (kind, message) are digested as a multiset, the embedded rig's
+random channel name and the package's version masked. Usage::
 
     python tools/check/same_logs.py [--duration S] [--keep DIR]
 
@@ -42,7 +43,7 @@ CASES = {
                    "drop=0.01,duplicate=0.005,reorder=0.005,corrupt=0.005,spike=0.001,seed=3"],
     "paper": ["--estimator", "paper"],
 }
-WALL_FIELDS = ("latency_us", "period_us")
+WALL_FIELDS = ("latency_us", "period_us", "arrival_us", "late_arrival")
 #: The embedded rig's virtual channel is named at random.
 CHANNEL = re.compile(r"sma-hil-[0-9a-f]{12}")
 #: The package's version, which the config event names.
