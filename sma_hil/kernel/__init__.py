@@ -1,0 +1,63 @@
+"""The compiled kernel: the plant, both filters and a whole offline scenario, compiled with
+numba from the same equations as the Python reference (:mod:`sma_hil.plant`,
+:mod:`sma_hil.estimation`), which stays the oracle the kernel is tested against.
+
+The backend is chosen once per process by the environment variable ``SMA_HIL_BACKEND``:
+``compiled`` (the default) or ``python`` (the reference alone; numba is not imported). Where
+the compiled backend cannot load (no numba for the platform, a broken install), the python
+backend runs, after one line on stderr. :func:`backend` makes the choice and, for the compiled
+backend, compiles the kernel or loads it from numba's cache, so nothing compiles once a rig's
+stream has started.
+
+Modules: :mod:`.layout` (the arrays the kernel works on, and their conversion to the
+reference's objects), :mod:`.plant` (the model and its hysteresis memory), :mod:`.filters`
+(the coupled and the paper filter) and :mod:`.scenario` (an offline run, plant to controller,
+that does not return to Python per sample).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+from ..errors import InputError
+
+#: The environment variable that picks the backend.
+ENV = "SMA_HIL_BACKEND"
+BACKENDS = ("compiled", "python")
+
+_chosen: str | None = None
+
+
+def requested() -> str:
+    """The backend ``SMA_HIL_BACKEND`` asks for (default ``compiled``)."""
+    want = os.environ.get(ENV, "").strip() or "compiled"
+    if want not in BACKENDS:
+        raise InputError(f"{ENV}={want!r} is not a backend: use 'compiled' or 'python'")
+    return want
+
+
+def backend() -> str:
+    """The backend this process runs, ``compiled`` or ``python``; the first call loads the
+    compiled kernel (compiling it on a fresh install, loading numba's cache after)."""
+    global _chosen
+    if _chosen is None:
+        want = requested()
+        if want == "compiled":
+            try:
+                from .warm import warm
+
+                warm()
+            except Exception as exc:  # noqa: BLE001 - any failure to load means: fall back
+                reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(
+                    exc).__name__
+                print(f"sma-hil: warning: the compiled backend cannot load ({reason}); "
+                      "running the python backend", file=sys.stderr)
+                want = "python"
+        _chosen = want
+    return _chosen
+
+
+def compiled() -> bool:
+    """True when this process runs the compiled kernel."""
+    return backend() == "compiled"
