@@ -12,6 +12,7 @@ import numpy as np
 
 from ..kernel import filters as kf
 from ..kernel import layout as L
+from ..kernel import warm
 from ..plant import hysteresis
 from ..plant.model import Params, PlantState
 from .base import PA_PER_MPA, Estimator, State
@@ -42,6 +43,7 @@ class CompiledCoupledEKF(Estimator):
             1.0 / float(bias_length_rad), -self.dt_s * p.A_c_m2_per_m / p.m_cp_J_per_m_C,
             self._gate, float(int(catch_up_after)), SPREAD)
         kf.coupled_set_w(W)
+        warm.warm_coupled(W)
         self._snap = W[L.CSNAP:L.CSNAP + 10]
         self._predict, self._update = kf.coupled_predict_w, kf.coupled_update_w
         self._snapshot = kf.coupled_snapshot_w
@@ -83,6 +85,11 @@ class CompiledCoupledEKF(Estimator):
         """The workspace (made here when the base class sets the counters first)."""
         if "_w" not in self.__dict__:
             self._w = np.zeros(L.COUPLED_SIZE)
+        return self._w
+
+    @property
+    def workspace(self) -> np.ndarray:
+        """The kernel's workspace (:mod:`sma_hil.kernel.layout`): the filter's whole state."""
         return self._w
 
     def predict(self, volts: float) -> None:
@@ -166,6 +173,7 @@ class CompiledPaperEKF(Estimator):
         W[L.QCOV:L.QCOV + 16] = (float(p0) * np.eye(4)).ravel()
         W[L.QSET:L.QSET + len(L.PAPER_SETTINGS)] = (self.dt_s, float(q),
                                                      float(sigma_v_rad) ** 2, self._gate)
+        warm.warm_paper(W)
         self._snap = W[L.QSNAP:L.QSNAP + 10]
         self._predict, self._update = kf.paper_predict_w, kf.paper_update_w
         self._snapshot = kf.paper_snapshot
@@ -198,6 +206,11 @@ class CompiledPaperEKF(Estimator):
     @rejected.setter
     def rejected(self, value: int) -> None:
         self._w_init()[L.Q_REJECTED] = value
+
+    @property
+    def workspace(self) -> np.ndarray:
+        """The kernel's workspace (:mod:`sma_hil.kernel.layout`): the filter's whole state."""
+        return self._w
 
     def predict(self, volts: float) -> None:
         self._predict(self._w, float(volts))

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from .. import config
+from .. import config, kernel
 from ..errors import InputError
 from ..plant import model
 from .records import Record
@@ -125,9 +125,16 @@ def fit_params(cfg: config.Config, substep_s: float = FIT_SUBSTEP_S) -> config.C
 def simulate_angles(p: model.Params, volts: np.ndarray, dt_s: float, seq: np.ndarray
                     ) -> np.ndarray:
     """The model's angle (rad) at samples ``seq`` from its initial state, ``volts[k]`` applied
-    over sample k -> k+1 (``dt_s`` seconds each)."""
+    over sample k -> k+1 (``dt_s`` seconds each); on the compiled kernel when it runs."""
     n = int(seq[-1]) + 1
     out = np.empty(n)
+    if kernel.compiled():
+        from ..kernel import layout
+        from ..kernel.plant import simulate_angles as compiled
+
+        compiled(layout.pack_params(p), layout.pack_state(model.initial_state(p)),
+                 np.ascontiguousarray(volts[:n], dtype=float), float(dt_s), out)
+        return out[seq]
     step = model.step
     s = model.initial_state(p)
     vs = volts.tolist()

@@ -6,8 +6,9 @@ The backend is chosen once per process by the environment variable ``SMA_HIL_BAC
 ``compiled`` (the default) or ``python`` (the reference alone; numba is not imported). Where
 the compiled backend cannot load (no numba for the platform, a broken install), the python
 backend runs, after one line on stderr. :func:`backend` makes the choice and, for the compiled
-backend, compiles the kernel or loads it from numba's cache, so nothing compiles once a rig's
-stream has started.
+backend, loads the plant's step; each compiled filter loads its own entry points when it is
+built (:mod:`.warm`), so nothing compiles once a rig's stream has started. On a fresh install
+the first load compiles (numba caches the machine code beside the sources).
 
 Modules: :mod:`.layout` (the arrays the kernel works on, and their conversion to the
 reference's objects), :mod:`.plant` (the model and its hysteresis memory), :mod:`.filters`
@@ -17,8 +18,10 @@ that does not return to Python per sample).
 
 from __future__ import annotations
 
+import hashlib
 import os
 import sys
+from pathlib import Path
 
 from ..errors import InputError
 
@@ -45,9 +48,9 @@ def backend() -> str:
         want = requested()
         if want == "compiled":
             try:
-                from .warm import warm
+                from .warm import warm_plant
 
-                warm()
+                warm_plant()
             except Exception as exc:  # noqa: BLE001 - any failure to load means: fall back
                 reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(
                     exc).__name__
@@ -61,3 +64,28 @@ def backend() -> str:
 def compiled() -> bool:
     """True when this process runs the compiled kernel."""
     return backend() == "compiled"
+
+
+def drop_stale_cache() -> None:
+    """Remove numba's cached machine code when any of the kernel's sources changed since it
+    was written. numba checks only the source file of each cached function, not the files
+    whose functions it compiled in (a scenario's run holds the filters' code): a changed
+    filter would otherwise keep running its old code inside the scenario."""
+    here = Path(__file__).parent
+    digest = hashlib.sha256()
+    for source in sorted(here.glob("*.py")):
+        digest.update(source.read_bytes())
+    cache = here / "__pycache__"
+    stamp = cache / "kernel-sources.sha256"
+    try:
+        if stamp.read_text() == digest.hexdigest():
+            return
+    except OSError:
+        pass
+    try:
+        for stale in (*cache.glob("*.nbi"), *cache.glob("*.nbc")):
+            stale.unlink()
+        cache.mkdir(exist_ok=True)
+        stamp.write_text(digest.hexdigest())
+    except OSError:   # a read-only install: numba keeps its cache elsewhere
+        pass

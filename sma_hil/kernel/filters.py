@@ -347,9 +347,15 @@ def paper_update(Pm: np.ndarray, W: np.ndarray, theta_rad: float, measured: bool
         v[i] = C[i, 0]
     for i in range(4):
         x[i] += v[i] / s * inn
-    for i in range(4):
+    # P = (I - K H) P with K = P H^T / S; its first row's factor 1 - K_0 is R / S exactly
+    r = W[Q_R] / s
+    for j in range(4):
+        C[0, j] = v[j] * r
+        C[j, 0] = C[0, j]
+    for i in range(1, 4):
+        k = v[i] / s
         for j in range(i, 4):
-            e = C[i, j] - v[i] * (v[j] / s)
+            e = C[i, j] - k * v[j]
             C[i, j] = e
             C[j, i] = e
     return True

@@ -15,6 +15,7 @@ import math
 import numpy as np
 from numba import njit
 
+from . import drop_stale_cache
 from .layout import (
     A_A,
     A_C,
@@ -63,6 +64,8 @@ from .layout import (
     XI,
     D,
 )
+
+drop_stale_cache()   # before numba loads any of this package's cached functions
 
 _STRESS_TOL_PA = 1e-6
 _MAX_ITER = 100

@@ -188,15 +188,3 @@ def run(pm_truth: np.ndarray, truth0: np.ndarray, pm_est: np.ndarray, kind: int,
         for _ in range(heat_n):
             heat_temp = heat_temp + heat_h * temp_rate(pm_est, heat_temp, power)
     return trip, longest
-
-
-
-def warm(pm: np.ndarray, state: np.ndarray, coupled: np.ndarray, paper: np.ndarray) -> None:
-    """Load :func:`run` (:mod:`sma_hil.kernel.warm`): two samples of each filter's run, from
-    the plant state ``state`` with the workspaces ``coupled`` and ``paper`` (changed)."""
-    n = 2
-    for kind, W in ((COUPLED, coupled), (PAPER, paper)):
-        run(pm, state, pm, kind, W, np.zeros(6), np.array([10.0, 100.0, 10.0, 1.0]), 1e-3,
-            1e-3, 0.0, np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.empty((n, 4)),
-            np.empty((n, 4)), np.empty((n, 4)), np.empty(n), np.empty(n),
-            np.empty(n, dtype=np.bool_), np.empty(n))

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 from ..config import Config
+from ..kernel.stepper import TrueState, make_plant
 from ..plant import model
 from . import protocol
 from .faults import FrameFaults
@@ -34,7 +35,7 @@ EventSink = Callable[[str, str, str], None]
 #: Puts one frame (its id and payload) on the bus.
 Send = Callable[[int, bytes], None]
 #: Takes the truth at sample k off the bus: (k, the plant's state at the sample tick).
-TruthSink = Callable[[int, model.PlantState], None]
+TruthSink = Callable[[int, TrueState], None]
 
 
 
@@ -42,7 +43,7 @@ class RigObserver(Protocol):
     """Hears what the rig does, in the rig's own thread: each call must return at once (the
     rig's schedule waits for it)."""
 
-    def sampled(self, k: int, counts: int, rig_time_us: int, truth: model.PlantState) -> None:
+    def sampled(self, k: int, counts: int, rig_time_us: int, truth: TrueState) -> None:
         """Sample ``k`` was taken: the ENCODER values it encoded (``counts`` with the signal
         faults in them, ``rig_time_us`` the rig's time in us; whether the frame fault
         injection then sent, dropped or garbled the frame, :meth:`frame` says) and the
@@ -132,7 +133,8 @@ class Firmware:
 
     def _reset_stream(self, now_s: float) -> None:
         """Sample 0 of a new stream at ``now_s`` (s): the plant at rest, no command."""
-        self.plant = model.initial_state(self.p)
+        self._plant = make_plant(self.p)
+        self.truth = self._plant.values()
         self.k = 0
         self.duty = 0.0
         self.enable = False
@@ -146,7 +148,7 @@ class Firmware:
         #: answers_seq of the last PWM_CMD the fault injection dropped (None before any in
         #: this stream): the emulator knows what its own injection kept from the firmware.
         self.dropped_answer: int | None = None
-        self.last_counts = round(self.plant.theta_rad / self.rad_per_count)
+        self.last_counts = round(self.truth.theta_rad / self.rad_per_count)
 
     def _event(self, level: str, kind: str, message: str) -> None:
         if self.on_event is not None:
@@ -300,7 +302,7 @@ class Firmware:
     def sample(self) -> bool:
         """Take and send sample k (ENCODER, the truth, RIG_STATUS when due at its rate in
         samples); True if its ENCODER frame went on the bus intact."""
-        k, s, f = self.k, self.plant, self.faults
+        k, s, f = self.k, self.truth, self.faults
         t_s = k * self.dt_s
         t_prev_s = (k - 1) * self.dt_s
         counts = round(s.theta_rad / self.rad_per_count)
@@ -339,7 +341,8 @@ class Firmware:
     def advance(self) -> None:
         """Integrate the plant over one sample at the voltage in force, to sample k+1; the rig
         stops dead (no frame of any kind after) at the fault spec's ``stop_after``."""
-        self.plant = model.step(self.p, self.plant, self.volts, self.dt_s)
+        self._plant.step(self.volts, self.dt_s)
+        self.truth = self._plant.values()
         self.k += 1
         self._update_state()
         if self.faults.spec.stop_after >= 0 and self.k >= self.faults.spec.stop_after:
@@ -372,7 +375,7 @@ class ObservedFirmware(Firmware):
 
     def sample(self) -> bool:
         """As :meth:`Firmware.sample`, the sample then told to the observer."""
-        k, truth = self.k, self.plant
+        k, truth = self.k, self.truth
         intact = super().sample()
         v = self._enc_values
         self.observer.sampled(k, int(v["counts"]), int(v["rig_time_us"]), truth)

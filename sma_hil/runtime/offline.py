@@ -22,7 +22,8 @@ import numpy as np
 
 from .. import estimation
 from ..config import Config
-from ..control import make_controller
+from ..control import Controller, OpenLoop, Pid, make_controller
+from ..estimation import Estimator
 from ..plant import model
 from ..plant.disturbances import Disturbances
 from .cycle import ControlCycle
@@ -120,6 +121,8 @@ def run(sc: Scenario) -> Result:
                           reference=sc.reference or None)
     ctl.reset()
     cycle = ControlCycle.from_config(cfg, est, ctl, dt)
+    if _compiled(est, ctl):
+        return _run_compiled(cfg, p_truth, est, ctl, cycle, n, dt, count, zero, noise)
     s = model.initial_state(p_truth)
     truth = np.empty((n, 4))
     estimate = np.empty((n, 4))
@@ -152,3 +155,47 @@ def run(sc: Scenario) -> Result:
     err = estimate - truth
     return Result(np.arange(n) * dt, truth, estimate, variance, nees, err * err / variance, nis,
                   accepted, volts_out, ref, cycle.safety.tripped, longest, est.catch_ups)
+
+
+def _compiled(est: Estimator, ctl: Controller) -> bool:
+    """True when the run can go to the kernel whole: a compiled filter and a controller the
+    kernel has (a voltage profile or the PID)."""
+    from ..estimation import compiled
+
+    return (isinstance(est, compiled.CompiledCoupledEKF | compiled.CompiledPaperEKF)
+            and type(ctl) in (OpenLoop, Pid))
+
+
+def _run_compiled(cfg: Config, p_truth: model.Params, est: Estimator, ctl: Controller,
+                  cycle: ControlCycle, n: int, dt: float, count: float, zero: float,
+                  noise: Disturbances) -> Result:
+    """:func:`run` in one call of the kernel (:func:`sma_hil.kernel.scenario.run`)."""
+    from ..estimation import compiled
+    from ..kernel import layout
+    from ..kernel import scenario as ks
+
+    t = (np.arange(n) * dt).tolist()
+    ref = np.array([ctl.reference(tk) for tk in t])
+    if isinstance(ctl, Pid):
+        settings = (ks.PID, ctl.kp, ctl.ki, ctl.kd, ctl.feedforward_V, ctl.V_max_V)
+        profile = np.zeros(n)
+    else:
+        settings = (ks.OPEN_LOOP, 0.0, 0.0, 0.0, 0.0, 0.0)
+        profile = np.array([ctl.output(tk, math.nan, math.nan) for tk in t])
+    safety = cycle.safety
+    sup = np.array([safety.V_max_V, safety.T_max_C, float(safety.fail_limit),
+                    1.0 if safety.heat is not None else 0.0])
+    kind = ks.COUPLED if isinstance(est, compiled.CompiledCoupledEKF) else ks.PAPER
+    W = est.workspace
+    pm_est = W[layout.CPM:] if kind == ks.COUPLED else W[layout.QPM:]
+    truth, estimate, variance = np.empty((n, 4)), np.empty((n, 4)), np.empty((n, 4))
+    nees, nis, volts = np.empty(n), np.empty(n), np.empty(n)
+    accepted = np.empty(n, dtype=bool)
+    trip, longest = ks.run(layout.pack_params(p_truth),
+                           layout.pack_state(model.initial_state(p_truth)), pm_est, kind, W,
+                           np.array(settings, dtype=float), sup, dt, count, zero, profile, ref,
+                           np.array(noise.heat_W_per_m), np.array(noise.kick_rad_s), truth,
+                           estimate, variance, nees, nis, accepted, volts)
+    err = estimate - truth
+    return Result(np.arange(n) * dt, truth, estimate, variance, nees, err * err / variance, nis,
+                  accepted, volts, ref, ks.TRIPS[trip] or None, int(longest), est.catch_ups)

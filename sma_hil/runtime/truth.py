@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from ..kernel.stepper import TrueState
 from ..plant import model
 from ..rig import protocol
 from .sink import SignalSink
@@ -24,10 +25,10 @@ class TruthTap:
         self._a_name = codec["EMU_TRUTH_A"].name
         self._seq8_modulus = 1 << codec["EMU_TRUTH_A"].bit_length("seq8")
         self._a_pending: tuple[int, float, float] | None = None
-        self._held: list[tuple[int, int, model.PlantState]] = []
+        self._held: list[tuple[int, int, TrueState]] = []
         self._last_seq = -1
 
-    def record(self, seq: int, state: model.PlantState) -> None:
+    def record(self, seq: int, state: TrueState) -> None:
         """The true state at sample ``seq`` from an emulator in this process (its
         ``truth_sink``): held at its log time, and handed to the recorder with the next
         cycle's signals, after its command is sent."""
