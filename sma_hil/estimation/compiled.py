@@ -49,7 +49,7 @@ class CompiledCoupledEKF(Estimator):
         self._snapshot = kf.coupled_snapshot_w
 
     # the counters and the last update's figures live in the workspace
-    @property  # type: ignore[override]
+    @property
     def innovation_rad(self) -> float:
         return float(self._w[L.K_INNOVATION])
 
@@ -57,7 +57,7 @@ class CompiledCoupledEKF(Estimator):
     def innovation_rad(self, value: float) -> None:
         self._w_init()[L.K_INNOVATION] = value
 
-    @property  # type: ignore[override]
+    @property
     def nis(self) -> float:
         return float(self._w[L.K_NIS])
 
@@ -65,7 +65,7 @@ class CompiledCoupledEKF(Estimator):
     def nis(self, value: float) -> None:
         self._w_init()[L.K_NIS] = value
 
-    @property  # type: ignore[override]
+    @property
     def rejected(self) -> int:
         return int(self._w[L.K_REJECTED])
 
@@ -73,7 +73,7 @@ class CompiledCoupledEKF(Estimator):
     def rejected(self, value: int) -> None:
         self._w_init()[L.K_REJECTED] = value
 
-    @property  # type: ignore[override]
+    @property
     def catch_ups(self) -> int:
         return int(self._w[L.K_CATCH_UPS])
 
@@ -183,7 +183,7 @@ class CompiledPaperEKF(Estimator):
             self._w = np.zeros(L.PAPER_SIZE)
         return self._w
 
-    @property  # type: ignore[override]
+    @property
     def innovation_rad(self) -> float:
         return float(self._w[L.Q_INNOVATION])
 
@@ -191,7 +191,7 @@ class CompiledPaperEKF(Estimator):
     def innovation_rad(self, value: float) -> None:
         self._w_init()[L.Q_INNOVATION] = value
 
-    @property  # type: ignore[override]
+    @property
     def nis(self) -> float:
         return float(self._w[L.Q_NIS])
 
@@ -199,7 +199,7 @@ class CompiledPaperEKF(Estimator):
     def nis(self, value: float) -> None:
         self._w_init()[L.Q_NIS] = value
 
-    @property  # type: ignore[override]
+    @property
     def rejected(self) -> int:
         return int(self._w[L.Q_REJECTED])
 

@@ -61,6 +61,24 @@ def backend() -> str:
     return _chosen
 
 
+def use(name: str | None) -> str:
+    """Make this process run the backend ``name`` (``compiled`` or ``python``; None: the
+    environment's again), as benchmarks and tests that compare the two do; returns the one
+    that runs."""
+    global _chosen
+    if name is not None and name not in BACKENDS:
+        raise ValueError(f"unknown backend {name!r} (known: {', '.join(BACKENDS)})")
+    _chosen = None
+    if name == "python":
+        _chosen = name
+    elif name == "compiled":
+        from .warm import warm_plant
+
+        warm_plant()
+        _chosen = name
+    return backend()
+
+
 def compiled() -> bool:
     """True when this process runs the compiled kernel."""
     return backend() == "compiled"

@@ -61,6 +61,7 @@ from .layout import (
     K_TANGENT_OK,
     MAX_TURNS,
     MGL,
+    N_TURNS,
     OMEGA,
     Q_DT,
     Q_GATE,
@@ -85,6 +86,7 @@ from .layout import (
     TEMP,
     THETA,
     TORQUE_PER_PA,
+    TURNS,
     XI,
 )
 from .plant import (
@@ -183,7 +185,8 @@ def coupled_predict(Pm: np.ndarray, W: np.ndarray, volts: float) -> None:
     xi = S[XI]
     rise = temp - Pm[T_INF]
     t_th, t_T, t_off = coupled_tangent(Pm, W)
-    S1[:] = S
+    used = TURNS + 3 * int(S[N_TURNS])   # the state and its memory's turning points
+    S1[:used] = S[:used]
     step_with_jacobian(Pm, S1, volts, dt, off, t_th, t_T, t_off, -dh * Pm[A_C] * rise, F,
                        W[CJK:CJK + 16].reshape((4, 4)), W[CTMP4:CTMP4 + 16].reshape((4, 4)))
     # the offset contracts toward the branch's target
@@ -191,7 +194,8 @@ def coupled_predict(Pm: np.ndarray, W: np.ndarray, volts: float) -> None:
     if c != 1.0:
         sigma, xi1 = solve_stress(Pm, S1, S1[THETA], S1[TEMP], S1[XI], True, c * off)
         S1[SIGMA], S1[XI] = sigma, xi1
-    S[:] = S1
+    used = TURNS + 3 * int(S1[N_TURNS])
+    S[:used] = S1[:used]
     W[K_TANGENT_OK] = 0.0
     phi = math.exp(-abs(omega + S[OMEGA]) * 0.5 * dt * W[K_BIAS_PER_RAD])
     y[0], y[1], y[2], y[3], y[5] = S[THETA], S[OMEGA], S[TEMP], c * off, phi * bias

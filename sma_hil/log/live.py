@@ -30,6 +30,7 @@ from typing import Any, TypeVar
 
 from ..config import Config
 from ..errors import InputError
+from ..kernel.stepper import TrueState
 from ..plant import model
 from .schema import (
     APPLIED_SCHEMA_NAME,
@@ -162,7 +163,7 @@ class RigView(LiveView):
         self._encode_encoder, self._encode_truth, self._encode_frame, self._encode_event = (
             ENCODERS[ENCODER], ENCODERS[TRUTH], ENCODERS[FRAME], ENCODERS[EVENT])
 
-    def sampled(self, k: int, counts: int, rig_time_us: int, truth: model.PlantState) -> None:
+    def sampled(self, k: int, counts: int, rig_time_us: int, truth: TrueState) -> None:
         """Sample ``k``: its ENCODER values (counts, the rig's time in us) and the true state."""
         encoder, truth_channel = self._encoder, self._truth
         if encoder.has_sinks():

@@ -185,6 +185,7 @@ def _run_compiled(cfg: Config, p_truth: model.Params, est: Estimator, ctl: Contr
     safety = cycle.safety
     sup = np.array([safety.V_max_V, safety.T_max_C, float(safety.fail_limit),
                     1.0 if safety.heat is not None else 0.0])
+    assert isinstance(est, compiled.CompiledCoupledEKF | compiled.CompiledPaperEKF)
     kind = ks.COUPLED if isinstance(est, compiled.CompiledCoupledEKF) else ks.PAPER
     W = est.workspace
     pm_est = W[layout.CPM:] if kind == ks.COUPLED else W[layout.QPM:]

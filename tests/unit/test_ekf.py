@@ -387,7 +387,7 @@ def test_make_estimator_kind_and_initial_state():
     assert np.allclose(paper.x, plant + [0.01, -0.2, sigma - plant[2], 4.0], rtol=1e-12)
     assert np.array_equal(paper.P, np.eye(4) * cfg.estimator.paper_p0)
     coupled = estimation.make_estimator(cfg, DT, "coupled")
-    assert isinstance(coupled, estimation.CoupledEKF)
+    assert coupled.name == "coupled"
     s = coupled.plant_state
     assert coupled.x[[0, 1, 3]] == pytest.approx(plant[[0, 1, 3]] + [0.01, -0.2, 4.0])
     # the coupled filter's initial state obeys the constitutive law with xi in [0, 1]

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 from support import REPO
 
-from sma_hil import config, estimation
+from sma_hil import config, estimation, kernel
 from sma_hil.control.profiles import voltage_profile
 from sma_hil.kernel import layout
 from sma_hil.kernel.stepper import make_plant
@@ -66,20 +66,25 @@ CELLS = [(name, truth, ERRORS_C[(i + j) % 3], ("coupled", "paper")[(i + j) % 2])
          for i, name in enumerate(INPUTS) for j, truth in enumerate(TRUTHS)]
 
 
-def _run(sc: offline.Scenario, backend: str, monkeypatch: pytest.MonkeyPatch) -> offline.Result:
-    from sma_hil import kernel
+@pytest.fixture(autouse=True)
+def _environment_backend_after():
+    """Each test may switch the process's backend; the next starts from the environment's."""
+    yield
+    kernel.use(None)
 
-    monkeypatch.setattr(kernel, "_chosen", backend)
+
+def _run(sc: offline.Scenario, backend: str) -> offline.Result:
+    kernel.use(backend)
     return offline.run(sc)
 
 
 @pytest.mark.parametrize("name,truth,error_C,kind", CELLS)
 def test_the_filters_equal_the_reference_on_every_coordinate_and_covariance_entry(
-        name, truth, error_C, kind, monkeypatch):
+        name, truth, error_C, kind):
     """Both filters driven sample by sample with the reference run's volts and its truth's
     quantised angles: the compiled filter's coordinates and covariance at every sample equal
     the reference's."""
-    ref = _run(_scenario(name, truth, error_C, kind, seed=5), "python", monkeypatch)
+    ref = _run(_scenario(name, truth, error_C, kind, seed=5), "python")
     cfg = _scenario(name, truth, error_C, kind, seed=5).cfg
     dt = 1.0 / cfg.loop.rate_Hz
     filters = [estimation.make_estimator(cfg, dt, kind, backend=b) for b in ("python",
@@ -112,12 +117,11 @@ def test_the_filters_equal_the_reference_on_every_coordinate_and_covariance_entr
 
 
 @pytest.mark.parametrize("name,truth,error_C,kind", CELLS[::3])
-def test_the_compiled_scenario_equals_the_reference_run(name, truth, error_C, kind,
-                                                        monkeypatch):
+def test_the_compiled_scenario_equals_the_reference_run(name, truth, error_C, kind):
     """The whole offline run in one kernel call (plant, quantisation, disturbances, filter,
     controller, supervisor) against the reference's sample-by-sample run."""
-    a = _run(_scenario(name, truth, error_C, kind, seed=7), "python", monkeypatch)
-    b = _run(_scenario(name, truth, error_C, kind, seed=7), "compiled", monkeypatch)
+    a = _run(_scenario(name, truth, error_C, kind, seed=7), "python")
+    b = _run(_scenario(name, truth, error_C, kind, seed=7), "compiled")
     for field in ("truth", "estimate", "variance", "volts", "nees"):
         x, y = getattr(a, field), getattr(b, field)
         scale = np.maximum(np.max(np.abs(x), axis=0), 1e-300)
@@ -129,7 +133,7 @@ def test_the_compiled_scenario_equals_the_reference_run(name, truth, error_C, ki
 
 
 @pytest.mark.parametrize("trip_case", ["over_temperature", "heat_bound", "divergence"])
-def test_the_compiled_scenario_trips_as_the_reference_does(trip_case, monkeypatch):
+def test_the_compiled_scenario_trips_as_the_reference_does(trip_case):
     """The supervisor's trips in the kernel: the estimate over T_max, the heat bound over it
     while the estimate lags (a filter started 25 degC cold), the innovation failures of a
     filter that cannot follow (its gate made tiny)."""
@@ -140,7 +144,7 @@ def test_the_compiled_scenario_trips_as_the_reference_does(trip_case, monkeypatc
            "divergence": base.replace(estimator={"gate_chi2": 1e-6, "catch_up_after": 0})
            }[trip_case]
     sc = offline.Scenario(cfg=cfg, duration_s=6.0, profile="constant:volts=9", seed=2)
-    a, b = (_run(sc, backend, monkeypatch) for backend in ("python", "compiled"))
+    a, b = (_run(sc, backend) for backend in ("python", "compiled"))
     assert a.trip is not None
     assert a.trip == b.trip
     np.testing.assert_array_equal(a.volts == 0.0, b.volts == 0.0)
@@ -187,8 +191,7 @@ def test_the_compiled_plant_equals_the_reference_bit_for_bit(profile, truth):
         assert turns >= 2, "the dither must draw minor loops"
 
 
-def test_identify_simulates_the_same_angles_on_both_backends(monkeypatch):
-    from sma_hil import kernel
+def test_identify_simulates_the_same_angles_on_both_backends():
     from sma_hil.identify.problem import simulate_angles
 
     p = model.Params.from_config(config.Config())
@@ -196,7 +199,7 @@ def test_identify_simulates_the_same_angles_on_both_backends(monkeypatch):
     seq = np.arange(0, 8000, 7)
     got = {}
     for backend in ("python", "compiled"):
-        monkeypatch.setattr(kernel, "_chosen", backend)
+        kernel.use(backend)
         got[backend] = simulate_angles(p, volts, 1e-3, seq)
     np.testing.assert_array_equal(got["python"], got["compiled"])
 

@@ -1,4 +1,5 @@
-"""Estimator step cost: predict + update per sample, against filterpy's ExtendedKalmanFilter.
+"""Estimator step cost: predict + update per sample on both backends (the compiled kernel and
+the Python reference, ``SMA_HIL_BACKEND``), against filterpy's ExtendedKalmanFilter.
 
 Each filter and its filterpy peer run the same model functions (the peers call the same
 transition functions, :func:`sma_hil.estimation.paper_transition` and
@@ -12,7 +13,12 @@ per-sample medians of the correction (on the frame-to-command latency path) and 
 through :class:`sma_hil.estimation.Driver`, against the same calls made inline, in alternating
 batches, with the ratio.
 
-Targets: paper >= 10x faster than its filterpy peer, coupled >= 3x, both well inside 50 us.
+Then the plant's step on both backends, and a whole offline scenario
+(:func:`sma_hil.runtime.offline.run`: plant, quantisation, coupled filter and PID, the
+study's fast path) on both, against real time.
+
+Targets (compiled): coupled <= 3 us a step and >= 30x its filterpy peer, p99 inside 50 us;
+paper <= 0.5 us; plant step <= 1 us; offline scenario >= 500x real time, replay >= 300x.
 
     python tools/bench/estimators.py [--samples N] [--repeats R]
 """
@@ -26,10 +32,12 @@ import time
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
-from sma_hil import config, estimation
+from sma_hil import config, estimation, kernel
 from sma_hil.control import profiles
 from sma_hil.estimation import coupled
+from sma_hil.kernel.stepper import make_plant
 from sma_hil.plant import model
+from sma_hil.runtime import offline
 
 H = np.array([[1.0, 0.0, 0.0, 0.0]])
 
@@ -50,7 +58,7 @@ class PaperPeer(ExtendedKalmanFilter):
         e = cfg.estimator
         self.p = model.Params.from_config(cfg)
         self.dt = dt_s
-        self.x = estimation.make_estimator(cfg, dt_s, "paper").x.reshape(4, 1)
+        self.x = estimation.make_estimator(cfg, dt_s, "paper", backend="python").x.reshape(4, 1)
         self.P = np.eye(4) * e.paper_p0
         self.Q = np.eye(4) * e.paper_q
         self.R = np.array([[e.sigma_v_rad ** 2]])
@@ -79,7 +87,7 @@ class CoupledPeer(ExtendedKalmanFilter):
     def __init__(self, cfg: config.Config, dt_s: float) -> None:
         super().__init__(dim_x=6, dim_z=1)
         e = cfg.estimator
-        ours = estimation.make_estimator(cfg, dt_s, "coupled")
+        ours = estimation.make_estimator(cfg, dt_s, "coupled", backend="python")
         assert isinstance(ours, estimation.CoupledEKF)
         self._p = model.Params.from_config(cfg)
         self.dt = dt_s
@@ -212,41 +220,76 @@ def main() -> None:
           f"{args.samples} steps per filter")
     peers: dict[str, type[PaperPeer] | type[CoupledPeer]] = {"paper": PaperPeer,
                                                              "coupled": CoupledPeer}
-    targets = {"paper": 10.0, "coupled": 3.0}
+    targets = {"paper": 0.5, "coupled": 3.0}
     for kind in ("paper", "coupled"):
-        ours_t, peer_t = [], []
+        times: dict[str, list[float]] = {"compiled": [], "python": [], "filterpy": []}
         gated = 0
         for r in range(args.repeats):
             start = (r * args.samples) % max(1, n - args.samples)
             volts = volts_all[start:start + args.samples]
             z = z_all[start + 1:start + 1 + args.samples]
-            est = estimation.make_estimator(cfg, dt, kind)
+            ests = {b: estimation.make_estimator(cfg, dt, kind, backend=b)
+                    for b in ("compiled", "python")}
             peer = peers[kind](cfg, dt)
-            _to_batch_start(est, peer, volts_all[:start], z_all[1:start + 1])
-            before = est.rejected
-            ours_t.append(_time_ours(est, volts, z))
-            gated += est.rejected - before
-            peer_t.append(_time_peer(peer, volts, z))
-        ours_med, peer_med = statistics.median(ours_t), statistics.median(peer_t)
-        p99 = _p99_per_step(estimation.make_estimator(cfg, dt, kind), volts_all[:n], z_all[1:])
-        print(f"{kind:8s} ours {ours_med:6.2f} us/step  filterpy {peer_med:6.2f} us/step  "
-              f"ratio {peer_med / ours_med:5.1f}x (target >= {targets[kind]:g}x)  "
-              f"p99 {p99:5.1f} us (budget 50 us); gated in the timed batches: {gated}")
+            for est in ests.values():
+                _to_batch_start(est, None, volts_all[:start], z_all[1:start + 1])
+            for v, zk in zip(volts_all[:start], z_all[1:start + 1], strict=True):
+                peer.step(v, zk)
+            before = ests["compiled"].rejected
+            times["compiled"].append(_time_ours(ests["compiled"], volts, z))
+            gated += ests["compiled"].rejected - before
+            times["python"].append(_time_ours(ests["python"], volts, z))
+            times["filterpy"].append(_time_peer(peer, volts, z))
+        med = {k: statistics.median(v) for k, v in times.items()}
+        p99 = {b: _p99_per_step(estimation.make_estimator(cfg, dt, kind, backend=b),
+                                volts_all[:n], z_all[1:]) for b in ("compiled", "python")}
+        print(f"{kind:8s} compiled {med['compiled']:6.2f} us/step (target <= "
+              f"{targets[kind]:g})  python {med['python']:6.2f}  filterpy "
+              f"{med['filterpy']:6.2f}  ratios: filterpy/compiled "
+              f"{med['filterpy'] / med['compiled']:5.1f}x, python/compiled "
+              f"{med['python'] / med['compiled']:5.1f}x; p99 compiled {p99['compiled']:5.1f} us, "
+              f"python {p99['python']:5.1f} us (budget 50 us); gated in the timed batches: "
+              f"{gated}")
     p = model.Params.from_config(cfg)
-    s = model.initial_state(p)
-    t0 = time.perf_counter()
-    for v in volts_all[:args.samples]:
-        s, _ = model.step_with_jacobian(p, s, v, dt, 0.0, model.stress_tangent(p, s, 0.0, 1.0))
-    swj = (time.perf_counter() - t0) / args.samples * 1e6
-    print(f"  of which model.stress_tangent + step_with_jacobian: {swj:.2f} us/step "
-          f"({model.substeps_for(p, dt)} substeps), shared by the coupled filter and its peer")
+    plant_us = {}
+    for b in ("compiled", "python"):
+        runs_us = []
+        for _ in range(args.repeats):
+            plant = make_plant(p, backend=b)
+            t0 = time.perf_counter()
+            for v in volts_all[:args.samples]:
+                plant.step(v, dt)
+            runs_us.append((time.perf_counter() - t0) / args.samples * 1e6)
+        plant_us[b] = statistics.median(runs_us)
+    print(f"plant step ({model.substeps_for(p, dt)} substeps): compiled "
+          f"{plant_us['compiled']:.2f} us (target <= 1), python {plant_us['python']:.2f} us, "
+          f"ratio {plant_us['python'] / plant_us['compiled']:.1f}x")
     for kind in ("paper", "coupled"):
-        est = estimation.make_estimator(cfg, dt, kind)
-        t0 = time.perf_counter()
-        estimation.run_estimator(est, truth.volts, truth.z_rad)
-        rate = len(z_all) / (time.perf_counter() - t0)
-        print(f"offline replay ({kind}, estimation.run_estimator with snapshots): "
-              f"{rate:,.0f} steps/s ({rate * dt:,.0f}x real time)")
+        rates = {}
+        for b in ("compiled", "python"):
+            est = estimation.make_estimator(cfg, dt, kind, backend=b)
+            t0 = time.perf_counter()
+            estimation.run_estimator(est, truth.volts, truth.z_rad)
+            rates[b] = len(z_all) / (time.perf_counter() - t0)
+        print(f"offline replay ({kind}, estimation.run_estimator with snapshots): compiled "
+              f"{rates['compiled']:,.0f} steps/s ({rates['compiled'] * dt:,.0f}x real time; "
+              f"target >= 300x), python {rates['python']:,.0f} steps/s "
+              f"({rates['python'] * dt:,.0f}x), ratio {rates['compiled'] / rates['python']:.1f}x")
+    scenario = offline.Scenario(cfg=cfg, duration_s=20.0, controller="pid",
+                                reference="step:theta=0.3,t=1")
+    speed = {}
+    for b in ("compiled", "python"):
+        kernel.use(b)
+        runs_s = []
+        for _ in range(3 if b == "compiled" else 1):
+            t0 = time.perf_counter()
+            offline.run(scenario)
+            runs_s.append(time.perf_counter() - t0)
+        speed[b] = scenario.duration_s / statistics.median(runs_s)
+    kernel.use(None)
+    print(f"offline scenario (plant + coupled filter + PID, 20 s, offline.run): compiled "
+          f"{speed['compiled']:,.0f}x real time (target >= 500x), python "
+          f"{speed['python']:,.0f}x, ratio {speed['compiled'] / speed['python']:.1f}x")
     for kind in ("paper", "coupled"):
         runs: dict[bool, list[tuple[float, float]]] = {False: [], True: []}
         for r in range(args.repeats):
