@@ -27,6 +27,7 @@ import numpy as np
 
 from . import config
 from .control import Controller, profiles
+from .kernel import stepper
 from .log import reader
 from .log.review import summary
 from .plant import model
@@ -96,7 +97,7 @@ def simulate(cfg: config.Config | None = None, *, profile: str | None = None,
         print(f"sma-hil simulate: warning: the profile reaches {peak:g} V, above the supply "
               f"pwm.V_supply_V {supply:g} V: a PWM stage delivers at most its supply (duty 1), "
               f"so {supply:g} V is simulated there", file=out, flush=True)
-    return model.simulate(model.Params.from_config(cfg), voltage, duration, dt)
+    return stepper.simulate(model.Params.from_config(cfg), voltage, duration, dt)
 
 
 def read_log(path: str | Path) -> reader.Log:

@@ -90,3 +90,8 @@ class Estimator(ABC):
     def truth_coordinates(self, truth: PlantState) -> np.ndarray:
         """A true plant state in the coordinates of :meth:`coordinates`."""
 
+    def fast_replay(self, volts_V: np.ndarray, z_rad: np.ndarray) -> np.ndarray | None:
+        """A recorded run replayed in one call where this estimator has one (the compiled
+        filters), exactly as :func:`sma_hil.estimation.run_estimator` steps it; None here."""
+        return None
+

@@ -104,6 +104,12 @@ class CompiledCoupledEKF(Estimator):
         self._snapshot(self._w)
         return tuple(self._snap.tolist())
 
+    def fast_replay(self, volts_V: np.ndarray, z_rad: np.ndarray) -> np.ndarray:
+        out = np.empty((len(z_rad), 10))
+        kf.coupled_replay_w(self._w, np.ascontiguousarray(volts_V, dtype=float),
+                            np.ascontiguousarray(z_rad, dtype=float), out)
+        return out
+
     @property
     def plant_state(self) -> PlantState:
         """The carried plant state (SI, with xi and the hysteresis memory)."""
@@ -223,6 +229,12 @@ class CompiledPaperEKF(Estimator):
     def snapshot(self) -> tuple[float, ...]:
         self._snapshot(self._w)
         return tuple(self._snap.tolist())
+
+    def fast_replay(self, volts_V: np.ndarray, z_rad: np.ndarray) -> np.ndarray:
+        out = np.empty((len(z_rad), 10))
+        kf.paper_replay_w(self._w, np.ascontiguousarray(volts_V, dtype=float),
+                          np.ascontiguousarray(z_rad, dtype=float), out)
+        return out
 
     @property
     def x(self) -> np.ndarray:

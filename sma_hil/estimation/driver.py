@@ -68,6 +68,9 @@ def run_estimator(est: Estimator, volts: np.ndarray, z_rad: np.ndarray) -> np.nd
     later sample k predicts with volts[k-1] (V) and corrects with z_k (rad; nan: missing, a
     predict-only step).
     """
+    fast = est.fast_replay(volts, z_rad)
+    if fast is not None:
+        return fast
     n = len(z_rad)
     out = np.empty((n, len(SNAPSHOT_FIELDS)))
     vs, zs = volts.tolist(), z_rad.tolist()

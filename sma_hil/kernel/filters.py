@@ -411,3 +411,33 @@ def paper_predict_w(W: np.ndarray, volts: float) -> None:
 @jit
 def paper_update_w(W: np.ndarray, theta_rad: float, measured: bool) -> bool:
     return paper_update(W[QPM:], W, theta_rad, measured)
+
+
+@jit
+def coupled_replay_w(W: np.ndarray, volts: np.ndarray, z_rad: np.ndarray,
+                     out: np.ndarray) -> None:
+    """A recorded run through the coupled filter (``sma_hil.estimation.run_estimator``):
+    ``out[k]`` the snapshot after sample k's correction; sample k > 0 predicts with
+    ``volts[k-1]`` first; a NaN angle is a predict-only step."""
+    Pm = W[CPM:]
+    for k in range(z_rad.shape[0]):
+        if k:
+            coupled_predict(Pm, W, volts[k - 1])
+        z = z_rad[k]
+        coupled_update(Pm, W, z if z == z else 0.0, z == z)
+        coupled_snapshot(Pm, W)
+        out[k, :] = W[CSNAP:CSNAP + 10]
+
+
+@jit
+def paper_replay_w(W: np.ndarray, volts: np.ndarray, z_rad: np.ndarray,
+                   out: np.ndarray) -> None:
+    """:func:`coupled_replay_w` for the paper's filter."""
+    Pm = W[QPM:]
+    for k in range(z_rad.shape[0]):
+        if k:
+            paper_predict(Pm, W, volts[k - 1])
+        z = z_rad[k]
+        paper_update(Pm, W, z if z == z else 0.0, z == z)
+        paper_snapshot(W)
+        out[k, :] = W[QSNAP:QSNAP + 10]

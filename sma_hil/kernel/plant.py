@@ -345,6 +345,19 @@ def simulate_angles(P: np.ndarray, S: np.ndarray, volts: np.ndarray, dt_s: float
 
 
 @jit
+def simulate_rows(P: np.ndarray, S: np.ndarray, volts: np.ndarray, dt_s: float,
+                  out: np.ndarray) -> None:
+    """``model.simulate``'s rows from ``S`` (changed in place), ``volts[k]`` over sample k:
+    t, volts, theta, omega, sigma (MPa), T, xi, strain."""
+    for k in range(out.shape[0]):
+        v = volts[k]
+        out[k, 0], out[k, 1], out[k, 2], out[k, 3] = k * dt_s, v, S[THETA], S[OMEGA]
+        out[k, 4], out[k, 5], out[k, 6] = S[SIGMA] * 1e-6, S[TEMP], S[XI]
+        out[k, 7] = strain(P, S[THETA])
+        step(P, S, v, dt_s, False, 0.0, 0.0)
+
+
+@jit
 def stress_tangent(P: np.ndarray, S: np.ndarray, off: float,
                    spread_C: float) -> tuple[float, float, float]:
     d = S[BR_DIR]

@@ -5,7 +5,10 @@ values, each sample) and ``state`` (the full state with its memory, when asked).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
+
+import numpy as np
 
 from ..plant import model
 from ..plant.model import Params, PlantState
@@ -74,3 +77,21 @@ def make_plant(p: Params, state: PlantState | None = None,
     if (backend or process_backend()) == "compiled":
         return CompiledPlant(p, start)
     return ReferencePlant(p, start)
+
+
+def simulate(p: Params, voltage: Callable[[float], float], duration_s: float, dt_s: float,
+             backend: str | None = None) -> np.ndarray:
+    """:func:`sma_hil.plant.model.simulate` (the same rows) on ``backend`` (default the
+    process's)."""
+    from . import backend as process_backend
+
+    if (backend or process_backend()) != "compiled":
+        return model.simulate(p, voltage, duration_s, dt_s)
+    from .plant import simulate_rows
+
+    n = int(round(duration_s / dt_s)) + 1
+    volts = np.array([min(voltage(k * dt_s), p.V_supply_V) for k in range(n)])
+    out = np.empty((n, len(model.SIM_COLUMNS)))
+    simulate_rows(layout.pack_params(p), layout.pack_state(model.initial_state(p)), volts,
+                  float(dt_s), out)
+    return out

@@ -261,3 +261,31 @@ def test_an_unknown_backend_is_one_line_and_exit_2(tmp_path):
     assert r.stderr.strip().splitlines() == [
         "sma-hil run: SMA_HIL_BACKEND='fortran' is not a backend: use 'compiled' or 'python'"]
     assert not (tmp_path / "x.mcap").exists()
+
+
+@pytest.mark.parametrize("kind", ["coupled", "paper"])
+def test_a_replay_equals_the_reference_with_missing_samples(kind):
+    """run_estimator (replay, `sma-hil replay`) in one kernel call: the snapshots equal the
+    reference's driver, samples missing (NaN angles: predict-only steps) included."""
+    cfg = config.Config()
+    truth = estimation.simulate_truth(cfg, voltage_profile("sinusoid:amplitude=10,omega=0.5"),
+                                      15.0, 1e-3)
+    z = truth.z_rad.copy()
+    z[np.random.default_rng(8).random(len(z)) < 0.05] = np.nan
+    z[3000:3400] = np.nan
+    rows = {b: estimation.run_estimator(estimation.make_estimator(cfg, 1e-3, kind, backend=b),
+                                        truth.volts, z) for b in ("python", "compiled")}
+    a, b = rows["python"], rows["compiled"]
+    np.testing.assert_array_equal(np.isnan(a), np.isnan(b))
+    scale = np.nanmax(np.abs(a), axis=0)
+    assert np.nanmax(np.abs(a - b) / scale) <= TOL
+
+
+def test_simulate_gives_the_same_rows_on_both_backends():
+    from sma_hil import api
+
+    rows = {}
+    for backend in ("python", "compiled"):
+        kernel.use(backend)
+        rows[backend] = api.simulate(profile="switching-step", duration_s=20.0)
+    np.testing.assert_array_equal(rows["python"], rows["compiled"])
