@@ -219,10 +219,10 @@ def test_a_start_restarts_the_stream_from_the_initial_plant():
     for _ in range(50):
         fw.sample()
         fw.advance()
-    initial = model.initial_state(fw.p)[:5]       # theta, omega, sigma, temp, xi
-    assert fw.k == 50 and fw.plant[:5] != initial
+    initial = tuple(model.initial_state(fw.p)[:5])    # theta, omega, sigma, temp, xi
+    assert fw.k == 50 and tuple(fw.truth) != initial
     rig.control("start", 1.0)
-    assert fw.k == 0 and fw.plant[:5] == initial
+    assert fw.k == 0 and tuple(fw.truth) == initial
     assert fw.duty == 0.0 and not fw.enable and fw.last_answered is None
     assert rig.encoder()["rig_time_us"] == 0
     rig.command(0, 9.0, now_s=1.0, counter=0)     # the command counter's reference was reset
