@@ -59,7 +59,11 @@ def serve_forever(cfg: Config, *, interface: str | None = None, channel: str | N
             if spec.active:
                 on_event("info", "faults", f"injecting {faults_spec or cfg.emulator.faults} "
                          f"(seed {spec.seed})")
-            stats = emulator.serve(stop)
+            # the rig's thread under SCHED_FIFO where permitted, as the host's cycle: on a
+            # shared machine a rig starved for milliseconds sends its samples late
+            with rt.fifo(0 if lockstep else cfg.loop.rt_priority) as scheduling:
+                on_event("info", "scheduling", f"the rig's thread under {scheduling}")
+                stats = emulator.serve(stop)
         finally:
             bus.shutdown()
     rejected = ", ".join(f"{k} {v}" for k, v in sorted(stats.rejected.items())) or "none"

@@ -10,7 +10,14 @@ import sys
 import threading
 
 import pytest
-from support.harness import HANG_S, cli_command, patient_timeouts, wait_for_cycles
+from support.harness import (
+    HANG_S,
+    cli_command,
+    emulate_process,
+    patient_timeouts,
+    wait_for_cycles,
+    wait_until,
+)
 from support.logs import read_topics
 
 from sma_hil import rt
@@ -188,3 +195,19 @@ def test_unpinned_the_cycle_never_runs_under_sched_fifo(tmp_path):
     assert outcome.exit_code == 0
     (event,) = [e for e in read_topics(outcome.log_path)["/events"] if e["kind"] == "scheduling"]
     assert event["message"] == "cycle on any CPU, normal scheduling"
+
+
+def test_the_emulated_rig_serves_under_sched_fifo_where_permitted():
+    """`sma-hil emulate` in real time: the rig's thread (its main thread) under SCHED_FIFO at
+    loop.rt_priority where permitted, as the host's cycle (a rig starved on a shared machine
+    sends its samples late: docs/RELIABILITY.md), and its stderr says what it ran under; with
+    --lockstep normal scheduling."""
+    for lockstep in (False, True):
+        with emulate_process(*(["--lockstep"] if lockstep else [])) as (proc, _device):
+            want = os.SCHED_FIFO if FIFO and not lockstep else os.SCHED_OTHER
+            wait_until(lambda pid=proc.pid, want=want: os.sched_getscheduler(pid) == want,
+                       f"the rig's thread under policy {want}", proc)
+        (line,) = [x for x in proc.err_text.splitlines() if "scheduling" in x]
+        said = "SCHED_FIFO 50" if FIFO and not lockstep else "normal scheduling"
+        assert line.startswith(f"sma-hil emulate: info: scheduling: the rig's thread under "
+                               f"{said}"), line
