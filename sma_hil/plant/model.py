@@ -132,11 +132,6 @@ class PlantState(NamedTuple):
     memory: hysteresis.Memory
 
 
-#: ``_new(PlantState, (theta, omega, sigma, T, xi, memory))`` builds a state without the
-#: Python frame of the named tuple's ``__new__`` (the step's hot path).
-_new = tuple.__new__
-
-
 def initial_state(p: Params) -> PlantState:
     """The rig at rest in its initial state (spec section 3)."""
     return PlantState(p.theta0_rad, p.omega0_rad_s, p.sigma0_Pa, p.temp0_C, p.xi0,
@@ -312,7 +307,7 @@ def substep(p: Params, s: PlantState, power_W_per_m: float, h_s: float,
                              temp - s.sigma_Pa * inv_cm, temp1 - sigma_trial * inv_ca,
                              temp1 - sigma_trial * inv_cm)
     sigma1, xi1, mem = solve_stress(p, theta1, temp1, s.xi, mem, xi_offset)
-    return _new(PlantState, (theta1, omega1, sigma1, temp1, xi1, mem))
+    return PlantState(theta1, omega1, sigma1, temp1, xi1, mem)
 
 
 def wire_step(p: Params, mem: hysteresis.Memory, xi: float, temp_from_C: float,
@@ -410,51 +405,40 @@ def offset_contraction(p: Params, before: PlantState, after: PlantState) -> floa
     return min(max((b1 - e) / (b0 - e), s1 / s0 if s0 else 0.0, 0.0), 1.0)
 
 
-Row4 = tuple[float, float, float, float]
-Matrix4 = tuple[Row4, Row4, Row4, Row4]
-
-
-def _chain(a: Matrix4, b: Matrix4) -> Matrix4:
-    """a @ b for two substep Jacobians (:func:`_substep_jacobian`), written out over their
-    structure: the temperature row is diagonal (the heat balance does not see the mechanics)
-    and the offset row is the identity's, so the product keeps both and its mechanical rows
-    need only the terms that are not zero (the same floats as the full product's sums)."""
-    (b00, b01, b02, b03), (b10, b11, b12, b13), (_, _, b22, _), _ = b
-    (a00, a01, a02, a03), (a10, a11, a12, a13), (_, _, a22, _), _ = a
-    return ((a00 * b00 + a01 * b10, a00 * b01 + a01 * b11, a00 * b02 + a01 * b12 + a02 * b22,
-             a00 * b03 + a01 * b13 + a03),
-            (a10 * b00 + a11 * b10, a10 * b01 + a11 * b11, a10 * b02 + a11 * b12 + a12 * b22,
-             a10 * b03 + a11 * b13 + a13),
-            (0.0, 0.0, a22 * b22, 0.0), (0.0, 0.0, 0.0, 1.0))
-
-
 def _substep_jacobian(p: Params, s: PlantState, h_s: float,
-                      tangent: tuple[float, float, float]) -> Matrix4:
-    """d[theta1, omega1, T1, off1] / d[theta, omega, T, off] of one substep from ``s`` in the
-    estimator's form (off, the offset of xi from its branch, is constant over it), the memory
-    held; the stress enters through its ``tangent`` (:func:`stress_tangent`)."""
+                      tangent: tuple[float, float, float]) -> np.ndarray:
+    """J_k = d[theta1, omega1, T1, off1] / d[theta, omega, T, off] of one substep from ``s`` in
+    the estimator's form (off, the offset of xi from its branch, is constant over it), the
+    memory held; the stress enters through its ``tangent`` (:func:`stress_tangent`).
+
+    The substep is :func:`substep`'s: omega1 = omega + h a(theta, omega, sigma(theta, T, off)),
+    theta1 = theta + h omega1, T1 = T + h T'(T), off1 = off; the temperature row is diagonal
+    (the heat balance does not see the mechanics)."""
     ds_th, ds_T, ds_off = tangent
     a_th, a_w, a_s = arm_accel_partials(p, s.theta_rad)
-    w0, w1, w2, w3 = (h_s * (a_th + a_s * ds_th), 1.0 + h_s * a_w, h_s * a_s * ds_T,
-                      h_s * a_s * ds_off)
-    return ((1.0 + h_s * w0, h_s * w1, h_s * w2, h_s * w3), (w0, w1, w2, w3),
-            (0.0, 0.0, 1.0 + h_s * temp_rate_dT(p, s.temp_C), 0.0), (0.0, 0.0, 0.0, 1.0))
+    d_omega1 = (h_s * (a_th + a_s * ds_th), 1.0 + h_s * a_w, h_s * a_s * ds_T,
+                h_s * a_s * ds_off)
+    w0, w1, w2, w3 = d_omega1
+    return np.array([[1.0 + h_s * w0, h_s * w1, h_s * w2, h_s * w3],
+                     d_omega1,
+                     [0.0, 0.0, 1.0 + h_s * temp_rate_dT(p, s.temp_C), 0.0],
+                     [0.0, 0.0, 0.0, 1.0]])
 
 
 def step_with_jacobian(p: Params, s: PlantState, volts: float, dt_s: float,
                        xi_offset: float, tangent: tuple[float, float, float],
-                       heat_W_per_m: float = 0.0) -> tuple[PlantState, Matrix4]:
+                       heat_W_per_m: float = 0.0) -> tuple[PlantState, np.ndarray]:
     """The estimator's :func:`step` (xi shifted by ``xi_offset``, ``heat_W_per_m`` added) and
-    its Jacobian over the estimator's coordinates (theta, omega, T, xi_offset), from which the
-    stress follows through its ``tangent`` at ``s`` (:func:`stress_tangent`, held over the
-    sample), the added heat held."""
+    its Jacobian over the estimator's coordinates (theta, omega, T, xi_offset), a new 4x4
+    array: the product J = J_n ... J_2 J_1 of the substeps' (:func:`_substep_jacobian`, each
+    at the state it starts from), the stress following through its ``tangent`` at ``s``
+    (:func:`stress_tangent`, held over the sample), the added heat held."""
     n = substeps_for(p, dt_s)
     h = dt_s / n
     power = joule_power(p, volts) + heat_W_per_m
-    jac = _substep_jacobian(p, s, h, tangent)
-    s = substep(p, s, power, h, xi_offset)
-    for _ in range(n - 1):
-        jac = _chain(_substep_jacobian(p, s, h, tangent), jac)
+    jac = np.eye(4)
+    for _ in range(n):
+        jac = _substep_jacobian(p, s, h, tangent) @ jac
         s = substep(p, s, power, h, xi_offset)
     return s, jac
 
