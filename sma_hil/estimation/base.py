@@ -22,9 +22,6 @@ from ..plant.model import PlantState
 PA_PER_MPA = 1e6
 
 State = tuple[float, float, float, float]
-Matrix4 = tuple[State, State, State, State]
-#: The upper triangle of a symmetric 4x4 matrix, row by row: (00 01 02 03 11 12 13 22 23 33).
-Triangle = tuple[float, float, float, float, float, float, float, float, float, float]
 
 SNAPSHOT_FIELDS = ("theta_rad", "omega_rad_s", "sigma_MPa", "temp_C", "var_theta_rad2",
                    "var_omega_rad2_s2", "var_sigma_MPa2", "var_temp_C2", "innovation_rad",
@@ -95,3 +92,12 @@ class Estimator(ABC):
         filters), exactly as :func:`sma_hil.estimation.run_estimator` steps it; None here."""
         return None
 
+
+def joseph(P: np.ndarray, K: np.ndarray, H: np.ndarray, R: float) -> np.ndarray:
+    """The covariance after a scalar measurement z = H x + v (variance R) taken with the gain
+    K: the Joseph form (I - K H) P (I - K H)^T + K R K^T, kept symmetric. For the optimal gain
+    K = P H^T / S it equals P - K S K^T, without that form's cancellation where P is far wider
+    than R (the first sample: P0 = I against R = 5e-8 rad^2)."""
+    A = np.eye(len(K)) - np.outer(K, H)
+    P = A @ P @ A.T + np.outer(K, K) * R
+    return 0.5 * (P + P.T)

@@ -14,11 +14,14 @@ import numpy as np
 
 from ..plant import model
 from ..plant.model import Params, PlantState
-from .base import PA_PER_MPA, Estimator, Matrix4, State, Triangle
+from .base import PA_PER_MPA, Estimator, State, joseph
+
+#: The measurement's row: z = theta + v.
+H = np.array([1.0, 0.0, 0.0, 0.0])
 
 
 def paper_transition(p: Params, dt_s: float, x: State, theta_older_rad: float,
-                     accel_rad_s2: float, volts: float) -> tuple[State, Matrix4]:
+                     accel_rad_s2: float, volts: float) -> tuple[State, np.ndarray]:
     """The paper's discretised model f and its Jacobian A (docs/MODEL.md), filter units.
 
     ``x`` is the estimate x(k-1); ``theta_older_rad`` is x1(k-2) and ``accel_rad_s2`` the
@@ -33,9 +36,10 @@ def paper_transition(p: Params, dt_s: float, x: State, theta_older_rad: float,
     temp1 = temp + dt_s * model.temp_rate(p, temp, model.joule_power(p, volts))
     x1 = (theta + dt_s * omega, (theta - theta_older_rad) / dt_s, sigma_MPa, temp1)
     scale = -1.0 / (d_sigma * PA_PER_MPA)
-    A = ((1.0, dt_s, 0.0, 0.0), (1.0 / dt_s, 0.0, 0.0, 0.0),
-         (d_theta * scale, d_omega * scale, 0.0, 0.0),
-         (0.0, 0.0, 0.0, 1.0 + dt_s * model.temp_rate_dT(p, temp)))
+    A = np.array([[1.0, dt_s, 0.0, 0.0],
+                  [1.0 / dt_s, 0.0, 0.0, 0.0],
+                  [d_theta * scale, d_omega * scale, 0.0, 0.0],
+                  [0.0, 0.0, 0.0, 1.0 + dt_s * model.temp_rate_dT(p, temp)]])
     return x1, A
 
 
@@ -54,20 +58,19 @@ class PaperEKF(Estimator):
                  sigma_v_rad: float, gate_chi2: float) -> None:
         super().__init__(dt_s, gate_chi2)
         self._p = p
-        self._x: State = tuple(float(v) for v in x0)  # type: ignore[assignment]
-        self._P: Triangle = (p0, 0.0, 0.0, 0.0, p0, 0.0, 0.0, p0, 0.0, p0)
+        self._x = np.array(x0, dtype=float)
+        self._P = float(p0) * np.eye(4)
         self._R = float(sigma_v_rad) ** 2
-        self._q = float(q)
+        self._Q = float(q) * np.eye(4)
         self._older: tuple[float, float] | None = None
 
     @property
     def x(self) -> np.ndarray:
-        return np.array(self._x)
+        return self._x.copy()
 
     @property
     def P(self) -> np.ndarray:
-        a, b, c, d, e, f, g, h, i, j = self._P
-        return np.array([[a, b, c, d], [b, e, f, g], [c, f, h, i], [d, g, i, j]])
+        return self._P.copy()
 
     def coordinates(self) -> tuple[np.ndarray, np.ndarray]:
         return self.x, self.P
@@ -77,50 +80,40 @@ class PaperEKF(Estimator):
                          truth.temp_C])
 
     def snapshot(self) -> tuple[float, ...]:
-        P = self._P
-        return (*self._x, P[0], P[4], P[7], P[9], self.innovation_rad, self.nis)
+        return (*self._x.tolist(), *np.diagonal(self._P).tolist(), self.innovation_rad,
+                self.nis)
 
     def update(self, theta_rad: float | None) -> bool:
+        """S = H P H^T + R, K = P H^T / S, x += K (z - H x) and P in the Joseph form
+        (docs/MODEL.md, "The paper's filter")."""
         if theta_rad is None:
             self.innovation_rad = math.nan
             self.nis = math.nan
             return False
-        x0, x1, x2, x3 = self._x
-        p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = self._P
-        y = theta_rad - x0
-        s = p00 + self._R
-        nis = y * y / s
-        self.innovation_rad = y
+        P = self._P
+        inn = theta_rad - float(H @ self._x)
+        S = float(H @ P @ H) + self._R
+        nis = inn * inn / S
+        self.innovation_rad = inn
         self.nis = nis
         if not nis <= self._gate:
             self.rejected += 1
             return False
-        k1, k2, k3 = p01 / s, p02 / s, p03 / s
-        self._x = (x0 + p00 / s * y, x1 + k1 * y, x2 + k2 * y, x3 + k3 * y)
-        r = self._R / s
-        self._P = (p00 * r, p01 * r, p02 * r, p03 * r, p11 - k1 * p01, p12 - k1 * p02,
-                   p13 - k1 * p03, p22 - k2 * p02, p23 - k2 * p03, p33 - k3 * p03)
+        K = P @ H / S
+        self._x = self._x + K * inn
+        self._P = joseph(P, K, H, self._R)
         return True
 
     def predict(self, volts: float) -> None:
+        """x = f(x, V) and P = A P A^T + Q (docs/MODEL.md, "The paper's filter")."""
         dt = self.dt_s
-        x = self._x
+        theta, omega, sigma, temp = self._x.tolist()
         if self._older is None:
-            self._older = (x[0] - dt * x[1], x[1])
+            self._older = (theta - dt * omega, omega)
         theta_older, omega_older = self._older
-        self._older = (x[0], x[1])
-        self._x, A = paper_transition(self._p, dt, x, theta_older, (x[1] - omega_older) / dt,
-                                      volts)
-        a, b = A[2][0], A[2][1]
-        c = A[3][3]
-        g = A[1][0]
-        q = self._q
-        p00, p01, p02, p03, p11, p12, p13, p22, p23, p33 = self._P
-        # A P A^T for A = [[1, dt, 0, 0], [g, 0, 0, 0], [a, b, 0, 0], [0, 0, 0, c]]
-        u0, u1 = p00 + dt * p01, p01 + dt * p11
-        w0, w1 = a * p00 + b * p01, a * p01 + b * p11
-        self._P = (u0 + dt * u1 + q, g * u0, a * u0 + b * u1, c * (p03 + dt * p13),
-                   g * g * p00 + q, g * w0, g * c * p03,
-                   a * w0 + b * w1 + q, c * (a * p03 + b * p13),
-                   c * c * p33 + q)
-
+        self._older = (theta, omega)
+        x1, A = paper_transition(self._p, dt, (theta, omega, sigma, temp), theta_older,
+                                 (omega - omega_older) / dt, volts)
+        self._x = np.array(x1)
+        P = A @ self._P @ A.T + self._Q
+        self._P = 0.5 * (P + P.T)
