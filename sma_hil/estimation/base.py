@@ -97,7 +97,7 @@ def joseph(P: np.ndarray, K: np.ndarray, H: np.ndarray, R: float) -> np.ndarray:
     """The covariance after a scalar measurement z = H x + v (variance R) taken with the gain
     K: the Joseph form (I - K H) P (I - K H)^T + K R K^T, kept symmetric. For the optimal gain
     K = P H^T / S it equals P - K S K^T, without that form's cancellation where P is far wider
-    than R (the first sample: P0 = I against R = 5e-8 rad^2)."""
+    than R (the paper filter's first sample: P0 = I against R = 5e-8 rad^2)."""
     A = np.eye(len(K)) - np.outer(K, H)
     P = A @ P @ A.T + np.outer(K, K) * R
     return 0.5 * (P + P.T)

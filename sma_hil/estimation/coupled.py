@@ -9,7 +9,7 @@ import numpy as np
 
 from ..plant import hysteresis, model
 from ..plant.model import Params, PlantState
-from .base import PA_PER_MPA, Estimator, State, joseph
+from .base import PA_PER_MPA, Estimator, State
 
 #: A run of gated samples is a filter behind (not a glitch) only if its first NIS was within
 #: this many times the gate.
@@ -222,9 +222,9 @@ class CoupledEKF(Estimator):
         self._P = P
 
     def update(self, theta_rad: float | None) -> bool:
-        """S = H P H^T + R, K = P H^T / S, y += K (z - H y) and P in the Joseph form, with the
-        gate, the catch-up widening, the h0 clamp and the non-finite rejection (docs/MODEL.md,
-        "The coupled filter": the algebra)."""
+        """S = H P H^T + R, K = P H^T / S, y += K (z - H y), P -= K S K^T, with the gate, the
+        catch-up widening, the h0 clamp and the non-finite rejection (docs/MODEL.md, "The
+        coupled filter": the algebra)."""
         if theta_rad is None:
             self.innovation_rad = math.nan
             self.nis = math.nan
@@ -245,10 +245,12 @@ class CoupledEKF(Estimator):
             P = k * P
             S = float(H @ P @ H) + self._R
             self.catch_ups += 1
-        K = P @ H / S
+        PHt = P @ H
+        K = PHt / S
         y = self._y + K * inn
         y[4] = max(y[4], -self._p.h0_W_per_m2_C)
-        P = joseph(P, K, H, self._R)
+        P = P - np.outer(PHt, K)  # P - K S K^T (K S = P H^T)
+        P = 0.5 * (P + P.T)
         if not (np.isfinite(y).all() and np.isfinite(P).all()):
             self.rejected += 1
             return False
