@@ -116,7 +116,7 @@ class McapFile:
         self.logs = [c.base.log for c in channels]
         writer.write_metadata(METADATA_NAME, {
             "version": __version__, "log_format": str(LOG_FORMAT), "config": spec["config_toml"],
-            "bus": spec["bus"],
+            "bus": spec["bus"], "backend": spec["backend"],
             "can_frames": "true" if spec["can_frames"] else "false"})
         now = time.time_ns()
         for name, data in spec["attachments"].items():

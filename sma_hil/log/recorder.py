@@ -75,6 +75,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
+from .. import kernel
 from ..errors import InputError
 from .handoff import HandOff
 from .pipe import PipeSender
@@ -181,7 +182,7 @@ class Recorder:
         self._spec = {"path": os.path.abspath(self.path), "config_toml": config_toml,
                       "bus": bus, "attachments": {k: bytes(v) for k, v in attachments.items()},
                       "chunk_size_bytes": chunk_size_bytes, "flush_interval_s": flush_interval_s,
-                      "can_frames": can_frames, "live": live}
+                      "can_frames": can_frames, "live": live, "backend": kernel.backend()}
         self._live = live
         self.live_address: tuple[str, int] | None = None
         """Where the live view listens (host, port), once started; None without one."""

@@ -24,7 +24,7 @@ from support import DATA
 from support.harness import gone, proc_state, stop, wait_until
 
 import sma_hil
-from sma_hil import config
+from sma_hil import config, kernel
 from sma_hil.errors import InputError
 from sma_hil.log import reader
 from sma_hil.log.recorder import Recorder, RecorderState
@@ -150,6 +150,7 @@ def test_recorded_file_holds_everything_handed_over(tmp_path):
         assert meta.metadata["config"] == CONFIG_TOML
         assert config.loads(meta.metadata["config"]) == config.Config()
         assert meta.metadata["bus"] == "virtual:test"
+        assert meta.metadata["backend"] == kernel.backend()
         (att,) = list(reader.iter_attachments())
         assert (att.name, att.data) == ("sma_hil.dbc", DBC)
         schemas = {t: json.loads(summary.schemas[c.schema_id].data) for t, c in topics.items()}

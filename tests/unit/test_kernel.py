@@ -289,3 +289,15 @@ def test_simulate_gives_the_same_rows_on_both_backends():
         kernel.use(backend)
         rows[backend] = api.simulate(profile="switching-step", duration_s=20.0)
     np.testing.assert_array_equal(rows["python"], rows["compiled"])
+
+
+def test_the_log_says_which_backend_computed_it(tmp_path):
+    from sma_hil.log import reader
+
+    for backend in ("python", "compiled"):
+        log = tmp_path / f"{backend}.mcap"
+        r = subprocess.run([sys.executable, "-m", "sma_hil", "run", "--lockstep", "--duration",
+                            "0.2", "--log", str(log)], capture_output=True, text=True,
+                           env={**os.environ, "SMA_HIL_BACKEND": backend}, timeout=600)
+        assert r.returncode == 0, r.stderr
+        assert reader.read_log(log).metadata["backend"] == backend
