@@ -2,11 +2,11 @@
 :class:`sma_hil.estimation.paper.PaperEKF`, step for step, over one workspace array each
 (:mod:`sma_hil.kernel.layout`: ``C*`` and ``K_*`` the coupled filter's, ``Q*`` the paper's).
 
-The algebra is the reference's as docs/MODEL.md writes it: the transition Phi (the plant's
+The algebra is the reference's as docs/MODEL.md writes it: the transition F (the plant's
 Jacobian, the heat correction's shear, the offset's contraction, the quantisation error's
-decay), P = Phi P Phi^T + Q, the innovation variance S = H P H^T + R, the gain K = P H^T / S
-and P = P - K S K^T, each covariance computed on its upper triangle and mirrored (it stays
-exactly symmetric). ``Pm`` is the model's parameter array, ``W`` a workspace.
+decay), P = F P F^T + Q, the innovation variance S = H P H^T + R, the gain K = P H^T / S
+and P in the Joseph form (I - K H) P (I - K H)^T + K R K^T, each covariance computed on its
+upper triangle and mirrored (it stays exactly symmetric). ``Pm`` is the model's parameter array, ``W`` a workspace.
 """
 
 from __future__ import annotations
@@ -20,9 +20,11 @@ from .layout import (
     C_A,
     C_DAMP,
     C_M,
+    CA6,
     CCOV,
     CF,
     CJK,
+    CK6,
     CPHI,
     CPM,
     CS,
@@ -30,6 +32,7 @@ from .layout import (
     CSNAP,
     CTMP4,
     CTMP6,
+    CVEC,
     CY,
     H0,
     I_E,
@@ -75,9 +78,11 @@ from .layout import (
     Q_REJECTED,
     QA,
     QCOV,
+    QOUT,
     QPM,
     QSNAP,
     QTMP,
+    QVEC,
     QX,
     R_L0_SQ,
     SIGMA,
@@ -101,6 +106,9 @@ from .plant import (
     temp_rate_dT,
 )
 
+#: The measurement rows: the coupled filter's z = theta + bias + v, the paper's z = theta + v.
+_H_COUPLED = np.array([1.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+_H_PAPER = np.array([1.0, 0.0, 0.0, 0.0])
 #: Pa per MPa (the snapshot's stress unit).
 PA_PER_MPA = 1e6
 #: The catch-up rule's constants (:data:`sma_hil.estimation.coupled.CATCH_UP_FIRST` and
@@ -126,6 +134,24 @@ def congruence(A: np.ndarray, B: np.ndarray, T: np.ndarray, out: np.ndarray) -> 
                 acc += T[i, k] * A[j, k]
             out[i, j] = acc
             out[j, i] = acc
+
+
+@jit
+def joseph(C: np.ndarray, K: np.ndarray, h: np.ndarray, R: float, A: np.ndarray,
+           T: np.ndarray, out: np.ndarray) -> None:
+    """out = (I - K h) C (I - K h)^T + K R K^T, the covariance after a scalar measurement
+    z = h x + v (variance R) taken with the gain K (``sma_hil.estimation.base.joseph``); A
+    and T are work arrays."""
+    n = C.shape[0]
+    for i in range(n):
+        for j in range(n):
+            A[i, j] = (1.0 if i == j else 0.0) - K[i] * h[j]
+    congruence(A, C, T, out)
+    for i in range(n):
+        for j in range(i, n):
+            e = out[i, j] + K[i] * K[j] * R
+            out[i, j] = e
+            out[j, i] = e
 
 
 # -- the coupled filter --------------------------------------------------------------------------
@@ -243,17 +269,17 @@ def coupled_update(Pm: np.ndarray, W: np.ndarray, theta_rad: float, measured: bo
         return False
     y = W[CY:CY + 6]
     C = W[CCOV:CCOV + 36].reshape((6, 6))
-    Cn = W[CTMP6:CTMP6 + 36].reshape((6, 6))
+    Cn = W[CPHI:CPHI + 36].reshape((6, 6))
     R = W[K_R]
     inn = theta_rad - y[0] - y[5]
     # H = [1, 0, 0, 0, 0, 1]: v = P H^T, S = H P H^T + R
-    v = W[CTMP4:CTMP4 + 6]
+    v = W[CVEC:CVEC + 6]
     for i in range(6):
         v[i] = C[i, 0] + C[i, 5]
     s = v[0] + v[5] + R
     nis = inn * inn / s
     W[K_INNOVATION], W[K_NIS] = inn, nis
-    k = 1.0
+    Cu = C
     if not nis <= W[K_GATE]:
         if not _behind(W, inn, nis):
             W[K_REJECTED] += 1.0
@@ -261,25 +287,27 @@ def coupled_update(Pm: np.ndarray, W: np.ndarray, theta_rad: float, measured: bo
         # behind, not glitched: widen P (at most CATCH_UP_MAX_SCALE) until the innovation is
         # one sigma, then correct with the sample
         k = min((inn * inn - R) / (s - R), CATCH_UP_MAX_SCALE)
+        Cu = W[CK6:CK6 + 36].reshape((6, 6))
         for i in range(6):
             v[i] *= k
+            for j in range(6):
+                Cu[i, j] = k * C[i, j]
         s = v[0] + v[5] + R
         W[K_CATCH_UPS] += 1.0
-    g = inn / s
-    y_new = W[CTMP4 + 6:CTMP4 + 12]
+    # K = P H^T / S, y += K inn, P in the Joseph form
+    gain = W[CVEC + 6:CVEC + 12]
+    y_new = W[CVEC + 12:CVEC + 18]
     for i in range(6):
-        y_new[i] = y[i] + v[i] * g
+        gain[i] = v[i] / s
+        y_new[i] = y[i] + gain[i] * inn
     y_new[4] = max(y_new[4], -Pm[H0])
-    # P = k P - K S K^T with K = v / S
+    joseph(Cu, gain, _H_COUPLED, R, W[CA6:CA6 + 36].reshape((6, 6)),
+           W[CTMP6:CTMP6 + 36].reshape((6, 6)), Cn)
     total = 0.0
     for i in range(6):
         total += y_new[i]
-    for i in range(6):
-        for j in range(i, 6):
-            e = C[i, j] * k - v[i] * (v[j] / s)
-            Cn[i, j] = e
-            Cn[j, i] = e
-            total += e
+        for j in range(6):
+            total += Cn[i, j]
     if not math.isfinite(total):
         W[K_REJECTED] += 1.0
         return False
@@ -346,22 +374,15 @@ def paper_update(Pm: np.ndarray, W: np.ndarray, theta_rad: float, measured: bool
     if not nis <= W[Q_GATE]:
         W[Q_REJECTED] += 1.0
         return False
-    v = W[QTMP:QTMP + 4]
+    gain = W[QVEC:QVEC + 4]
     for i in range(4):
-        v[i] = C[i, 0]
-    for i in range(4):
-        x[i] += v[i] / s * inn
-    # P = (I - K H) P with K = P H^T / S; its first row's factor 1 - K_0 is R / S exactly
-    r = W[Q_R] / s
-    for j in range(4):
-        C[0, j] = v[j] * r
-        C[j, 0] = C[0, j]
-    for i in range(1, 4):
-        k = v[i] / s
-        for j in range(i, 4):
-            e = C[i, j] - k * v[j]
-            C[i, j] = e
-            C[j, i] = e
+        gain[i] = C[i, 0] / s
+        x[i] += gain[i] * inn
+    # P in the Joseph form
+    out = W[QOUT:QOUT + 16].reshape((4, 4))
+    joseph(C, gain, _H_PAPER, W[Q_R], W[QA:QA + 16].reshape((4, 4)),
+           W[QTMP:QTMP + 16].reshape((4, 4)), out)
+    C[:] = out
     return True
 
 
