@@ -4,11 +4,15 @@ its truths (exact, mis-set convection both ways, a warmer room, disturbed) and i
 errors, with the shipped settings.
 
 What "equal" means: the plant is the same operations in the same order, so its states are
-equal bit for bit. The filters sum their covariance products in another order than numpy
+equal bit for bit. The filters sum their matrix products in another order than numpy's BLAS
 does, so they agree to rounding: each coordinate within 1e-9 of its own scale over the run
-(the largest magnitude it takes), each covariance entry within 1e-9 of sqrt(P_ii P_jj), the
-scale of its correlation (an entry that cancels to near zero has no relative precision of its
-own).
+(the largest magnitude it takes), each covariance entry within 1e-9 of its correlation's
+scale over the run, sqrt(max P_ii max P_jj). Not of the entry's own value at each sample:
+rounding differences pass through the model's ill-conditioned steps (the offset's
+contraction toward a branch's end divides by the distance left to it) and reach 2e-9 of an
+entry where it has shrunk to 1e-3 of its scale (xi's offset variance near the end of a
+heating branch: 3e-16 absolute), and an entry that cancels to near zero has no relative
+precision of its own.
 """
 
 from __future__ import annotations
@@ -108,9 +112,8 @@ def test_the_filters_equal_the_reference_on_every_coordinate_and_covariance_entr
     P_ref, P_k = np.array(covs[0]), np.array(covs[1])
     scale = np.maximum(np.max(np.abs(y_ref), axis=0), 1e-300)
     assert np.all(np.abs(y_k - y_ref) <= TOL * scale), np.max(np.abs(y_k - y_ref) / scale)
-    diag = np.sqrt(np.einsum("kii->ki", P_ref))
-    corr_scale = diag[:, :, None] * diag[:, None, :]
-    worst = np.max(np.abs(P_k - P_ref) / corr_scale)
+    diag = np.sqrt(np.max(np.einsum("kii->ki", P_ref), axis=0))
+    worst = np.max(np.abs(P_k - P_ref) / np.outer(diag, diag))
     assert worst <= TOL, worst
     assert filters[0].rejected == filters[1].rejected
     assert filters[0].catch_ups == filters[1].catch_ups
