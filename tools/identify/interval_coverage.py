@@ -7,8 +7,8 @@ from that log, and records the estimates, their intervals and whether each inter
 truth. Each repetition's Jacobian and residuals are kept (``DIR/seed-S.npz``), so the
 intervals can be recomputed without refitting. Resumable: a seed whose file exists is not run again.
 
-    tools/identify/coverage.py --out DIR [--seeds 1-20] [--starts 1]
-    tools/identify/coverage.py --out DIR --summary      # the table over the seeds done
+    tools/identify/interval_coverage.py --out DIR [--seeds 1-20] [--starts 1]
+    tools/identify/interval_coverage.py --out DIR --summary      # the table over the seeds done
 """
 
 from __future__ import annotations
