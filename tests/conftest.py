@@ -18,6 +18,17 @@ os.environ["PYTHONPATH"] = os.pathsep.join(
     p for p in (str(GUARD_DIR), os.environ.get("PYTHONPATH")) if p)
 
 
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """The compiled kernel loaded (compiled, on a fresh install) once, before any test: no
+    test's process then meets the first run's compile."""
+    from sma_hil import kernel
+
+    if kernel.backend() == "compiled":
+        from sma_hil.kernel.warm import warm_all
+
+        warm_all()
+
+
 def pytest_runtest_setup(item: pytest.Item) -> None:
     if item.get_closest_marker("vcan"):
         reason = vcan_missing()

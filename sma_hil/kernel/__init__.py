@@ -47,6 +47,9 @@ def backend() -> str:
     if _chosen is None:
         want = requested()
         if want == "compiled":
+            if _cold():
+                print("sma-hil: compiling the kernel for this machine (its first run only: "
+                      "about a minute)", file=sys.stderr, flush=True)
             try:
                 from .warm import warm_plant
 
@@ -82,6 +85,16 @@ def use(name: str | None) -> str:
 def compiled() -> bool:
     """True when this process runs the compiled kernel."""
     return backend() == "compiled"
+
+
+def _cold() -> bool:
+    """True when numba has no cached machine code of the kernel beside its sources (a fresh
+    install, or sources changed since), so the first load compiles."""
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return False
+    here = Path(__file__).parent
+    stamp = here / "__pycache__" / "kernel-sources.sha256"
+    return not (stamp.is_file() and any(stamp.parent.glob("plant.plant_step-*.nbi")))
 
 
 def drop_stale_cache() -> None:

@@ -6,7 +6,8 @@ The algebra is the reference's as docs/MODEL.md writes it: the transition F (the
 Jacobian, the heat correction's shear, the offset's contraction, the quantisation error's
 decay), P = F P F^T + Q, the innovation variance S = H P H^T + R, the gain K = P H^T / S
 and P in the Joseph form (I - K H) P (I - K H)^T + K R K^T, each covariance computed on its
-upper triangle and mirrored (it stays exactly symmetric). ``Pm`` is the model's parameter array, ``W`` a workspace.
+upper triangle and mirrored (it stays exactly symmetric). ``Pm`` is the model's parameter
+array, ``W`` a workspace.
 """
 
 from __future__ import annotations
