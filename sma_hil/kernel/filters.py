@@ -4,8 +4,9 @@
 
 The algebra is the reference's as docs/MODEL.md writes it: the transition F (the plant's
 Jacobian, the heat correction's shear, the offset's contraction, the quantisation error's
-decay), P = F P F^T + Q, the innovation variance S = H P H^T + R, the gain K = P H^T / S
-and P in the Joseph form (I - K H) P (I - K H)^T + K R K^T, each covariance computed on its
+decay), P = F P F^T + Q, the innovation variance S = H P H^T + R, the gain K = P H^T / S,
+and the corrected covariance as the reference has it (the coupled filter P - (P H^T) K^T, the
+paper's the Joseph form (I - K H) P (I - K H)^T + K R K^T), each covariance computed on its
 upper triangle and mirrored (it stays exactly symmetric). ``Pm`` is the model's parameter
 array, ``W`` a workspace.
 """
@@ -21,7 +22,6 @@ from .layout import (
     C_A,
     C_DAMP,
     C_M,
-    CA6,
     CCOV,
     CF,
     CJK,
@@ -107,8 +107,7 @@ from .plant import (
     temp_rate_dT,
 )
 
-#: The measurement rows: the coupled filter's z = theta + bias + v, the paper's z = theta + v.
-_H_COUPLED = np.array([1.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+#: The paper filter's measurement row: z = theta + v.
 _H_PAPER = np.array([1.0, 0.0, 0.0, 0.0])
 #: Pa per MPa (the snapshot's stress unit).
 PA_PER_MPA = 1e6
@@ -295,15 +294,18 @@ def coupled_update(Pm: np.ndarray, W: np.ndarray, theta_rad: float, measured: bo
                 Cu[i, j] = k * C[i, j]
         s = v[0] + v[5] + R
         W[K_CATCH_UPS] += 1.0
-    # K = P H^T / S, y += K inn, P in the Joseph form
+    # K = P H^T / S, y += K inn, P = P - K S K^T taken as (P H^T) K^T
     gain = W[CVEC + 6:CVEC + 12]
     y_new = W[CVEC + 12:CVEC + 18]
     for i in range(6):
         gain[i] = v[i] / s
         y_new[i] = y[i] + gain[i] * inn
     y_new[4] = max(y_new[4], -Pm[H0])
-    joseph(Cu, gain, _H_COUPLED, R, W[CA6:CA6 + 36].reshape((6, 6)),
-           W[CTMP6:CTMP6 + 36].reshape((6, 6)), Cn)
+    for i in range(6):
+        for j in range(i, 6):
+            e = Cu[i, j] - v[i] * gain[j]
+            Cn[i, j] = e
+            Cn[j, i] = e
     total = 0.0
     for i in range(6):
         total += y_new[i]

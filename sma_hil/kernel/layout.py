@@ -84,16 +84,16 @@ def _offsets(*sizes: int) -> tuple[int, ...]:
 #: The coupled filter's workspace, one array: its coordinates y (6), covariance (6x6), its
 #: settings (:data:`COUPLED_SETTINGS`), its counters and the last update's figures
 #: (:data:`COUPLED_AUX`), the last snapshot (10), the carried plant state, work arrays (a
-#: state, three 4x4, two 6x6, three 6-vectors and two more 6x6 for the update) and the
+#: state, three 4x4, two 6x6, three 6-vectors and a 6x6 for the update) and the
 #: model's parameters (so a call from Python passes one array).
 COUPLED_SETTINGS = ("dt_s", "q_theta", "q_omega", "q_temp", "q_h0", "q_xi", "R_rad2",
                     "bias_var_rad2", "off_floor", "bias_per_rad", "dT_dh", "gate_chi2",
                     "catch_up_after", "spread")
 COUPLED_AUX = ("innovation_rad", "nis", "rejected", "catch_ups", "run", "run_side",
                "run_first", "tangent_valid", "tangent_theta", "tangent_temp", "tangent_off")
-(CY, CCOV, CSET, CAUX, CSNAP, CS, CS1, CF, CJK, CTMP4, CPHI, CTMP6, CVEC, CA6, CK6, CPM,
+(CY, CCOV, CSET, CAUX, CSNAP, CS, CS1, CF, CJK, CTMP4, CPHI, CTMP6, CVEC, CK6, CPM,
  COUPLED_SIZE) = _offsets(6, 36, len(COUPLED_SETTINGS), len(COUPLED_AUX), 10, STATE_SIZE,
-                          STATE_SIZE, 16, 16, 16, 36, 36, 18, 36, 36, len(PARAMS))
+                          STATE_SIZE, 16, 16, 16, 36, 36, 18, 36, len(PARAMS))
 (K_DT, K_Q_THETA, K_Q_OMEGA, K_Q_TEMP, K_Q_H0, K_Q_XI, K_R, K_BIAS_VAR, K_OFF_FLOOR,
  K_BIAS_PER_RAD, K_DT_DH, K_GATE, K_CATCH_UP_AFTER, K_SPREAD) = (
     CSET + i for i in range(len(COUPLED_SETTINGS)))
