@@ -418,30 +418,35 @@ class LateBus(VirtualBus):
 
 def test_a_miss_says_whether_the_frame_came_late_or_the_host_answered_late(tmp_path):
     """Real time at 1 kHz against a rig in its own thread: the ENCODER frames of samples 300 and
-    700 come 20 ms late (a late arrival each: the loop waited for them past their slots longer
-    than it then took), the commands answering 500 and 800 go out 20 ms late (a host miss each).
+    700 come 100 ms late (a late arrival each: the loop waited for them past their slots longer
+    than it then took), the commands answering 500 and 800 go out 100 ms late (a host miss
+    each); the timeouts at 0.5 s so that neither trips.
     The log's /loop/timing says which each miss was, the summary counts both kinds (the run's
     own figures as review's), and review's table prints them."""
-    late, slow, delay_s = {300, 700}, {500, 800}, 0.02
-    with rig_thread(CFG) as (_emulator, channel):
+    late, slow, delay_s = {300, 700}, {500, 800}, 0.1
+    cfg = CFG.replace(safety={"encoder_timeout_s": 0.5}, emulator={"watchdog_s": 0.5})
+    with rig_thread(cfg) as (_emulator, channel):
         host = LateBus(channel, late=late, slow=slow, delay_s=delay_s,
                        period_us=1e6 / CFG.loop.rate_Hz)
-        with host_run(tmp_path, CFG, lockstep=False, duration_s=1.0, host_bus=host) as assembled:
+        with host_run(tmp_path, cfg, lockstep=False, duration_s=1.0, host_bus=host) as assembled:
             outcome = assembled.execute()
     assert outcome.exit_code == 0, outcome.trip_detail
     topics = read_topics(tmp_path / "run.mcap")
     # a cycle's /loop/timing message follows its /rig/encoder message, one each a cycle
     timing = dict(zip((m["seq"] for m in topics["/rig/encoder"]), topics["/loop/timing"],
                       strict=True))
+    around = {k: (v["arrival_us"], v["latency_us"], v["late_arrival"]) for k, v in timing.items()
+              if any(0 <= k - s <= 3 or 0 <= s - k <= 3 for s in late | slow)}
     for seq in late:
         t = timing[seq]
-        assert t["deadline_miss"] and t["late_arrival"], (seq, t)
-        # the slot tracked allows the clocks 20 ppm of drift: it may lie some us after the send
-        assert t["arrival_us"] >= 0.9e6 * delay_s > t["latency_us"], (seq, t)
+        assert t["deadline_miss"] and t["late_arrival"], (seq, around)
+        # the frame's part counts from when the loop came back to receiving if that was after the
+        # slot: a loaded machine's host may come back some ms late
+        assert t["arrival_us"] >= 0.5e6 * delay_s > t["latency_us"], (seq, around)
     for seq in slow:
         t = timing[seq]
-        assert t["deadline_miss"] and not t["late_arrival"], (seq, t)
-        assert t["latency_us"] >= 1e6 * delay_s > t["arrival_us"], (seq, t)
+        assert t["deadline_miss"] and not t["late_arrival"], (seq, around)
+        assert t["latency_us"] >= 1e6 * delay_s > t["arrival_us"], (seq, around)
     summary = review.summary(tmp_path / "run.mcap")
     assert summary["deadline_misses"] == sum(t["deadline_miss"] for t in timing.values())
     assert summary["late_arrivals"] == sum(t["late_arrival"] for t in timing.values())
