@@ -399,9 +399,10 @@ def test_emulate_serves_the_rig_it_runs_to_a_client(tmp_path):
     tx = {f["id"] for f in frames if f["dir"] == "tx"}
     assert {codec[n].frame_id for n in ("ENCODER", "EMU_TRUTH_A", "RIG_STATUS")} <= rx
     assert {codec[n].frame_id for n in ("PWM_CMD", "RIG_CONTROL")} == tx
-    # the firmware's events, each with its Foxglove twin
+    # the emulator's events, each with its Foxglove twin: what its rig's thread runs under,
+    # then the firmware's
     kinds = [m["kind"] for m in received["/events"]]
-    assert kinds[:1] == ["rig_start"] and "rig_stop" in kinds
+    assert kinds[:2] == ["scheduling", "rig_start"] and "rig_stop" in kinds
     assert [m["name"] for m in received[LOG_TOPIC]] == kinds
 
 
