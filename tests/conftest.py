@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import os
 import subprocess
+import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -20,13 +22,18 @@ os.environ["PYTHONPATH"] = os.pathsep.join(
 
 def pytest_sessionstart(session: pytest.Session) -> None:
     """The compiled kernel loaded (compiled, on a fresh install) once, before any test: no
-    test's process then meets the first run's compile."""
+    test's process then meets the first run's compile. Twice where there are two copies of
+    the package: the one this process imports (the checkout's, from its root) and the
+    installed one the console script and any child started elsewhere import; numba caches
+    each beside its own sources."""
     from sma_hil import kernel
 
     if kernel.backend() == "compiled":
         from sma_hil.kernel.warm import warm_all
 
         warm_all()
+        subprocess.run([sys.executable, "-c", "from sma_hil.kernel.warm import warm_all; "
+                        "warm_all()"], cwd=tempfile.gettempdir(), check=True, timeout=1800)
 
 
 def pytest_runtest_setup(item: pytest.Item) -> None:
