@@ -63,15 +63,16 @@ truths = ["disturbed"]
 seeds = [3, 4]
 """
 
-#: 12 cells of 2 s (a few tenths of a second each here): long enough to kill or interrupt
-#: a study midway.
+#: 12 cells of 120 s (a few tenths of a second each here on the compiled kernel; 2 s cells
+#: took 5 ms, so a worker killed after two rows was seldom inside one): long enough to kill or
+#: interrupt a study midway.
 LONG = """
 [study]
 name = "long"
 
 [inputs.step]
 profile = "switching-step"
-duration_s = 2.0
+duration_s = 120.0
 
 [matrix.m]
 temp_error_C = [0.0, 5.0, 10.0]
